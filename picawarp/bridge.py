@@ -1,0 +1,70 @@
+"""Where torch tensors become Warp arrays: initialization, devices, streams, dtypes.
+
+Every torch <-> Warp hand-over goes through :func:`warp_view` (zero-copy ``wp.from_torch``
+of a detached, contiguous tensor, so that Warp never allocates or aliases ``.grad``) and
+every launch through :func:`launch`, which runs on torch's current CUDA stream, so that a
+training step has no host round trip and no device-wide sync.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import torch
+import warp as wp
+
+_initialized = False
+
+
+def init_warp() -> None:
+    """Initialize Warp once, quietly (its banner is noise in a CLI)."""
+    global _initialized
+    if _initialized:
+        return
+    wp.config.quiet = True
+    cache = os.environ.get("PICAWARP_KERNEL_CACHE")
+    if cache:
+        wp.config.kernel_cache_dir = cache
+    wp.init()
+    _initialized = True
+
+
+def cuda_available() -> bool:
+    """True where both torch and Warp see a CUDA device."""
+    init_warp()
+    return torch.cuda.is_available() and wp.is_cuda_available()
+
+
+def best_device() -> str:
+    return "cuda" if cuda_available() else "cpu"
+
+
+def warp_device(tensor: torch.Tensor) -> str:
+    if tensor.device.type == "cuda":
+        return f"cuda:{tensor.device.index if tensor.device.index is not None else torch.cuda.current_device()}"
+    return "cpu"
+
+
+def warp_view(tensor: torch.Tensor) -> wp.array:
+    """A zero-copy Warp view of ``tensor`` (scalar dtype, same shape), never tracking grads."""
+    init_warp()
+    return wp.from_torch(tensor.detach().contiguous(), requires_grad=False)
+
+
+@contextlib.contextmanager
+def torch_stream(tensor: torch.Tensor):
+    """Run the enclosed Warp launches on torch's current stream of ``tensor``'s device."""
+    if tensor.device.type == "cuda":
+        with wp.ScopedStream(wp.stream_from_torch(tensor.device)):
+            yield
+    else:
+        yield
+
+
+def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
+    """Launch ``kernel`` over ``dim`` threads on the device (and stream) of ``like``."""
+    if dim == 0:
+        return
+    with torch_stream(like):
+        wp.launch(kernel, dim=dim, inputs=inputs, device=warp_device(like))
