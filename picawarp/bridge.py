@@ -14,6 +14,7 @@ import os
 import torch
 import warp as wp
 
+wp.config.log_level = wp.LOG_WARNING  # set before Warp initializes: its banner is noise in a CLI
 _initialized = False
 
 
@@ -22,7 +23,6 @@ def init_warp() -> None:
     global _initialized
     if _initialized:
         return
-    wp.config.quiet = True
     cache = os.environ.get("PICAWARP_KERNEL_CACHE")
     if cache:
         wp.config.kernel_cache_dir = cache

@@ -1,0 +1,91 @@
+"""The training configuration: one dataclass shared by the CLI, the checkpoint and metrics.json.
+
+Every field carries its help text and its argparse type in ``metadata``, so ``--help`` and the
+parser are generated from this one place and can't drift from what the trainer reads.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from dataclasses import dataclass, field
+
+from . import cli
+
+
+def option(default, help, type=None, choices=None, nargs=None, flag=None):
+    return field(default=default, metadata=dict(help=help, type=type, choices=choices, nargs=nargs,
+                                                flag=flag))
+
+
+@dataclass
+class TrainConfig:
+    # --- data --------------------------------------------------------------------------------
+    data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json + images); "
+                             "default: the built-in scene", type=str)
+    mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
+    res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
+                      type=cli.positive_int)
+    downscale: int = option(1, "load --data images downscaled by this integer factor",
+                            type=cli.positive_int)
+    background: str = option("white", "background the RGBA images are composited on and the "
+                                      "renderer shows behind the scene", choices=["white", "black"])
+    box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
+                             "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
+    # --- model -------------------------------------------------------------------------------
+    width: int = option(128, "hidden units per MLP layer", type=cli.positive_int)
+    depth: int = option(8, "layers of the position branch (skip of the encoded x after half)",
+                        type=cli.positive_int)
+    pos_freqs: int = option(10, "positional-encoding frequencies of x", type=cli.nonnegative_int)
+    dir_freqs: int = option(4, "positional-encoding frequencies of the view direction",
+                            type=cli.nonnegative_int)
+    density_activation: str = option("relu", "activation of sigma: relu (NeRF) or softplus "
+                                             "(smooth, for the cubeness term)",
+                                     choices=["relu", "softplus"])
+    # --- optimization ------------------------------------------------------------------------
+    iters: int = option(4000, "training steps", type=cli.positive_int)
+    rays: int = option(1024, "rays per batch, drawn from all training images", type=cli.positive_int)
+    samples: int = option(48, "stratified samples per ray", type=cli.positive_int)
+    lr: float = option(2e-3, "Adam learning rate at the start", type=cli.positive_float)
+    lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
+                             type=cli.positive_float)
+    warmup: int = option(100, "steps of linear learning-rate warm-up", type=cli.nonnegative_int)
+    seed: int = option(0, "random seed (weights, batches, samples)", type=int)
+    device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
+                         choices=["auto", "cpu", "cuda"])
+    # --- outputs -----------------------------------------------------------------------------
+    out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str)
+    ckpt_every: int = option(500, "write a checkpoint every K steps (and at the end)",
+                             type=cli.positive_int)
+    test_views: int = option(0, "render this many test views at the end (0: all)",
+                             type=cli.nonnegative_int)
+    turntable_frames: int = option(36, "frames of the turntable GIF (0: none)",
+                                   type=cli.nonnegative_int)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
+    """Add one ``--name`` option per config field, its default, type and help from metadata."""
+    for f in dataclasses.fields(cls):
+        m = f.metadata
+        flag = m.get("flag") or "--" + f.name.replace("_", "-")
+        kw = dict(dest=f.name, default=f.default, help=m["help"])
+        if m.get("choices"):
+            kw["choices"] = m["choices"]
+        if m.get("type"):
+            kw["type"] = m["type"]
+        if m.get("nargs"):
+            kw["nargs"] = m["nargs"]
+            kw["metavar"] = "V"
+        parser.add_argument(flag, **kw)
+
+
+def from_namespace(ns: argparse.Namespace, cls=TrainConfig):
+    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})

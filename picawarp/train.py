@@ -1,0 +1,198 @@
+"""``python -m picawarp.train``: train a NeRF (Warp sampling and compositing, torch MLP).
+
+With no arguments it trains on the built-in scene on the best device available and writes
+the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable GIF and
+metrics.json. ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
+mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resume`` goes on.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from . import bridge, cli, config, data, scenes, visualize
+from .trainer import (DEFAULT_BOX, NonFiniteLoss, Trainer, Views, load_checkpoint, psnr_from_mse,
+                      resolve_device)
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def build_parser() -> cli.ArgumentParser:
+    p = cli.ArgumentParser(prog="python -m picawarp.train", description=__doc__.split("\n\n")[0],
+                           formatter_class=cli.formatter,
+                           epilog="Outputs in OUT: checkpoint.pt, metrics.json, test/ (renders), "
+                                  "compare_*.png (ground truth | render | depth), turntable.gif.")
+    config.add_arguments(p)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (its configuration is kept; "
+                        "--iters may raise the step count)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    return p
+
+
+# ---- data --------------------------------------------------------------------------------
+
+def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
+    """The NeRF-synthetic folder to train on; a mesh or the built-in scene is rendered first."""
+    if cfg.data:
+        return Path(cfg.data)
+    root = run / "dataset"
+    if not (root / "transforms_train.json").exists():
+        if cfg.mesh:
+            scenes.make_mesh_dataset(cfg.mesh, root, res=cfg.res)
+        else:
+            scenes.builtin_dataset(root, res=cfg.res)
+    return root
+
+
+def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> Views:
+    s = data.load_split(root, split, background=cfg.background, downscale=cfg.downscale)
+    return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.height, s.width)
+
+
+def scene_box(cfg: config.TrainConfig, root: Path):
+    if cfg.box:
+        lo, hi = cfg.box[:3], cfg.box[3:]
+        if any(a >= b for a, b in zip(lo, hi)):
+            raise cli.UserError(f"--box {cfg.box}: each lo must be below its hi")
+        return (tuple(lo), tuple(hi))
+    return data.scene_box(root) or DEFAULT_BOX
+
+
+# ---- the run -----------------------------------------------------------------------------
+
+def check_config(cfg: config.TrainConfig) -> None:
+    if cfg.data and cfg.mesh:
+        raise cli.UserError("give --data or --mesh, not both")
+    if cfg.data and not Path(cfg.data).is_dir():
+        raise cli.UserError(f"--data {cfg.data}: no such folder")
+    if cfg.mesh and not Path(cfg.mesh).is_file():
+        raise cli.UserError(f"--mesh {cfg.mesh}: no such file")
+    if cfg.lr_final > cfg.lr:
+        raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
+
+
+def open_run(args) -> tuple[config.TrainConfig, Path, dict | None]:
+    """The configuration, run folder and (for --resume) checkpoint state of this invocation."""
+    cfg = config.from_namespace(args)
+    run = Path(cfg.out)
+    if args.resume:
+        state = load_checkpoint(run / CHECKPOINT)
+        saved = config.TrainConfig.from_dict(state["config"])
+        if "--iters" in sys.argv[1:] or any(a.startswith("--iters=") for a in sys.argv[1:]):
+            saved.iters = cfg.iters
+        saved.out = cfg.out
+        return saved, run, state
+    check_config(cfg)
+    cli.prepare_output_dir(run, overwrite=args.overwrite)
+    return cfg, run, None
+
+
+def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    root = dataset_root(cfg, run)
+    train_views = load_views(root, "train", cfg, device)
+    box = scene_box(cfg, root)
+    trainer = Trainer(cfg, train_views, box, device)
+    train_seconds = 0.0
+    if state is not None:
+        trainer.load(state)
+        train_seconds = float(state.get("train_seconds", 0.0))
+
+    log_every = 25
+    bar = tqdm(total=cfg.iters, initial=trainer.step, desc="train", dynamic_ncols=True,
+               disable=None)
+    try:
+        while trainer.step < cfg.iters:
+            n = min(log_every, cfg.iters - trainer.step, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
+            t0 = time.perf_counter()
+            losses = torch.stack([trainer.train_step() for _ in range(n)]).float().cpu()
+            dt = time.perf_counter() - t0
+            train_seconds += dt
+            if not torch.isfinite(losses).all():
+                raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
+            bar.update(n)
+            bar.set_postfix(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
+                            rays_s=f"{n * cfg.rays / dt:,.0f}")
+            if trainer.step % cfg.ckpt_every == 0 or trainer.step == cfg.iters:
+                trainer.save(run / CHECKPOINT)
+    except NonFiniteLoss as e:
+        bar.close()
+        print(f"error: {e}; stopped, the last good checkpoint is {run / CHECKPOINT}", file=sys.stderr)
+        raise SystemExit(1) from None
+    finally:
+        bar.close()
+    state_extra = {"train_seconds": train_seconds}
+    _save_with(trainer, run / CHECKPOINT, state_extra)
+
+    test_views = load_views(root, "test", cfg, device)
+    metrics = evaluate(trainer, test_views, run, cfg)
+    metrics.update({
+        "iterations": trainer.step,
+        "train_seconds": train_seconds,
+        "rays_per_second": cfg.rays * trainer.step / max(train_seconds, 1e-9),
+        "device": _device_name(device),
+        "dataset": str(root),
+        "scene_box": [list(box[0]), list(box[1])],
+        "background": cfg.background,
+        "config": cfg.to_dict(),
+    })
+    with cli.atomic_path(run / "metrics.json") as tmp:
+        tmp.write_text(json.dumps(metrics, indent=2))
+    return metrics
+
+
+def _save_with(trainer: Trainer, path: Path, extra: dict) -> None:
+    state = trainer.state()
+    state.update(extra)
+    with cli.atomic_path(path) as tmp:
+        torch.save(state, tmp)
+
+
+def _device_name(device: torch.device) -> str:
+    if device.type == "cuda":
+        return f"cuda ({torch.cuda.get_device_name(device)})"
+    return "cpu"
+
+
+def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
+    """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
+    n = len(views) if cfg.test_views == 0 else min(cfg.test_views, len(views))
+    psnrs = []
+    for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None):
+        out = trainer.render(views, i)
+        mse = torch.mean((out.color - views.images[i]) ** 2).item()
+        psnrs.append(psnr_from_mse(mse))
+        visualize.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
+        if i < 3:
+            panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
+                                           visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
+            visualize.write_png(run / f"compare_{i}.png", panel)
+    if cfg.turntable_frames:
+        cams = visualize.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
+        frames = [trainer.render(views, 0, c2w=c).color.cpu().numpy()
+                  for c in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None)]
+        visualize.write_gif(run / "turntable.gif", frames)
+    return {"test_psnr": sum(psnrs) / len(psnrs), "test_psnr_per_view": psnrs}
+
+
+@cli.main_wrapper
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    bridge.init_warp()
+    cfg, run, state = open_run(args)
+    metrics = train(cfg, run, state)
+    print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
+          f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
+    return 0
+
+
+if __name__ == "__main__":
+    main()

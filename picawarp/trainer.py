@@ -1,0 +1,165 @@
+"""Vanilla NeRF training, read top to bottom: data on the device, batches of rays from all
+training images, the Warp renderer, Adam with a decaying learning rate, atomic checkpoints.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from . import bridge, cli, ops
+from .config import TrainConfig
+from .field import FieldConfig, RadianceField
+from .render import render_image, render_rays
+
+DEFAULT_BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+@dataclass
+class Views:
+    """One split on the training device."""
+
+    images: torch.Tensor  # (N, H, W, 3) composited on the background
+    c2w: torch.Tensor  # (N, 4, 4)
+    intrinsics: torch.Tensor  # (N, 4) fx, fy, cx, cy
+    height: int
+    width: int
+
+    def __len__(self):
+        return self.images.shape[0]
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device(bridge.best_device())
+    if name == "cuda" and not bridge.cuda_available():
+        raise cli.UserError("--device cuda: no CUDA device is visible to both torch and Warp")
+    return torch.device(name)
+
+
+def background_color(name: str) -> torch.Tensor:
+    return torch.ones(3) if name == "white" else torch.zeros(3)
+
+
+def make_field(cfg: TrainConfig, box) -> RadianceField:
+    scale = float(max(abs(v) for corner in box for v in corner))
+    fc = FieldConfig(width=cfg.width, depth=cfg.depth, pos_freqs=cfg.pos_freqs,
+                     dir_freqs=cfg.dir_freqs, density_activation=cfg.density_activation,
+                     scene_scale=scale)
+    return RadianceField(fc)
+
+
+def learning_rate(cfg: TrainConfig, step: int) -> float:
+    """Linear warm-up, then exponential decay from lr to lr_final over the run."""
+    decay = cfg.lr * (cfg.lr_final / cfg.lr) ** min(1.0, step / max(1, cfg.iters))
+    if step < cfg.warmup:
+        return decay * (step + 1) / cfg.warmup
+    return decay
+
+
+def psnr_from_mse(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
+class Trainer:
+    def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device):
+        self.cfg, self.train, self.device = cfg, train, device
+        self.box = torch.tensor(box, dtype=torch.float32, device=device)
+        self.background = background_color(cfg.background).to(device)
+        torch.manual_seed(cfg.seed)
+        self.field = make_field(cfg, box).to(device)
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
+        self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
+        self.step = 0
+        self.hit_pixels = self._pixels_that_see_the_box()
+
+    # ---- batches ------------------------------------------------------------------------
+    def _pixels_that_see_the_box(self) -> torch.Tensor:
+        """Flat indices (image, row, col) of the training pixels whose rays meet the scene box.
+
+        A ray that misses the box shows the background whatever the field is, so training only
+        on the others loses nothing and wastes no samples.
+        """
+        n, h, w = len(self.train), self.train.height, self.train.width
+        keep = []
+        chunk = 1 << 18
+        for start in range(0, n * h * w, chunk):
+            idx = torch.arange(start, min(start + chunk, n * h * w), device=self.device)
+            keep.append(idx[self._rays(idx).hit])
+        return torch.cat(keep)
+
+    def _rays(self, flat_index: torch.Tensor) -> ops.Rays:
+        h, w = self.train.height, self.train.width
+        cam = (flat_index // (h * w)).to(torch.int32)
+        rest = flat_index % (h * w)
+        pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
+        return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
+
+    def _batch(self):
+        pick = torch.randint(0, self.hit_pixels.shape[0], (self.cfg.rays,), device=self.device,
+                             generator=self.generator)
+        flat = self.hit_pixels[pick]
+        target = self.train.images.reshape(-1, 3)[flat]
+        return self._rays(flat), target
+
+    # ---- one step -----------------------------------------------------------------------
+    def photometric_loss(self):
+        rays, target = self._batch()
+        out = render_rays(self.field, rays, self.cfg.samples, self.background,
+                          seed=self.cfg.seed * 1_000_003 + self.step)
+        return torch.mean((out.color - target) ** 2)
+
+    def train_step(self) -> torch.Tensor:
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.cfg, self.step)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss = self.photometric_loss()
+        loss.backward()
+        self.optimizer.step()
+        self.step += 1
+        return loss.detach()
+
+    # ---- checkpoints --------------------------------------------------------------------
+    def state(self) -> dict:
+        return {"config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
+                "field_config": self.field.config.to_dict(),
+                "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "generator": self.generator.get_state()}
+
+    def save(self, path: Path) -> None:
+        with cli.atomic_path(path) as tmp:
+            torch.save(self.state(), tmp)
+
+    def load(self, state: dict) -> None:
+        self.field.load_state_dict(state["field"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.generator.set_state(state["generator"].cpu() if hasattr(state["generator"], "cpu")
+                                 else state["generator"])
+        self.step = int(state["step"])
+
+    # ---- evaluation ---------------------------------------------------------------------
+    def render(self, views: Views, i: int = None, c2w=None):
+        c2w = views.c2w[i] if c2w is None else c2w
+        self.field.eval()
+        try:
+            return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
+                                views.height, views.width, self.box, self.cfg.samples,
+                                self.background, device=self.device)
+        finally:
+            self.field.train()
+
+
+def load_checkpoint(path: Path) -> dict:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise cli.UserError(f"checkpoint {path} does not exist") from None
+    except Exception as e:  # a truncated or foreign file
+        raise cli.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {e}") from None

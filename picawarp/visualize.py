@@ -1,0 +1,82 @@
+"""Pictures people look at: depth colour maps, side-by-side panels, turntable cameras and GIFs."""
+
+from __future__ import annotations
+
+import math
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+
+from . import cli
+
+
+def to_uint8(image) -> np.ndarray:
+    if isinstance(image, torch.Tensor):
+        image = image.detach().float().cpu().numpy()
+    return (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def colorize_depth(depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
+    """Expected depth as a colour map (near: yellow, far: purple); empty pixels white."""
+    d = depth / opacity.clamp(min=1e-6)
+    mask = opacity > 0.5
+    if mask.any():
+        lo, hi = d[mask].min(), d[mask].max()
+        x = ((d - lo) / (hi - lo).clamp(min=1e-6)).clamp(0, 1)
+    else:
+        x = torch.zeros_like(d)
+    # a compact viridis-like ramp: purple -> teal -> yellow
+    stops = torch.tensor([[0.27, 0.00, 0.33], [0.13, 0.57, 0.55], [0.99, 0.91, 0.14]], device=d.device)
+    xs = (1 - x) * 2  # near is bright
+    i = xs.floor().clamp(0, 1).long()
+    f = (xs - i).clamp(0, 1)[..., None]
+    rgb = stops[i] * (1 - f) + stops[(i + 1).clamp(max=2)] * f
+    white = torch.ones_like(rgb)
+    a = opacity[..., None].clamp(0, 1)
+    return rgb * a + white * (1 - a)
+
+
+def side_by_side(*images) -> np.ndarray:
+    """Panels (H, W, 3) in [0, 1] next to each other with a thin white gap."""
+    h = images[0].shape[0]
+    gap = np.full((h, 2, 3), 255, np.uint8)
+    parts = []
+    for k, im in enumerate(images):
+        if k:
+            parts.append(gap)
+        parts.append(to_uint8(im))
+    return np.concatenate(parts, axis=1)
+
+
+def write_png(path, image) -> None:
+    with cli.atomic_path(path) as tmp:
+        iio.imwrite(tmp, image if image.dtype == np.uint8 else to_uint8(image), extension=".png")
+
+
+def write_gif(path, frames, fps: int = 12) -> None:
+    with cli.atomic_path(path) as tmp:
+        iio.imwrite(tmp, [to_uint8(f) if f.dtype != np.uint8 else f for f in frames],
+                    extension=".gif", duration=1000 / fps, loop=0)
+
+
+def orbit_cameras(c2w: torch.Tensor, n_frames: int, up=(0.0, 0.0, 1.0)) -> torch.Tensor:
+    """Camera-to-world matrices on a circle around the origin at the cameras' mean radius and
+    elevation, looking at the origin (a turntable about +Z, Blender's up)."""
+    eyes = c2w[:, :3, 3].double()
+    radius = eyes.norm(dim=-1).mean()
+    elevation = torch.asin((eyes[:, 2] / eyes.norm(dim=-1)).clamp(-1, 1)).mean()
+    elevation = elevation.clamp(math.radians(10), math.radians(60)) if elevation > 0 else elevation
+    out = torch.zeros(n_frames, 4, 4, dtype=torch.float64)
+    upv = torch.tensor(up, dtype=torch.float64)
+    for k in range(n_frames):
+        phi = 2 * math.pi * k / n_frames
+        eye = radius * torch.stack([torch.cos(elevation) * math.cos(phi),
+                                    torch.cos(elevation) * math.sin(phi), torch.sin(elevation)])
+        fwd = -eye / eye.norm()
+        right = torch.linalg.cross(fwd, upv)
+        right = right / right.norm()
+        true_up = torch.linalg.cross(right, fwd)
+        out[k] = torch.eye(4, dtype=torch.float64)
+        out[k, :3, 0], out[k, :3, 1], out[k, :3, 2], out[k, :3, 3] = right, true_up, -fwd, eye
+    return out.to(c2w.dtype)
