@@ -17,8 +17,8 @@ import torch
 from tqdm import tqdm
 
 from . import bridge, cli, config, data, scenes, visualize
-from .trainer import (DEFAULT_BOX, NonFiniteLoss, Trainer, Views, load_checkpoint, psnr_from_mse,
-                      resolve_device)
+from .trainer import (NonFiniteLoss, Trainer, Views, background_color, load_checkpoint,
+                      psnr_from_mse, resolve_device)
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -51,18 +51,21 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     return root
 
 
-def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> Views:
-    s = data.load_split(root, split, background=cfg.background, downscale=cfg.downscale)
-    return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.height, s.width)
+def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, data.Split]:
+    s = data.load_split(root, split, background=background_color(cfg.background).tolist(),
+                        downscale=cfg.downscale)
+    return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W), s
 
 
-def scene_box(cfg: config.TrainConfig, root: Path):
+def scene_box(cfg: config.TrainConfig, split: data.Split):
+    """--box if given, else the dataset's own box (picawarp_box), else NeRF-synthetic's."""
     if cfg.box:
         lo, hi = cfg.box[:3], cfg.box[3:]
         if any(a >= b for a, b in zip(lo, hi)):
             raise cli.UserError(f"--box {cfg.box}: each lo must be below its hi")
         return (tuple(lo), tuple(hi))
-    return data.scene_box(root) or DEFAULT_BOX
+    lo, hi = split.box.tolist()
+    return (tuple(lo), tuple(hi))
 
 
 # ---- the run -----------------------------------------------------------------------------
@@ -98,8 +101,8 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
-    train_views = load_views(root, "train", cfg, device)
-    box = scene_box(cfg, root)
+    train_views, train_split = load_views(root, "train", cfg, device)
+    box = scene_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     train_seconds = 0.0
     if state is not None:
@@ -132,7 +135,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
     state_extra = {"train_seconds": train_seconds}
     _save_with(trainer, run / CHECKPOINT, state_extra)
 
-    test_views = load_views(root, "test", cfg, device)
+    test_views, _ = load_views(root, "test", cfg, device)
     metrics = evaluate(trainer, test_views, run, cfg)
     metrics.update({
         "iterations": trainer.step,

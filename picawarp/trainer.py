@@ -15,9 +15,6 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField
 from .render import render_image, render_rays
 
-DEFAULT_BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
-
-
 class NonFiniteLoss(RuntimeError):
     pass
 
