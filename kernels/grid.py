@@ -1,0 +1,97 @@
+"""The PicaNeRF grid: jittered cell samples, the central-difference stencil, and its gradient.
+
+The domain [-W/2, W/2]^3 is cut into G^3 cubic cells of side a = W/G. Cell c (0 <= c < G^3)
+has integer coordinates (i, j, k) = (c // G^2, (c // G) % G, c % G) and one sample
+
+    p_c = -W/2 + ((i, j, k) + u_c) a,   u_c ~ U[0, 1)^3
+
+drawn from Warp's counter-based RNG seeded with (seed, c): three draws of one state, so
+p_c depends on (seed, c) alone, never on how the cells are split into chunks.
+
+Central differences, with e_k the unit vector of axis k and step h:
+
+    stencil: q_{6c + 2k} = p_c + h e_k,   q_{6c + 2k + 1} = p_c - h e_k,   k = 0, 1, 2
+    grad_k sigma(p_c) ~= (sigma(q_{6c+2k}) - sigma(q_{6c+2k+1})) / 2h      (error h^2/6 sigma''')
+
+The assembly is linear in sigma, so its backward is the transpose:
+
+    dL/dsigma(q_{6c+2k}) = dL/dg_{c,k} / 2h,   dL/dsigma(q_{6c+2k+1}) = -dL/dg_{c,k} / 2h
+"""
+
+from typing import Any
+
+import warp as wp
+
+from ._generic import overload_floats
+
+STENCIL_POINTS = wp.constant(6)  # points of the central-difference stencil per cell
+
+
+@wp.kernel
+def cell_samples(
+    start: int,  # first cell index of the chunk
+    grid: int,  # G
+    width: Any,  # W
+    seed: int,
+    p: wp.array2d(dtype=Any),  # out (n, 3): sample of cell start + tid
+):
+    t = wp.tid()
+    c = start + t
+    a = width / type(width)(grid)  # cell side W / G
+    lo = -width / type(width)(2.0)
+    ijk = wp.vec3i(c // (grid * grid), (c // grid) % grid, c % grid)
+    state = wp.rand_init(seed, c)
+    for k in range(3):
+        u = type(width)(wp.randf(state))  # U[0, 1)
+        p[t, k] = lo + (type(width)(ijk[k]) + u) * a  # -W/2 + (ijk + u) a
+
+
+@wp.kernel
+def stencil(
+    p: wp.array2d(dtype=Any),  # (n, 3) cell samples
+    h: Any,  # step
+    q: wp.array2d(dtype=Any),  # out (6n, 3): q[6c + 2k] = p_c + h e_k, q[6c + 2k + 1] = p_c - h e_k
+):
+    c, k = wp.tid()
+    plus = STENCIL_POINTS * c + 2 * k
+    for m in range(3):
+        q[plus, m] = p[c, m]
+        q[plus + 1, m] = p[c, m]
+    q[plus, k] = p[c, k] + h
+    q[plus + 1, k] = p[c, k] - h
+
+
+@wp.kernel
+def fd_gradient(
+    sigma: wp.array(dtype=Any),  # (6n,) sigma at the stencil points
+    h: Any,
+    g: wp.array2d(dtype=Any),  # out (n, 3)
+):
+    c, k = wp.tid()
+    plus = STENCIL_POINTS * c + 2 * k
+    g[c, k] = (sigma[plus] - sigma[plus + 1]) / (type(h)(2.0) * h)  # (sigma(p + h e_k) - sigma(p - h e_k)) / 2h
+
+
+@wp.kernel
+def fd_gradient_backward(
+    grad_g: wp.array2d(dtype=Any),  # (n, 3) dL/dg
+    h: Any,
+    grad_sigma: wp.array(dtype=Any),  # out (6n,) dL/dsigma at the stencil points
+):
+    c, k = wp.tid()
+    plus = STENCIL_POINTS * c + 2 * k
+    d = grad_g[c, k] / (type(h)(2.0) * h)
+    grad_sigma[plus] = d  # d g_k / d sigma(p + h e_k) = 1 / 2h
+    grad_sigma[plus + 1] = -d  # d g_k / d sigma(p - h e_k) = -1 / 2h
+
+
+overload_floats(
+    cell_samples,
+    lambda T: {"start": int, "grid": int, "width": T, "seed": int, "p": wp.array2d(dtype=T)},
+)
+overload_floats(stencil, lambda T: {"p": wp.array2d(dtype=T), "h": T, "q": wp.array2d(dtype=T)})
+overload_floats(fd_gradient, lambda T: {"sigma": wp.array(dtype=T), "h": T, "g": wp.array2d(dtype=T)})
+overload_floats(
+    fd_gradient_backward,
+    lambda T: {"grad_g": wp.array2d(dtype=T), "h": T, "grad_sigma": wp.array(dtype=T)},
+)

@@ -1,0 +1,347 @@
+"""PicaNeRF's cubeness loss L_n over a grid of jittered samples, in memory bounded by a chunk.
+
+    L_n = sum over the G^3 cells c of [-W/2, W/2]^3 of  |n(p_c)|_1 (W/G)^3,
+    n = grad sigma / |grad sigma| where |grad sigma| > s, else 0,
+
+with p_c drawn uniformly inside cell c afresh at every step (``kernels/grid.py``), and the
+threshold s a fixed number or ``"mean"``: the mean of |grad sigma(p_c)| over the grid at that step.
+
+The original PicaNeRF listing computes that mean as ``torch.norm(grad)`` of the whole (N, 3)
+matrix, i.e. one Frobenius norm of all the gradients (sqrt(N) times their RMS, not a mean of
+norms), and then compares each row's norm against it. What it meant is the per-cell mean
+(1/N) sum_c |grad sigma(p_c)|, and that is what is implemented here.
+
+grad sigma comes one of two ways (``CubenessConfig.mode``):
+
+- ``"fd"``: central differences. A Warp kernel builds the stencil p_c +- h e_k (6 points a
+  cell), the field evaluates sigma there (the position branch only), a Warp kernel assembles
+  g_k = (sigma(p + h e_k) - sigma(p - h e_k)) / 2h, and the threshold/normalize/L1 kernel gives
+  each cell's term. Both kernels have explicit backward kernels; torch finishes through the MLP
+  with ordinary first-order autograd (no double backward).
+- ``"autograd"``: g = torch.autograd.grad(sigma(p), p, create_graph=True), then the same
+  threshold/normalize/L1 kernel; the backward runs torch's double backward through the MLP.
+
+Memory. L_n is a sum over cells, so :func:`cubeness_loss_backward` runs forward and backward
+chunk by chunk and lets the parameter gradients accumulate in ``.grad``: peak memory is set by
+``chunk`` (cells), not by G. The ``"mean"`` threshold must be known before the first chunk, so
+it costs a first pass over the grid without a parameter graph: in ``fd`` mode 6 G^3 sigma
+evaluations under no_grad (about a third of the fd pass's work: forward + backward ~ 3x the
+forward), in ``autograd`` mode G^3 sigma evaluations and one first-order backward to the
+points (roughly a third to a half of the double-backward pass). A fixed threshold skips it.
+
+The step h (``fd_step``) defaults to half a cell, h = 0.5 W/G: the stencil then spans one cell
+(2h = W/G), so fd measures the gradient at the resolution the grid samples the field at. A
+smaller h resolves positional-encoding wiggles finer than the grid, which L_n should not chase,
+and loses float32 digits (rounding error ~ 1e-7 sigma / h); a larger one blurs across cells.
+The truncation error is h^2/6 |sigma'''| (tested to fall as h^2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+import warp as wp
+from torch.autograd.function import once_differentiable
+
+from . import bridge
+from .cli import UserError
+from .kernels import cubeness as cubeness_kernels
+from .kernels import grid as grid_kernels
+
+view = bridge.warp_view
+
+MODES = ("fd", "autograd")
+FD_STEP_CELLS = 0.5  # default h in cells
+MAX_GRID = 1290  # cell indices c < G^3 are int32 in the kernels
+STENCIL_POINTS = 6
+
+
+@dataclass
+class CubenessConfig:
+    """Options of the cubeness loss; invalid values raise :class:`picawarp.cli.UserError`."""
+
+    grid: int = 64  # G: cells per axis
+    width: float = 3.0  # W: the grid covers [-W/2, W/2]^3
+    threshold: float | str = "mean"  # s: a number >= 0, or "mean" (mean |grad sigma| this step)
+    mode: str = "fd"  # "fd" (central differences) or "autograd" (double backward)
+    fd_step: float | None = None  # h; None: FD_STEP_CELLS * W / G
+    chunk: int = 8192  # cells per forward/backward chunk (fd evaluates 6x as many points)
+    seed: int = 0  # with the step, seeds the jitter of the samples
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        _check_int("grid (G)", self.grid, 1, MAX_GRID)
+        _check_positive("grid width (W)", self.width)
+        if isinstance(self.threshold, str):
+            if self.threshold != "mean":
+                raise UserError(f"gradient threshold must be a number >= 0 or 'mean', not {self.threshold!r}")
+        else:
+            _check_finite("gradient threshold", self.threshold)
+            if self.threshold < 0:
+                raise UserError(f"gradient threshold must be >= 0 or 'mean', not {self.threshold!r}")
+        if self.mode not in MODES:
+            raise UserError(f"gradient mode must be one of {', '.join(MODES)}, not {self.mode!r}")
+        if self.fd_step is not None:
+            _check_positive("fd step", self.fd_step)
+        _check_int("grid chunk", self.chunk, 1, None)
+        _check_int("seed", self.seed, None, None)
+
+    @property
+    def cells(self) -> int:
+        return self.grid**3
+
+    @property
+    def cell_size(self) -> float:
+        return self.width / self.grid
+
+    @property
+    def volume(self) -> float:
+        """(W/G)^3, the weight of each cell's term."""
+        return self.cell_size**3
+
+    @property
+    def step_h(self) -> float:
+        return FD_STEP_CELLS * self.cell_size if self.fd_step is None else float(self.fd_step)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _check_int(name, value, lo, hi):
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise UserError(f"{name} must be an integer, not {value!r}")
+    if lo is not None and value < lo:
+        raise UserError(f"{name} must be >= {lo}, not {value}")
+    if hi is not None and value > hi:
+        raise UserError(f"{name} must be <= {hi}, not {value}")
+
+
+def _check_finite(name, value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise UserError(f"{name} must be a finite number, not {value!r}")
+
+
+def _check_positive(name, value):
+    _check_finite(name, value)
+    if value <= 0:
+        raise UserError(f"{name} must be positive, not {value!r}")
+
+
+def threshold_arg(text: str) -> float | str:
+    """argparse type of ``--grad-threshold``: a number >= 0 or ``mean``."""
+    import argparse
+
+    if text == "mean":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or 'mean'") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number >= 0 or 'mean'")
+    return value
+
+
+def step_seed(seed: int, step: int) -> int:
+    """A 31-bit RNG seed of (seed, step): a new jitter every step (splitmix-style mixing)."""
+    x = (int(seed) * 0x9E3779B97F4A7C15 + int(step) * 0xBF58476D1CE4E5B9 + 0x94D049BB133111EB) & (2**64 - 1)
+    x = ((x ^ (x >> 30)) * 0xBF58476D1CE4E5B9) & (2**64 - 1)
+    x = ((x ^ (x >> 27)) * 0x94D049BB133111EB) & (2**64 - 1)
+    return (x ^ (x >> 31)) & 0x7FFFFFFF
+
+
+def _scalar(x: float, like: torch.Tensor):
+    """A Warp scalar of ``like``'s dtype (a bare Python float would pick the float32 overload)."""
+    return (wp.float64 if like.dtype == torch.float64 else wp.float32)(float(x))
+
+
+def _eps(dtype: torch.dtype) -> float:
+    """|g| <= eps counts as empty: sqrt(smallest normal), so 1/|g| stays finite."""
+    return math.sqrt(torch.finfo(dtype).tiny)
+
+
+# ---- the kernels as torch functions --------------------------------------------------------
+
+def cell_samples(config: CubenessConfig, start: int, n: int, step: int = 0, *,
+                 device="cpu", dtype=torch.float32) -> torch.Tensor:
+    """(n, 3) jittered samples p_c of cells start .. start + n - 1 (no gradient)."""
+    if start < 0 or start + n > config.cells:
+        raise ValueError(f"cells {start}..{start + n} outside the grid of {config.cells}")
+    p = torch.empty(n, 3, device=device, dtype=dtype)
+    bridge.launch(grid_kernels.cell_samples, n,
+                  [int(start), int(config.grid), _scalar(config.width, p), step_seed(config.seed, step), view(p)], p)
+    return p
+
+
+def stencil_points(p: torch.Tensor, h: float) -> torch.Tensor:
+    """(6n, 3): p_c + h e_k at row 6c + 2k and p_c - h e_k at row 6c + 2k + 1 (no gradient)."""
+    p = p.detach().contiguous()
+    q = torch.empty(STENCIL_POINTS * p.shape[0], 3, device=p.device, dtype=p.dtype)
+    bridge.launch(grid_kernels.stencil, (p.shape[0], 3), [view(p), _scalar(h, p), view(q)], p)
+    return q
+
+
+class _FDGradient(torch.autograd.Function):
+    """g_k = (sigma[6c + 2k] - sigma[6c + 2k + 1]) / 2h, and its transpose as the backward."""
+
+    @staticmethod
+    def forward(ctx, sigma, h):
+        sigma = sigma.detach().contiguous()
+        n = sigma.shape[0] // STENCIL_POINTS
+        g = torch.empty(n, 3, device=sigma.device, dtype=sigma.dtype)
+        bridge.launch(grid_kernels.fd_gradient, (n, 3), [view(sigma), _scalar(h, sigma), view(g)], sigma)
+        ctx.h, ctx.n = float(h), sigma.shape[0]
+        return g
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_g):
+        grad_g = grad_g.contiguous()
+        grad_sigma = torch.empty(ctx.n, device=grad_g.device, dtype=grad_g.dtype)
+        bridge.launch(grid_kernels.fd_gradient_backward, (grad_g.shape[0], 3),
+                      [view(grad_g), _scalar(ctx.h, grad_g), view(grad_sigma)], grad_g)
+        return grad_sigma, None
+
+
+class _Cubeness(torch.autograd.Function):
+    """l_c = v |g_c / |g_c||_1 where |g_c| > s, else 0 (see kernels/cubeness.py)."""
+
+    @staticmethod
+    def forward(ctx, g, threshold, volume):
+        g = g.detach().contiguous()
+        threshold = threshold.detach().to(device=g.device, dtype=g.dtype).reshape(1).contiguous()
+        l = torch.empty(g.shape[0], device=g.device, dtype=g.dtype)
+        eps = _eps(g.dtype)
+        bridge.launch(cubeness_kernels.cubeness_forward, g.shape[0],
+                      [view(g), view(threshold), _scalar(eps, g), _scalar(volume, g), view(l)], g)
+        ctx.save_for_backward(g, threshold)
+        ctx.volume, ctx.eps = float(volume), eps
+        return l
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad_l):
+        g, threshold = ctx.saved_tensors
+        grad_l = grad_l.contiguous()  # from .sum(): an expanded stride-0 tensor
+        grad_g = torch.empty_like(g)
+        bridge.launch(cubeness_kernels.cubeness_backward, g.shape[0],
+                      [view(g), view(threshold), _scalar(ctx.eps, g), _scalar(ctx.volume, g), view(grad_l), view(grad_g)], g)
+        return grad_g, None, None
+
+
+def fd_gradient(sigma: torch.Tensor, h: float) -> torch.Tensor:
+    """(n, 3) central-difference gradients from sigma (6n,) at :func:`stencil_points`."""
+    return _FDGradient.apply(sigma, h)
+
+
+def cubeness_terms(g: torch.Tensor, threshold, volume: float) -> torch.Tensor:
+    """(n,) per-cell terms v |n|_1 of gradients g (n, 3); differentiable in g (first order)."""
+    threshold = torch.as_tensor(threshold, device=g.device, dtype=g.dtype)
+    return _Cubeness.apply(g, threshold, volume)
+
+
+# ---- grid passes ---------------------------------------------------------------------------
+
+def density_gradients(field, p: torch.Tensor, config: CubenessConfig, create_graph: bool = True) -> torch.Tensor:
+    """grad sigma (n, 3) at points p (n, 3), by ``config.mode``.
+
+    ``create_graph=True`` keeps the graph to the field's parameters (the loss pass);
+    ``False`` gives a detached gradient and never touches any ``.grad`` (the ``mean`` pass).
+    """
+    if config.mode == "fd":
+        h = config.step_h
+        with torch.set_grad_enabled(create_graph and torch.is_grad_enabled()):
+            return fd_gradient(field.sigma(stencil_points(p, h)), h)
+    with torch.enable_grad():
+        x = p.detach().requires_grad_(True)
+        sigma = field.sigma(x)
+        (g,) = torch.autograd.grad(sigma.sum(), x, create_graph=create_graph)
+    return g if create_graph else g.detach()
+
+
+def _chunks(config: CubenessConfig):
+    for start in range(0, config.cells, config.chunk):
+        yield start, min(config.chunk, config.cells - start)
+
+
+def _dtype_device(field, dtype, device):
+    tensors = []
+    if hasattr(field, "parameters"):
+        tensors += list(field.parameters())
+    if hasattr(field, "buffers"):
+        tensors += list(field.buffers())
+    if tensors:
+        dtype = dtype or tensors[0].dtype
+        device = device or tensors[0].device
+    return dtype or torch.float32, torch.device(device or "cpu")
+
+
+def grid_threshold(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None) -> torch.Tensor:
+    """s of this step as a (1,) tensor: the fixed value, or the mean |grad sigma| over the grid.
+
+    The mean is a chunked pass without a parameter graph (cost: see the module docstring); it
+    stays on the device (no host sync) and adds nothing to any ``.grad``.
+    """
+    dtype, device = _dtype_device(field, dtype, device)
+    if config.threshold != "mean":
+        return torch.tensor([float(config.threshold)], device=device, dtype=dtype)
+    total = torch.zeros((), device=device, dtype=torch.float64)
+    for start, n in _chunks(config):
+        p = cell_samples(config, start, n, step, device=device, dtype=dtype)
+        g = density_gradients(field, p, config, create_graph=False)
+        total += torch.linalg.vector_norm(g, dim=1).sum(dtype=torch.float64)
+    return (total / config.cells).to(dtype).reshape(1)
+
+
+def _chunk_loss(field, config, start, n, step, threshold, dtype, device) -> torch.Tensor:
+    """sum of the terms of cells start .. start + n - 1, with the graph to the parameters."""
+    p = cell_samples(config, start, n, step, device=device, dtype=dtype)
+    g = density_gradients(field, p, config, create_graph=True)
+    return cubeness_terms(g, threshold, config.volume).sum()
+
+
+def cubeness_loss(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None) -> torch.Tensor:
+    """L_n of the whole grid as one differentiable graph: for small G and for tests.
+
+    Memory grows with G^3; training uses :func:`cubeness_loss_backward`.
+    """
+    config.validate()
+    dtype, device = _dtype_device(field, dtype, device)
+    threshold = grid_threshold(field, config, step, dtype=dtype, device=device)
+    return _chunk_loss(field, config, 0, config.cells, step, threshold, dtype, device)
+
+
+def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight: float = 1.0, *,
+                           dtype=None, device=None) -> torch.Tensor:
+    """Add weight * dL_n/dtheta to the ``.grad`` of the field's parameters; return L_n.
+
+    The grid is processed ``config.chunk`` cells at a time, each chunk's forward followed at once
+    by the backward of weight * L_chunk, so peak memory is set by the chunk, not by G. Gradients
+    ACCUMULATE into ``.grad`` like any ``.backward()``: the caller zeroes them before the step
+    (``optimizer.zero_grad()``), may add other losses' backward before or after, then calls
+    ``optimizer.step()``. Returns L_n (unweighted) as a detached 0-dim tensor on the field's
+    device (no host sync). Same samples and value as :func:`cubeness_loss` for the same step.
+    """
+    config.validate()
+    if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight < 0:
+        raise UserError(f"cubeness weight (lambda) must be a finite number >= 0, not {weight!r}")
+    dtype, device = _dtype_device(field, dtype, device)
+    threshold = grid_threshold(field, config, step, dtype=dtype, device=device)
+    total = torch.zeros((), device=device, dtype=torch.float64)
+    for start, n in _chunks(config):
+        loss = _chunk_loss(field, config, start, n, step, threshold, dtype, device)
+        if weight > 0 and loss.requires_grad:
+            (float(weight) * loss).backward()
+        total += loss.detach()
+    return total.to(dtype)
+
+
+__all__ = [
+    "CubenessConfig", "MODES", "FD_STEP_CELLS", "threshold_arg", "step_seed",
+    "cell_samples", "stencil_points", "fd_gradient", "cubeness_terms", "density_gradients",
+    "grid_threshold", "cubeness_loss", "cubeness_loss_backward",
+]
