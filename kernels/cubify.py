@@ -1,0 +1,157 @@
+"""The local step of cubic stylization (Liu & Jacobson 2019): one rotation per vertex.
+
+Vertex i owns the edges of its incident faces ("spokes and rims"), rest edge vectors d_ij,
+deformed ones d~_ij, weights w_ij (half the cotangent of the angle opposite the edge in that
+face), its unit area-weighted normal n_i and penalty k_i = lambda_i a_i (a_i: barycentric area).
+The local problem is
+
+    min_{R in SO(3)}  sum_j w_ij / 2 ||R d_ij - d~_ij||^2 + k_i ||R n_i||_1
+
+solved by ADMM on the split z = R n_i, with the scaled dual u and penalty rho:
+
+    S   = sum_j w_ij d_ij d~_ij^T + rho n_i (z - u)^T          (covariance, 3x3)
+    R   = argmax_{R in SO(3)} tr(R S) = V U^T  for S = U Sigma V^T  (orthogonal Procrustes)
+    z   = shrink(R n_i + u, k_i / rho),   shrink(x, t) = sign(x) max(|x| - t, 0)
+    u  += R n_i - z
+    r = ||z - R n_i||  (primal residual),  s = rho ||z - z_old||  (dual residual)
+    rho *= tau, u /= tau   if r > mu s;     rho /= tau, u *= tau   if s > mu r
+    stop when r < sqrt(3) ABSTOL + RELTOL max(||R n_i||, ||z||)
+          and s < sqrt(3) ABSTOL + RELTOL ||rho u||
+
+Warp's ``svd3`` returns U and V with determinant +1 and puts the sign of det(S) on the
+smallest singular value, so V U^T is already the SO(3) solution (LAPACK's convention needs
+V diag(1, 1, det(V U^T)) U^T). z, u and rho are kept between calls (warm start).
+
+Two kernels, one launch each, a thread per vertex: ``spokes_rims_covariance`` builds the first
+term of S from the deformed positions; ``admm_rotations`` runs the whole ADMM.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from ._generic import overload_floats
+
+
+@wp.kernel
+def spokes_rims_covariance(
+    faces: wp.array2d(dtype=wp.int32),  # (F, 3)
+    rest_edges: wp.array2d(dtype=Any),  # (F, 3) vec3: d of edges (0->1, 1->2, 2->0)
+    weights: wp.array2d(dtype=Any),  # (F, 3): w of those edges (cot of the opposite angle / 2)
+    positions: wp.array(dtype=Any),  # (V,) vec3: deformed vertices
+    vf_offsets: wp.array(dtype=wp.int32),  # (V + 1,): faces of i are vf_faces[off[i]:off[i+1]]
+    vf_faces: wp.array(dtype=wp.int32),
+    covariance: wp.array(dtype=Any),  # out (V,) mat33: sum_j w_ij d_ij d~_ij^T
+):
+    i = wp.tid()
+    S = covariance.dtype()  # zero 3x3
+    for k in range(vf_offsets[i], vf_offsets[i + 1]):
+        f = vf_faces[k]
+        p0 = positions[faces[f, 0]]
+        p1 = positions[faces[f, 1]]
+        p2 = positions[faces[f, 2]]
+        S += weights[f, 0] * wp.outer(rest_edges[f, 0], p1 - p0)
+        S += weights[f, 1] * wp.outer(rest_edges[f, 1], p2 - p1)
+        S += weights[f, 2] * wp.outer(rest_edges[f, 2], p0 - p2)
+    covariance[i] = S
+
+
+@wp.func
+def shrink(x: Any, t: Any):
+    """Soft thresholding sign(x) max(|x| - t, 0), componentwise: x minus its clamp to [-t, t]."""
+    box = type(x)(t, t, t)
+    return x - wp.min(wp.max(x, -box), box)
+
+
+@wp.func
+def nearest_rotation(S: Any):
+    """argmax_{R in SO(3)} tr(R S): V U^T for S = U Sigma V^T (svd3: det U = det V = +1)."""
+    U, sigma, V = wp.svd3(S)
+    return V * wp.transpose(U)
+
+
+@wp.kernel
+def admm_rotations(
+    covariance: wp.array(dtype=Any),  # (V,) mat33: sum_j w_ij d_ij d~_ij^T
+    normals: wp.array(dtype=Any),  # (V,) vec3: unit n_i
+    penalty: wp.array(dtype=Any),  # (V,): lambda_i a_i
+    z_state: wp.array(dtype=Any),  # (V,) vec3, in/out
+    u_state: wp.array(dtype=Any),  # (V,) vec3, in/out: scaled dual
+    rho_state: wp.array(dtype=Any),  # (V,), in/out
+    max_iters: int,
+    abstol: Any,
+    reltol: Any,
+    mu: Any,
+    tau: Any,
+    rotations: wp.array(dtype=Any),  # out (V,) mat33
+    iterations: wp.array(dtype=wp.int32),  # out (V,): ADMM iterations taken
+):
+    i = wp.tid()
+    S0 = covariance[i]
+    n = normals[i]
+    k = penalty[i]
+    z = z_state[i]
+    u = u_state[i]
+    rho = rho_state[i]
+    root3 = wp.sqrt(type(rho)(3.0))
+    R = wp.identity(n=3, dtype=type(rho))
+    taken = int(0)
+    for it in range(max_iters):
+        R = nearest_rotation(S0 + rho * wp.outer(n, z - u))
+        Rn = R * n
+        z_old = z
+        z = shrink(Rn + u, k / rho)
+        u = u + Rn - z
+        r_norm = wp.length(z - Rn)
+        s_norm = rho * wp.length(z - z_old)
+        if r_norm > mu * s_norm:
+            rho = rho * tau
+            u = u / tau
+        elif s_norm > mu * r_norm:
+            rho = rho / tau
+            u = u * tau
+        taken = it + 1
+        eps_pri = root3 * abstol + reltol * wp.max(wp.length(Rn), wp.length(z))
+        eps_dual = root3 * abstol + reltol * rho * wp.length(u)
+        if r_norm < eps_pri and s_norm < eps_dual:
+            break
+    rotations[i] = R
+    z_state[i] = z
+    u_state[i] = u
+    rho_state[i] = rho
+    iterations[i] = taken
+
+
+def _covariance_signature(T):
+    return {
+        "faces": wp.array2d(dtype=wp.int32),
+        "rest_edges": wp.array2d(dtype=wp.types.vector(3, T)),
+        "weights": wp.array2d(dtype=T),
+        "positions": wp.array(dtype=wp.types.vector(3, T)),
+        "vf_offsets": wp.array(dtype=wp.int32),
+        "vf_faces": wp.array(dtype=wp.int32),
+        "covariance": wp.array(dtype=wp.types.matrix((3, 3), T)),
+    }
+
+
+def _admm_signature(T):
+    vec3, mat33 = wp.types.vector(3, T), wp.types.matrix((3, 3), T)
+    return {
+        "covariance": wp.array(dtype=mat33),
+        "normals": wp.array(dtype=vec3),
+        "penalty": wp.array(dtype=T),
+        "z_state": wp.array(dtype=vec3),
+        "u_state": wp.array(dtype=vec3),
+        "rho_state": wp.array(dtype=T),
+        "max_iters": int,
+        "abstol": T,
+        "reltol": T,
+        "mu": T,
+        "tau": T,
+        "rotations": wp.array(dtype=mat33),
+        "iterations": wp.array(dtype=wp.int32),
+    }
+
+
+overload_floats(spokes_rims_covariance, _covariance_signature)
+overload_floats(admm_rotations, _admm_signature)

@@ -1,0 +1,356 @@
+"""Cubic stylization of a triangle mesh (Liu & Jacobson, SIGGRAPH Asia 2019).
+
+Energy over the deformed vertices U and one rotation R_i per vertex:
+
+    E(U, R) = sum_i sum_{(j,k) in E_i} w_jk / 2 ||R_i d_jk - d~_jk||^2  +  sum_i lambda_i a_i ||R_i n_i||_1
+
+E_i: the edges of the faces around vertex i ("spokes and rims"), w_jk = cot(theta) / 2 with theta
+the angle opposite the edge in that face (libigl's ``cotmatrix_entries``), d = rest and d~ =
+deformed edge vectors, a_i the barycentric area, n_i the unit area-weighted vertex normal. All of
+it on the mesh scaled so that its bounding box's longest side is 1 and centred (lambda = 0.2 is
+the paper's default at that scale); the result is mapped back to the input's coordinates.
+
+Local-global iterations:
+- local: every R_i by the ADMM of ``kernels/cubify.py`` (one Warp launch for all vertices);
+- global: with R fixed, dE/dU = 0 is the ARAP Poisson system. An edge e of face f lies in the
+  sets of f's three corners, so with R_f = R_f0 + R_f1 + R_f2:
+      sum_{e = (j -> k) in f, f} w_e (3 (u_k - u_j) - R_f d_e) = 0 at every free vertex,
+  i.e. L U = K R: L the cotangent Laplacian sum_f w_e (positive semi-definite), K R the
+  rotated rest edges / 3. One vertex per connected component is pinned to its rest position;
+  L restricted to the free vertices is factored once (SuperLU) and solved for x, y, z.
+- stop when max |U - U_prev| <= tol max |U - V| (the paper's relative displacement, 1e-3).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.csgraph
+import scipy.sparse.linalg
+import warp as wp
+
+from . import bridge
+from .kernels import cubify as kernels
+
+DEFAULT_LAMBDA = 0.2
+DEFAULT_TOL = 1e-3
+DEFAULT_MAX_ITERS = 1000
+TINY_DISPLACEMENT = 1e-9  # floor of the displacement's denominator, in unit-box lengths
+
+
+@dataclass(frozen=True)
+class ADMMSettings:
+    """The per-vertex ADMM's constants (the paper's defaults)."""
+
+    rho_init: float = 1e-3
+    abstol: float = 1e-6
+    reltol: float = 1e-3
+    mu: float = 10.0
+    tau: float = 2.0
+    max_iters: int = 100
+
+
+class MeshError(ValueError):
+    """A mesh the stylization can't work on (no faces, non-manifold edges, degenerate faces)."""
+
+
+@dataclass
+class CubifyResult:
+    vertices: np.ndarray  # (V, 3) stylized, in the input's coordinates
+    faces: np.ndarray  # (F, 3), as given
+    iterations: int
+    converged: bool
+    initial_energy: float  # E(V, I)
+    energies: list = field(default_factory=list)  # E(U_k, R_k) after each iteration
+    displacements: list = field(default_factory=list)  # relative displacement of each iteration
+    admm_iterations: list = field(default_factory=list)  # mean ADMM iterations per vertex
+    seconds: float = 0.0  # precomputation + iterations
+
+
+# ---- checks and mesh quantities ------------------------------------------------------------
+
+def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Raise MeshError where the stylization is undefined: no faces, bad indices, vertices in no
+    face, zero-area faces, edges shared by more than two faces."""
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise MeshError("the mesh has no triangle faces")
+    if not np.all(np.isfinite(vertices)):
+        raise MeshError("the mesh has non-finite vertex coordinates")
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise MeshError("a face refers to a vertex that does not exist")
+    unused = len(vertices) - np.unique(faces).size
+    if unused:
+        raise MeshError(f"{unused} vertices belong to no face")
+    scale = max(float(np.ptp(vertices, axis=0).max()), 1e-300)
+    twice_area = np.linalg.norm(_cross(vertices, faces), axis=1)
+    degenerate = int(np.sum(twice_area <= 1e-12 * scale**2))
+    if degenerate:
+        raise MeshError(f"{degenerate} faces have zero area (cotangent weights are undefined)")
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    shared = int(np.sum(counts > 2))
+    if shared:
+        raise MeshError(f"the mesh is not edge-manifold: {shared} edges are shared by more than two faces")
+
+
+def _cross(vertices, faces):
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    return np.cross(b - a, c - a)
+
+
+def normalize_to_unit_box(vertices):
+    """(vertices - centre) / scale with the bounding box's longest side -> 1, centred at 0."""
+    lo, hi = vertices.min(0), vertices.max(0)
+    centre, scale = (lo + hi) / 2, float((hi - lo).max())
+    return (vertices - centre) / scale, centre, scale
+
+
+def edge_vectors(vertices, faces):
+    """(F, 3, 3): per face the edges 0->1, 1->2, 2->0 as vectors."""
+    return vertices[faces[:, [1, 2, 0]]] - vertices[faces]
+
+
+def cotangent_weights(vertices, faces):
+    """(F, 3): cot / 2 of the angle opposite each edge 0->1, 1->2, 2->0 (at corner 2, 0, 1)."""
+    p = vertices[faces]  # (F, 3 corners, 3)
+    twice_area = np.linalg.norm(_cross(vertices, faces), axis=1)
+    w = np.empty((len(faces), 3))
+    for edge, corner in ((0, 2), (1, 0), (2, 1)):
+        a = p[:, (corner + 1) % 3] - p[:, corner]
+        b = p[:, (corner + 2) % 3] - p[:, corner]
+        w[:, edge] = 0.5 * np.einsum("ij,ij->i", a, b) / twice_area
+    return w
+
+
+def barycentric_areas(vertices, faces):
+    """(V,): a third of the area of every face around the vertex."""
+    area = 0.5 * np.linalg.norm(_cross(vertices, faces), axis=1)
+    return np.bincount(faces.reshape(-1), weights=np.repeat(area / 3, 3), minlength=len(vertices))
+
+
+def vertex_normals(vertices, faces):
+    """(V, 3): unit sum of the incident faces' normals weighted by their areas."""
+    cross = _cross(vertices, faces)  # 2 A_f n_f
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], cross)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+
+
+def rotation_from_degrees(rx: float, ry: float, rz: float) -> np.ndarray:
+    """Rz Ry Rx: turn about x, then y, then z (fixed axes), in degrees."""
+    cx, sx = math.cos(math.radians(rx)), math.sin(math.radians(rx))
+    cy, sy = math.cos(math.radians(ry)), math.sin(math.radians(ry))
+    cz, sz = math.cos(math.radians(rz)), math.sin(math.radians(rz))
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rz @ Ry @ Rx
+
+
+# ---- the global step's matrices ------------------------------------------------------------
+
+def _edge_ends(faces):
+    """(F, 3) tail j and head k of each face's edges 0->1, 1->2, 2->0."""
+    return faces, faces[:, [1, 2, 0]]
+
+
+def arap_laplacian(faces, weights, n_vertices):
+    """L = sum over faces and edges (j, k) of w (e_j - e_k)(e_j - e_k)^T (positive semi-definite)."""
+    j, k = (x.reshape(-1) for x in _edge_ends(faces))
+    w = weights.reshape(-1)
+    rows = np.concatenate([j, k, j, k])
+    cols = np.concatenate([k, j, j, k])
+    vals = np.concatenate([-w, -w, w, w])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices, n_vertices))
+
+
+def rotation_rhs_matrix(faces, rest_edges, weights, n_vertices):
+    """K (V, 3V) with (K Rs)_m = sum_{f, e = (j -> k) in f, i in f} +-w_e R_i d_e / 3 at m = k (+), j (-),
+
+    where Rs (3V, 3) stacks the transposed rotations: Rs[3 i + a, c] = R_i[c, a]."""
+    tail, head = _edge_ends(faces)
+    F = len(faces)
+    # (F, edge e, corner s, component a)
+    value = (weights[:, :, None, None] * rest_edges[:, :, None, :] / 3.0) * np.ones((1, 1, 3, 1))
+    col = 3 * faces[:, None, :, None] + np.arange(3)[None, None, None, :]
+    col = np.broadcast_to(col, (F, 3, 3, 3))
+    row_head = np.broadcast_to(head[:, :, None, None], (F, 3, 3, 3))
+    row_tail = np.broadcast_to(tail[:, :, None, None], (F, 3, 3, 3))
+    rows = np.concatenate([row_head.reshape(-1), row_tail.reshape(-1)])
+    cols = np.concatenate([col.reshape(-1), col.reshape(-1)])
+    vals = np.concatenate([value.reshape(-1), -value.reshape(-1)])
+    return sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices, 3 * n_vertices))
+
+
+def component_pins(faces, n_vertices):
+    """The lowest-index vertex of each connected component (the vertices to pin)."""
+    j, k = (x.reshape(-1) for x in _edge_ends(faces))
+    graph = sp.coo_matrix((np.ones(len(j)), (j, k)), shape=(n_vertices, n_vertices))
+    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    _, first = np.unique(label, return_index=True)
+    return np.sort(first)
+
+
+def vertex_face_csr(faces, n_vertices):
+    """(offsets (V + 1,), faces (3F,)): faces of vertex i are faces[offsets[i]:offsets[i + 1]]."""
+    corner_vertex = faces.reshape(-1)
+    order = np.argsort(corner_vertex, kind="stable")
+    offsets = np.concatenate([[0], np.cumsum(np.bincount(corner_vertex, minlength=n_vertices))])
+    return offsets.astype(np.int32), (order // 3).astype(np.int32)
+
+
+# ---- the solver ----------------------------------------------------------------------------
+
+class CubicStylizer:
+    """Precomputed state of one stylization; :meth:`step` runs one local-global iteration.
+
+    vertices (V, 3), faces (F, 3): the input mesh (any position and scale).
+    lam: lambda, a number or one value per vertex (>= 0).
+    axes_rotation: 3x3 rotation whose columns are the cube's axes; the mesh is stylized in that
+        frame (normalized there too) and turned back. None: the coordinate axes.
+    device: Warp device of the local step ("cpu", "cuda", "cuda:0"); the global step is scipy.
+    dtype: "float64" (default) or "float32" for the local step; the global step is float64.
+    """
+
+    def __init__(self, vertices, faces, lam=DEFAULT_LAMBDA, *, axes_rotation=None, device="cpu",
+                 dtype="float64", admm: ADMMSettings = ADMMSettings()):
+        bridge.init_warp()
+        vertices = np.asarray(vertices, dtype=np.float64)
+        faces = np.asarray(faces, dtype=np.int64)
+        check_mesh(vertices, faces)
+        lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (len(vertices),)).copy()
+        if not np.all(np.isfinite(lam)) or lam.min() < 0:
+            raise ValueError("lambda must be finite and >= 0")
+        self.faces, self.admm, self.device = faces, admm, device
+        self.axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
+        if not np.allclose(self.axes @ self.axes.T, np.eye(3), atol=1e-9) or np.linalg.det(self.axes) < 0:
+            raise ValueError("axes_rotation must be a rotation matrix")
+        self.rest, self.centre, self.scale = normalize_to_unit_box(vertices @ self.axes)
+        self.U = self.rest.copy()
+        V = len(vertices)
+
+        self.rest_edges = edge_vectors(self.rest, faces)
+        self.weights = cotangent_weights(self.rest, faces)
+        self.normals = vertex_normals(self.rest, faces)
+        self.penalty = lam * barycentric_areas(self.rest, faces)
+
+        L = arap_laplacian(faces, self.weights, V).tocsc()
+        self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
+        self.pins = component_pins(faces, V)
+        self.free = np.setdiff1d(np.arange(V), self.pins)
+        self.L_fp = L[self.free][:, self.pins]
+        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(), permc_spec="MMD_AT_PLUS_A")
+
+        self._init_device_state(dtype)
+        self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
+        self.last_admm_iterations = 0.0
+
+    def _init_device_state(self, dtype):
+        """Warp arrays of the local step: mesh constants and the warm-started ADMM state."""
+        self.np_dtype = {"float64": np.float64, "float32": np.float32}[dtype]
+        T = {"float64": wp.float64, "float32": wp.float32}[dtype]
+        self.T, self.vec3, self.mat33 = T, wp.types.vector(3, T), wp.types.matrix((3, 3), T)
+        V, d, f = len(self.rest), self.device, self.np_dtype
+        offsets, vf = vertex_face_csr(self.faces, V)
+        self.wp_faces = wp.array(self.faces.astype(np.int32), dtype=wp.int32, device=d)
+        self.wp_rest_edges = wp.array(self.rest_edges.astype(f), dtype=self.vec3, device=d)
+        self.wp_weights = wp.array(self.weights.astype(f), dtype=T, device=d)
+        self.wp_offsets = wp.array(offsets, dtype=wp.int32, device=d)
+        self.wp_vf = wp.array(vf, dtype=wp.int32, device=d)
+        self.wp_normals = wp.array(self.normals.astype(f), dtype=self.vec3, device=d)
+        self.wp_penalty = wp.array(self.penalty.astype(f), dtype=T, device=d)
+        # Warm start at R = I: z = R n, u = 0.
+        self.wp_z = wp.array(self.normals.astype(f), dtype=self.vec3, device=d)
+        self.wp_u = wp.zeros(V, dtype=self.vec3, device=d)
+        self.wp_rho = wp.full(V, self.admm.rho_init, dtype=T, device=d)
+        self.wp_positions = wp.zeros(V, dtype=self.vec3, device=d)
+        self.wp_covariance = wp.zeros(V, dtype=self.mat33, device=d)
+        self.wp_rotations = wp.zeros(V, dtype=self.mat33, device=d)
+        self.wp_iterations = wp.zeros(V, dtype=wp.int32, device=d)
+
+    # -- the two steps --
+
+    def local_step(self) -> np.ndarray:
+        """(V, 3, 3) float64: every vertex's rotation for the current U (one ADMM launch)."""
+        V, T, a = len(self.rest), self.T, self.admm
+        self.wp_positions.assign(self.U.astype(self.np_dtype))
+        wp.launch(kernels.spokes_rims_covariance, dim=V, device=self.device,
+                  inputs=[self.wp_faces, self.wp_rest_edges, self.wp_weights, self.wp_positions,
+                          self.wp_offsets, self.wp_vf, self.wp_covariance])
+        wp.launch(kernels.admm_rotations, dim=V, device=self.device,
+                  inputs=[self.wp_covariance, self.wp_normals, self.wp_penalty, self.wp_z, self.wp_u,
+                          self.wp_rho, int(a.max_iters), T(a.abstol), T(a.reltol), T(a.mu), T(a.tau),
+                          self.wp_rotations, self.wp_iterations])
+        self.last_admm_iterations = float(self.wp_iterations.numpy().mean())
+        self.last_rotations = self.wp_rotations.numpy().astype(np.float64)
+        return self.last_rotations
+
+    def global_step(self, R: np.ndarray) -> np.ndarray:
+        """(V, 3): the minimizer of E(., R) with the pins at rest (three solves, one factor)."""
+        stacked = R.transpose(0, 2, 1).reshape(-1, 3)  # [3 i + a, c] = R_i[c, a]
+        rhs = self.K @ stacked
+        U = self.rest.copy()
+        U[self.free] = self.solver.solve(rhs[self.free] - self.L_fp @ self.rest[self.pins])
+        return U
+
+    def step(self) -> tuple[float, float]:
+        """One local-global iteration: (energy after it, relative displacement)."""
+        R = self.local_step()
+        U = self.global_step(R)
+        moved = np.abs(U - self.U).max()
+        total = max(np.abs(U - self.rest).max(), TINY_DISPLACEMENT)
+        self.U = U
+        return self.energy(U, R), float(moved / total)
+
+    # -- energy and output --
+
+    def energy(self, U=None, R=None) -> float:
+        """E(U, R); defaults: the current U and the last rotations (E(V, I) before any step)."""
+        U = self.U if U is None else U
+        R = self.last_rotations if R is None else R
+        deformed = edge_vectors(U, self.faces)
+        arap = 0.0
+        for corner in range(3):
+            residual = np.einsum("fab,feb->fea", R[self.faces[:, corner]], self.rest_edges) - deformed
+            arap += 0.5 * np.einsum("fe,fea,fea->", self.weights, residual, residual)
+        cube = np.abs(np.einsum("vab,vb->va", R, self.normals)).sum(1) @ self.penalty
+        return float(arap + cube)
+
+    def output_vertices(self, U=None) -> np.ndarray:
+        """U mapped back to the input's frame, position and scale."""
+        U = self.U if U is None else U
+        return (U * self.scale + self.centre) @ self.axes.T
+
+
+def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, tol=DEFAULT_TOL,
+           axes_rotation=None, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
+           callback=None) -> CubifyResult:
+    """Stylize (vertices, faces) until the relative displacement is <= tol or max_iters.
+
+    callback(iteration, energy, displacement, admm_iterations), if given, runs after each
+    iteration (a progress bar). See :class:`CubicStylizer` for the other arguments.
+    """
+    start = time.perf_counter()
+    solver = CubicStylizer(vertices, faces, lam, axes_rotation=axes_rotation, device=device,
+                           dtype=dtype, admm=admm)
+    result = CubifyResult(vertices=None, faces=solver.faces, iterations=0, converged=False,
+                          initial_energy=solver.energy())
+    for it in range(1, max_iters + 1):
+        energy, displacement = solver.step()
+        result.iterations = it
+        result.energies.append(energy)
+        result.displacements.append(displacement)
+        result.admm_iterations.append(solver.last_admm_iterations)
+        if callback is not None:
+            callback(it, energy, displacement, solver.last_admm_iterations)
+        if displacement <= tol:
+            result.converged = True
+            break
+    result.vertices = solver.output_vertices()
+    result.seconds = time.perf_counter() - start
+    return result
