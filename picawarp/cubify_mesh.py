@@ -208,12 +208,17 @@ def report(args, cleaned, result) -> dict:
 
     stylized = (result.vertices, result.faces)
     shape = metrics.shape_report(stylized, cleaned)
+    if args.axes_rotation is not None:  # cubeness is measured along the cube's axes
+        to_frame = lambda mesh: (mesh[0] @ args.axes_rotation, mesh[1])  # noqa: E731
+        shape["cubeness"] = metrics.mesh_cubeness(to_frame(stylized))
+        shape["reference_cubeness"] = metrics.mesh_cubeness(to_frame(cleaned))
     return {
         "input": str(args.input),
         "output": str(args.output),
         "lambda": args.lam if args.lambda_file is None and args.lambda_attribute is None else "per-vertex",
         "cubeness_before": shape["reference_cubeness"],
         "cubeness_after": shape["cubeness"],
+        "cubeness_axes": "rotated (--axes-rotation)" if args.axes_rotation is not None else "x, y, z",
         "chamfer": shape["chamfer"],
         "hausdorff": shape["hausdorff"],
         "volume_ratio": shape["volume_ratio"],
