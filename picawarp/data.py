@@ -220,7 +220,7 @@ def _read_image(path: Path):
     import imageio.v3 as iio
 
     try:
-        img = np.asarray(iio.imread(path))
+        img = np.asarray(iio.imread(path, plugin="pillow"))
     except Exception as e:  # imageio raises many kinds for unreadable files
         raise UserError(f"{path}: cannot read image ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
     if img.dtype == np.uint8:

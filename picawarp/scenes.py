@@ -211,8 +211,8 @@ class MeshRenderer:
             raise ValueError(f"supersample must be >= 1, got {supersample}")
         rays_per_pixel = 1 if n == 1 else n * n + 1
         kw = dict(device=self.device, dtype=torch.float32)
-        c2w = torch.as_tensor(np.asarray(c2w), **kw).reshape(1, 4, 4)
-        intrinsics = torch.as_tensor(np.asarray(intrinsics), **kw).reshape(1, 4)
+        c2w = _tensor(c2w, **kw).reshape(1, 4, 4)
+        intrinsics = _tensor(intrinsics, **kw).reshape(1, 4)
         rgba, depth = torch.empty(H * W, 4, **kw), torch.empty(H * W, **kw)
         rows_per_batch = max(1, MAX_RAYS_PER_LAUNCH // (W * rays_per_pixel))
         with _single_torch_thread():
@@ -236,6 +236,13 @@ class MeshRenderer:
         bridge.launch(raycast_kernels.resolve_pixels, n_pix,
                       [n, v(hits["hit"]), v(rgb), v(hits["depth"]),
                        v(rgba[y0 * W:y1 * W]), v(depth[y0 * W:y1 * W])], rgb)
+
+
+def _tensor(x, device, dtype) -> torch.Tensor:
+    """A contiguous copy of an array or tensor."""
+    if isinstance(x, torch.Tensor):
+        return x.detach().to(device=device, dtype=dtype).clone().contiguous()
+    return torch.tensor(np.array(x), device=device, dtype=dtype)
 
 
 @contextlib.contextmanager
