@@ -240,7 +240,10 @@ class CubicStylizer:
         self.penalty = lam * barycentric_areas(self.rest, faces)
 
         L = arap_laplacian(faces, self.weights, V).tocsc()
+        self.L = L
         self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
+        # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
+        self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
         self.pins = component_pins(faces, V)
         self.free = np.setdiff1d(np.arange(V), self.pins)
         self.L_fp = L[self.free][:, self.pins]
@@ -292,11 +295,14 @@ class CubicStylizer:
 
     def global_step(self, R: np.ndarray) -> np.ndarray:
         """(V, 3): the minimizer of E(., R) with the pins at rest (three solves, one factor)."""
-        stacked = R.transpose(0, 2, 1).reshape(-1, 3)  # [3 i + a, c] = R_i[c, a]
-        rhs = self.K @ stacked
+        rhs = self.last_rhs = self.rotated_rhs(R)
         U = self.rest.copy()
         U[self.free] = self.solver.solve(rhs[self.free] - self.L_fp @ self.rest[self.pins])
         return U
+
+    def rotated_rhs(self, R: np.ndarray) -> np.ndarray:
+        """(V, 3) K R: the global step's right-hand side."""
+        return self.K @ R.transpose(0, 2, 1).reshape(-1, 3)  # rows 3 i + a, columns c: R_i[c, a]
 
     def step(self) -> tuple[float, float]:
         """One local-global iteration: (energy after it, relative displacement)."""
@@ -305,7 +311,7 @@ class CubicStylizer:
         moved = np.abs(U - self.U).max()
         total = max(np.abs(U - self.rest).max(), TINY_DISPLACEMENT)
         self.U = U
-        return self.energy(U, R), float(moved / total)
+        return self.quadratic_energy(U, R, self.last_rhs), float(moved / total)
 
     # -- energy and output --
 
@@ -315,11 +321,23 @@ class CubicStylizer:
         R = self.last_rotations if R is None else R
         deformed = edge_vectors(U, self.faces)
         arap = 0.0
-        for corner in range(3):
-            residual = np.einsum("fab,feb->fea", R[self.faces[:, corner]], self.rest_edges) - deformed
-            arap += 0.5 * np.einsum("fe,fea,fea->", self.weights, residual, residual)
-        cube = np.abs(np.einsum("vab,vb->va", R, self.normals)).sum(1) @ self.penalty
+        for corner in range(3):  # every edge of a face, rotated by each of its corners
+            rotated = np.matmul(self.rest_edges, R[self.faces[:, corner]].transpose(0, 2, 1))  # R d
+            arap += 0.5 * np.sum(self.weights * np.sum((rotated - deformed) ** 2, axis=-1))
+        Rn = (R * self.normals[:, None, :]).sum(axis=-1)
+        cube = np.abs(Rn).sum(axis=1) @ self.penalty
         return float(arap + cube)
+
+    def quadratic_energy(self, U, R, rhs=None) -> float:
+        """E(U, R) through the global step's matrices (no per-face pass):
+
+        ARAP = 3/2 sum_{f,e} w_e |d_e|^2 + 3/2 tr(U^T L U) - 3 tr(U^T K R), since
+        sum_i sum_{e in E_i} w_e d~_e . R_i d_e = sum_{f,e} w_e d~_e . R_f d_e = 3 tr(U^T K R).
+        """
+        rhs = self.rotated_rhs(R) if rhs is None else rhs
+        arap = self.rest_term + 1.5 * np.sum(U * (self.L @ U)) - 3.0 * np.sum(U * rhs)
+        Rn = (R * self.normals[:, None, :]).sum(axis=-1)
+        return float(arap + np.abs(Rn).sum(axis=1) @ self.penalty)
 
     def output_vertices(self, U=None) -> np.ndarray:
         """U mapped back to the input's frame, position and scale."""

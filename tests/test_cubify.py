@@ -113,6 +113,9 @@ def test_global_step_minimizes_the_energy_for_fixed_rotations():
             minus[i, a] -= h
             assert abs(solver.energy(plus, R) - solver.energy(minus, R)) / (2 * h) < 1e-7
     assert np.array_equal(U[solver.pins], solver.rest[solver.pins])
+    # the energy through L and K (used while iterating) is the per-face sum
+    assert solver.quadratic_energy(U, R) == pytest.approx(solver.energy(U, R), rel=1e-10)
+    assert solver.quadratic_energy(solver.rest, R) == pytest.approx(solver.energy(solver.rest, R), rel=1e-10)
 
 
 # ---- the algorithm --------------------------------------------------------------------------
