@@ -117,7 +117,8 @@ def sphere_cameras(n: int, radius: float, hemisphere: bool = False, seed: int = 
     """(n, 4, 4) cameras on a Fibonacci sphere (or upper hemisphere) of ``radius``, looking at
     the origin, +Z up. ``seed`` turns the spiral by a deterministic azimuth (distinct views per split)."""
     phase = float(np.random.default_rng(seed).uniform(0.0, 2.0 * math.pi))
-    return np.stack([look_at(radius * d) for d in fibonacci_directions(n, hemisphere, phase)])
+    eyes = radius * fibonacci_directions(n, hemisphere, phase)
+    return np.array([look_at(eye) for eye in eyes]).reshape(n, 4, 4)
 
 
 def pinhole_intrinsics(W: int, H: int, fov_x: float) -> np.ndarray:
@@ -297,31 +298,39 @@ def load_mesh(path):
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None
-    if isinstance(loaded, trimesh.Scene):
-        meshes = [g for g in loaded.dump() if isinstance(g, trimesh.Trimesh)] if loaded.geometry else []
-        loaded = trimesh.util.concatenate(meshes) if meshes else None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
-        raise UserError(f"mesh {path} has no faces")
-    if not np.all(np.isfinite(loaded.vertices)):
-        raise UserError(f"mesh {path} has non-finite vertex coordinates")
-    return loaded
+    return as_mesh(loaded, f"mesh {path}")
+
+
+def as_mesh(obj, name: str = "the mesh"):
+    """A Trimesh with faces and finite vertices from a Trimesh or a Scene (its meshes joined, in
+    world placement); UserError otherwise."""
+    import trimesh
+
+    if isinstance(obj, trimesh.Scene):
+        meshes = [g for g in obj.dump() if isinstance(g, trimesh.Trimesh)] if obj.geometry else []
+        obj = trimesh.util.concatenate(meshes) if meshes else None
+    if not isinstance(obj, trimesh.Trimesh) or len(obj.faces) == 0:
+        raise UserError(f"{name} has no faces")
+    if not np.all(np.isfinite(obj.vertices)):
+        raise UserError(f"{name} has non-finite vertex coordinates")
+    return obj
 
 
 def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10, n_test: int = 20,
                       H: int = 64, W: int = 64, hemisphere: bool = False, fov: float = 40.0,
                       seed: int = 0, supersample: int = 3, box_half: float = 1.25, margin: float = 0.25,
                       overwrite: bool = False, progress: bool = True, device=None) -> dict:
-    """Write a NeRF-synthetic dataset of a mesh (a trimesh, or a file) into ``out_dir``.
+    """Write a NeRF-synthetic dataset of a mesh (a Trimesh or Scene, or a file) into ``out_dir``.
 
     The mesh is normalized (:func:`normalize_mesh`), cameras of each split lie on a Fibonacci
     sphere (hemisphere: z > 0) turned by a seeded azimuth, ``fov`` is the horizontal field of
     view in degrees. A non-empty ``out_dir`` is refused unless ``overwrite``, which replaces the
-    dataset's own files only. Returns a summary (paths, box, normalization, radius, seconds).
+    dataset's own files only. Everything is rendered before anything is written, and
+    ``transforms_train.json`` is written last: its presence marks a complete dataset.
+    Returns a summary (paths, box, normalization, radius, seconds).
     """
     start = time.perf_counter()
-    mesh = load_mesh(mesh_or_path) if isinstance(mesh_or_path, (str, Path)) else mesh_or_path
-    if len(mesh.faces) == 0:
-        raise UserError("the mesh has no faces")
+    mesh = load_mesh(mesh_or_path) if isinstance(mesh_or_path, (str, Path)) else as_mesh(mesh_or_path)
     out = _prepare_dataset_dir(out_dir, overwrite)
     mesh, normalization = normalize_mesh(mesh, box_half, margin)
     box = scene_box(mesh, margin)
@@ -332,10 +341,8 @@ def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10
     counts = dict(zip(SPLITS, (n_train, n_val, n_test)))
     renderer = MeshRenderer(mesh, device)
     bar = _progress_bar(sum(counts.values()), progress)
-    paths = {}
+    rendered = {}
     for index, (split, n) in enumerate(counts.items()):
-        if n == 0:
-            continue
         bar.set_description(split)
         c2w = sphere_cameras(n, radius, hemisphere, seed=seed * 3 + index)
         images = np.empty((n, H, W, 4), np.uint8)
@@ -343,9 +350,13 @@ def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10
             rgba, _ = renderer.render(c2w[i], K, H, W, supersample, seed=(seed * 3 + index) * 1000003 + i)
             images[i] = to_uint8(rgba)
             bar.update(1)
-        paths[split] = write_split(out, split, images, c2w, fov_x, extra)
+        rendered[split] = (images, c2w)
     bar.close()
     mesh.export(out / SCENE_MESH_FILE)
+    paths = {}
+    for split in reversed(SPLITS):  # transforms_train.json last: it marks a complete dataset
+        if counts[split]:
+            paths[split] = write_split(out, split, *rendered[split], fov_x, extra)
     return dict(out_dir=out, transforms=paths, box=box, normalization=normalization, radius=radius,
                 camera_angle_x=fov_x, seconds=time.perf_counter() - start)
 
