@@ -15,8 +15,9 @@ Local-global iterations:
 - global: with R fixed, dE/dU = 0 is the ARAP Poisson system. An edge e of face f lies in the
   sets of f's three corners, so with R_f = R_f0 + R_f1 + R_f2:
       sum_{e = (j -> k) in f, f} w_e (3 (u_k - u_j) - R_f d_e) = 0 at every free vertex,
-  i.e. L U = K R: L the cotangent Laplacian sum_f w_e (positive semi-definite), K R the
-  rotated rest edges / 3. One vertex per connected component is pinned to its rest position;
+  i.e. L U = K R: L the cotangent Laplacian sum_f w_e (positive semi-definite), K R = G b / 3
+  with b_fe = w_e R_f d_e and G the edge incidence (+1 at the head, -1 at the tail of an edge).
+  One vertex per connected component is pinned to its rest position;
   L restricted to the free vertices is factored once (SuperLU) and solved for x, y, z.
 - stop when max |U - U_prev| <= tol max |U - V| (the paper's relative displacement, 1e-3).
 """
@@ -91,7 +92,7 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
     if degenerate:
         raise MeshError(f"{degenerate} faces have zero area (cotangent weights are undefined)")
     edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(edges[:, 0] * len(vertices) + edges[:, 1], return_counts=True)
     shared = int(np.sum(counts > 2))
     if shared:
         raise MeshError(f"the mesh is not edge-manifold: {shared} edges are shared by more than two faces")
@@ -169,22 +170,13 @@ def arap_laplacian(faces, weights, n_vertices):
     return sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices, n_vertices))
 
 
-def rotation_rhs_matrix(faces, rest_edges, weights, n_vertices):
-    """K (V, 3V) with (K Rs)_m = sum_{f, e = (j -> k) in f, i in f} +-w_e R_i d_e / 3 at m = k (+), j (-),
-
-    where Rs (3V, 3) stacks the transposed rotations: Rs[3 i + a, c] = R_i[c, a]."""
-    tail, head = _edge_ends(faces)
-    F = len(faces)
-    # (F, edge e, corner s, component a)
-    value = (weights[:, :, None, None] * rest_edges[:, :, None, :] / 3.0) * np.ones((1, 1, 3, 1))
-    col = 3 * faces[:, None, :, None] + np.arange(3)[None, None, None, :]
-    col = np.broadcast_to(col, (F, 3, 3, 3))
-    row_head = np.broadcast_to(head[:, :, None, None], (F, 3, 3, 3))
-    row_tail = np.broadcast_to(tail[:, :, None, None], (F, 3, 3, 3))
-    rows = np.concatenate([row_head.reshape(-1), row_tail.reshape(-1)])
-    cols = np.concatenate([col.reshape(-1), col.reshape(-1)])
-    vals = np.concatenate([value.reshape(-1), -value.reshape(-1)])
-    return sp.csr_matrix((vals, (rows, cols)), shape=(n_vertices, 3 * n_vertices))
+def edge_incidence(faces, n_vertices):
+    """G (V, 3F): column 3 f + e has +1 at the head and -1 at the tail of face f's edge e."""
+    tail, head = (x.reshape(-1) for x in _edge_ends(faces))
+    cols = np.arange(3 * len(faces))
+    rows = np.concatenate([head, tail])
+    vals = np.concatenate([np.ones(len(cols)), -np.ones(len(cols))])
+    return sp.csr_matrix((vals, (rows, np.concatenate([cols, cols]))), shape=(n_vertices, 3 * len(faces)))
 
 
 def component_pins(faces, n_vertices):
@@ -241,7 +233,7 @@ class CubicStylizer:
 
         L = arap_laplacian(faces, self.weights, V).tocsc()
         self.L = L
-        self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
+        self.G = edge_incidence(faces, V)
         # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
         self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
         self.pins = component_pins(faces, V)
@@ -301,8 +293,10 @@ class CubicStylizer:
         return U
 
     def rotated_rhs(self, R: np.ndarray) -> np.ndarray:
-        """(V, 3) K R: the global step's right-hand side."""
-        return self.K @ R.transpose(0, 2, 1).reshape(-1, 3)  # rows 3 i + a, columns c: R_i[c, a]
+        """(V, 3) K R = sum_{f, e = (j -> k)} w_e R_f d_e / 3 added at k, subtracted at j."""
+        R_face = R[self.faces].sum(axis=1)  # R_f = R_f0 + R_f1 + R_f2
+        rotated = self.weights[..., None] * np.matmul(self.rest_edges, R_face.transpose(0, 2, 1))
+        return self.G @ rotated.reshape(-1, 3) / 3.0
 
     def step(self) -> tuple[float, float]:
         """One local-global iteration: (energy after it, relative displacement)."""
