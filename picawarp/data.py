@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -82,8 +83,9 @@ def load_split(root, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1)
     Every problem with the files raises :class:`picawarp.cli.UserError` naming the file.
     """
     bg = _background(background)
-    if not isinstance(downscale, int) or downscale < 1:
+    if isinstance(downscale, bool) or not isinstance(downscale, numbers.Integral) or downscale < 1:
         raise UserError(f"downscale must be a positive integer, not {downscale!r}")
+    downscale = int(downscale)
     path = transforms_path(root, split)
     meta = _read_json(path)
     frames = meta.get("frames")
