@@ -8,7 +8,7 @@ import trimesh
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from picawarp import cubify, cubify_mesh, metrics
+from picawarp import bridge, cubify, cubify_mesh, metrics
 from picawarp.kernels import cubify as kernels
 
 
@@ -54,23 +54,29 @@ def random_local_problems(seed, count):
     return S0, n, k, z, u, rho
 
 
-def run_kernel(S0, n, k, z, u, rho, T):
+def run_kernel(S0, n, k, z, u, rho, T, device="cpu"):
     vec3, mat33 = wp.types.vector(3, T), wp.types.matrix((3, 3), T)
     count = len(S0)
-    state = [wp.array(z, dtype=vec3), wp.array(u, dtype=vec3), wp.array(rho, dtype=T)]
-    R = wp.zeros(count, dtype=mat33)
-    taken = wp.zeros(count, dtype=wp.int32)
-    wp.launch(kernels.admm_rotations, dim=count,
-              inputs=[wp.array(S0, dtype=mat33), wp.array(n, dtype=vec3), wp.array(k, dtype=T), *state,
+    put = lambda x, dtype: wp.array(x, dtype=dtype, device=device)  # noqa: E731
+    state = [put(z, vec3), put(u, vec3), put(rho, T)]
+    R = wp.zeros(count, dtype=mat33, device=device)
+    taken = wp.zeros(count, dtype=wp.int32, device=device)
+    wp.launch(kernels.admm_rotations, dim=count, device=device,
+              inputs=[put(S0, mat33), put(n, vec3), put(k, T), *state,
                       100, T(1e-6), T(1e-3), T(10.0), T(2.0), R, taken])
     return R.numpy().astype(np.float64), *(a.numpy() for a in state), taken.numpy()
 
 
-def test_local_step_matches_float64_numpy_admm_and_is_in_so3():
+needs_cuda = pytest.mark.skipif(not bridge.cuda_available(), reason="no CUDA device")
+DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_local_step_matches_float64_numpy_admm_and_is_in_so3(device):
     seed = int(np.random.default_rng().integers(1 << 31))
     print(f"numpy seed {seed}")
     problems = random_local_problems(seed, 400)
-    R, z, u, rho, taken = run_kernel(*problems, wp.float64)
+    R, z, u, rho, taken = run_kernel(*problems, wp.float64, device)
     ref = [admm_reference(*(p[i] for p in problems)) for i in range(400)]
     assert np.array_equal(taken, [r[4] for r in ref])
     np.testing.assert_allclose(R, np.array([r[0] for r in ref]), atol=1e-10)
@@ -79,7 +85,7 @@ def test_local_step_matches_float64_numpy_admm_and_is_in_so3():
     np.testing.assert_allclose(np.einsum("nab,nac->nbc", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     # float32 kernel: proper rotations as well, close to the float64 ones
-    R32 = run_kernel(*problems, wp.float32)[0]
+    R32 = run_kernel(*problems, wp.float32, device)[0]
     np.testing.assert_allclose(np.linalg.det(R32), 1.0, atol=1e-5)
     assert np.median(np.abs(R32 - R).max(axis=(1, 2))) < 1e-3
 
@@ -140,6 +146,16 @@ def test_energy_at_convergence_is_below_the_start(icosphere_result):
     _, result = icosphere_result
     assert result.energies[-1] < result.initial_energy
     assert result.energies[-1] <= min(result.energies) + 1e-6 * result.initial_energy
+
+
+@needs_cuda
+def test_icosphere_on_cuda():
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    result = cubify.cubify(sphere.vertices, sphere.faces, 0.2, device="cuda")
+    out = (result.vertices, sphere.faces)
+    assert result.converged and metrics.mesh_cubeness(out) <= 1.15
+    assert 0.75 <= metrics.volume_ratio(out, sphere) <= 1.0
+    assert result.energies[-1] < result.initial_energy
 
 
 def test_finely_tessellated_cube_stays_a_cube():
