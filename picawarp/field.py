@@ -17,6 +17,9 @@ import torch
 from torch import nn
 
 
+SIGMA_BIAS_INIT = 0.5
+
+
 @dataclass
 class FieldConfig:
     width: int = 128  # hidden units per layer
@@ -59,6 +62,9 @@ class RadianceField(nn.Module):
             layers.append(nn.Linear(fan_in, c.width))
         self.position_layers = nn.ModuleList(layers)
         self.sigma_head = nn.Linear(c.width, 1)
+        # Start with a small positive density everywhere: with torch's default init the raw
+        # density is negative at every point, and a ReLU there never gets a gradient.
+        nn.init.constant_(self.sigma_head.bias, SIGMA_BIAS_INIT)
         self.feature_head = nn.Linear(c.width, c.width)
         self.color_layer = nn.Linear(c.width + dir_dim, c.width // 2)
         self.rgb_head = nn.Linear(c.width // 2, 3)

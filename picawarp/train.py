@@ -43,11 +43,11 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     if cfg.data:
         return Path(cfg.data)
     root = run / "dataset"
-    if not (root / "transforms_train.json").exists():
+    if not (root / "transforms_train.json").exists():  # written last: absent if unfinished
         if cfg.mesh:
-            scenes.make_mesh_dataset(cfg.mesh, root, res=cfg.res)
+            scenes.make_mesh_dataset(cfg.mesh, root, H=cfg.res, W=cfg.res, overwrite=True)
         else:
-            scenes.builtin_dataset(root, res=cfg.res)
+            scenes.builtin_dataset(root, res=cfg.res, overwrite=True)
     return root
 
 
@@ -81,14 +81,14 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
 
 
-def open_run(args) -> tuple[config.TrainConfig, Path, dict | None]:
+def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None]:
     """The configuration, run folder and (for --resume) checkpoint state of this invocation."""
     cfg = config.from_namespace(args)
     run = Path(cfg.out)
     if args.resume:
         state = load_checkpoint(run / CHECKPOINT)
         saved = config.TrainConfig.from_dict(state["config"])
-        if "--iters" in sys.argv[1:] or any(a.startswith("--iters=") for a in sys.argv[1:]):
+        if any(a == "--iters" or a.startswith("--iters=") for a in argv):
             saved.iters = cfg.iters
         saved.out = cfg.out
         return saved, run, state
@@ -188,9 +188,10 @@ def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig)
 
 @cli.main_wrapper
 def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     bridge.init_warp()
-    cfg, run, state = open_run(args)
+    cfg, run, state = open_run(args, argv)
     metrics = train(cfg, run, state)
     print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
           f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")

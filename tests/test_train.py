@@ -1,0 +1,83 @@
+"""End to end: the train CLI on a tiny built-in scene, and its handling of bad input."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from picawarp import scenes, train
+from picawarp.trainer import psnr_from_mse
+
+TINY = ["--width", "64", "--rays", "256", "--samples", "24", "--turntable-frames", "2",
+        "--lr", "3e-3", "--warmup", "20"]
+
+
+@pytest.fixture(scope="module")
+def tiny_dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("tiny") / "data"
+    scenes.builtin_dataset(root, res=24, n_train=24, n_val=2, n_test=3, progress=False)
+    return root
+
+
+def run_cli(*args):
+    return subprocess.run([sys.executable, "-m", "picawarp.train", *args], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", *TINY])
+    m = json.loads((out / "metrics.json").read_text())
+    # the same views, rendered by the untrained field, give the baseline
+    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 250
+    from picawarp.train import load_views
+    from picawarp.trainer import Trainer
+    from picawarp import config
+    cfg = config.TrainConfig.from_dict(state["config"])
+    test_views, split = load_views(tiny_dataset, "test", cfg, "cpu")
+    fresh = Trainer(cfg, test_views, tuple(map(tuple, split.box.tolist())), torch.device("cpu"))
+    before = sum(psnr_from_mse(((fresh.render(test_views, i).color - test_views.images[i]) ** 2).mean().item())
+                 for i in range(len(test_views))) / len(test_views)
+    assert m["test_psnr"] > before + 4.0, (before, m["test_psnr"])
+    assert len(m["test_psnr_per_view"]) == 3 and all(math.isfinite(p) for p in m["test_psnr_per_view"])
+    assert m["iterations"] == 250 and m["train_seconds"] > 0 and m["rays_per_second"] > 0
+    assert m["device"] == "cpu" and m["config"]["iters"] == 250
+    for name in ("compare_0.png", "turntable.gif", "test/r_0.png", "test/r_2.png"):
+        assert (out / name).is_file(), name
+
+
+def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    args = ["--data", str(tiny_dataset), "--out", str(out), "--test-views", "1", *TINY]
+    train.main([*args, "--iters", "20", "--ckpt-every", "10"])
+    first = (out / "checkpoint.pt").read_bytes()
+    r = run_cli(*args, "--iters", "20")
+    assert r.returncode == 2 and "already holds a run" in r.stderr and "Traceback" not in r.stderr
+    assert (out / "checkpoint.pt").read_bytes() == first  # nothing overwritten
+    train.main(["--out", str(out), "--resume", "--iters", "30"])
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["step"] == 30
+
+
+@pytest.mark.parametrize("bad, message", [
+    (["--iters", "0"], "--iters"),
+    (["--lr", "nan"], "--lr"),
+    (["--rays", "-5"], "--rays"),
+    (["--samples", "abc"], "--samples"),
+    (["--data", "/nonexistent/folder"], "no such folder"),
+])
+def test_bad_options_give_one_line_errors(bad, message, tmp_path):
+    r = run_cli("--out", str(tmp_path / "run"), *bad)
+    assert r.returncode == 2
+    assert message in r.stderr and "Traceback" not in r.stderr
+    assert r.stderr.strip().splitlines()[-1].startswith(("error:", "python -m picawarp.train: error"))
+
+
+def test_missing_transforms_is_a_one_line_error(tmp_path):
+    (tmp_path / "data").mkdir()
+    r = run_cli("--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"))
+    assert r.returncode == 2 and "transforms_train.json" in r.stderr and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
