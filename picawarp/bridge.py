@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
+import tempfile
 
 import torch
 import warp as wp
@@ -18,15 +20,36 @@ wp.config.log_level = wp.LOG_WARNING  # set before Warp initializes: its banner 
 _initialized = False
 
 
+_NO_DRIVER_WARNING = b"Could not find or load the NVIDIA CUDA driver"
+
+
 def init_warp() -> None:
-    """Initialize Warp once, quietly (its banner is noise in a CLI)."""
+    """Initialize Warp once, quietly.
+
+    Its banner, and the native warning it prints on every machine without an NVIDIA driver
+    (all CPU-only machines), are noise in a CLI whose errors are one line; anything else Warp
+    writes to stderr while starting is passed on.
+    """
     global _initialized
     if _initialized:
         return
     cache = os.environ.get("PICAWARP_KERNEL_CACHE")
     if cache:
         wp.config.kernel_cache_dir = cache
-    wp.init()
+    with tempfile.TemporaryFile() as captured:
+        sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        captured.seek(0)
+        for line in captured.read().splitlines(keepends=True):
+            if _NO_DRIVER_WARNING not in line:
+                sys.stderr.buffer.write(line)
+        sys.stderr.flush()
     _initialized = True
 
 
