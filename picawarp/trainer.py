@@ -160,3 +160,25 @@ def load_checkpoint(path: Path) -> dict:
         raise cli.UserError(f"checkpoint {path} does not exist") from None
     except Exception as e:  # a truncated or foreign file
         raise cli.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {e}") from None
+
+
+@dataclass
+class TrainedField:
+    """A trained field with what is needed to use it: its scene box and its run's configuration."""
+
+    field: RadianceField
+    box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
+    config: TrainConfig
+    step: int
+
+
+def load_field(path, device="cpu") -> TrainedField:
+    """The field of a checkpoint (``RUN/checkpoint.pt`` or any ``*.pt`` the trainer wrote), in eval mode."""
+    state = load_checkpoint(Path(path))
+    if "field" not in state or "field_config" not in state:
+        raise cli.UserError(f"{path} is not a picawarp checkpoint (no field in it)")
+    field = RadianceField(FieldConfig(**state["field_config"]))
+    field.load_state_dict(state["field"])
+    field.to(device).eval()
+    box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
+    return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))
