@@ -6,7 +6,8 @@ has integer coordinates (i, j, k) = (c // G^2, (c // G) % G, c % G) and one samp
     p_c = -W/2 + ((i, j, k) + u_c) a,   u_c ~ U[0, 1)^3
 
 drawn from Warp's counter-based RNG seeded with (seed, c): three draws of one state, so
-p_c depends on (seed, c) alone, never on how the cells are split into chunks.
+p_c depends on (seed, c) alone, never on how the cells are split into chunks. (In float32 a
+sample within an ulp of its cell's upper face may round onto it; float64 keeps it inside.)
 
 Central differences, with e_k the unit vector of axis k and step h:
 
