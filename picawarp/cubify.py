@@ -179,6 +179,19 @@ def edge_incidence(faces, n_vertices):
     return sp.csr_matrix((vals, (rows, np.concatenate([cols, cols]))), shape=(n_vertices, 3 * len(faces)))
 
 
+def rotation_rhs_matrix(faces, rest_edges, weights, n_vertices):
+    """K (V, 3V) with K Rs = G b / 3, b_fe = w_e R_f d_e, Rs[3 i + a, c] = R_i[c, a] (stacked R_i^T).
+
+    b = M Rs with M (3F, 3V): row 3 f + e holds w_e d_e[a] at column 3 f_s + a for each corner s.
+    """
+    F = len(faces)
+    data = np.broadcast_to(weights[:, :, None, None] * rest_edges[:, :, None, :], (F, 3, 3, 3))
+    cols = np.broadcast_to(3 * faces[:, None, :, None] + np.arange(3), (F, 3, 3, 3))
+    M = sp.csr_matrix((data.reshape(-1), cols.reshape(-1), np.arange(0, 27 * F + 1, 9)),
+                      shape=(3 * F, 3 * n_vertices))
+    return (edge_incidence(faces, n_vertices) @ M / 3.0).tocsr()
+
+
 def component_pins(faces, n_vertices):
     """The lowest-index vertex of each connected component (the vertices to pin)."""
     j, k = (x.reshape(-1) for x in _edge_ends(faces))
@@ -233,13 +246,14 @@ class CubicStylizer:
 
         L = arap_laplacian(faces, self.weights, V).tocsc()
         self.L = L
-        self.G = edge_incidence(faces, V)
+        self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
         # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
         self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
         self.pins = component_pins(faces, V)
         self.free = np.setdiff1d(np.arange(V), self.pins)
         self.L_fp = L[self.free][:, self.pins]
-        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(), permc_spec="MMD_AT_PLUS_A")
+        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                               options={"SymmetricMode": True})
 
         self._init_device_state(dtype)
         self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
@@ -294,9 +308,7 @@ class CubicStylizer:
 
     def rotated_rhs(self, R: np.ndarray) -> np.ndarray:
         """(V, 3) K R = sum_{f, e = (j -> k)} w_e R_f d_e / 3 added at k, subtracted at j."""
-        R_face = R[self.faces].sum(axis=1)  # R_f = R_f0 + R_f1 + R_f2
-        rotated = self.weights[..., None] * np.matmul(self.rest_edges, R_face.transpose(0, 2, 1))
-        return self.G @ rotated.reshape(-1, 3) / 3.0
+        return self.K @ R.transpose(0, 2, 1).reshape(-1, 3)
 
     def step(self) -> tuple[float, float]:
         """One local-global iteration: (energy after it, relative displacement)."""
