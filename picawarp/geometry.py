@@ -1,0 +1,321 @@
+"""Geometry out of a radiance field: the density lattice, marching cubes, colours and cubeness.
+
+Lattice       res^3 nodes x_ijk = lo + (hi - lo) (i, j, k) / (res - 1) over the scene box,
+              sigma evaluated ``chunk`` nodes at a time without gradients, so memory is the
+              lattice (4 res^3 bytes) plus one chunk of the MLP, for any res.
+Surface       the level set sigma = tau, by Warp's marching cubes
+              (``wp.geometry.IsoSurfaceMarchingCubes``, on the lattice's device, CPU or CUDA).
+              The box's outer node layer is set to "empty" (0, the density the renderer sees
+              outside the box) first, so that the surface is closed where the object touches
+              the box; faces are turned to face outward (towards lower density).
+Threshold     by default tau = ln 2 / delta with delta = diag(box) / samples, the longest step the
+              training sampler takes (``samples`` stratified samples over a ray's chord of at
+              most the box diagonal): the density at which one such step is half opaque,
+              alpha = 1 - exp(-tau delta) = 1/2. It depends only on how the field was trained
+              (box and samples), not on the field: where sigma > tau, one step of the sampler
+              already hides more than half of what lies behind, which is where rendered rays
+              stop; a haze that never makes a step half opaque is not surface.
+Colours       rgb = F(x_v, d = -n_v) at each vertex, seen along the inward normal (as a camera
+              on the outward side sees it); n_v = area-weighted mean of the adjacent face normals.
+Field cubeness
+              C = sum_f A_f ||g_f / |g_f| ||_1 / sum_f A_f over the faces f of the extracted mesh
+              with g_f = grad sigma at the face centroid (autograd), faces with |g_f| <= eps left
+              out: the surface-weighted mean of |n|_1 of the normalized density gradient on the
+              level set (1 axis-aligned, 1.5 a sphere, sqrt 3 at most), the field's analog of
+              ``metrics.mesh_cubeness``.
+World coordinates
+              a mesh made from a normalized source mesh (``picawarp_normalization``,
+              x_scene = s (x_mesh - offset)) is mapped back, x_mesh = x_scene / s + offset.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+
+from . import bridge, metrics, scenes
+from .cli import UserError, atomic_path
+
+DEFAULT_CHUNK = 1 << 16  # lattice nodes per MLP evaluation
+LN2 = math.log(2.0)
+
+
+# ---- the lattice ---------------------------------------------------------------------------
+
+def box_arrays(box) -> tuple[np.ndarray, np.ndarray]:
+    """(lo (3,), hi (3,)) float64 of a box given as (lo, hi) or a (2, 3) array/tensor."""
+    b = np.asarray(box.tolist() if isinstance(box, torch.Tensor) else box, np.float64).reshape(2, 3)
+    if not np.all(np.isfinite(b)) or not np.all(b[0] < b[1]):
+        raise UserError(f"box {b.tolist()} must be finite with lo < hi")
+    return b[0], b[1]
+
+
+def lattice_spacing(box, res: int) -> np.ndarray:
+    """(3,) node spacing (hi - lo) / (res - 1) of a res^3 lattice over ``box``."""
+    lo, hi = box_arrays(box)
+    return (hi - lo) / (res - 1)
+
+
+def lattice_points(box, res: int, start: int, stop: int, device="cpu") -> torch.Tensor:
+    """(stop - start, 3) float32 positions of the lattice nodes with flat indices start:stop,
+    flat index = (i res + j) res + k for node (i, j, k) along (x, y, z)."""
+    lo, hi = box_arrays(box)
+    idx = torch.arange(start, stop, device=device, dtype=torch.int64)
+    ijk = torch.stack([idx // (res * res), (idx // res) % res, idx % res], -1).to(torch.float64)
+    lo_t = torch.as_tensor(lo, device=device)
+    step = torch.as_tensor((hi - lo) / (res - 1), device=device)
+    return (lo_t + ijk * step).to(torch.float32)
+
+
+def _check_res(res) -> int:
+    if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 2:
+        raise UserError(f"lattice resolution must be an integer >= 2, not {res!r}")
+    return int(res)
+
+
+@torch.no_grad()
+def density_lattice(field_sigma_fn, box, res: int, chunk: int = DEFAULT_CHUNK, device="cpu",
+                    progress=None) -> torch.Tensor:
+    """(res, res, res) float32 sigma at the lattice nodes, [i, j, k] = sigma(x_i, y_j, z_k).
+
+    ``field_sigma_fn``: (N, 3) float32 -> (N,) densities (e.g. ``RadianceField.sigma``);
+    evaluated ``chunk`` nodes at a time, with no gradient; ``progress(k)`` after each chunk.
+    """
+    res = _check_res(res)
+    if chunk < 1:
+        raise UserError(f"chunk must be positive, not {chunk}")
+    n = res ** 3
+    out = torch.empty(n, device=device, dtype=torch.float32)
+    for start in range(0, n, chunk):
+        stop = min(n, start + chunk)
+        sigma = field_sigma_fn(lattice_points(box, res, start, stop, device))
+        out[start:stop] = sigma.reshape(-1).to(torch.float32)
+        if progress is not None:
+            progress(1)
+    return out.reshape(res, res, res)
+
+
+def lattice_chunks(res: int, chunk: int = DEFAULT_CHUNK) -> int:
+    """Number of chunks :func:`density_lattice` evaluates (for a progress bar's total)."""
+    return -(-int(res) ** 3 // int(chunk))
+
+
+# ---- the threshold -------------------------------------------------------------------------
+
+def step_length(box, samples: int) -> float:
+    """delta = diag(box) / samples: the longest step of ``samples`` stratified samples per ray
+    (a ray's chord through the box is at most its diagonal)."""
+    lo, hi = box_arrays(box)
+    return float(np.linalg.norm(hi - lo)) / int(samples)
+
+
+def default_threshold(box, samples: int) -> float:
+    """tau = ln 2 / delta: the density at which one training step of length delta is half
+    opaque, 1 - exp(-tau delta) = 1/2."""
+    return LN2 / step_length(box, samples)
+
+
+def empty_value(threshold: float) -> float:
+    """What the box's outer layer is set to: 0 (no density: what the renderer sees outside the
+    box), or threshold - 1 where 0 is not below the threshold."""
+    return min(0.0, float(threshold) - 1.0)
+
+
+def check_level_set(lattice: torch.Tensor, threshold: float) -> None:
+    """UserError unless the lattice has nodes on both sides of the threshold."""
+    lo, hi = float(lattice.min()), float(lattice.max())
+    res = lattice.shape[0]
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise UserError(f"the density is not finite on the {res}^3 lattice")
+    if hi <= threshold:
+        raise UserError(f"the level set sigma = {threshold:.4g} is empty: the density is below it "
+                        f"everywhere on the {res}^3 lattice (max {hi:.4g}); lower --threshold, "
+                        f"or train longer")
+    if lo > threshold:
+        raise UserError(f"the level set sigma = {threshold:.4g} is empty: the density is above it "
+                        f"everywhere in the box (min {lo:.4g} on the {res}^3 lattice); raise "
+                        f"--threshold")
+
+
+# ---- marching cubes ------------------------------------------------------------------------
+
+def close_boundary(lattice: torch.Tensor, threshold: float) -> torch.Tensor:
+    """A copy of the lattice whose outer node layer is at most :func:`empty_value`."""
+    closed = lattice.clone()
+    e = empty_value(threshold)
+    for axis in range(3):
+        for end in (0, -1):
+            face = closed.select(axis, end)
+            face.clamp_(max=e)
+    return closed
+
+
+def marching_cubes(lattice: torch.Tensor, box, threshold: float, close: bool = True):
+    """(vertices (V, 3) float64, faces (F, 3) int64) of the level set lattice = threshold.
+
+    Warp's marching cubes on the lattice's device; node (i, j, k) sits at
+    lo + (hi - lo) (i, j, k) / (res - 1). Faces face outward, towards lower values (Warp's
+    winding faces the higher side and is reversed). ``close``: see :func:`close_boundary`.
+    """
+    import warp as wp
+    import warp.geometry  # noqa: F401  (the submodule is not imported by ``import warp``)
+
+    bridge.init_warp()
+    check_level_set(lattice, threshold)
+    field = close_boundary(lattice, threshold) if close else lattice
+    field = field.to(torch.float32).contiguous()
+    lo, hi = box_arrays(box)
+    with bridge.torch_stream(field):
+        verts, indices = wp.geometry.IsoSurfaceMarchingCubes.extract(
+            bridge.warp_view(field), float(threshold), lower=tuple(map(float, lo)),
+            upper=tuple(map(float, hi)))
+        vertices = verts.numpy().astype(np.float64)
+        faces = indices.numpy().astype(np.int64).reshape(-1, 3)[:, ::-1].copy()
+    if len(faces) == 0:
+        raise UserError(f"the level set sigma = {threshold:.4g} has no faces on the "
+                        f"{lattice.shape[0]}^3 lattice; try a finer --res or another --threshold")
+    return vertices, faces
+
+
+# ---- mesh operations -----------------------------------------------------------------------
+
+def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The edge-connected component of largest area, its unused vertices dropped."""
+    faces = np.asarray(mesh.faces)
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(faces))
+    area = np.bincount(labels, weights=metrics.face_areas(mesh))
+    keep = faces[labels == int(np.argmax(area))]
+    used, inverse = np.unique(keep.reshape(-1), return_inverse=True)
+    return trimesh.Trimesh(np.asarray(mesh.vertices)[used], inverse.reshape(-1, 3), process=False)
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(V, 3) unit normals: n_v = sum over adjacent faces of (b - a) x (c - a) (area-weighted),
+    normalized; (0, 0, 0) for a vertex of zero-area faces only."""
+    cross = metrics.face_cross(vertices, faces)
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], cross)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+
+
+@torch.no_grad()
+def vertex_colors(field_fn, vertices: np.ndarray, normals: np.ndarray, chunk: int = DEFAULT_CHUNK,
+                  device="cpu") -> np.ndarray:
+    """(V, 4) uint8 RGBA: rgb = field_fn(x_v, -n_v)[1], the colour seen along the inward normal."""
+    rgb = np.empty((len(vertices), 3), np.float32)
+    for start in range(0, len(vertices), chunk):
+        x = torch.as_tensor(vertices[start:start + chunk], dtype=torch.float32, device=device)
+        d = -torch.as_tensor(normals[start:start + chunk], dtype=torch.float32, device=device)
+        _, c = field_fn(x, d)
+        rgb[start:start + chunk] = c.float().cpu().numpy()
+    rgba = np.concatenate([rgb, np.ones((len(rgb), 1), np.float32)], axis=1)
+    return np.round(np.clip(rgba, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def density_gradients(field_sigma_fn, points: torch.Tensor, chunk: int = DEFAULT_CHUNK) -> torch.Tensor:
+    """(N, 3) grad sigma at ``points`` by autograd, ``chunk`` points at a time (no graph kept)."""
+    out = torch.empty_like(points)
+    for start in range(0, points.shape[0], chunk):
+        with torch.enable_grad():
+            x = points[start:start + chunk].detach().clone().requires_grad_(True)
+            (g,) = torch.autograd.grad(field_sigma_fn(x).sum(), x)
+        out[start:start + chunk] = g.detach()
+    return out
+
+
+def field_cubeness(field_sigma_fn, vertices: np.ndarray, faces: np.ndarray, chunk: int = DEFAULT_CHUNK,
+                   device="cpu", eps: float = 1e-8) -> float:
+    """sum_f A_f ||g_f / |g_f| ||_1 / sum_f A_f at face centroids (module docstring), where
+    |g_f| > eps; NaN if no face has a gradient."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    area = 0.5 * np.linalg.norm(metrics.face_cross(v, f), axis=1)
+    centroids = torch.as_tensor(v[f].mean(axis=1), dtype=torch.float32, device=device)
+    g = density_gradients(field_sigma_fn, centroids, chunk).double().cpu().numpy()
+    norm = np.linalg.norm(g, axis=1)
+    ok = (norm > eps) & (area > 0)
+    if not ok.any():
+        return float("nan")
+    l1 = np.abs(g[ok]).sum(axis=1) / norm[ok]
+    return float((area[ok] * l1).sum() / area[ok].sum())
+
+
+# ---- extraction ----------------------------------------------------------------------------
+
+@dataclass
+class Extraction:
+    """An extracted mesh, in world coordinates and in the scene's, with how it was made."""
+
+    mesh: trimesh.Trimesh  # world coordinates (normalization undone), vertex colours if asked
+    scene_mesh: trimesh.Trimesh  # the same faces in the field's (scene) coordinates
+    threshold: float
+    res: int
+    mesh_cubeness: float
+    field_cubeness: float
+    seconds: float
+
+    def summary(self) -> dict:
+        return {"vertices": int(len(self.mesh.vertices)), "faces": int(len(self.mesh.faces)),
+                "threshold": self.threshold, "res": self.res, "mesh_cubeness": self.mesh_cubeness,
+                "field_cubeness": self.field_cubeness, "seconds": self.seconds}
+
+
+def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field_fn=None,
+                 largest: bool = False, normalization: dict | None = None,
+                 chunk: int = DEFAULT_CHUNK, device="cpu", progress=None) -> Extraction:
+    """The level set sigma = threshold of a field over ``box`` as a closed, outward mesh.
+
+    ``field_fn(x, d) -> (sigma, rgb)``: given, vertices get the colour seen along -n.
+    ``largest``: keep the largest connected component only. ``normalization``
+    ({"scale", "offset"}): the returned ``mesh`` is mapped back to source coordinates.
+    Cubeness of the mesh and of the field (its density gradient at the face centroids).
+    """
+    t0 = time.perf_counter()
+    res = _check_res(res)
+    lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
+    vertices, faces = marching_cubes(lattice, box, float(threshold))
+    del lattice
+    scene_mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if largest:
+        scene_mesh = largest_component(scene_mesh)
+    v, f = np.asarray(scene_mesh.vertices), np.asarray(scene_mesh.faces)
+    if field_fn is not None:
+        scene_mesh.visual.vertex_colors = vertex_colors(field_fn, v, vertex_normals(v, f), chunk, device)
+    cube_field = field_cubeness(field_sigma_fn, v, f, chunk, device)
+    mesh = scenes.denormalize_mesh(scene_mesh, normalization) if normalization else scene_mesh.copy()
+    return Extraction(mesh, scene_mesh, float(threshold), res, metrics.mesh_cubeness(scene_mesh),
+                      cube_field, time.perf_counter() - t0)
+
+
+def extract_trained(trained, res: int = 256, threshold: float | None = None, *, colors: bool = False,
+                    largest: bool = False, normalization: dict | None = None,
+                    chunk: int = DEFAULT_CHUNK, device="cpu", progress=None) -> Extraction:
+    """:func:`extract_mesh` of a ``trainer.TrainedField``; threshold None: the default
+    ln 2 / delta of its box and training samples per ray."""
+    if threshold is None:
+        threshold = default_threshold(trained.box, trained.config.samples)
+    return extract_mesh(trained.field.sigma, trained.box, threshold, res,
+                        field_fn=trained.field if colors else None, largest=largest,
+                        normalization=normalization, chunk=chunk, device=device, progress=progress)
+
+
+MESH_FORMATS = ("ply", "obj", "glb")
+
+
+def export_mesh(mesh: trimesh.Trimesh, path) -> None:
+    """Write a mesh atomically; the format (ply, obj, glb) from the file's extension."""
+    path = Path(path)
+    kind = path.suffix.lower().lstrip(".")
+    if kind not in MESH_FORMATS:
+        raise UserError(f"{path}: unknown mesh format {path.suffix!r}; use one of "
+                        f"{', '.join('.' + k for k in MESH_FORMATS)}")
+    with atomic_path(path) as tmp:
+        mesh.export(tmp, file_type=kind)
