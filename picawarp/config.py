@@ -13,16 +13,16 @@ from dataclasses import dataclass, field
 from . import cli
 
 
-def option(default, help, type=None, choices=None, nargs=None, flag=None):
+def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None):
     return field(default=default, metadata=dict(help=help, type=type, choices=choices, nargs=nargs,
-                                                flag=flag))
+                                                flag=flag, metavar=metavar))
 
 
 @dataclass
 class TrainConfig:
     # --- data --------------------------------------------------------------------------------
     data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json + images); "
-                             "default: the built-in scene", type=str)
+                             "default: the built-in scene", type=str, metavar="DIR")
     mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
     res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
                       type=cli.positive_int)
@@ -54,7 +54,8 @@ class TrainConfig:
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
     # --- outputs -----------------------------------------------------------------------------
-    out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str)
+    out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str,
+                      metavar="DIR")
     ckpt_every: int = option(500, "write a checkpoint every K steps (and at the end)",
                              type=cli.positive_int)
     test_views: int = option(0, "render this many test views at the end (0: all)",
@@ -84,6 +85,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
         if m.get("nargs"):
             kw["nargs"] = m["nargs"]
             kw["metavar"] = "V"
+        if m.get("metavar"):
+            kw["metavar"] = m["metavar"]
         parser.add_argument(flag, **kw)
 
 

@@ -1,4 +1,4 @@
-"""``python -m picawarp.train``: train a NeRF (Warp sampling and compositing, torch MLP).
+"""Train a NeRF: Warp ray sampling and compositing around a torch MLP.
 
 With no arguments it trains on the built-in scene on the best device available and writes
 the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable GIF and
