@@ -18,6 +18,8 @@ Hausdorff           hausdorff = max(max_{p in P} d(p, Q), max_{q in Q} d(q, P)) 
                 diagonal. Both are sample-to-sample distances: for two identical surfaces sampled
                 differently they read about 0.5 / sqrt(n / area) (the mean sample spacing), not 0;
                 with the same mesh and seed the samples coincide and both are exactly 0.
+                Query time grows with the gap between the surfaces (100k samples on this 2-core box:
+                0.4 s for a gap of 1% of the diagonal, 2.6 s for 5%); pass a smaller n for far-apart shapes.
 volume ratio    V(mesh) / V(reference), signed volumes by the divergence theorem (meaningful for
                 closed, consistently oriented meshes: see :func:`is_watertight`).
 area ratio      A(mesh) / A(reference).

@@ -66,11 +66,12 @@ def test_chamfer_of_spheres_of_two_radii_is_the_radius_gap(sphere):
     outer = (sphere.vertices * 1.2, sphere.faces)
     diag = metrics.bbox_diagonal(outer)
     expected = 0.2 / diag  # every point of one sphere is |r1 - r2| from the other
-    assert metrics.chamfer_distance(inner, outer) == pytest.approx(expected, rel=0.01)
-    assert metrics.hausdorff_distance(inner, outer) == pytest.approx(expected, rel=0.05)
+    # (kd-tree queries slow down as the surfaces part: 20k samples keep this under a second)
+    assert metrics.chamfer_distance(inner, outer, n=20000) == pytest.approx(expected, rel=0.005)
+    assert metrics.hausdorff_distance(inner, outer, n=20000) == pytest.approx(expected, rel=0.01)
     # units of the reference's diagonal: swapping the roles rescales by the diagonals' ratio
-    swapped = metrics.chamfer_distance(outer, inner)
-    assert swapped == pytest.approx(0.2 / metrics.bbox_diagonal(inner), rel=0.01)
+    swapped = metrics.chamfer_distance(outer, inner, n=20000)
+    assert swapped == pytest.approx(0.2 / metrics.bbox_diagonal(inner), rel=0.005)
 
 
 def test_volume_and_area_ratios_of_scaled_spheres(sphere):
