@@ -106,8 +106,9 @@ def print_table(rows):
     print(head)
     print("-" * len(head))
     for r in rows:
-        print(f"{r['mesh']:<18} {r['vertices']:>7} {r['precompute_s']:>7.2f} {r['per_iteration_s']:>8.4f} "
-              f"{r['local_s']:>7.4f} {r['global_s']:>7.4f} {r['energy_s']:>7.4f} {r['admm_iterations']:>5.1f} "
+        print(f"{r['mesh']:<18} {r['vertices']:>7} {r['precompute_s']:>7.2f} "
+              f"{r['per_iteration_s']:>8.4f} {r['local_s']:>7.4f} {r['global_s']:>7.4f} "
+              f"{r['energy_s']:>7.4f} {r['admm_iterations']:>5.1f} "
               f"{r['iterations']:>4}{'' if r['converged'] else '+'} {r['to_convergence_s']:>8.2f} "
               f"{r['cubeness_before']:.3f}>{r['cubeness_after']:.3f} {r['volume_ratio']:>5.2f}")
 

@@ -119,28 +119,37 @@ def load_mesh(path: Path):
     return mesh
 
 
+def _lambda_from_file(path: Path) -> np.ndarray:
+    if not path.is_file():
+        raise UserError(f"can't read {path}: no such file")
+    try:
+        return np.load(path) if path.suffix == ".npy" else np.loadtxt(path)
+    except Exception as e:
+        raise UserError(f"can't read lambda values from {path}: {_one_line(e)}") from None
+
+
+def _lambda_from_attribute(mesh, name: str, path: Path) -> np.ndarray:
+    """A vertex property: trimesh's vertex_attributes, else the raw PLY vertex element."""
+    values = getattr(mesh, "vertex_attributes", {}).get(name)
+    raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
+    if values is None and raw is not None and name in (raw.dtype.names or ()):
+        values = raw[name]
+    if values is None:
+        raise UserError(f"{path} has no vertex attribute {name!r}")
+    return values
+
+
 def per_vertex_lambda(args, mesh) -> np.ndarray | float:
     """lambda as a number, or an array over the input's vertices (checked: finite, >= 0)."""
-    n = len(mesh.vertices)
     if args.lambda_file is not None:
-        source = str(args.lambda_file)
-        if not args.lambda_file.is_file():
-            raise UserError(f"can't read {source}: no such file")
-        try:
-            values = np.load(args.lambda_file) if args.lambda_file.suffix == ".npy" else np.loadtxt(args.lambda_file)
-        except Exception as e:
-            raise UserError(f"can't read lambda values from {source}: {_one_line(e)}") from None
+        source, values = str(args.lambda_file), _lambda_from_file(args.lambda_file)
     elif args.lambda_attribute is not None:
         source = f"vertex attribute {args.lambda_attribute!r}"
-        values = mesh.vertex_attributes.get(args.lambda_attribute) if hasattr(mesh, "vertex_attributes") else None
-        raw = mesh.metadata.get("_ply_raw", {}).get("vertex", {}).get("data")
-        if values is None and raw is not None and args.lambda_attribute in (raw.dtype.names or ()):
-            values = raw[args.lambda_attribute]
-        if values is None:
-            raise UserError(f"{args.input} has no {source}")
+        values = _lambda_from_attribute(mesh, args.lambda_attribute, args.input)
     else:
         return args.lam
     values = np.asarray(values, dtype=np.float64).reshape(-1)
+    n = len(mesh.vertices)
     if values.size != n:
         raise UserError(f"{source} has {values.size} values; the mesh has {n} vertices")
     if not np.all(np.isfinite(values)) or values.min() < 0:

@@ -16,7 +16,7 @@ Chamfer         with P ~ mesh and Q ~ reference, n samples each, and d(x, Y) the
 Hausdorff           hausdorff = max(max_{p in P} d(p, Q), max_{q in Q} d(q, P)) / diag(reference)
                 diag(reference) is the length of the reference's axis-aligned bounding-box
                 diagonal. Both are sample-to-sample distances: for two identical surfaces sampled
-                differently they read about 0.5 / sqrt(n / area) (the mean sample spacing), not 0;
+                differently they read about 0.5 sqrt(area / n) / diag (the mean sample spacing), not 0;
                 with the same mesh and seed the samples coincide and both are exactly 0.
                 Query time grows with the gap between the surfaces (100k samples on this 2-core box:
                 0.4 s for a gap of 1% of the diagonal, 2.6 s for 5%); pass a smaller n for far-apart shapes.

@@ -82,7 +82,8 @@ def test_local_step_matches_float64_numpy_admm_and_is_in_so3(device):
     np.testing.assert_allclose(R, np.array([r[0] for r in ref]), atol=1e-10)
     np.testing.assert_allclose(z, np.array([r[1] for r in ref]), atol=1e-10)
     np.testing.assert_allclose(rho, np.array([r[3] for r in ref]), rtol=1e-12)
-    np.testing.assert_allclose(np.einsum("nab,nac->nbc", R, R), np.broadcast_to(np.eye(3), R.shape), atol=1e-12)
+    identity = np.broadcast_to(np.eye(3), R.shape)
+    np.testing.assert_allclose(np.einsum("nab,nac->nbc", R, R), identity, atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     # float32 kernel: proper rotations as well, close to the float64 ones
     R32 = run_kernel(*problems, wp.float32, device)[0]
@@ -250,6 +251,16 @@ def test_cli_writes_the_mesh_and_the_metrics(tmp_path, capsys):
     assert len(result.faces) == len(sphere.faces)
     assert np.allclose(result.vertices.mean(0), sphere.vertices.mean(0), atol=0.3)  # same place
     assert "cubeness" in out
+
+
+def test_cli_lambda_from_a_ply_vertex_attribute(tmp_path, capsys):
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    sphere.vertex_attributes["stiff"] = np.zeros(len(sphere.vertices), dtype=np.float32)
+    sphere.export(tmp_path / "ball.ply")
+    code, _, err = run_cli(capsys, tmp_path / "ball.ply", tmp_path / "out.ply", "--lambda-attribute", "stiff")
+    assert code == 0, err
+    still = trimesh.load(tmp_path / "out.ply", process=False)
+    np.testing.assert_allclose(still.vertices, sphere.vertices, atol=1e-6)  # lambda 0: no change
 
 
 BAD_CASES = {
