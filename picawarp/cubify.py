@@ -244,20 +244,23 @@ class CubicStylizer:
         self.normals = vertex_normals(self.rest, faces)
         self.penalty = lam * barycentric_areas(self.rest, faces)
 
-        L = arap_laplacian(faces, self.weights, V).tocsc()
-        self.L = L
+        self._init_global_step()
+        self._init_device_state(dtype)
+        self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
+        self.last_admm_iterations = 0.0
+
+    def _init_global_step(self):
+        """L, K, the pins and the one factorization of L over the free vertices."""
+        V, faces = len(self.rest), self.faces
+        self.L = L = arap_laplacian(faces, self.weights, V).tocsc()
         self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
         # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
         self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
         self.pins = component_pins(faces, V)
         self.free = np.setdiff1d(np.arange(V), self.pins)
         self.L_fp = L[self.free][:, self.pins]
-        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(), permc_spec="MMD_AT_PLUS_A",
-                                               options={"SymmetricMode": True})
-
-        self._init_device_state(dtype)
-        self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
-        self.last_admm_iterations = 0.0
+        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(),
+                                               permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
 
     def _init_device_state(self, dtype):
         """Warp arrays of the local step: mesh constants and the warm-started ADMM state."""
