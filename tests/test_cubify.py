@@ -207,6 +207,20 @@ def test_per_vertex_lambda():
     assert metrics.mesh_cubeness((half, bottom)) > 1.49
 
 
+def test_every_connected_component_is_pinned():
+    """With one pin for two spheres the Laplacian would be singular."""
+    a = trimesh.creation.icosphere(subdivisions=2)
+    b = trimesh.creation.icosphere(subdivisions=2)
+    b.vertices += [3.0, 0.0, 0.0]
+    both = trimesh.util.concatenate([a, b])
+    solver = cubify.CubicStylizer(both.vertices, both.faces, 0.2)
+    assert len(solver.pins) == 2
+    result = cubify.cubify(both.vertices, both.faces, 0.2, max_iters=30)
+    assert np.all(np.isfinite(result.vertices))
+    for half in (slice(0, len(a.faces)), slice(len(a.faces), None)):
+        assert metrics.mesh_cubeness((result.vertices, both.faces[half])) < 1.45
+
+
 def test_bad_meshes_are_refused():
     box = trimesh.creation.box()
     with pytest.raises(cubify.MeshError, match="no triangle faces"):
