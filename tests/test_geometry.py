@@ -1,0 +1,218 @@
+"""Mesh extraction from analytic fields: accuracy, cubeness, topology, coordinates, threshold."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from picawarp import bridge, extract, geometry, metrics, scenes
+from picawarp.cli import UserError
+
+BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+
+def sphere_sdf(center, radius, scale=10.0):
+    c = torch.tensor(center, dtype=torch.float32)
+    return lambda x: scale * (radius - (x - c).norm(dim=-1))
+
+
+def box_field(half):
+    """min_k (a_k - |x_k|): positive inside the box [-a, a], its gradient axis-aligned."""
+    a = torch.tensor(half, dtype=torch.float32)
+    return lambda x: (a - x.abs()).min(dim=-1).values
+
+
+def near_lattice_plane(values, box, res, fraction=0.01):
+    """Each value moved to just beyond (by ``fraction`` of a cell) the nearest lattice plane.
+
+    Marching cubes cuts every box edge with a chamfer as wide as the faces' distance past the
+    last inner node plane: with the faces 0.01 cell past one, the chamfers are negligible.
+    """
+    lo = np.asarray(box[0])
+    h = geometry.lattice_spacing(box, res)
+    return lo + (np.round((np.asarray(values) - lo) / h) + fraction) * h
+
+
+# ---- the lattice ---------------------------------------------------------------------------
+
+def test_lattice_layout_and_chunking():
+    box = ((-1.0, 0.0, 2.0), (1.0, 3.0, 2.5))
+    f = lambda x: x[:, 0] + 10 * x[:, 1] + 100 * x[:, 2]  # noqa: E731
+    whole = geometry.density_lattice(f, box, 5, chunk=1000)
+    chunked = geometry.density_lattice(f, box, 5, chunk=7)
+    assert torch.equal(whole, chunked)
+    x, y, z = (np.linspace(box[0][k], box[1][k], 5) for k in range(3))
+    expected = x[:, None, None] + 10 * y[None, :, None] + 100 * z[None, None, :]
+    np.testing.assert_allclose(whole.numpy(), expected, rtol=1e-6)
+    assert geometry.lattice_chunks(5, 7) == math.ceil(125 / 7)
+
+
+def test_lattice_is_evaluated_without_gradients():
+    w = torch.ones(3, requires_grad=True)
+    lattice = geometry.density_lattice(lambda x: x @ w, BOX, 4)
+    assert not lattice.requires_grad
+
+
+# ---- marching cubes on analytic fields ------------------------------------------------------
+
+def test_sphere_radius_error_below_a_cell():
+    res, center, radius = 40, (0.1, -0.2, 0.15), 0.6
+    e = geometry.extract_mesh(sphere_sdf(center, radius), BOX, 0.0, res)
+    cell = geometry.lattice_spacing(BOX, res).max()
+    r = np.linalg.norm(e.mesh.vertices - np.asarray(center), axis=1)
+    assert np.abs(r - radius).max() < cell
+    assert metrics.is_watertight(e.mesh)
+    # faces outward: positive enclosed volume, close to the ball's
+    assert metrics.signed_volume(e.mesh) == pytest.approx(4 / 3 * math.pi * radius**3, rel=0.02)
+    assert e.mesh_cubeness == pytest.approx(1.5, rel=0.01)
+    assert e.field_cubeness == pytest.approx(1.5, rel=0.01)
+
+
+def test_box_cubeness_is_one_and_watertight():
+    res = 33
+    half = near_lattice_plane([0.5, 0.3, 0.7], BOX, res)
+    e = geometry.extract_mesh(box_field(half), BOX, 0.0, res)
+    assert e.mesh_cubeness == pytest.approx(1.0, abs=1e-3)
+    assert e.field_cubeness == pytest.approx(1.0, abs=1e-3)
+    assert metrics.is_watertight(e.mesh)
+    assert metrics.connected_components(e.mesh)[0] == 1
+    np.testing.assert_allclose(e.mesh.bounds, [-half, half], atol=1e-5)
+
+
+def test_surface_touching_the_box_is_closed():
+    """Density above the threshold up to the box's faces: the mesh is closed along the box."""
+    e = geometry.extract_mesh(lambda x: 1.0 - x[:, 2], BOX, 0.5, 9)  # solid below z = 0.5
+    assert metrics.is_watertight(e.mesh)
+    assert metrics.signed_volume(e.mesh) > 0
+    assert e.mesh.bounds[1, 2] == pytest.approx(0.5, abs=1e-5)
+
+
+def test_largest_component_keeps_the_bigger_sphere():
+    a, b = sphere_sdf((-0.5, 0, 0), 0.35), sphere_sdf((0.55, 0, 0), 0.2)
+    f = lambda x: torch.maximum(a(x), b(x))  # noqa: E731
+    both = geometry.extract_mesh(f, BOX, 0.0, 36)
+    one = geometry.extract_mesh(f, BOX, 0.0, 36, largest=True)
+    assert metrics.connected_components(both.mesh)[0] == 2
+    assert metrics.connected_components(one.mesh)[0] == 1
+    assert one.mesh.vertices[:, 0].max() < 0  # only the sphere at x = -0.5 is left
+    assert len(one.mesh.vertices) == len(np.unique(one.mesh.faces))  # no unused vertices
+    assert metrics.is_watertight(one.mesh)
+
+
+def test_vertex_colours_are_seen_along_the_inward_normal():
+    """rgb(x, d) = (1 - d) / 2: seen along d = -n it is (1 + n) / 2, n = the sphere's normal."""
+    sigma = sphere_sdf((0, 0, 0), 0.6)
+
+    def field(x, d):
+        return sigma(x), 0.5 * (1.0 - d)
+
+    e = geometry.extract_mesh(sigma, BOX, 0.0, 32, field_fn=field)
+    colors = np.asarray(e.mesh.visual.vertex_colors)[:, :3] / 255.0
+    n = geometry.vertex_normals(e.mesh.vertices, e.mesh.faces)
+    np.testing.assert_allclose(colors, 0.5 * (1 + n), atol=0.5 / 255 + 1e-6)  # 8-bit rounding
+    radial = e.mesh.vertices / np.linalg.norm(e.mesh.vertices, axis=1, keepdims=True)
+    np.testing.assert_allclose(colors, 0.5 * (1 + radial), atol=0.05)  # n is outward
+
+
+def test_marching_cubes_on_cuda_matches_cpu():
+    if not bridge.cuda_available():
+        pytest.skip("no CUDA device")
+    f = sphere_sdf((0.1, 0, 0), 0.5)
+    cpu = geometry.extract_mesh(f, BOX, 0.0, 24)
+    gpu = geometry.extract_mesh(lambda x: f(x.cpu()).to(x.device), BOX, 0.0, 24, device="cuda")
+    assert len(gpu.mesh.faces) == len(cpu.mesh.faces)
+    assert gpu.mesh_cubeness == pytest.approx(cpu.mesh_cubeness, abs=1e-5)
+
+
+# ---- coordinates ---------------------------------------------------------------------------
+
+def test_normalization_round_trip_gives_source_coordinates():
+    """A box mesh far from the origin, normalized into the scene as datasets are: the field of
+    the normalized box, extracted with the normalization, lines up with the source mesh."""
+    source = trimesh.creation.box(extents=(2.0, 3.0, 4.0))
+    source.apply_translation((5.0, -2.0, 1.0))
+    scene_mesh, norm = scenes.normalize_mesh(source)
+    box = tuple(map(tuple, scenes.scene_box(scene_mesh)))
+    res = 41
+    half = near_lattice_plane(scene_mesh.bounds[1], box, res)
+    e = geometry.extract_mesh(box_field(half), box, 0.0, res, normalization=norm)
+    cell = geometry.lattice_spacing(box, res).max() / norm["scale"]
+    np.testing.assert_allclose(e.mesh.bounds, source.bounds, atol=cell)
+    assert metrics.chamfer_distance(e.mesh, source, n=20_000) < 0.01
+    np.testing.assert_allclose(e.scene_mesh.bounds, [-half, half], atol=1e-5)  # scene copy kept
+
+
+# ---- the threshold -------------------------------------------------------------------------
+
+def test_default_threshold_formula():
+    box = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
+    delta = math.sqrt(27) / 48
+    assert geometry.step_length(box, 48) == pytest.approx(delta)
+    tau = geometry.default_threshold(box, 48)
+    assert tau == pytest.approx(math.log(2) / delta)
+    assert 1 - math.exp(-tau * delta) == pytest.approx(0.5)  # one step half opaque
+
+
+def test_default_threshold_finds_the_surface_of_a_soft_solid_and_ignores_haze():
+    """sigma = s_max sigmoid((R - r) / w) + a haze of 0.9 tau: the default level set is the
+    sphere r* = R + w ln(s_max / tau - 1) (within a cell), one training step from R at most;
+    the haze, never half opaque in one step, leaves no surface."""
+    samples, R, w, s_max = 64, 0.55, 0.01, 200.0
+    tau = geometry.default_threshold(BOX, samples)
+    haze = lambda x: 0.9 * tau * torch.exp(-((x - 0.8) ** 2).sum(-1) / 0.02)  # noqa: E731
+    field = lambda x: s_max * torch.sigmoid((R - x.norm(dim=-1)) / w) + haze(x)  # noqa: E731
+    e = geometry.extract_mesh(field, BOX, tau, 48)
+    r_star = R + w * math.log(s_max / tau - 1)
+    r = np.linalg.norm(e.mesh.vertices, axis=1)
+    assert np.abs(r - r_star).max() < geometry.lattice_spacing(BOX, 48).max()
+    assert abs(r_star - R) < geometry.step_length(BOX, samples)
+    assert metrics.connected_components(e.mesh)[0] == 1
+
+
+@pytest.mark.parametrize("threshold, words", [(2.0, "below it everywhere"), (0.5, "above it everywhere")])
+def test_empty_level_set_is_a_user_error(threshold, words):
+    with pytest.raises(UserError, match=words):
+        geometry.extract_mesh(lambda x: torch.ones(x.shape[0]), BOX, threshold, 8)
+
+
+def test_bad_resolution_is_a_user_error():
+    with pytest.raises(UserError, match="resolution"):
+        geometry.density_lattice(lambda x: x[:, 0], BOX, 1)
+
+
+# ---- files ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("ext", ["ply", "obj", "glb"])
+def test_export_by_extension(ext, tmp_path):
+    e = geometry.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 12)
+    path = tmp_path / f"m.{ext}"
+    geometry.export_mesh(e.mesh, path)
+    back = scenes.load_mesh(path)
+    assert len(back.faces) == len(e.mesh.faces)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
+
+
+def test_export_refuses_unknown_extension(tmp_path):
+    e = geometry.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 8)
+    with pytest.raises(UserError, match="unknown mesh format"):
+        geometry.export_mesh(e.mesh, tmp_path / "m.stl")
+
+
+@pytest.mark.parametrize("args, words", [
+    (["{missing}"], "does not exist"),
+    (["{run}", "--out", "{run}/m.xyz"], "unknown mesh format"),
+    (["{run}", "--res", "1"], "at least 2"),
+    (["{run}", "--threshold", "nan"], "--threshold"),
+])
+def test_extract_cli_bad_input_is_one_line(args, words, tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    argv = [a.format(run=run, missing=tmp_path / "nope") for a in args]
+    with pytest.raises(SystemExit) as exit_info:
+        extract.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert words in err[-1] and err[-1].startswith(("error:", "python -m picawarp.extract: error"))
+    assert not any("Traceback" in line for line in err)
