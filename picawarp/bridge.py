@@ -69,10 +69,13 @@ def warp_device(tensor: torch.Tensor) -> str:
     return "cpu"
 
 
-def warp_view(tensor: torch.Tensor) -> wp.array:
-    """A zero-copy Warp view of ``tensor`` (scalar dtype, same shape), never tracking grads."""
+def warp_view(tensor: torch.Tensor, dtype=None) -> wp.array:
+    """A zero-copy Warp view of ``tensor``, never tracking grads.
+
+    By default scalar-typed with the tensor's shape; ``dtype=wp.vec3`` views (N, 3) as (N,) vec3.
+    """
     init_warp()
-    return wp.from_torch(tensor.detach().contiguous(), requires_grad=False)
+    return wp.from_torch(tensor.detach().contiguous(), dtype=dtype, requires_grad=False)
 
 
 @contextlib.contextmanager

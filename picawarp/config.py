@@ -46,6 +46,19 @@ class TrainConfig:
     iters: int = option(4000, "training steps", type=cli.positive_int)
     rays: int = option(1024, "rays per batch, drawn from all training images", type=cli.positive_int)
     samples: int = option(48, "stratified samples per ray", type=cli.positive_int)
+    sampler: str = option("stratified", "stratified: samples in bins on every ray; occupancy: fixed "
+                                        "steps through the cells an occupancy grid marks occupied, "
+                                        "with early ray termination", choices=["stratified", "occupancy"])
+    occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 64 on CPU)",
+                          type=cli.nonnegative_int)
+    march_steps: int = option(512, "occupancy sampler: marching steps across the scene box's "
+                                   "diagonal (step = diagonal / this)", type=cli.positive_int)
+    early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
+                                     "below this (0: never)", type=cli.unit_float)
+    max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
+                                     "stops at the budget or at --iters, whichever comes first, "
+                                     "and the learning-rate schedule follows the budget",
+                                type=cli.nonnegative_float)
     lr: float = option(2e-3, "Adam learning rate at the start", type=cli.positive_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=cli.positive_float)

@@ -10,9 +10,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import warp as wp
 
 from . import bridge
 from .kernels import composite as composite_kernels
+from .kernels import occupancy as occupancy_kernels
 from .kernels import rays as ray_kernels
 from .kernels import sampling as sampling_kernels
 
@@ -38,6 +40,18 @@ class Samples:
     positions: torch.Tensor  # (S, 3)
     directions: torch.Tensor  # (S, 3)
     offsets: torch.Tensor  # (R + 1,) int32: samples of ray r are offsets[r]:offsets[r+1]
+    ray_ids: torch.Tensor = None  # (S,) int32 ray of each sample (packed samples)
+
+    def select(self, keep: torch.Tensor) -> "Samples":
+        """The samples where ``keep`` (S,) is true, still packed by ray."""
+        n_rays = self.offsets.shape[0] - 1
+        counts = torch.zeros(n_rays, dtype=torch.int32, device=keep.device)
+        ray_ids = self.ray_ids[keep]
+        counts.index_add_(0, ray_ids.long(), torch.ones_like(ray_ids))
+        offsets = torch.zeros(n_rays + 1, dtype=torch.int32, device=keep.device)
+        offsets[1:] = torch.cumsum(counts, 0)
+        return Samples(self.t[keep], self.delta[keep], self.positions[keep], self.directions[keep],
+                       offsets, ray_ids)
 
 
 def camera_rays(c2w, intrinsics, cam, pixels, box) -> Rays:
@@ -87,7 +101,51 @@ def stratified_samples(rays: Rays, n_samples: int, seed: int = 0, jitter: bool =
         like,
     )
     offsets = torch.arange(0, s + 1, n_samples, device=like.device, dtype=torch.int32)
-    return Samples(t, delta, positions, directions, offsets)
+    ray_ids = torch.arange(n, device=like.device, dtype=torch.int32).repeat_interleave(n_samples)
+    return Samples(t, delta, positions, directions, offsets, ray_ids)
+
+
+def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 0,
+               jitter: bool = True) -> Samples:
+    """Fixed-step samples of every ray inside the occupied cells of a grid (kernels/occupancy.py).
+
+    ``occupied``: (res_x * res_y * res_z,) uint8, x-major; ``lo``/``hi``: the grid's box.
+    One host sync: the total sample count sizes the packed output.
+    """
+    like = rays.origins
+    if like.dtype != torch.float32:
+        raise TypeError("march_rays works in float32")
+    n = len(rays)
+    lo_v = wp.vec3(*[float(v) for v in lo])
+    cell = [(float(h) - float(l)) / r for l, h, r in zip(lo, hi, res)]
+    inv_cell = wp.vec3(*[1.0 / c for c in cell])
+    res_v = wp.vec3i(*[int(r) for r in res])
+    occ = view(occupied.to(torch.uint8))
+    common = [view(rays.origins, wp.vec3), view(rays.dirs, wp.vec3), view(rays.near), view(rays.far), occ, lo_v, inv_cell, res_v, float(step_size),
+              int(seed) & 0x7FFFFFFF, int(bool(jitter))]
+    counts = torch.empty(n, device=like.device, dtype=torch.int32)
+    bridge.launch(occupancy_kernels.march_count, n, common + [view(counts)], like)
+    offsets = torch.zeros(n + 1, device=like.device, dtype=torch.int32)
+    offsets[1:] = torch.cumsum(counts, 0)
+    total = int(offsets[-1])
+    t = torch.empty(total, device=like.device, dtype=like.dtype)
+    delta = torch.empty(total, device=like.device, dtype=like.dtype)
+    ray_ids = torch.empty(total, device=like.device, dtype=torch.int32)
+    if total:
+        bridge.launch(occupancy_kernels.march_emit, n,
+                      common + [view(offsets), view(t), view(delta), view(ray_ids)], like)
+    rid = ray_ids.long()
+    positions = rays.origins[rid] + t[:, None] * rays.dirs[rid]
+    return Samples(t, delta, positions, rays.dirs[rid], offsets, ray_ids)
+
+
+def early_stop_mask(sigma, delta, offsets, min_transmittance: float = 1e-4) -> torch.Tensor:
+    """(S,) bool: the samples whose transmittance T_i is still above ``min_transmittance``."""
+    keep = torch.empty(sigma.shape[0], dtype=torch.uint8, device=sigma.device)
+    bridge.launch(occupancy_kernels.early_stop_mask, offsets.shape[0] - 1,
+                  [view(sigma), view(delta), view(offsets.to(torch.int32)), float(min_transmittance),
+                   view(keep)], sigma)
+    return keep.bool()
 
 
 class _Composite(torch.autograd.Function):

@@ -104,43 +104,19 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
     train_views, train_split = load_views(root, "train", cfg, device)
     box = scene_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
-    train_seconds = 0.0
     if state is not None:
         trainer.load(state)
-        train_seconds = float(state.get("train_seconds", 0.0))
-
-    log_every = 25
-    bar = tqdm(total=cfg.iters, initial=trainer.step, desc="train", dynamic_ncols=True,
-               disable=None)
-    try:
-        while trainer.step < cfg.iters:
-            n = min(log_every, cfg.iters - trainer.step, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
-            t0 = time.perf_counter()
-            losses = torch.stack([trainer.train_step() for _ in range(n)]).float().cpu()
-            dt = time.perf_counter() - t0
-            train_seconds += dt
-            if not torch.isfinite(losses).all():
-                raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
-            bar.update(n)
-            bar.set_postfix(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
-                            rays_s=f"{n * cfg.rays / dt:,.0f}")
-            if trainer.step % cfg.ckpt_every == 0 or trainer.step == cfg.iters:
-                trainer.save(run / CHECKPOINT)
-    except NonFiniteLoss as e:
-        bar.close()
-        print(f"error: {e}; stopped, the last good checkpoint is {run / CHECKPOINT}", file=sys.stderr)
-        raise SystemExit(1) from None
-    finally:
-        bar.close()
-    state_extra = {"train_seconds": train_seconds}
-    _save_with(trainer, run / CHECKPOINT, state_extra)
+    optimize(trainer, run)
+    trainer.save(run / CHECKPOINT)
 
     test_views, _ = load_views(root, "test", cfg, device)
     metrics = evaluate(trainer, test_views, run, cfg)
     metrics.update({
         "iterations": trainer.step,
-        "train_seconds": train_seconds,
-        "rays_per_second": cfg.rays * trainer.step / max(train_seconds, 1e-9),
+        "train_seconds": trainer.train_seconds,
+        "rays_per_second": cfg.rays * trainer.step / max(trainer.train_seconds, 1e-9),
+        "samples_per_second": trainer.samples_seen / max(trainer.train_seconds, 1e-9),
+        "sampler": cfg.sampler,
         "device": _device_name(device),
         "dataset": str(root),
         "scene_box": [list(box[0]), list(box[1])],
@@ -152,11 +128,41 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
     return metrics
 
 
-def _save_with(trainer: Trainer, path: Path, extra: dict) -> None:
-    state = trainer.state()
-    state.update(extra)
-    with cli.atomic_path(path) as tmp:
-        torch.save(state, tmp)
+def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
+    """Train until --iters or --max-seconds; check the loss and report every ``log_every`` steps
+    (one host sync), checkpoint every --ckpt-every steps. A non-finite loss stops the run with
+    the last good checkpoint kept."""
+    cfg = trainer.cfg
+    bar = tqdm(total=cfg.iters, initial=trainer.step, desc="train", dynamic_ncols=True, disable=None)
+    try:
+        while not trainer.done():
+            n = min(log_every, cfg.iters - trainer.step, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
+            t0, seen = time.perf_counter(), trainer.samples_seen
+            losses = []
+            for _ in range(n):
+                losses.append(trainer.train_step())
+                if cfg.max_seconds and trainer.train_seconds + time.perf_counter() - t0 >= cfg.max_seconds:
+                    break
+            losses = torch.stack(losses).float().cpu()
+            dt = time.perf_counter() - t0
+            trainer.train_seconds += dt
+            if not torch.isfinite(losses).all():
+                raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
+            bar.update(len(losses))
+            postfix = dict(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
+                           rays_s=f"{len(losses) * cfg.rays / dt:,.0f}",
+                           samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
+            if trainer.grid is not None:
+                postfix["occupied"] = f"{trainer.grid.occupied_fraction():.1%}"
+            bar.set_postfix(postfix)
+            if trainer.step % cfg.ckpt_every == 0:
+                trainer.save(run / CHECKPOINT)
+    except NonFiniteLoss as e:
+        bar.close()
+        print(f"error: {e}; stopped, the last good checkpoint is {run / CHECKPOINT}", file=sys.stderr)
+        raise SystemExit(1) from None
+    finally:
+        bar.close()
 
 
 def _device_name(device: torch.device) -> str:

@@ -13,7 +13,8 @@ import torch
 from . import bridge, cli, ops
 from .config import TrainConfig
 from .field import FieldConfig, RadianceField
-from .render import render_image, render_rays
+from .occupancy import OccupancyConfig, OccupancyGrid
+from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
 
 class NonFiniteLoss(RuntimeError):
     pass
@@ -53,12 +54,20 @@ def make_field(cfg: TrainConfig, box) -> RadianceField:
     return RadianceField(fc)
 
 
-def learning_rate(cfg: TrainConfig, step: int) -> float:
-    """Linear warm-up, then exponential decay from lr to lr_final over the run."""
-    decay = cfg.lr * (cfg.lr_final / cfg.lr) ** min(1.0, step / max(1, cfg.iters))
+def learning_rate(cfg: TrainConfig, step: int, progress: float) -> float:
+    """Linear warm-up over the first steps, then exponential decay from lr to lr_final as the
+    run's ``progress`` (0 -> 1: steps, or seconds of a --max-seconds budget) goes on."""
+    decay = cfg.lr * (cfg.lr_final / cfg.lr) ** min(1.0, max(0.0, progress))
     if step < cfg.warmup:
         return decay * (step + 1) / cfg.warmup
     return decay
+
+
+def make_grid(cfg: TrainConfig, box, device: torch.device) -> OccupancyGrid:
+    """The occupancy grid of the occupancy sampler; its marching step is diagonal / march_steps."""
+    res = cfg.occ_res or (128 if device.type == "cuda" else 64)
+    diagonal = math.dist(box[0], box[1])
+    return OccupancyGrid(box, OccupancyConfig(resolution=res), diagonal / cfg.march_steps, device)
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -75,6 +84,14 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
+        self.train_seconds = 0.0  # of optimization, kept across --resume
+        self.samples_seen = 0
+        self.grid = None
+        if cfg.sampler == "occupancy":
+            self.grid = make_grid(cfg, box, device)
+            self.sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
+        else:
+            self.sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
 
     # ---- batches ------------------------------------------------------------------------
@@ -109,13 +126,26 @@ class Trainer:
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
         rays, target = self._batch()
-        out = render_rays(self.field, rays, self.cfg.samples, self.background,
+        out = render_rays(self.field, rays, self.sampler, self.background,
                           seed=self.cfg.seed * 1_000_003 + self.step)
+        self.samples_seen += out.n_samples
         return torch.mean((out.color - target) ** 2)
 
+    def progress(self) -> float:
+        """How far the run is, 0 -> 1: by steps, or by the --max-seconds budget if that is nearer."""
+        p = self.step / max(1, self.cfg.iters)
+        if self.cfg.max_seconds > 0:
+            p = max(p, self.train_seconds / self.cfg.max_seconds)
+        return p
+
+    def done(self) -> bool:
+        return self.progress() >= 1.0
+
     def train_step(self) -> torch.Tensor:
+        if self.grid is not None:
+            self.grid.maybe_update(self.field.sigma, self.step, self.generator)
         for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(self.cfg, self.step)
+            group["lr"] = learning_rate(self.cfg, self.step, self.progress())
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.photometric_loss()
         loss.backward()
@@ -128,7 +158,9 @@ class Trainer:
         return {"config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
                 "field_config": self.field.config.to_dict(),
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
-                "generator": self.generator.get_state()}
+                "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
+                "samples_seen": self.samples_seen,
+                "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
     def save(self, path: Path) -> None:
         with cli.atomic_path(path) as tmp:
@@ -140,6 +172,10 @@ class Trainer:
         self.generator.set_state(state["generator"].cpu() if hasattr(state["generator"], "cpu")
                                  else state["generator"])
         self.step = int(state["step"])
+        self.train_seconds = float(state.get("train_seconds", 0.0))
+        self.samples_seen = int(state.get("samples_seen", 0))
+        if self.grid is not None and state.get("occupancy") is not None:
+            self.grid.load_state_dict(state["occupancy"])
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
@@ -147,7 +183,7 @@ class Trainer:
         self.field.eval()
         try:
             return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
-                                views.height, views.width, self.box, self.cfg.samples,
+                                views.height, views.width, self.box, self.sampler,
                                 self.background, device=self.device)
         finally:
             self.field.train()

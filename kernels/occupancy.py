@@ -1,0 +1,142 @@
+"""Occupancy-grid ray marching: samples only where the grid says the scene may be.
+
+The grid has res_x * res_y * res_z cells over the scene box [lo, hi]; ``occupied[c]`` is 1 for a
+cell that may hold density. A ray marches from its near to its far distance with a fixed step
+dt, the first sample at near + u dt (u ~ U[0, 1) per ray, seeded: stratified across steps):
+
+    t_k = near + (u + k) dt,   k = 0, 1, ...  while t_k < far
+    a sample is emitted at t_k iff occupied[cell(o + t_k d)];   its interval is delta_k = dt
+
+(t_k is the midpoint of [t_k - dt/2, t_k + dt/2]). Marching is done twice with the same t_k:
+``march_count`` counts a ray's samples, a prefix sum gives its offset, ``march_emit`` writes
+them packed (ray r owns offsets[r]:offsets[r+1]), as compositing expects.
+
+``early_stop_mask`` keeps, per ray, the samples in front of the point where transmittance
+T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold: the rest contribute < threshold.
+"""
+
+from typing import Any
+
+import warp as wp
+
+from ._generic import overload_floats
+
+
+@wp.func
+def cell_index(p: wp.vec3, lo: wp.vec3, inv_cell: wp.vec3, res: wp.vec3i) -> int:
+    """Flat index (x-major: (i * res_y + j) * res_z + k) of the cell holding p, or -1 outside."""
+    fx = (p[0] - lo[0]) * inv_cell[0]
+    fy = (p[1] - lo[1]) * inv_cell[1]
+    fz = (p[2] - lo[2]) * inv_cell[2]
+    if fx < 0.0 or fy < 0.0 or fz < 0.0:
+        return -1
+    i = int(fx)
+    j = int(fy)
+    k = int(fz)
+    if i >= res[0] or j >= res[1] or k >= res[2]:
+        return -1
+    return (i * res[1] + j) * res[2] + k
+
+
+@wp.func
+def first_sample(seed: int, ray: int, near: float, dt: float, jitter: int) -> float:
+    u = 0.5
+    if jitter != 0:
+        state = wp.rand_init(seed, ray)
+        u = wp.randf(state)
+    return near + u * dt
+
+
+@wp.kernel
+def march_count(
+    origins: wp.array(dtype=wp.vec3),
+    dirs: wp.array(dtype=wp.vec3),
+    near: wp.array(dtype=float),
+    far: wp.array(dtype=float),
+    occupied: wp.array(dtype=wp.uint8),
+    lo: wp.vec3,
+    inv_cell: wp.vec3,
+    res: wp.vec3i,
+    dt: float,
+    seed: int,
+    jitter: int,
+    counts: wp.array(dtype=wp.int32),  # out (R,)
+):
+    r = wp.tid()
+    o = origins[r]
+    d = dirs[r]
+    t = first_sample(seed, r, near[r], dt, jitter)
+    n = int(0)
+    while t < far[r]:
+        c = cell_index(o + t * d, lo, inv_cell, res)
+        if c >= 0:
+            if occupied[c] != wp.uint8(0):
+                n += 1
+        t += dt
+    counts[r] = n
+
+
+@wp.kernel
+def march_emit(
+    origins: wp.array(dtype=wp.vec3),
+    dirs: wp.array(dtype=wp.vec3),
+    near: wp.array(dtype=float),
+    far: wp.array(dtype=float),
+    occupied: wp.array(dtype=wp.uint8),
+    lo: wp.vec3,
+    inv_cell: wp.vec3,
+    res: wp.vec3i,
+    dt: float,
+    seed: int,
+    jitter: int,
+    offsets: wp.array(dtype=wp.int32),  # (R + 1,) from march_count's prefix sum
+    t_out: wp.array(dtype=float),  # out (S,)
+    delta_out: wp.array(dtype=float),  # out (S,)
+    ray_ids: wp.array(dtype=wp.int32),  # out (S,)
+):
+    r = wp.tid()
+    o = origins[r]
+    d = dirs[r]
+    t = first_sample(seed, r, near[r], dt, jitter)
+    i = offsets[r]
+    end = offsets[r + 1]
+    while t < far[r] and i < end:
+        c = cell_index(o + t * d, lo, inv_cell, res)
+        if c >= 0:
+            if occupied[c] != wp.uint8(0):
+                t_out[i] = t
+                delta_out[i] = dt
+                ray_ids[i] = r
+                i += 1
+        t += dt
+
+
+@wp.kernel
+def early_stop_mask(
+    sigma: wp.array(dtype=Any),
+    delta: wp.array(dtype=Any),
+    offsets: wp.array(dtype=wp.int32),
+    min_transmittance: float,
+    keep: wp.array(dtype=wp.uint8),  # out (S,)
+):
+    r = wp.tid()
+    optical_depth = sigma.dtype(0.0)
+    limit = -wp.log(sigma.dtype(min_transmittance))  # T_i < thr  <=>  sum_{j<i} sigma_j delta_j > -ln thr
+    for i in range(offsets[r], offsets[r + 1]):
+        if optical_depth > limit:
+            keep[i] = wp.uint8(0)
+        else:
+            keep[i] = wp.uint8(1)
+        optical_depth += sigma[i] * delta[i]
+
+
+overload_floats(
+    early_stop_mask,
+    lambda T: {
+        "sigma": wp.array(dtype=T),
+        "delta": wp.array(dtype=T),
+        "offsets": wp.array(dtype=wp.int32),
+        "min_transmittance": float,
+        "keep": wp.array(dtype=wp.uint8),
+    },
+)

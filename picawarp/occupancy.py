@@ -1,0 +1,99 @@
+"""An occupancy grid over the scene box, kept up to date from the field's density.
+
+Constants as instant-ngp and nerfacc use them: the grid is updated every ``update_every``
+steps; during the first ``warmup_steps`` every cell is evaluated, afterwards a random quarter of
+the cells and a random quarter of the occupied ones, each at a point jittered inside the cell:
+
+    occ_c <- max(decay * occ_c, sigma(x_c) dt)        (decay = 0.95, dt the marching step)
+    occupied_c = occ_c > min(mean(occ), threshold)    (threshold = 0.01)
+
+``sigma dt`` is the opacity a marching step would see, so a cell is skipped only where a step
+through it would be (nearly) transparent. Marching then samples occupied cells only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from . import ops
+
+
+@dataclass
+class OccupancyConfig:
+    resolution: int = 128  # cells per axis
+    update_every: int = 16  # steps between updates
+    warmup_steps: int = 256  # steps during which every cell is evaluated
+    decay: float = 0.95  # EMA decay of the per-cell occupancy
+    threshold: float = 0.01  # opacity dt * sigma below which a cell is empty
+    eval_chunk: int = 1 << 16  # points per field evaluation in an update
+
+
+class OccupancyGrid:
+    def __init__(self, box, config: OccupancyConfig, step_size: float, device):
+        self.config = c = config
+        self.device = torch.device(device)
+        self.lo = torch.tensor(box[0], dtype=torch.float32, device=self.device)
+        self.hi = torch.tensor(box[1], dtype=torch.float32, device=self.device)
+        self.res = (c.resolution,) * 3
+        self.n_cells = c.resolution**3
+        self.step_size = float(step_size)
+        self.occupancy = torch.zeros(self.n_cells, device=self.device)
+        self.occupied = torch.ones(self.n_cells, dtype=torch.uint8, device=self.device)  # all, until learnt
+        idx = torch.arange(self.n_cells, device=self.device)
+        r = c.resolution
+        self._cell_ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1)  # x-major
+
+    @property
+    def cell_size(self) -> torch.Tensor:
+        return (self.hi - self.lo) / torch.tensor(self.res, device=self.device, dtype=torch.float32)
+
+    def cell_points(self, cells: torch.Tensor, generator=None) -> torch.Tensor:
+        """One point drawn uniformly inside each of ``cells`` (flat indices)."""
+        u = torch.rand(cells.shape[0], 3, device=self.device, generator=generator)
+        return self.lo + (self._cell_ijk[cells].float() + u) * self.cell_size
+
+    def cells_to_update(self, step: int, generator=None) -> torch.Tensor:
+        if step < self.config.warmup_steps:
+            return torch.arange(self.n_cells, device=self.device)
+        n = self.n_cells // 4
+        uniform = torch.randint(0, self.n_cells, (n,), device=self.device, generator=generator)
+        occupied = torch.nonzero(self.occupied, as_tuple=False).flatten()
+        if occupied.numel() == 0:
+            return uniform
+        pick = torch.randint(0, occupied.numel(), (n,), device=self.device, generator=generator)
+        return torch.cat([uniform, occupied[pick]])
+
+    @torch.no_grad()
+    def update(self, sigma_fn, step: int, generator=None) -> None:
+        """Re-estimate the occupancy of some cells from ``sigma_fn`` (points (N, 3) -> (N,))."""
+        cells = self.cells_to_update(step, generator)
+        opacity = torch.empty(cells.shape[0], device=self.device)
+        for start in range(0, cells.shape[0], self.config.eval_chunk):
+            part = cells[start:start + self.config.eval_chunk]
+            opacity[start:start + part.shape[0]] = sigma_fn(self.cell_points(part, generator)) * self.step_size
+        old = self.occupancy[cells] * self.config.decay
+        self.occupancy[cells] = torch.maximum(old, opacity)  # duplicates: any of them wins
+        threshold = torch.clamp(self.occupancy.mean(), max=self.config.threshold)
+        self.occupied = (self.occupancy > threshold).to(torch.uint8)
+
+    def occupied_fraction(self) -> float:
+        return self.occupied.float().mean().item()
+
+    def maybe_update(self, sigma_fn, step: int, generator=None) -> bool:
+        if step % self.config.update_every != 0:
+            return False
+        self.update(sigma_fn, step, generator)
+        return True
+
+    def march(self, rays: ops.Rays, seed: int = 0, jitter: bool = True) -> ops.Samples:
+        return ops.march_rays(rays, self.occupied, self.lo, self.hi, self.res, self.step_size,
+                              seed=seed, jitter=jitter)
+
+    def state_dict(self) -> dict:
+        return {"occupancy": self.occupancy.cpu(), "occupied": self.occupied.cpu()}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.occupancy = state["occupancy"].to(self.device)
+        self.occupied = state["occupied"].to(self.device)
