@@ -141,6 +141,8 @@ def run_one(args) -> dict:
     from picawarp.kernels import cubeness, grid
 
     device = torch.device(args.device)
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
     for module in (grid, cubeness):
         wp.load_module(module, device=bridge.warp_device(torch.empty(0, device=device)))
     torch.manual_seed(0)
@@ -270,12 +272,15 @@ def plot(records, path: Path, meta):
     for ax, key, label in ((axes[0], "peak_mib", "peak memory (MiB)"), (axes[1], "seconds", "seconds per pass")):
         for method in dict.fromkeys(r["method"] for r in records):
             ok = [r for r in records if r["method"] == method and r["status"] == "ok"]
+            if not ok:
+                continue
             line, = ax.plot([r["G"] for r in ok], [max(r[key], 1e-3) for r in ok], "o-", label=method)
             for r in records:
-                if r["method"] == method and r["status"] == "oom":
+                if r["method"] == method and r["status"] != "ok":
                     ax.axvline(r["G"], color=line.get_color(), ls=":", alpha=0.5)
         ax.set_xscale("log", base=2)
-        ax.set_yscale("log")
+        if ax.lines:
+            ax.set_yscale("log")
         ax.set_xlabel("G (cells per axis)")
         ax.set_ylabel(label)
         ax.grid(True, which="both", alpha=0.3)
