@@ -25,9 +25,16 @@ Memory. L_n is a sum over cells, so :func:`cubeness_loss_backward` runs forward 
 chunk by chunk and lets the parameter gradients accumulate in ``.grad``: peak memory is set by
 ``chunk`` (cells), not by G. The ``"mean"`` threshold must be known before the first chunk, so
 it costs a first pass over the grid without a parameter graph: in ``fd`` mode 6 G^3 sigma
-evaluations under no_grad (about a third of the fd pass's work: forward + backward ~ 3x the
-forward), in ``autograd`` mode G^3 sigma evaluations and one first-order backward to the
-points (roughly a third to a half of the double-backward pass). A fixed threshold skips it.
+evaluations under no_grad, in ``autograd`` mode G^3 sigma evaluations and one first-order
+backward to the points. Measured on the CPU (G = 24, 8x128 MLP, one thread) that pass took
+35% (fd) and 33% (autograd) of the time of the fixed-threshold pass; its memory is one chunk's
+forward, less than the loss pass. A fixed threshold skips it.
+
+Chunk size (benchmarks/grid_memory.py, 8x128 softplus MLP, one pass at any G): with the
+default 8192 cells the CPU peak was ~270 MiB (autograd) and ~700 MiB (fd: 6 points a cell);
+on an H100, 131072 cells took 1.4 GiB (autograd) and 4.5 GiB (fd), and G = 512 ran in 15 s and
+35 s. On a GPU a small chunk underfills the card (G = 128: 0.26 s chunked against 0.15 s for
+the unchunked graph of 23 GiB), so pick the largest chunk that the memory allows there.
 
 The step h (``fd_step``) defaults to half a cell, h = 0.5 W/G: the stencil then spans one cell
 (2h = W/G), so fd measures the gradient at the resolution the grid samples the field at. A
