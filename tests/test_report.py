@@ -1,0 +1,113 @@
+"""The before/after report and the extract CLI on a tiny real run of the built-in scene."""
+
+import json
+import shutil
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+
+from picawarp import metrics, report, scenes, train
+from picawarp.cli import UserError
+
+TINY = ["--res", "16", "--width", "32", "--depth", "4", "--pos-freqs", "6", "--dir-freqs", "2",
+        "--rays", "256", "--samples", "8", "--lr", "1e-2", "--warmup", "5", "--test-views", "1",
+        "--turntable-frames", "0"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Tiny MLP batches: a second thread only adds hand-off time on a busy 2-core machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory, one_torch_thread):
+    """A built-in-scene run with two checkpoints: stage1.pt (40 steps) and checkpoint.pt (80)."""
+    run = tmp_path_factory.mktemp("report") / "run"
+    train.main(["--out", str(run), "--iters", "40", *TINY])
+    shutil.copy(run / "checkpoint.pt", run / "stage1.pt")
+    train.main(["--out", str(run), "--resume", "--iters", "80"])
+    return run
+
+
+def run_module(module, *args):
+    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_report_writes_every_file_it_promises(tiny_run):
+    r = report.write_report(tiny_run, res=32, views=2, pictures=2, turntable_frames=3, samples=5000,
+                            progress=False)
+    out = tiny_run / "report"
+    promised = ["before.ply", "after.ply", "metrics.json", "metrics.md", "views_0.png", "views_1.png",
+                "normals_0.png", "normals_1.png", "grad_normals_0.png", "grad_normals_1.png",
+                "turntable.gif"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(promised)
+    assert sorted(r["files"]) == sorted(str(out / name) for name in promised)
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["before"]["step"] == 40 and saved["after"]["step"] == 80
+    for w in ("before", "after"):
+        g, a, ref = saved[w]["geometry"], saved[w]["appearance"], saved[w]["vs_reference"]
+        assert 1.0 <= g["mesh_cubeness"] <= 3 ** 0.5 and 1.0 <= g["field_cubeness"] <= 3 ** 0.5
+        assert g["faces"] > 0 and g["components"] >= 1
+        assert len(a["psnr_per_view"]) == 2 and np.isfinite(a["psnr"]) and 0 < a["ssim"] <= 1
+        assert 0 < a["mean_opacity"] <= 1
+        # the mesh is in the source mesh's coordinates: it lies on the reference
+        assert ref["chamfer"] < 0.15, ref
+    assert set(saved["after_vs_before"]) >= {"chamfer", "hausdorff", "volume_ratio", "area_ratio"}
+    assert "denormalized" in saved["reference"]
+    md = (out / "metrics.md").read_text()
+    assert "| mesh cubeness |" in md and "| test PSNR (dB) |" in md and "Chamfer to reference" in md
+    # pictures: ground truth | before | after, before | after: 16 px panels enlarged 12 times,
+    # 2 px gaps; turntable frames of two meshes side by side
+    assert iio.imread(out / "views_0.png").shape == (192, 3 * 192 + 4, 3)
+    assert iio.imread(out / "normals_1.png").shape == (192, 2 * 192 + 2, 3)
+    assert iio.imread(out / "grad_normals_0.png").shape == (192, 2 * 192 + 2, 3)
+    frames = iio.imread(out / "turntable.gif", index=None)
+    assert frames.shape[0] == 3 and frames.shape[2] == 2 * report.TURNTABLE_WIDTH + 2
+    assert scenes.load_mesh(out / "before.ply").visual.kind == "vertex"  # field colours
+
+
+def test_report_refuses_to_overwrite_and_needs_both_checkpoints(tiny_run, tmp_path):
+    out = tmp_path / "rep"
+    (out).mkdir()
+    (out / "old.txt").write_text("x")
+    with pytest.raises(UserError, match="already holds a report"):
+        report.write_report(tiny_run, out=out, res=8, progress=False)
+    with pytest.raises(UserError, match="before checkpoint .* does not exist"):
+        report.write_report(tiny_run, before=tmp_path / "none.pt", out=tmp_path / "r2", progress=False)
+
+
+def test_report_without_a_dataset_is_a_user_error(tiny_run, tmp_path):
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    for name in ("stage1.pt", "checkpoint.pt"):
+        shutil.copy(tiny_run / name, lone / name)
+    with pytest.raises(UserError, match="has no dataset"):
+        report.write_report(lone, res=8, progress=False)
+
+
+def test_report_cli_bad_input_is_one_line(tmp_path):
+    r = run_module("picawarp.report", tmp_path / "missing", "--res", "16")
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error:") and "does not exist" in lines[0]
+
+
+def test_extract_cli_writes_a_mesh_once(tiny_run):
+    out = tiny_run / "m.obj"
+    r = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out, "--largest", "--colors")
+    assert r.returncode == 0, r.stderr
+    assert "vertices" in r.stdout and "cubeness" in r.stdout and "source-mesh coordinates" in r.stdout
+    mesh = scenes.load_mesh(out)
+    assert metrics.connected_components(mesh)[0] == 1
+    again = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out)
+    assert again.returncode == 2 and "--overwrite" in again.stderr
+    assert len(again.stderr.strip().splitlines()) == 1
