@@ -145,30 +145,32 @@ def check_level_set(lattice: torch.Tensor, threshold: float) -> None:
 
 # ---- marching cubes ------------------------------------------------------------------------
 
-def close_boundary(lattice: torch.Tensor, threshold: float) -> torch.Tensor:
-    """A copy of the lattice whose outer node layer is at most :func:`empty_value`."""
-    closed = lattice.clone()
+def close_boundary(lattice: torch.Tensor, threshold: float, inplace: bool = False) -> torch.Tensor:
+    """The lattice with its outer node layer clamped to at most :func:`empty_value` (a copy
+    unless ``inplace``)."""
+    closed = lattice if inplace else lattice.clone()
     e = empty_value(threshold)
     for axis in range(3):
         for end in (0, -1):
-            face = closed.select(axis, end)
-            face.clamp_(max=e)
+            closed.select(axis, end).clamp_(max=e)
     return closed
 
 
-def marching_cubes(lattice: torch.Tensor, box, threshold: float, close: bool = True):
+def marching_cubes(lattice: torch.Tensor, box, threshold: float, close: bool = True,
+                   inplace: bool = False):
     """(vertices (V, 3) float64, faces (F, 3) int64) of the level set lattice = threshold.
 
     Warp's marching cubes on the lattice's device; node (i, j, k) sits at
     lo + (hi - lo) (i, j, k) / (res - 1). Faces face outward, towards lower values (Warp's
-    winding faces the higher side and is reversed). ``close``: see :func:`close_boundary`.
+    winding faces the higher side and is reversed). ``close``: see :func:`close_boundary`;
+    ``inplace``: close the given lattice itself instead of a copy (saves 4 res^3 bytes).
     """
     import warp as wp
     import warp.geometry  # noqa: F401  (the submodule is not imported by ``import warp``)
 
     bridge.init_warp()
     check_level_set(lattice, threshold)
-    field = close_boundary(lattice, threshold) if close else lattice
+    field = close_boundary(lattice, threshold, inplace) if close else lattice
     field = field.to(torch.float32).contiguous()
     lo, hi = box_arrays(box)
     with bridge.torch_stream(field):
@@ -281,7 +283,7 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
     t0 = time.perf_counter()
     res = _check_res(res)
     lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
-    vertices, faces = marching_cubes(lattice, box, float(threshold))
+    vertices, faces = marching_cubes(lattice, box, float(threshold), inplace=True)
     del lattice
     scene_mesh = trimesh.Trimesh(vertices, faces, process=False)
     if largest:

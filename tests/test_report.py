@@ -111,3 +111,18 @@ def test_extract_cli_writes_a_mesh_once(tiny_run):
     again = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out)
     assert again.returncode == 2 and "--overwrite" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
+
+
+def test_report_without_a_reference_leaves_the_reference_rows_out(tiny_run, tmp_path):
+    """A dataset with no source mesh (as a --data folder from elsewhere): no shape-vs-reference
+    metrics, everything else as usual."""
+    lone = tmp_path / "run"
+    shutil.copytree(tiny_run / "dataset", lone / "dataset", ignore=shutil.ignore_patterns("*.ply"))
+    for name in ("stage1.pt", "checkpoint.pt"):
+        shutil.copy(tiny_run / name, lone / name)
+    r = report.write_report(lone, res=16, views=1, pictures=1, turntable_frames=0, samples=2000,
+                            progress=False)
+    assert r["reference"] is None and r["before"]["vs_reference"] is None
+    md = (lone / "report" / "metrics.md").read_text()
+    assert "Chamfer to reference" not in md and "| mesh cubeness |" in md
+    assert not (lone / "report" / "turntable.gif").exists()
