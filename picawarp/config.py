@@ -11,6 +11,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from . import cli
+from .pica import threshold_arg
 
 
 def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None):
@@ -43,7 +44,8 @@ class TrainConfig:
                                              "(smooth, for the cubeness term)",
                                      choices=["relu", "softplus"])
     # --- optimization ------------------------------------------------------------------------
-    iters: int = option(4000, "training steps", type=cli.positive_int)
+    iters: int = option(4000, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
+                        flag=("--iters", "--stage1-iters"))
     rays: int = option(1024, "rays per batch, drawn from all training images", type=cli.positive_int)
     samples: int = option(48, "stratified samples per ray", type=cli.positive_int)
     sampler: str = option("stratified", "stratified: samples in bins on every ray; occupancy: fixed "
@@ -66,6 +68,29 @@ class TrainConfig:
     seed: int = option(0, "random seed (weights, batches, samples)", type=int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
+    # --- stage 2: cubic stylization (L_NeRF + lambda L_n) ---------------------------------
+    stage2_iters: int = option(0, "steps of stage 2, after stage 1: L_NeRF + lambda L_n (0: none)",
+                               type=cli.nonnegative_int)
+    init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "
+                             "options are used; stage 1 is skipped)", type=str, metavar="CKPT")
+    pica_weight: float = option(1e-3, "lambda, the weight of the cubeness term L_n",
+                                type=cli.nonnegative_float)
+    grid: int = option(64, "G: cells per axis of the cubeness grid", type=cli.positive_int)
+    grid_width: float = option(0.0, "W: the cubeness grid covers [-W/2, W/2]^3 (0: the scene "
+                                    "box's largest extent)", type=cli.nonnegative_float)
+    grad_threshold: str = option("mean", "s: |grad sigma| at or below which a cell's normal is 0: "
+                                         "a number >= 0, or mean (the grid's mean |grad sigma| at "
+                                         "that step)", type=threshold_arg)
+    grad_mode: str = option("fd", "how grad sigma is computed: fd (central differences, first-"
+                                  "order autograd) or autograd (double backward)",
+                            choices=["fd", "autograd"])
+    fd_step: float = option(0.0, "h of the central differences (0: half a cell, W / 2G)",
+                            type=cli.nonnegative_float)
+    grid_chunk: int = option(8192, "cells per forward/backward chunk of the grid pass (sets the "
+                                   "peak memory, whatever G is)", type=cli.positive_int)
+    pica_every: int = option(1, "apply L_n every k steps of stage 2", type=cli.positive_int)
+    stage2_lr: float = option(5e-4, "learning rate at the start of stage 2 (decays to "
+                                    "--lr-final)", type=cli.positive_float)
     # --- outputs -----------------------------------------------------------------------------
     out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str,
                       metavar="DIR")
@@ -89,7 +114,8 @@ def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
     """Add one ``--name`` option per config field, its default, type and help from metadata."""
     for f in dataclasses.fields(cls):
         m = f.metadata
-        flag = m.get("flag") or "--" + f.name.replace("_", "-")
+        flags = m.get("flag") or "--" + f.name.replace("_", "-")
+        flags = (flags,) if isinstance(flags, str) else flags
         kw = dict(dest=f.name, default=f.default, help=m["help"])
         if m.get("choices"):
             kw["choices"] = m["choices"]
@@ -100,7 +126,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
             kw["metavar"] = "V"
         if m.get("metavar"):
             kw["metavar"] = m["metavar"]
-        parser.add_argument(flag, **kw)
+        parser.add_argument(*flags, **kw)
 
 
 def from_namespace(ns: argparse.Namespace, cls=TrainConfig):

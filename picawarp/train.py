@@ -9,6 +9,7 @@ mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resu
 from __future__ import annotations
 
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ from .trainer import (NonFiniteLoss, Trainer, Views, background_color, load_chec
                       psnr_from_mse, resolve_device)
 
 CHECKPOINT = "checkpoint.pt"
+STAGE1_CHECKPOINT = "stage1.pt"  # the field at the end of stage 1, kept by a two-stage run
 
 
 def build_parser() -> cli.ArgumentParser:
@@ -81,36 +83,75 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
 
 
-def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None]:
-    """The configuration, run folder and (for --resume) checkpoint state of this invocation."""
+# Options a stage-2 run started with --init takes from its stage-1 checkpoint.
+INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
+             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
+             "early_stop", "seed")
+
+
+def _given(argv: list[str], *flags: str) -> bool:
+    return any(a == f or a.startswith(f + "=") for a in argv for f in flags)
+
+
+def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
+    """The configuration, run folder, --resume state and --init state of this invocation."""
     cfg = config.from_namespace(args)
     run = Path(cfg.out)
     if args.resume:
         state = load_checkpoint(run / CHECKPOINT)
         saved = config.TrainConfig.from_dict(state["config"])
-        if any(a == "--iters" or a.startswith("--iters=") for a in argv):
+        if _given(argv, "--iters", "--stage1-iters"):
             saved.iters = cfg.iters
+        if _given(argv, "--stage2-iters"):
+            saved.stage2_iters = cfg.stage2_iters
         saved.out = cfg.out
-        return saved, run, state
+        return saved, run, state, None
+    init = None
+    if cfg.init:
+        init = load_checkpoint(Path(cfg.init))
+        stage1 = config.TrainConfig.from_dict(init["config"])
+        for name in INHERITED:
+            setattr(cfg, name, getattr(stage1, name))
+        if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
+            cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
+        cfg.iters = int(init["step"])
+        if cfg.stage2_iters == 0:
+            raise cli.UserError("--init starts stage 2: give --stage2-iters too")
     check_config(cfg)
     cli.prepare_output_dir(run, overwrite=args.overwrite)
-    return cfg, run, None
+    return cfg, run, None, init
 
 
-def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
+def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None = None) -> dict:
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
     train_views, train_split = load_views(root, "train", cfg, device)
     box = scene_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
+    test_views, _ = load_views(root, "test", cfg, device)
     if state is not None:
         trainer.load(state)
-    optimize(trainer, run)
-    trainer.save(run / CHECKPOINT)
+    elif init is not None:
+        trainer.load(init)
+        trainer.stage_metrics = {"stage1": dict(init.get("stage_metrics", {}).get("stage1", {}),
+                                                checkpoint=str(Path(cfg.init).resolve()))}
+        trainer.begin_stage2()
+    if trainer.stage == 1:
+        optimize(trainer, run)
+        trainer.save(run / CHECKPOINT)
+        if cfg.stage2_iters > 0:
+            end_stage(trainer, "stage1", test_views, cfg)
+            shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
+            trainer.begin_stage2()
+    if trainer.stage == 2:
+        optimize(trainer, run)
+        trainer.save(run / CHECKPOINT)
 
-    test_views, _ = load_views(root, "test", cfg, device)
     metrics = evaluate(trainer, test_views, run, cfg)
+    if trainer.stage == 2:
+        end_stage(trainer, "stage2", test_views, cfg, psnrs=metrics["test_psnr_per_view"])
+        trainer.save(run / CHECKPOINT)
     metrics.update({
         "iterations": trainer.step,
         "train_seconds": trainer.train_seconds,
@@ -121,6 +162,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
         "dataset": str(root),
         "scene_box": [list(box[0]), list(box[1])],
         "background": cfg.background,
+        "stages": trainer.stage_metrics,
         "config": cfg.to_dict(),
     })
     with cli.atomic_path(run / "metrics.json") as tmp:
@@ -128,15 +170,30 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None) -> dict:
     return metrics
 
 
+def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig, psnrs=None):
+    """Record a stage's end in the run's metrics: test PSNR, L_n, steps, seconds."""
+    psnrs = psnrs if psnrs is not None else test_psnrs(trainer, views, cfg)
+    record = {"test_psnr": sum(psnrs) / len(psnrs), "iterations": trainer.step,
+              "train_seconds": trainer.train_seconds}
+    if trainer.last_cubeness is not None:
+        record["cubeness_loss"] = float(trainer.last_cubeness)
+        record["cubeness_loss_start"] = trainer.stage_metrics.get("cubeness_loss_start")
+    trainer.stage_metrics[name] = record
+
+
 def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
-    """Train until --iters or --max-seconds; check the loss and report every ``log_every`` steps
-    (one host sync), checkpoint every --ckpt-every steps. A non-finite loss stops the run with
-    the last good checkpoint kept."""
+    """Train the current stage to its end (steps or --max-seconds); check the loss and report
+    every ``log_every`` steps (one host sync), checkpoint every --ckpt-every steps. A non-finite
+    loss stops the run with the last good checkpoint kept."""
     cfg = trainer.cfg
-    bar = tqdm(total=cfg.iters, initial=trainer.step, desc="train", dynamic_ncols=True, disable=None)
+    stage_steps = cfg.iters if trainer.stage == 1 else cfg.stage2_iters
+    bar = tqdm(total=stage_steps, initial=trainer.step - trainer.stage_start,
+               desc=f"stage {trainer.stage}" if cfg.stage2_iters else "train", dynamic_ncols=True,
+               disable=None)
     try:
-        while not trainer.done():
-            n = min(log_every, cfg.iters - trainer.step, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
+        while not trainer.stage_done():
+            left = trainer.stage_start + stage_steps - trainer.step
+            n = min(log_every, left, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
             t0, seen = time.perf_counter(), trainer.samples_seen
             losses = []
             for _ in range(n):
@@ -154,6 +211,10 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                            samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
             if trainer.grid is not None:
                 postfix["occupied"] = f"{trainer.grid.occupied_fraction():.1%}"
+            if trainer.stage == 2 and trainer.last_cubeness is not None:
+                cubeness = float(trainer.last_cubeness)
+                postfix["L_n"] = f"{cubeness:.4g}"
+                trainer.stage_metrics.setdefault("cubeness_curve", []).append([trainer.step, cubeness])
             bar.set_postfix(postfix)
             if trainer.step % cfg.ckpt_every == 0:
                 trainer.save(run / CHECKPOINT)
@@ -171,19 +232,26 @@ def _device_name(device: torch.device) -> str:
     return "cpu"
 
 
-def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
-    """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
+def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Path = None) -> list:
+    """PSNR of each test view (the first --test-views, or all); renders go to run/test/ if given."""
     n = len(views) if cfg.test_views == 0 else min(cfg.test_views, len(views))
     psnrs = []
-    for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None):
+    for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None, leave=False):
         out = trainer.render(views, i)
-        mse = torch.mean((out.color - views.images[i]) ** 2).item()
-        psnrs.append(psnr_from_mse(mse))
-        visualize.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
-        if i < 3:
-            panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
-                                           visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
-            visualize.write_png(run / f"compare_{i}.png", panel)
+        psnrs.append(psnr_from_mse(torch.mean((out.color - views.images[i]) ** 2).item()))
+        if run is not None:
+            visualize.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
+    return psnrs
+
+
+def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
+    """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
+    psnrs = test_psnrs(trainer, views, cfg, run)
+    for i in range(min(3, len(psnrs))):
+        out = trainer.render(views, i)
+        panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
+                                       visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
+        visualize.write_png(run / f"compare_{i}.png", panel)
     if cfg.turntable_frames:
         cams = visualize.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
         frames = [trainer.render(views, 0, c2w=c).color.cpu().numpy()
@@ -197,8 +265,8 @@ def main(argv=None):
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     bridge.init_warp()
-    cfg, run, state = open_run(args, argv)
-    metrics = train(cfg, run, state)
+    cfg, run, state, init = open_run(args, argv)
+    metrics = train(cfg, run, state, init)
     print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
           f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
     return 0

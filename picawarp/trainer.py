@@ -14,6 +14,7 @@ from . import bridge, cli, ops
 from .config import TrainConfig
 from .field import FieldConfig, RadianceField
 from .occupancy import OccupancyConfig, OccupancyGrid
+from .pica import CubenessConfig, cubeness_loss_backward
 from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
 
 class NonFiniteLoss(RuntimeError):
@@ -54,12 +55,15 @@ def make_field(cfg: TrainConfig, box) -> RadianceField:
     return RadianceField(fc)
 
 
-def learning_rate(cfg: TrainConfig, step: int, progress: float) -> float:
-    """Linear warm-up over the first steps, then exponential decay from lr to lr_final as the
-    run's ``progress`` (0 -> 1: steps, or seconds of a --max-seconds budget) goes on."""
-    decay = cfg.lr * (cfg.lr_final / cfg.lr) ** min(1.0, max(0.0, progress))
-    if step < cfg.warmup:
-        return decay * (step + 1) / cfg.warmup
+def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float = None,
+                  warmup: int = None) -> float:
+    """Linear warm-up over the first steps, then exponential decay from ``start`` (--lr) to
+    --lr-final as the stage's ``progress`` (0 -> 1: steps, or seconds of a budget) goes on."""
+    start = cfg.lr if start is None else start
+    warmup = cfg.warmup if warmup is None else warmup
+    decay = start * (min(cfg.lr_final, start) / start) ** min(1.0, max(0.0, progress))
+    if step < warmup:
+        return decay * (step + 1) / warmup
     return decay
 
 
@@ -68,6 +72,14 @@ def make_grid(cfg: TrainConfig, box, device: torch.device) -> OccupancyGrid:
     res = cfg.occ_res or (128 if device.type == "cuda" else 64)
     diagonal = math.dist(box[0], box[1])
     return OccupancyGrid(box, OccupancyConfig(resolution=res), diagonal / cfg.march_steps, device)
+
+
+def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
+    """The grid pass of stage 2; W defaults to the scene box's largest extent."""
+    width = cfg.grid_width or 2.0 * max(abs(v) for corner in box for v in corner)
+    return CubenessConfig(grid=cfg.grid, width=width, threshold=cfg.grad_threshold,
+                          mode=cfg.grad_mode, fd_step=cfg.fd_step or None, chunk=cfg.grid_chunk,
+                          seed=cfg.seed)
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -84,6 +96,11 @@ class Trainer:
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
+        self.stage = 1
+        self.stage_start = 0  # the step the current stage began at
+        self.last_cubeness = None  # L_n of the last stage-2 step that applied it (a 0-dim tensor)
+        self.stage_metrics = {}  # "stage1" / "stage2": test PSNR, L_n, steps, seconds at its end
+        self.cubeness = cubeness_config(cfg, box)
         self.train_seconds = 0.0  # of optimization, kept across --resume
         self.samples_seen = 0
         self.grid = None
@@ -132,23 +149,41 @@ class Trainer:
         return torch.mean((out.color - target) ** 2)
 
     def progress(self) -> float:
-        """How far the run is, 0 -> 1: by steps, or by the --max-seconds budget if that is nearer."""
+        """How far the current stage is, 0 -> 1: stage 1 by steps, or by the --max-seconds budget
+        if that is nearer; stage 2 by its steps."""
+        if self.stage == 2:
+            return (self.step - self.stage_start) / max(1, self.cfg.stage2_iters)
         p = self.step / max(1, self.cfg.iters)
         if self.cfg.max_seconds > 0:
             p = max(p, self.train_seconds / self.cfg.max_seconds)
         return p
 
-    def done(self) -> bool:
+    def stage_done(self) -> bool:
         return self.progress() >= 1.0
 
+    def begin_stage2(self) -> None:
+        self.stage, self.stage_start = 2, self.step
+
+    def learning_rate(self) -> float:
+        if self.stage == 2:
+            return learning_rate(self.cfg, self.step - self.stage_start, self.progress(),
+                                 start=self.cfg.stage2_lr, warmup=0)
+        return learning_rate(self.cfg, self.step, self.progress())
+
     def train_step(self) -> torch.Tensor:
+        """One Adam step: L_NeRF, plus lambda L_n (chunked over the grid) in stage 2."""
         if self.grid is not None:
             self.grid.maybe_update(self.field.sigma, self.step, self.generator)
         for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(self.cfg, self.step, self.progress())
+            group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
         loss = self.photometric_loss()
         loss.backward()
+        if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
+            self.last_cubeness = cubeness_loss_backward(self.field, self.cubeness, self.step,
+                                                        weight=self.cfg.pica_weight)
+            if self.step == self.stage_start:  # L_n of the stage-1 field
+                self.stage_metrics["cubeness_loss_start"] = float(self.last_cubeness)
         self.optimizer.step()
         self.step += 1
         return loss.detach()
@@ -159,7 +194,8 @@ class Trainer:
                 "field_config": self.field.config.to_dict(),
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
-                "samples_seen": self.samples_seen,
+                "samples_seen": self.samples_seen, "stage": self.stage,
+                "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
                 "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
     def save(self, path: Path) -> None:
@@ -173,6 +209,9 @@ class Trainer:
                                  else state["generator"])
         self.step = int(state["step"])
         self.train_seconds = float(state.get("train_seconds", 0.0))
+        self.stage = int(state.get("stage", 1))
+        self.stage_start = int(state.get("stage_start", 0))
+        self.stage_metrics = dict(state.get("stage_metrics", {}))
         self.samples_seen = int(state.get("samples_seen", 0))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])

@@ -81,3 +81,31 @@ def test_missing_transforms_is_a_one_line_error(tmp_path):
     r = run_cli("--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"))
     assert r.returncode == 2 and "transforms_train.json" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
+    out = tmp_path / "run"
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
+                "--grid", "12", "--pica-weight", "0.05", "--density-activation", "softplus",
+                "--test-views", "1", *TINY])
+    m = json.loads((out / "metrics.json").read_text())
+    s1, s2 = m["stages"]["stage1"], m["stages"]["stage2"]
+    assert s1["iterations"] == 120 and s2["iterations"] == 160
+    assert s2["cubeness_loss"] < 0.9 * s2["cubeness_loss_start"], s2
+    assert (out / "stage1.pt").is_file()
+    assert torch.load(out / "stage1.pt", weights_only=False)["step"] == 120
+    # --init starts a new stage-2 run from the stage-1 checkpoint
+    again = tmp_path / "again"
+    train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
+                "--grid", "8", "--test-views", "1", "--turntable-frames", "0"])
+    m2 = json.loads((again / "metrics.json").read_text())
+    assert m2["iterations"] == 125 and m2["config"]["width"] == 64
+
+
+@pytest.mark.parametrize("bad", [["--grid", "0"], ["--grid-width", "-1"], ["--pica-weight", "-0.1"],
+                                 ["--grad-threshold", "-1"], ["--grid-chunk", "0"],
+                                 ["--grad-mode", "spline"]])
+def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
+    r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *bad)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert bad[0] in r.stderr
