@@ -39,10 +39,17 @@ def near_lattice_plane(values, box, res, fraction=0.01):
 
 def test_lattice_layout_and_chunking():
     box = ((-1.0, 0.0, 2.0), (1.0, 3.0, 2.5))
-    f = lambda x: x[:, 0] + 10 * x[:, 1] + 100 * x[:, 2]  # noqa: E731
+    batches = []
+
+    def f(x):
+        batches.append(x.shape[0])
+        return x[:, 0] + 10 * x[:, 1] + 100 * x[:, 2]
+
     whole = geometry.density_lattice(f, box, 5, chunk=1000)
+    batches.clear()
     chunked = geometry.density_lattice(f, box, 5, chunk=7)
     assert torch.equal(whole, chunked)
+    assert max(batches) == 7 and sum(batches) == 125  # the field never sees more than a chunk
     x, y, z = (np.linspace(box[0][k], box[1][k], 5) for k in range(3))
     expected = x[:, None, None] + 10 * y[None, :, None] + 100 * z[None, None, :]
     np.testing.assert_allclose(whole.numpy(), expected, rtol=1e-6)
