@@ -12,9 +12,12 @@ Threshold     by default tau = ln 2 / delta with delta = diag(box) / samples, th
               training sampler takes (``samples`` stratified samples over a ray's chord of at
               most the box diagonal): the density at which one such step is half opaque,
               alpha = 1 - exp(-tau delta) = 1/2. It depends only on how the field was trained
-              (box and samples), not on the field: where sigma > tau, one step of the sampler
-              already hides more than half of what lies behind, which is where rendered rays
-              stop; a haze that never makes a step half opaque is not surface.
+              (box and samples), not on the field: where sigma > tau, a step of that length
+              hides more than half of what lies behind, which is where rendered rays stop; a
+              haze that never makes such a step half opaque is not surface. Measured on the
+              built-in scene (1500 CPU steps, 96^3): Chamfer to the source mesh 0.0135 at tau,
+              0.0095 at tau / 2, 0.048 at 2 tau (diagonal units); the density at the rays'
+              median termination points was 1.4 tau.
 Colours       rgb = F(x_v, d = -n_v) at each vertex, seen along the inward normal (as a camera
               on the outward side sees it); n_v = area-weighted mean of the adjacent face normals.
 Field cubeness
