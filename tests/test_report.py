@@ -29,11 +29,10 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, one_torch_thread):
-    """A built-in-scene run with two checkpoints: stage1.pt (40 steps) and checkpoint.pt (80)."""
+    """A two-stage built-in-scene run: stage1.pt (40 steps) and checkpoint.pt (40 + 20 of L_n)."""
     run = tmp_path_factory.mktemp("report") / "run"
-    train.main(["--out", str(run), "--iters", "40", *TINY])
-    shutil.copy(run / "checkpoint.pt", run / "stage1.pt")
-    train.main(["--out", str(run), "--resume", "--iters", "80"])
+    train.main(["--out", str(run), "--iters", "40", "--stage2-iters", "20", "--grid", "8",
+                "--pica-weight", "1e-2", *TINY])
     return run
 
 
@@ -52,7 +51,7 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert sorted(p.name for p in out.iterdir()) == sorted(promised)
     assert sorted(r["files"]) == sorted(str(out / name) for name in promised)
     saved = json.loads((out / "metrics.json").read_text())
-    assert saved["before"]["step"] == 40 and saved["after"]["step"] == 80
+    assert saved["before"]["step"] == 40 and saved["after"]["step"] == 60
     for w in ("before", "after"):
         g, a, ref = saved[w]["geometry"], saved[w]["appearance"], saved[w]["vs_reference"]
         assert 1.0 <= g["mesh_cubeness"] <= 3 ** 0.5 and 1.0 <= g["field_cubeness"] <= 3 ** 0.5
