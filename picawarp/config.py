@@ -19,6 +19,14 @@ def option(default, help, type=None, choices=None, nargs=None, flag=None, metava
                                                 flag=flag, metavar=metavar))
 
 
+def _bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not yes or no")
+
+
 @dataclass
 class TrainConfig:
     # --- data --------------------------------------------------------------------------------
@@ -55,6 +63,8 @@ class TrainConfig:
                           type=cli.nonnegative_int)
     march_steps: int = option(512, "occupancy sampler: marching steps across the scene box's "
                                    "diagonal (step = diagonal / this)", type=cli.positive_int)
+    batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "
+                                   "to keep it (0: --rays x --samples)", type=cli.nonnegative_int)
     early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
                                      "below this (0: never)", type=cli.unit_float)
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
@@ -100,6 +110,8 @@ class TrainConfig:
                              type=cli.nonnegative_int)
     turntable_frames: int = option(36, "frames of the turntable GIF (0: none)",
                                    type=cli.nonnegative_int)
+    report: bool = option(True, "after a two-stage run, write OUT/report/ (meshes, metrics and "
+                                "pictures before | after)", type=_bool)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -155,7 +155,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     metrics.update({
         "iterations": trainer.step,
         "train_seconds": trainer.train_seconds,
-        "rays_per_second": cfg.rays * trainer.step / max(trainer.train_seconds, 1e-9),
+        "rays_per_second": trainer.rays_seen / max(trainer.train_seconds, 1e-9),
         "samples_per_second": trainer.samples_seen / max(trainer.train_seconds, 1e-9),
         "sampler": cfg.sampler,
         "device": _device_name(device),
@@ -167,6 +167,11 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     })
     with cli.atomic_path(run / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))
+    if trainer.stage == 2 and (run / STAGE1_CHECKPOINT).exists() and cfg.report:
+        from . import report  # geometry and pictures of the stylization: before | after
+
+        report.write_report(run, run / STAGE1_CHECKPOINT, run / CHECKPOINT, device=str(device),
+                            overwrite=True)
     return metrics
 
 
@@ -194,7 +199,7 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
         while not trainer.stage_done():
             left = trainer.stage_start + stage_steps - trainer.step
             n = min(log_every, left, cfg.ckpt_every - trainer.step % cfg.ckpt_every)
-            t0, seen = time.perf_counter(), trainer.samples_seen
+            t0, seen, rays = time.perf_counter(), trainer.samples_seen, trainer.rays_seen
             losses = []
             for _ in range(n):
                 losses.append(trainer.train_step())
@@ -207,7 +212,7 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                 raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
             bar.update(len(losses))
             postfix = dict(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
-                           rays_s=f"{len(losses) * cfg.rays / dt:,.0f}",
+                           rays_s=f"{(trainer.rays_seen - rays) / dt:,.0f}",
                            samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
             if trainer.grid is not None:
                 postfix["occupied"] = f"{trainer.grid.occupied_fraction():.1%}"

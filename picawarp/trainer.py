@@ -103,6 +103,8 @@ class Trainer:
         self.cubeness = cubeness_config(cfg, box)
         self.train_seconds = 0.0  # of optimization, kept across --resume
         self.samples_seen = 0
+        self.rays_seen = 0
+        self.n_rays = cfg.rays  # rays of the next batch (adapted by the occupancy sampler)
         self.grid = None
         if cfg.sampler == "occupancy":
             self.grid = make_grid(cfg, box, device)
@@ -134,7 +136,7 @@ class Trainer:
         return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
 
     def _batch(self):
-        pick = torch.randint(0, self.hit_pixels.shape[0], (self.cfg.rays,), device=self.device,
+        pick = torch.randint(0, self.hit_pixels.shape[0], (self.n_rays,), device=self.device,
                              generator=self.generator)
         flat = self.hit_pixels[pick]
         target = self.train.images.reshape(-1, 3)[flat]
@@ -146,7 +148,16 @@ class Trainer:
         out = render_rays(self.field, rays, self.sampler, self.background,
                           seed=self.cfg.seed * 1_000_003 + self.step)
         self.samples_seen += out.n_samples
+        self.rays_seen += self.n_rays
+        if self.grid is not None:
+            self.n_rays = self._adapted_ray_count(out.n_samples)
         return torch.mean((out.color - target) ** 2)
+
+    def _adapted_ray_count(self, n_samples: int) -> int:
+        """Rays for the next batch so that it holds about --batch-samples samples (nerfacc's rule)."""
+        target = self.cfg.batch_samples or self.cfg.rays * self.cfg.samples
+        estimate = self.n_rays * target / max(n_samples, 1)
+        return int(min(max(estimate, 64), 1 << 16))
 
     def progress(self) -> float:
         """How far the current stage is, 0 -> 1: stage 1 by steps, or by the --max-seconds budget
@@ -194,7 +205,8 @@ class Trainer:
                 "field_config": self.field.config.to_dict(),
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
-                "samples_seen": self.samples_seen, "stage": self.stage,
+                "samples_seen": self.samples_seen, "rays_seen": self.rays_seen,
+                "n_rays": self.n_rays, "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
                 "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
@@ -213,6 +225,8 @@ class Trainer:
         self.stage_start = int(state.get("stage_start", 0))
         self.stage_metrics = dict(state.get("stage_metrics", {}))
         self.samples_seen = int(state.get("samples_seen", 0))
+        self.rays_seen = int(state.get("rays_seen", 0))
+        self.n_rays = int(state.get("n_rays", self.cfg.rays))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
 

@@ -6,7 +6,9 @@ import torch
 from picawarp import bridge
 
 bridge.init_warp()
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+# One torch thread per test process: the suite runs as `pytest -n 2` on 2 cores, and two
+# processes of two spinning OpenMP threads each made small torch ops ~100x slower there.
+torch.set_num_threads(1)
 
 
 @pytest.fixture

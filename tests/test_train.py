@@ -87,7 +87,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
                 "--grid", "12", "--pica-weight", "0.05", "--density-activation", "softplus",
-                "--test-views", "1", *TINY])
+                "--test-views", "1", "--report", "no", *TINY])
     m = json.loads((out / "metrics.json").read_text())
     s1, s2 = m["stages"]["stage1"], m["stages"]["stage2"]
     assert s1["iterations"] == 120 and s2["iterations"] == 160
