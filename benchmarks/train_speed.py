@@ -1,128 +1,163 @@
-"""Training-step speed: picawarp (Warp rays, sampling, compositing) against the seed's pure-torch
-pipeline, with the same MLP, the same rays and the same samples per ray, side by side.
+"""Training speed of picawarp against the seed's pure-torch pipeline, side by side in one run.
 
-    python benchmarks/train_speed.py --device cpu --out benchmarks/results/train_speed_cpu.json
+Pipelines (same MLP, same data, same rays and samples per batch):
+  torch        the seed's way: torch stratified sampling, torch cumprod compositing
+  stratified   picawarp: Warp rays, stratified sampling and compositing (closed-form backward)
+  occupancy    picawarp: Warp occupancy-grid marching with early termination
 
-Prints a table (ms/step, rays/s, samples/s per pipeline and the speed-up) and writes JSON.
+    python benchmarks/train_speed.py --device cpu                      # ms/step table
+    python benchmarks/train_speed.py --device cuda --psnr 30 --budget 180 --res 400
+
+``--psnr P`` also trains each pipeline for ``--budget`` seconds, evaluating the test views every
+``--eval-every`` seconds, and reports the time at which each first reached P dB. Prints tables
+and writes JSON (``--out``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from picawarp import bridge, ops, torch_reference
-from picawarp.field import FieldConfig, RadianceField
-from picawarp.render import render_rays
+from picawarp import bridge, config, scenes, torch_reference
+from picawarp.train import load_views, scene_box
+from picawarp.trainer import Trainer, psnr_from_mse
 
 
-def orbit(n, radius=3.0, height=1.5):
-    cams = torch.zeros(n, 4, 4)
-    for k in range(n):
-        phi = 2 * math.pi * k / n
-        eye = torch.tensor([radius * math.cos(phi), radius * math.sin(phi), height])
-        fwd = -eye / eye.norm()
-        right = torch.nn.functional.normalize(torch.linalg.cross(fwd, torch.tensor([0.0, 0, 1])), dim=0)
-        up = torch.linalg.cross(right, fwd)
-        cams[k] = torch.eye(4)
-        cams[k, :3, 0], cams[k, :3, 1], cams[k, :3, 2], cams[k, :3, 3] = right, up, -fwd, eye
-    return cams
+class SeedTrainer(Trainer):
+    """The trainer with the seed's pure-torch rendering in place of the Warp kernels."""
+
+    def photometric_loss(self):
+        rays, target = self._batch()
+        o, d, near, far = rays.origins, rays.dirs, rays.near, rays.far  # same rays as picawarp
+        color, _, _ = torch_reference.render_rays(self.field, o, d, near, far, self.cfg.samples,
+                                                  self.background, generator=self.generator)
+        self.samples_seen += o.shape[0] * self.cfg.samples
+        self.rays_seen += o.shape[0]
+        return torch.mean((color - target) ** 2)
 
 
-def make_batches(n_steps, n_rays, res, device, seed=0):
-    g = torch.Generator().manual_seed(seed)
-    c2w = orbit(50).to(device)
-    f = 0.5 * res / math.tan(0.5 * 0.69)
-    K = torch.tensor([[f, f, res / 2, res / 2]]).repeat(50, 1).to(device)
-    batches = []
-    for _ in range(n_steps):
-        cam = torch.randint(0, 50, (n_rays,), generator=g).to(device, torch.int32)
-        pix = (torch.rand(n_rays, 2, generator=g) * res).to(device)
-        target = torch.rand(n_rays, 3, generator=g).to(device)
-        batches.append((cam, pix, target))
-    return c2w, K, batches
+PIPELINES = {"torch": (SeedTrainer, {}), "stratified": (Trainer, {}),
+             "occupancy": (Trainer, {"sampler": "occupancy"})}
 
 
-def step_picawarp(field, opt, c2w, K, batch, box, n_samples, bg, step):
-    cam, pix, target = batch
-    rays = ops.camera_rays(c2w, K, cam, pix, box)
-    out = render_rays(field, rays, n_samples, bg, seed=step)
-    loss = torch.mean((out.color - target) ** 2)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    return loss.detach()
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize()
 
 
-def step_torch(field, opt, c2w, K, batch, box, n_samples, bg, step):
-    cam, pix, target = batch
-    o, d, near, far, _ = torch_reference.camera_rays(c2w, K, cam.long(), pix, box)
-    color, _, _ = torch_reference.render_rays(field, o, d, near, far, n_samples, bg)
-    loss = torch.mean((color - target) ** 2)
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
-    return loss.detach()
+def make_trainer(name, args, device, train_views, box):
+    cls, extra = PIPELINES[name]
+    cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=0,
+                             device=device.type, max_seconds=args.budget if args.psnr else 0.0,
+                             march_steps=args.march_steps, **extra)
+    return cls(cfg, train_views, box, device)
 
 
-PIPELINES = {"torch (seed)": step_torch, "picawarp stratified": step_picawarp}
-
-
-def time_pipeline(fn, args, device):
-    torch.manual_seed(0)
-    field = RadianceField(FieldConfig(width=args.width)).to(device)
-    opt = torch.optim.Adam(field.parameters(), lr=5e-4)
-    box = torch.tensor([[-1.0] * 3, [1.0] * 3], device=device)
-    bg = torch.ones(3, device=device)
-    c2w, K, batches = make_batches(args.warmup + args.steps, args.rays, args.res, device)
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    for i in range(args.warmup):
-        fn(field, opt, c2w, K, batches[i], box, args.samples, bg, i)
-    sync()
+def time_steps(trainer, args, device):
+    for _ in range(args.warmup):
+        trainer.train_step()
+    sync(device)
+    rays0, samples0 = trainer.rays_seen, trainer.samples_seen
     t0 = time.perf_counter()
-    for i in range(args.warmup, args.warmup + args.steps):
-        fn(field, opt, c2w, K, batches[i], box, args.samples, bg, i)
-    sync()
-    dt = (time.perf_counter() - t0) / args.steps
-    return {"ms_per_step": dt * 1e3, "rays_per_s": args.rays / dt,
-            "samples_per_s": args.rays * args.samples / dt}
+    for _ in range(args.steps):
+        trainer.train_step()
+    sync(device)
+    dt = time.perf_counter() - t0
+    return {"ms_per_step": 1e3 * dt / args.steps, "rays_per_s": (trainer.rays_seen - rays0) / dt,
+            "samples_per_s": (trainer.samples_seen - samples0) / dt}
 
 
-def main():
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def mean_test_psnr(trainer, views, n):
+    idx = range(0, len(views), max(1, len(views) // n))
+    return sum(psnr_from_mse(((trainer.render(views, i).color - views.images[i]) ** 2).mean().item())
+               for i in idx) / len(idx)
+
+
+def time_to_psnr(trainer, args, device, test_views):
+    """Train for the budget; evaluate every eval_every seconds of training (not counting eval)."""
+    curve, reached, trained, next_eval = [], None, 0.0, args.eval_every
+    while trained < args.budget and trainer.step < args.iters:
+        t0 = time.perf_counter()
+        trainer.train_step()
+        sync(device)
+        trained += time.perf_counter() - t0
+        trainer.train_seconds = trained
+        if trained >= next_eval or trained >= args.budget:
+            next_eval += args.eval_every
+            p = mean_test_psnr(trainer, test_views, args.eval_views)
+            curve.append([round(trained, 2), trainer.step, round(p, 3)])
+            print(f"  {type(trainer).__name__:12s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",
+                  flush=True)
+            if reached is None and p >= args.psnr:
+                reached = trained
+                break
+    return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--data", help="a NeRF-synthetic folder (default: the built-in scene rendered at --res)")
+    p.add_argument("--res", type=int, default=64)
+    p.add_argument("--views", type=int, default=100)
+    p.add_argument("--pipelines", nargs="+", default=list(PIPELINES), choices=list(PIPELINES))
     p.add_argument("--rays", type=int, default=1024)
     p.add_argument("--samples", type=int, default=64)
-    p.add_argument("--width", type=int, default=128)
-    p.add_argument("--res", type=int, default=64)
+    p.add_argument("--march-steps", type=int, default=512)
     p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--warmup", type=int, default=5)
+    p.add_argument("--iters", type=int, default=100_000, help="schedule length (and step cap)")
+    p.add_argument("--psnr", type=float, default=0.0, help="also measure the time to this test PSNR")
+    p.add_argument("--budget", type=float, default=600.0, help="seconds per pipeline for --psnr")
+    p.add_argument("--eval-every", type=float, default=15.0)
+    p.add_argument("--eval-views", type=int, default=5)
+    p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")
     p.add_argument("--out", default="benchmarks/results/train_speed.json")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     bridge.init_warp()
+    if args.threads:
+        torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    root = Path(args.data) if args.data else Path(args.out).with_suffix("") / f"builtin{args.res}"
+    if not args.data and not (root / "transforms_train.json").exists():
+        scenes.builtin_dataset(root, res=args.res, n_train=args.views, overwrite=True)
+    cfg0 = config.TrainConfig()
+    train_views, split = load_views(root, "train", cfg0, device)
+    test_views, _ = load_views(root, "test", cfg0, device)
+    box = scene_box(cfg0, split)
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or "cpu")
+    print(f"device {device} ({name}), data {root} ({train_views.width}x{train_views.height}, "
+          f"{len(train_views)} views), {args.rays} rays x {args.samples} samples, torch threads "
+          f"{torch.get_num_threads()}")
+
     rows = []
-    for name, fn in PIPELINES.items():
-        r = time_pipeline(fn, args, device)
-        r["pipeline"] = name
-        rows.append(r)
-    base = rows[0]["ms_per_step"]
-    device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor() or "cpu"
-    print(f"device {device} ({device_name}), {args.rays} rays x {args.samples} samples, MLP width {args.width}")
-    print(f"{'pipeline':24s} {'ms/step':>9s} {'rays/s':>10s} {'samples/s':>12s} {'speed-up':>9s}")
+    for pipe in args.pipelines:
+        torch.manual_seed(0)
+        row = {"pipeline": pipe, **time_steps(make_trainer(pipe, args, device, train_views, box), args, device)}
+        if args.psnr:
+            row.update(time_to_psnr(make_trainer(pipe, args, device, train_views, box), args, device, test_views))
+        rows.append(row)
+    base = next((r for r in rows if r["pipeline"] == "torch"), rows[0])
+    print(f"\n{'pipeline':12s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} {'vs torch':>9s}"
+          + (f" {'s to ' + str(args.psnr) + ' dB':>12s}" if args.psnr else ""))
     for r in rows:
-        r["speedup_vs_torch"] = base / r["ms_per_step"]
-        print(f"{r['pipeline']:24s} {r['ms_per_step']:9.1f} {r['rays_per_s']:10,.0f} "
-              f"{r['samples_per_s']:12,.0f} {r['speedup_vs_torch']:8.2f}x")
+        r["speedup_vs_torch"] = base["ms_per_step"] / r["ms_per_step"]
+        line = (f"{r['pipeline']:12s} {r['ms_per_step']:9.1f} {r['rays_per_s']:11,.0f} "
+                f"{r['samples_per_s']:12,.0f} {r['speedup_vs_torch']:8.2f}x")
+        if args.psnr:
+            s = r["seconds_to_psnr"]
+            line += f" {('%.1f' % s) if s is not None else 'not reached':>12s}"
+        print(line)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": str(device), "device_name": device_name,
+    out.write_text(json.dumps({"device": str(device), "device_name": name, "argv": sys.argv[1:],
                                "config": vars(args), "results": rows}, indent=2))
     print(f"wrote {out}")
 
