@@ -16,8 +16,9 @@ Energy, over rest points p (points of the stage-1 field, in its coordinates):
   the surface measure a_s is the rest area (Liu & Jacobson's barycentric a_i): equal weights;
 - x_s: where p_s goes, the solution of B(x) = p_s (Newton, warm-started from the last step);
 - n'_s: unit normal of sigma' at x_s. By the chain rule grad sigma'(x) = J^T grad sigma0(B(x)), with
-  J = dB/dx = I + dD/dx, so n'_s = normalize(J(x_s)^T g0(p_s)) with g0 the stage-1 density gradient,
-  computed once: the frozen NeRF is never evaluated during the optimization;
+  J = dB/dx = I + dD/dx, so n'_s = normalize(J(x_s)^T g0(p_s)) with g0 the stage-1 density gradient
+  (central differences at a step of ~1 extraction cell: the autograd gradient of a NeRF is noise at
+  its level set), computed once: the frozen NeRF is never evaluated during the optimization;
 - J_v at volume samples v (the surface samples, points jittered off the surface, and lattice points
   inside the shape), mapped by B^{-1} like the x_s; R(J) its nearest rotation (polar decomposition,
   SVD with the sign fix). By the envelope theorem d/dJ min_R ||J - R||^2 = 2 (J - R(J)), so R is
@@ -146,6 +147,7 @@ class StylizeConfig:
     jitter: float = 0.05  # off-surface ARAP samples: p_s + N(0, jitter^2) (scene units)
     pin: float = 10.0  # weight of |mean D|^2
     fd_step: float = 1e-2  # h of the Jacobian of D
+    normal_step: float = 0.02  # h of the rest normals g0 (scene units; see smoothed_gradients)
     res: int = 128  # lattice of the stage-1 extraction (the rest surface)
     threshold: float | None = None  # level of the rest surface; None: geometry's default
     freqs: int = 3  # D's encoding frequencies
@@ -166,13 +168,28 @@ class RestSamples:
     volume: torch.Tensor  # (V, 3) surface, near-surface and interior points for ARAP
 
 
+@torch.no_grad()
+def smoothed_gradients(sigma_fn, p: torch.Tensor, h: float, chunk: int = 8192) -> torch.Tensor:
+    """(N, 3) central differences g_k = (sigma(p + h e_k) - sigma(p - h e_k)) / 2h: the gradient of
+    the field seen at the scale h. The autograd gradient of a NeRF at its level set is dominated by
+    positional-encoding wiggles (mean |n|_1 = 1.50 on the built-in scene, as isotropic as a sphere)
+    while the extracted mesh, and fd at h = 0.02, give 1.43-1.44."""
+    eye = torch.eye(3, dtype=p.dtype, device=p.device)
+    out = torch.empty_like(p)
+    for a in range(0, p.shape[0], chunk):
+        q = p[a:a + chunk]
+        out[a:a + chunk] = torch.stack([(sigma_fn(q + h * eye[k]) - sigma_fn(q - h * eye[k])) / (2 * h)
+                                        for k in range(3)], -1)
+    return out
+
+
 def rest_samples(base_sigma, box, threshold: float, cfg: StylizeConfig) -> RestSamples:
     """Sample the stage-1 geometry once: surface points on its extracted mesh, their density
     gradients, and ARAP points (jittered surface points and interior lattice nodes)."""
     ext = geometry.extract_mesh(base_sigma, box, threshold, cfg.res)
     surface = torch.as_tensor(metrics.surface_samples(ext.scene_mesh, cfg.pool, seed=cfg.seed),
                               dtype=torch.float32)
-    g = geometry.density_gradients(base_sigma, surface)
+    g = smoothed_gradients(base_sigma, surface, cfg.normal_step)
     norm = g.norm(dim=1, keepdim=True)
     keep = norm[:, 0] > 1e-6
     surface, g = surface[keep], (g / norm.clamp_min(1e-12))[keep]
@@ -214,6 +231,8 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
     gen = torch.Generator().manual_seed(cfg.seed + 1)
     result = StylizeResult(deformed)
     for step in range(cfg.iters):
+        if callback is not None and step % 50 == 0:
+            callback(step, deformed)
         lr = cfg.lr * (0.1 ** (step / max(1, cfg.iters)))
         for group in opt.param_groups:
             group["lr"] = lr
@@ -232,8 +251,6 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
         opt.step()
         if step % 25 == 0 or step == cfg.iters - 1:
             result.history.append([step, float(energy.detach()), float(cube.detach()), float(arap.detach())])
-        if callback is not None and step % 50 == 0:
-            callback(step, deformed)
     if callback is not None:
         callback(cfg.iters, deformed)
     result.seconds = time.perf_counter() - t0
