@@ -52,10 +52,11 @@ class TrainConfig:
                                              "(smooth, for the cubeness term)",
                                      choices=["relu", "softplus"])
     # --- optimization ------------------------------------------------------------------------
-    iters: int = option(4000, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
+    iters: int = option(2000, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
                         flag=("--iters", "--stage1-iters"))
-    rays: int = option(1024, "rays per batch, drawn from all training images", type=cli.positive_int)
-    samples: int = option(48, "stratified samples per ray", type=cli.positive_int)
+    rays: int = option(512, "rays per batch, drawn from all training images", type=cli.positive_int)
+    samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",
+                          type=cli.positive_int)
     sampler: str = option("stratified", "stratified: samples in bins on every ray; occupancy: fixed "
                                         "steps through the cells an occupancy grid marks occupied, "
                                         "with early ray termination", choices=["stratified", "occupancy"])
