@@ -13,7 +13,8 @@ renders of the scene's mesh; then each variant stylizes it and is measured on th
 
 Variants: ``original`` (L_NeRF + lambda L_n on the whole jittered grid, via the trainer; metrics
 along the stage-2 steps), ``original-blur`` (the same with an fd step of 2 cells), ``deform``
-(picawarp.stylize, metrics along its steps), ``cubify`` (Liu & Jacobson at lambda 0.2 on the
+(picawarp.stylize, metrics along its steps), ``surface`` (the direct formulation with the
+cubeness term as an opacity-weighted mean over the rays' expected termination points), ``cubify`` (Liu & Jacobson at lambda 0.2 on the
 stage-1 mesh, and ``cubify-source`` on the source mesh: the bars). Meshes of the CGAL data set
 (bunny00, cow, fandisk, ...) are fetched in the setup (apt-get download libcgal-demo) and cached
 under ~/.cache/picawarp/meshes; nothing is committed.
@@ -38,7 +39,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from picawarp import bridge, cubify, geometry, metrics, scenes, stylize, visualize  # noqa: E402
-from picawarp.render import StratifiedSampler, render_image  # noqa: E402
+from picawarp.render import StratifiedSampler, render_image, render_rays  # noqa: E402
 from picawarp.train import load_views, scene_box  # noqa: E402
 from picawarp.trainer import Trainer, background_color, load_checkpoint, load_field  # noqa: E402
 
@@ -154,9 +155,10 @@ def picture(scene: Scene, field_fn, sigma_fn, path: Path) -> None:
 
 # ---- variants --------------------------------------------------------------------------------
 
-def run_original(scene: Scene, args, fd_cells: float) -> list:
-    """The trainer's stage 2 (L_NeRF + lambda L_n over the whole jittered grid), measured every
-    --eval-every steps."""
+def run_original(scene: Scene, args, fd_cells: float, surface: bool = False) -> list:
+    """The trainer's stage 2 (L_NeRF + lambda L_n over the whole jittered grid, fd step
+    ``fd_cells`` cells), or with ``surface`` :func:`surface_step`; measured every --eval-every
+    steps."""
     cfg = scene.cfg
     cfg.stage2_iters, cfg.pica_weight, cfg.grid = args.stage2_iters, args.pica_weight, args.grid
     cfg.grad_threshold, cfg.grad_mode = "mean", "fd"
@@ -174,10 +176,35 @@ def run_original(scene: Scene, args, fd_cells: float) -> list:
             history.append(scene.measure(trainer.field, trainer.field.sigma, k))
             trainer.field.train()
             print(f"  original step {k}: {short(history[-1])}", flush=True)
-        if k < args.stage2_iters:
+        if k < args.stage2_iters and surface:
+            surface_step(trainer, args.surface_weight)
+        elif k < args.stage2_iters:
             trainer.train_step()
     trainer.field.eval()
     return history, trainer.field, trainer.field.sigma
+
+
+def surface_step(trainer: Trainer, weight: float) -> None:
+    """One step of L_NeRF + weight * sum_r w_r |n(x_r)|_1 / sum_r w_r: n the normalized grad sigma
+    (autograd, double backward) at the expected termination points x_r = o_r + depth_r d_r of the
+    batch's rays, w_r their opacity (the surface measure); rays with opacity < 0.5 left out."""
+    for group in trainer.optimizer.param_groups:
+        group["lr"] = trainer.learning_rate()
+    trainer.optimizer.zero_grad(set_to_none=True)
+    rays, target = trainer._batch()
+    out = render_rays(trainer.field, rays, trainer.sampler, trainer.background, seed=trainer.step)
+    loss = torch.mean((out.color - target) ** 2)
+    keep = out.opacity.detach() > 0.5
+    if keep.any():
+        w = out.opacity.detach()[keep]
+        x = (rays.origins[keep] + out.depth.detach()[keep, None] / w[:, None] * rays.dirs[keep])
+        x = x.detach().requires_grad_(True)
+        (g,) = torch.autograd.grad(trainer.field.sigma(x).sum(), x, create_graph=True)
+        n1 = g.abs().sum(-1) / g.norm(dim=-1).clamp_min(1e-6)
+        loss = loss + weight * (w * n1).sum() / w.sum()
+    loss.backward()
+    trainer.optimizer.step()
+    trainer.step += 1
 
 
 def run_deform(scene: Scene, args) -> list:
@@ -221,7 +248,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=["builtin", "bunny00", "cow", "fandisk"])
     p.add_argument("--variants", nargs="+", default=["original", "deform", "cubify"],
-                   choices=["original", "original-blur", "deform", "cubify"])
+                   choices=["original", "original-blur", "surface", "deform", "cubify"])
     p.add_argument("--runs", type=Path, default=Path.home() / ".cache" / "picawarp" / "stylize_runs")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "stylize_quality.json")
     p.add_argument("--img-dir", type=Path, default=None, help="pictures per scene and variant")
@@ -233,6 +260,7 @@ def parse_args(argv=None):
     p.add_argument("--stage2-iters", type=int, default=200, help="original: stage-2 steps")
     p.add_argument("--pica-weight", type=float, default=1e-3)
     p.add_argument("--grid", type=int, default=32)
+    p.add_argument("--surface-weight", type=float, default=0.05, help="surface: weight of the mean")
     p.add_argument("--deform-iters", type=int, default=300)
     p.add_argument("--deform-lambda", type=float, default=1.0)
     return p.parse_args(argv)
@@ -261,7 +289,8 @@ def main(argv=None):
             if variant == "deform":
                 history, f, s = run_deform(scene, args)
             else:
-                history, f, s = run_original(scene, args, 2.0 if variant == "original-blur" else 0.5)
+                history, f, s = run_original(scene, args, 2.0 if variant == "original-blur" else 0.5,
+                                             surface=variant == "surface")
             entry[variant] = {"history": history, "final": history[-1],
                               "seconds": time.perf_counter() - t0}
             if args.img_dir:

@@ -271,3 +271,74 @@ def load_deformed(path, base: nn.Module) -> DeformedField:
     d.load_state_dict(state["deformation"])
     return DeformedField(base, d).eval()
 
+
+
+# ---- stage 2 entry points ---------------------------------------------------------------------------
+
+def run_stage2(trained, cfg: StylizeConfig = StylizeConfig(), *, threshold: float | None = None,
+               callback=None) -> tuple[DeformedField, dict]:
+    """Stylize a ``trainer.TrainedField`` (its field stays frozen): (DeformedField, summary) with
+    the summary's cubeness and shape metrics of the extracted mesh before and after (scene
+    coordinates, level set at ``threshold``, default geometry's ln 2 / delta)."""
+    if threshold is None:
+        threshold = geometry.default_threshold(trained.box, trained.config.samples)
+    result = stylize(trained.field, trained.box, cfg, threshold=threshold, callback=callback)
+    before = geometry.extract_mesh(trained.field.sigma, trained.box, threshold, cfg.res)
+    after = geometry.extract_mesh(result.field.sigma, trained.box, threshold, cfg.res)
+    summary = {"threshold": threshold, "seconds": result.seconds, "history": result.history,
+               "cubeness_before": before.mesh_cubeness, "cubeness_after": after.mesh_cubeness,
+               **metrics.shape_report(after.scene_mesh, before.scene_mesh)}
+    return result.field, summary
+
+
+def build_parser():
+    from . import cli
+
+    p = cli.ArgumentParser(prog="python -m picawarp.stylize",
+                           description="Cubic stylization of a trained run by a learned deformation "
+                                       "(the original L_NeRF + lambda L_n formulation is "
+                                       "`python -m picawarp.train --init RUN/stage1.pt --stage2-iters N`)",
+                           formatter_class=cli.formatter)
+    p.add_argument("run", help="run folder with stage1.pt (or checkpoint.pt)")
+    p.add_argument("--checkpoint", default=None, help="field to stylize; default RUN/stage1.pt, else RUN/checkpoint.pt")
+    p.add_argument("--lam", type=cli.nonnegative_float, default=StylizeConfig.lam, help="cubeness weight")
+    p.add_argument("--iters", type=cli.positive_int, default=StylizeConfig.iters, help="Adam steps")
+    p.add_argument("--res", type=cli.positive_int, default=StylizeConfig.res, help="extraction lattice")
+    p.add_argument("--overwrite", action="store_true", help="replace RUN/stylized")
+    return p
+
+
+def main(argv=None):
+    import json
+    from pathlib import Path
+
+    from . import bridge, cli, extract
+    from .trainer import load_field
+
+    @cli.main_wrapper
+    def _main(argv):
+        args = build_parser().parse_args(argv)
+        run = Path(args.run)
+        ckpt = Path(args.checkpoint) if args.checkpoint else next(
+            (run / n for n in ("stage1.pt", "checkpoint.pt") if (run / n).exists()), run / "stage1.pt")
+        bridge.init_warp()
+        trained = load_field(ckpt)
+        out = run / "stylized"
+        cli.prepare_output_dir(out, overwrite=args.overwrite, what="stylization")
+        cfg = StylizeConfig(lam=args.lam, iters=args.iters, res=args.res)
+        deformed, summary = run_stage2(trained, cfg)
+        save_deformation(out / "deformation.pt", deformed, cfg, {"checkpoint": str(ckpt.resolve())})
+        norm = extract.run_normalization(run, trained.config)
+        ext = geometry.extract_mesh(deformed.sigma, trained.box, summary["threshold"], cfg.res,
+                                    field_fn=deformed, normalization=norm)
+        geometry.export_mesh(ext.mesh, out / "mesh.ply")
+        (out / "metrics.json").write_text(json.dumps(summary, indent=1, default=float))
+        print(f"cubeness {summary['cubeness_before']:.3f} -> {summary['cubeness_after']:.3f}, "
+              f"Chamfer {summary['chamfer']:.4f}; written to {out}")
+        return 0
+
+    return _main(argv)
+
+
+if __name__ == "__main__":
+    main()
