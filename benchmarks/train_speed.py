@@ -125,7 +125,8 @@ def main(argv=None):
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
-    root = Path(args.data) if args.data else Path(args.out).with_suffix("") / f"builtin{args.res}"
+    cache = Path.home() / ".cache" / "picawarp" / "datasets"
+    root = Path(args.data) if args.data else cache / f"builtin{args.res}_{args.views}"
     if not args.data and not (root / "transforms_train.json").exists():
         scenes.builtin_dataset(root, res=args.res, n_train=args.views, overwrite=True)
     cfg0 = config.TrainConfig()
