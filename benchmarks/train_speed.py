@@ -55,7 +55,7 @@ def make_trainer(name, args, device, train_views, box):
     cls, extra = PIPELINES[name]
     cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=0,
                              device=device.type, max_seconds=args.budget if args.psnr else 0.0,
-                             march_steps=args.march_steps, **extra)
+                             march_steps=args.march_steps, occ_res=args.occ_res, **extra)
     return cls(cfg, train_views, box, device)
 
 
@@ -111,6 +111,7 @@ def main(argv=None):
     p.add_argument("--rays", type=int, default=1024)
     p.add_argument("--samples", type=int, default=64)
     p.add_argument("--march-steps", type=int, default=512)
+    p.add_argument("--occ-res", type=int, default=0, help="occupancy grid resolution (0: the trainer's default)")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--iters", type=int, default=100_000, help="schedule length (and step cap)")
