@@ -79,7 +79,7 @@ def mean_test_psnr(trainer, views, n):
                for i in idx) / len(idx)
 
 
-def time_to_psnr(trainer, args, device, test_views):
+def time_to_psnr(name, trainer, args, device, test_views):
     """Train for the budget; evaluate every eval_every seconds of training (not counting eval)."""
     curve, reached, trained, next_eval = [], None, 0.0, args.eval_every
     while trained < args.budget and trainer.step < args.iters:
@@ -92,7 +92,7 @@ def time_to_psnr(trainer, args, device, test_views):
             next_eval += args.eval_every
             p = mean_test_psnr(trainer, test_views, args.eval_views)
             curve.append([round(trained, 2), trainer.step, round(p, 3)])
-            print(f"  {type(trainer).__name__:12s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",
+            print(f"  {name:12s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",
                   flush=True)
             if reached is None and p >= args.psnr:
                 reached = trained
@@ -144,15 +144,16 @@ def main(argv=None):
         torch.manual_seed(0)
         row = {"pipeline": pipe, **time_steps(make_trainer(pipe, args, device, train_views, box), args, device)}
         if args.psnr:
-            row.update(time_to_psnr(make_trainer(pipe, args, device, train_views, box), args, device, test_views))
+            row.update(time_to_psnr(pipe, make_trainer(pipe, args, device, train_views, box), args, device, test_views))
         rows.append(row)
     base = next((r for r in rows if r["pipeline"] == "torch"), rows[0])
-    print(f"\n{'pipeline':12s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} {'vs torch':>9s}"
+    print(f"\n{'pipeline':12s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} "
+          f"{'vs ' + base['pipeline']:>11s}"
           + (f" {'s to ' + str(args.psnr) + ' dB':>12s}" if args.psnr else ""))
     for r in rows:
-        r["speedup_vs_torch"] = base["ms_per_step"] / r["ms_per_step"]
+        r["speedup_vs_torch"] = base["ms_per_step"] / r["ms_per_step"]  # vs the first if no torch
         line = (f"{r['pipeline']:12s} {r['ms_per_step']:9.1f} {r['rays_per_s']:11,.0f} "
-                f"{r['samples_per_s']:12,.0f} {r['speedup_vs_torch']:8.2f}x")
+                f"{r['samples_per_s']:12,.0f} {r['speedup_vs_torch']:10.2f}x")
         if args.psnr:
             s = r["seconds_to_psnr"]
             line += f" {('%.1f' % s) if s is not None else 'not reached':>12s}"
