@@ -46,6 +46,7 @@ from picawarp.trainer import Trainer, background_color, load_checkpoint, load_fi
 MESH_CACHE = Path.home() / ".cache" / "picawarp" / "meshes"
 CGAL_DATA = "usr/share/doc/libcgal-dev/data.tar.gz"
 PYTHON = sys.executable
+DEFAULT_PICA_WEIGHT = 1e-3
 
 
 # ---- setup: meshes and stage-1 runs -----------------------------------------------------------
@@ -143,7 +144,7 @@ def picture(scene: Scene, field_fn, sigma_fn, path: Path) -> None:
     try:
         mesh = scene.extract(sigma_fn)
         mesh.visual.face_colors = (200, 200, 200, 255)
-        rgba, _ = scenes.render_mesh(mesh, scene.test.c2w[0].numpy(), scene.test.intrinsics[0].numpy(),
+        rgba, _ = scenes.render_mesh(mesh, scene.test.c2w[0].numpy(), 2 * scene.test.intrinsics[0].numpy(),
                                      2 * scene.test.height, 2 * scene.test.width, device="cpu")
         rgba = rgba[0].numpy()
         rgb = rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])
@@ -151,6 +152,15 @@ def picture(scene: Scene, field_fn, sigma_fn, path: Path) -> None:
     except Exception:
         panels.append(np.ones_like(panels[0]))
     visualize.write_png(path, visualize.side_by_side(*panels))
+
+
+def strip(img_dir: Path, name: str) -> None:
+    """img_dir/NAME.png: the scene's pictures stacked (stage 1 first, then the variants by name),
+    each row [render of test view 0 | extracted mesh from that camera]."""
+    import imageio.v3 as iio
+
+    files = sorted(img_dir.glob(f"{name}_*.png"), key=lambda f: (not f.stem.endswith("stage1"), f.stem))
+    iio.imwrite(img_dir / f"{name}.png", np.concatenate([iio.imread(f) for f in files], 0))
 
 
 # ---- variants --------------------------------------------------------------------------------
@@ -208,7 +218,8 @@ def surface_step(trainer: Trainer, weight: float) -> None:
 
 
 def run_deform(scene: Scene, args) -> list:
-    cfg = stylize.StylizeConfig(lam=args.deform_lambda, iters=args.deform_iters, res=args.res)
+    cfg = stylize.StylizeConfig(lam=args.deform_lambda, iters=args.deform_iters, res=args.res,
+                                freqs=args.deform_freqs)
     history = []
 
     def callback(step, deformed):
@@ -226,7 +237,11 @@ def run_deform(scene: Scene, args) -> list:
 
 def run_cubify(scene: Scene, mesh) -> dict:
     """Liu & Jacobson at lambda 0.2 on ``mesh``; its shape metrics against that input mesh."""
-    cleaned = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    cleaned = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # merges duplicates
+    for _ in range(3):  # marching cubes leaves zero-area slivers; merging can make new ones
+        cleaned.update_faces(cleaned.area_faces > 1e-9 * float(np.ptp(cleaned.vertices, 0).max()) ** 2)
+        cleaned.remove_unreferenced_vertices()
+        cleaned.merge_vertices()
     r = cubify.cubify(np.asarray(cleaned.vertices), np.asarray(cleaned.faces), 0.2)
     out = trimesh.Trimesh(r.vertices, r.faces, process=False)
     n, largest = metrics.connected_components(out)
@@ -258,11 +273,13 @@ def parse_args(argv=None):
     p.add_argument("--test-views", type=int, default=5)
     p.add_argument("--eval-every", type=int, default=50)
     p.add_argument("--stage2-iters", type=int, default=200, help="original: stage-2 steps")
-    p.add_argument("--pica-weight", type=float, default=1e-3)
+    p.add_argument("--pica-weight", type=float, default=DEFAULT_PICA_WEIGHT,
+                   help="original/surface: lambda (the trainer's default)")
     p.add_argument("--grid", type=int, default=32)
     p.add_argument("--surface-weight", type=float, default=0.05, help="surface: weight of the mean")
     p.add_argument("--deform-iters", type=int, default=300)
-    p.add_argument("--deform-lambda", type=float, default=1.0)
+    p.add_argument("--deform-lambda", type=float, default=stylize.StylizeConfig.lam)
+    p.add_argument("--deform-freqs", type=int, default=stylize.StylizeConfig.freqs)
     return p.parse_args(argv)
 
 
@@ -291,10 +308,14 @@ def main(argv=None):
             else:
                 history, f, s = run_original(scene, args, 2.0 if variant == "original-blur" else 0.5,
                                              surface=variant == "surface")
+            if variant != "deform" and args.pica_weight != DEFAULT_PICA_WEIGHT:
+                variant = f"{variant} (lambda {args.pica_weight:g})"
             entry[variant] = {"history": history, "final": history[-1],
                               "seconds": time.perf_counter() - t0}
             if args.img_dir:
-                picture(scene, f, s, args.img_dir / f"{name}_{variant}.png")
+                picture(scene, f, s, args.img_dir / f"{name}_{variant.replace(' ', '_')}.png")
+        if args.img_dir:
+            strip(args.img_dir, name)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1, default=float))
     print_table(results)

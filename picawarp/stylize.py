@@ -10,12 +10,16 @@ so density values are only moved, never created or removed: the field cannot vap
 
 Energy, over rest points p (points of the stage-1 field, in its coordinates):
 
-    E = lam * sum_s a_s |n'_s|_1 / sum_s a_s  +  mean_v ||J_v - R(J_v)||_F^2  +  pin |mean_s D(x_s)|^2
+    E = lam * sum_s a_s |R(J_s)^T g0_s / |g0_s| |_1 / sum_s a_s  +  mean_v ||J_v - R(J_v)||_F^2  +  pin |mean_s D(x_s)|^2
 
 - surface samples p_s: uniform by area on the stage-1 level set (the extracted stage-1 mesh), so
   the surface measure a_s is the rest area (Liu & Jacobson's barycentric a_i): equal weights;
 - x_s: where p_s goes, the solution of B(x) = p_s (Newton, warm-started from the last step);
-- n'_s: unit normal of sigma' at x_s. By the chain rule grad sigma'(x) = J^T grad sigma0(B(x)), with
+- the cubeness acts on the normal turned by the local rotation R(J_s), as Liu & Jacobson's
+  |R_i n_i|_1 does, not on the exact normal of sigma' (below): with J itself, an anisotropic
+  stretch (J = diag(1, 1, c), c < 1) flattens every normal's z component at an ARAP cost of only
+  (1 - c)^2, and the optimum inflates the shape (measured: +12-15% test-view opacity on the bunny);
+- the exact normal of sigma' at x_s: by the chain rule grad sigma'(x) = J^T grad sigma0(B(x)), with
   J = dB/dx = I + dD/dx, so n'_s = normalize(J(x_s)^T g0(p_s)) with g0 the stage-1 density gradient
   (central differences at a step of ~1 extraction cell: the autograd gradient of a NeRF is noise at
   its level set), computed once: the frozen NeRF is never evaluated during the optimization;
@@ -116,6 +120,16 @@ def nearest_rotation(J: torch.Tensor) -> torch.Tensor:
     return (U * fix[..., None, :]) @ Vh
 
 
+def polar_rotation(J: torch.Tensor, iters: int = 6) -> torch.Tensor:
+    """The rotation factor of J = R S by Newton's iteration R <- (R + R^{-T}) / 2 from R = J:
+    differentiable everywhere near rotations (the SVD's gradient is not defined at J = I, where
+    the singular values coincide); quadratic convergence, exact for J already orthogonal."""
+    R = J
+    for _ in range(iters):
+        R = 0.5 * (R + torch.linalg.inv(R).transpose(-2, -1))
+    return R
+
+
 def arap_energy(J: torch.Tensor) -> torch.Tensor:
     """mean ||J - R(J)||_F^2; R detached (exact gradient 2 (J - R) by the envelope theorem)."""
     R = nearest_rotation(J.detach())
@@ -148,6 +162,7 @@ class StylizeConfig:
     pin: float = 10.0  # weight of |mean D|^2
     fd_step: float = 1e-2  # h of the Jacobian of D
     normal_step: float = 0.02  # h of the rest normals g0 (scene units; see smoothed_gradients)
+    normals: str = "rotation"  # moved normals: R(J)^T g0 ("rotation") or J^T g0 ("jacobian")
     res: int = 128  # lattice of the stage-1 extraction (the rest surface)
     threshold: float | None = None  # level of the rest surface; None: geometry's default
     freqs: int = 3  # D's encoding frequencies
@@ -165,7 +180,7 @@ class RestSamples:
 
     surface: torch.Tensor  # (S, 3) uniform by area on the stage-1 level set
     gradient: torch.Tensor  # (S, 3) grad sigma0 at those points (unit length)
-    volume: torch.Tensor  # (V, 3) surface, near-surface and interior points for ARAP
+    volume: torch.Tensor  # (V, 3) surface, near-surface, interior and box points for ARAP
 
 
 @torch.no_grad()
@@ -185,7 +200,8 @@ def smoothed_gradients(sigma_fn, p: torch.Tensor, h: float, chunk: int = 8192) -
 
 def rest_samples(base_sigma, box, threshold: float, cfg: StylizeConfig) -> RestSamples:
     """Sample the stage-1 geometry once: surface points on its extracted mesh, their density
-    gradients, and ARAP points (jittered surface points and interior lattice nodes)."""
+    gradients, and ARAP points (jittered surface points, interior lattice nodes, and uniform
+    points of the box: without them D folds freely in empty space, copying floaters)."""
     ext = geometry.extract_mesh(base_sigma, box, threshold, cfg.res)
     surface = torch.as_tensor(metrics.surface_samples(ext.scene_mesh, cfg.pool, seed=cfg.seed),
                               dtype=torch.float32)
@@ -197,13 +213,18 @@ def rest_samples(base_sigma, box, threshold: float, cfg: StylizeConfig) -> RestS
     near = surface + cfg.jitter * torch.randn(surface.shape, generator=gen)
     lattice = geometry.density_lattice(base_sigma, box, 48)
     inside = geometry.lattice_points(box, 48, 0, 48 ** 3)[lattice.reshape(-1) > threshold]
-    volume = torch.cat([surface, near, inside])
+    lo, hi = (torch.tensor(c, dtype=torch.float32) for c in box)
+    uniform = lo + (hi - lo) * torch.rand((cfg.pool // 4, 3), generator=gen)
+    volume = torch.cat([surface, near, inside, uniform])
     return RestSamples(surface, g, volume)
 
 
-def surface_cubeness(J: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
-    """(S,) |n'|_1 with n' = normalize(J^T g0): the deformed field's unit normal."""
-    n = torch.einsum("nik,ni->nk", J, g0)
+def surface_cubeness(J: torch.Tensor, g0: torch.Tensor, normals: str = "rotation") -> torch.Tensor:
+    """(S,) |n'|_1 of the moved normals: n' = normalize(R(J)^T g0) (``rotation``, Liu & Jacobson's
+    R_i n_i) or normalize(J^T g0) (``jacobian``: the deformed field's exact normal, which an
+    anisotropic stretch also makes axis-aligned: it inflates the shape, see docs/stylization.md)."""
+    M = polar_rotation(J) if normals == "rotation" else J
+    n = torch.einsum("nik,ni->nk", M, g0)
     return n.abs().sum(-1) / n.norm(dim=-1).clamp_min(1e-12)
 
 
@@ -242,7 +263,7 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
         x_volume[vi] = inverse_warp(deformation, rest.volume[vi], x_volume[vi])
         Js = warp_jacobian(deformation, x_surface[si], cfg.fd_step)
         Jv = warp_jacobian(deformation, x_volume[vi], cfg.fd_step)
-        cube = surface_cubeness(Js, rest.gradient[si]).mean()
+        cube = surface_cubeness(Js, rest.gradient[si], cfg.normals).mean()
         arap = arap_energy(torch.cat([Js, Jv]))
         pin = deformation(x_surface[si]).mean(0).pow(2).sum()
         energy = cfg.lam * cube + arap + cfg.pin * pin
