@@ -90,3 +90,12 @@ def test_sphere_becomes_cubic_and_keeps_its_volume():
     assert metrics.mesh_cubeness(after) < 1.25
     assert 0.8 < metrics.volume_ratio(after, before) < 1.2
     assert metrics.connected_components(after)[0] == 1
+
+
+def test_polar_rotation_matches_svd_and_has_a_gradient_at_identity():
+    gen = torch.Generator().manual_seed(2)
+    J = (torch.eye(3) + 0.2 * torch.randn(50, 3, 3, generator=gen)).double()
+    assert torch.allclose(stylize.polar_rotation(J), stylize.nearest_rotation(J), atol=1e-9)
+    I = torch.eye(3, dtype=torch.float64).expand(4, 3, 3).clone().requires_grad_(True)
+    stylize.polar_rotation(I).sum().backward()
+    assert torch.isfinite(I.grad).all()
