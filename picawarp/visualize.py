@@ -60,23 +60,20 @@ def write_gif(path, frames, fps: int = 12) -> None:
                     extension=".gif", duration=1000 / fps, loop=0)
 
 
-def orbit_cameras(c2w: torch.Tensor, n_frames: int, up=(0.0, 0.0, 1.0)) -> torch.Tensor:
-    """Camera-to-world matrices on a circle around the origin at the cameras' mean radius and
-    elevation, looking at the origin (a turntable about +Z, Blender's up)."""
+def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:
+    """Camera-to-world matrices on a circle about +Z (Blender's up) at the cameras' mean radius
+    and elevation (clamped to 10-60 degrees above the horizon), looking at the origin."""
+    from .scenes import look_at
+
     eyes = c2w[:, :3, 3].double()
-    radius = eyes.norm(dim=-1).mean()
-    elevation = torch.asin((eyes[:, 2] / eyes.norm(dim=-1)).clamp(-1, 1)).mean()
-    elevation = elevation.clamp(math.radians(10), math.radians(60)) if elevation > 0 else elevation
-    out = torch.zeros(n_frames, 4, 4, dtype=torch.float64)
-    upv = torch.tensor(up, dtype=torch.float64)
+    radius = eyes.norm(dim=-1).mean().item()
+    elevation = torch.asin((eyes[:, 2] / eyes.norm(dim=-1)).clamp(-1, 1)).mean().item()
+    if elevation > 0:
+        elevation = min(max(elevation, math.radians(10)), math.radians(60))
+    frames = []
     for k in range(n_frames):
         phi = 2 * math.pi * k / n_frames
-        eye = radius * torch.stack([torch.cos(elevation) * math.cos(phi),
-                                    torch.cos(elevation) * math.sin(phi), torch.sin(elevation)])
-        fwd = -eye / eye.norm()
-        right = torch.linalg.cross(fwd, upv)
-        right = right / right.norm()
-        true_up = torch.linalg.cross(right, fwd)
-        out[k] = torch.eye(4, dtype=torch.float64)
-        out[k, :3, 0], out[k, :3, 1], out[k, :3, 2], out[k, :3, 3] = right, true_up, -fwd, eye
-    return out.to(c2w.dtype)
+        eye = radius * np.array([math.cos(elevation) * math.cos(phi),
+                                 math.cos(elevation) * math.sin(phi), math.sin(elevation)])
+        frames.append(look_at(eye))
+    return torch.as_tensor(np.stack(frames), dtype=c2w.dtype)
