@@ -6,7 +6,9 @@
 Per scene: a stage-1 NeRF is trained ONCE (cached in --runs/SCENE, reused by every variant) on
 renders of the scene's mesh; then each variant stylizes it and is measured on the same metrics:
 
-- cubeness of the extracted mesh (level set at geometry's default threshold, --res lattice);
+- cubeness of the extracted mesh (level set at geometry's default threshold, --res lattice),
+  and of that mesh after 20 Taubin smoothing steps (``cubeness_smooth``: the shape's cubeness
+  without facet-scale staircases and NeRF bumps, which lower or raise the raw one);
 - Chamfer / Hausdorff to the stage-1 mesh (reference-diagonal units), volume ratio;
 - connected components, largest component's area share, watertight;
 - mean test-view opacity relative to stage 1, and test PSNR (against the ground-truth renders).
@@ -118,7 +120,8 @@ class Scene:
 
     def measure_mesh(self, mesh) -> dict:
         n, largest = metrics.connected_components(mesh)
-        return {"cubeness": metrics.mesh_cubeness(mesh),
+        smooth = trimesh.smoothing.filter_taubin(mesh.copy(), iterations=20)
+        return {"cubeness": metrics.mesh_cubeness(mesh), "cubeness_smooth": metrics.mesh_cubeness(smooth),
                 "chamfer": metrics.chamfer_distance(mesh, self.stage1_mesh),
                 "hausdorff": metrics.hausdorff_distance(mesh, self.stage1_mesh),
                 "volume_ratio": metrics.volume_ratio(mesh, self.stage1_mesh),
@@ -219,7 +222,8 @@ def surface_step(trainer: Trainer, weight: float) -> None:
 
 def run_deform(scene: Scene, args) -> list:
     cfg = stylize.StylizeConfig(lam=args.deform_lambda, iters=args.deform_iters, res=args.res,
-                                freqs=args.deform_freqs)
+                                freqs=args.deform_freqs, normal_step=args.deform_normal_step,
+                                normals=args.deform_normals)
     history = []
 
     def callback(step, deformed):
@@ -280,6 +284,10 @@ def parse_args(argv=None):
     p.add_argument("--deform-iters", type=int, default=300)
     p.add_argument("--deform-lambda", type=float, default=stylize.StylizeConfig.lam)
     p.add_argument("--deform-freqs", type=int, default=stylize.StylizeConfig.freqs)
+    p.add_argument("--deform-normal-step", type=float, default=stylize.StylizeConfig.normal_step)
+    p.add_argument("--deform-normals", choices=["rotation", "jacobian"],
+                   default=stylize.StylizeConfig.normals)
+    p.add_argument("--tag", default="", help="appended to the variants' names in the JSON")
     return p.parse_args(argv)
 
 
@@ -310,6 +318,7 @@ def main(argv=None):
                                              surface=variant == "surface")
             if variant != "deform" and args.pica_weight != DEFAULT_PICA_WEIGHT:
                 variant = f"{variant} (lambda {args.pica_weight:g})"
+            variant += args.tag
             entry[variant] = {"history": history, "final": history[-1],
                               "seconds": time.perf_counter() - t0}
             if args.img_dir:
@@ -322,7 +331,7 @@ def main(argv=None):
 
 
 def print_table(results: dict) -> None:
-    cols = ("cubeness", "chamfer", "hausdorff", "volume_ratio", "components", "largest_area",
+    cols = ("cubeness", "cubeness_smooth", "chamfer", "hausdorff", "volume_ratio", "components", "largest_area",
             "opacity_ratio", "psnr")
     print("| scene | variant | " + " | ".join(cols) + " |")
     print("|---" * (len(cols) + 2) + "|")
