@@ -77,9 +77,10 @@ class DeformedField(nn.Module):
     """sigma'(x) = sigma0(x + D(x)), rgb'(x, d) = rgb0(x + D(x), d): a field callable for
     ``render.render_rays`` / ``render_image`` and ``geometry.extract_mesh`` (``.sigma``)."""
 
-    def __init__(self, base: nn.Module, deformation: Deformation):
+    def __init__(self, base: nn.Module, deformation: Deformation, box=None):
         super().__init__()
         self.base, self.deformation = base, deformation
+        self.box = None if box is None else torch.tensor(box, dtype=torch.float32).reshape(2, 3)
         for p in self.base.parameters():
             p.requires_grad_(False)
 
@@ -87,11 +88,22 @@ class DeformedField(nn.Module):
         """B(x) = x + D(x): where the deformed point x takes its density and colour from."""
         return x + self.deformation(x)
 
+    def _inside(self, b: torch.Tensor) -> torch.Tensor:
+        """1 where B(x) lies in the scene box (the stage-1 field was never trained outside it:
+        the renderer saw no density there), else 0; all ones without a box."""
+        if self.box is None:
+            return torch.ones_like(b[..., 0])
+        lo, hi = self.box.to(b)
+        return ((b >= lo) & (b <= hi)).all(-1).to(b.dtype)
+
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
-        return self.base.sigma(self.warp(x))
+        b = self.warp(x)
+        return self.base.sigma(b) * self._inside(b)
 
     def forward(self, x: torch.Tensor, d: torch.Tensor):
-        return self.base(self.warp(x), d)
+        b = self.warp(x)
+        sigma, rgb = self.base(b, d)
+        return sigma * self._inside(b), rgb
 
 
 # ---- Jacobians, rotations, inverse map -----------------------------------------------------------
@@ -245,7 +257,7 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
     torch.manual_seed(cfg.seed)
     scale = float(np.abs(np.asarray(box, dtype=np.float64)).max())
     deformation = Deformation(cfg.freqs, cfg.width, cfg.depth, scale)
-    deformed = DeformedField(base, deformation)
+    deformed = DeformedField(base, deformation, box)
     rest = samples or rest_samples(base.sigma, box, threshold, cfg)
     x_surface, x_volume = rest.surface.clone(), rest.volume.clone()  # B^{-1}(p), warm starts
     opt = torch.optim.Adam(deformation.parameters(), lr=cfg.lr)
@@ -282,6 +294,7 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
 
 def save_deformation(path, deformed: DeformedField, cfg: StylizeConfig, extra: dict | None = None):
     torch.save({"deformation": deformed.deformation.state_dict(),
+                "box": None if deformed.box is None else deformed.box.tolist(),
                 "deformation_config": deformed.deformation.config(), "stylize_config": cfg.to_dict(),
                 **(extra or {})}, path)
 
@@ -290,7 +303,7 @@ def load_deformed(path, base: nn.Module) -> DeformedField:
     state = torch.load(path, map_location="cpu", weights_only=False)
     d = Deformation(**state["deformation_config"])
     d.load_state_dict(state["deformation"])
-    return DeformedField(base, d).eval()
+    return DeformedField(base, d, state.get("box")).eval()
 
 
 
