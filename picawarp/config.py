@@ -80,11 +80,20 @@ class TrainConfig:
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
     # --- stage 2: cubic stylization (L_NeRF + lambda L_n) ---------------------------------
-    stage2_iters: int = option(0, "steps of stage 2, after stage 1: L_NeRF + lambda L_n (0: none)",
+    stage2_iters: int = option(0, "steps of stage 2, after stage 1 (0: none)",
                                type=cli.nonnegative_int)
+    stage2_method: str = option("deform", "deform: freeze the stage-1 field and learn a deformation "
+                                          "x -> x + D(x) (cubeness of the rotated surface normals + "
+                                          "ARAP on its Jacobian; docs/stylization.md); original: "
+                                          "PicaNeRF's L_NeRF + lambda L_n on the field itself",
+                                choices=["deform", "original"])
+    stylize_lambda: float = option(1.0, "deform: weight of the cubeness term against ARAP",
+                                   type=cli.nonnegative_float)
+    stylize_res: int = option(128, "deform: lattice of the stage-1 surface extraction",
+                              type=cli.positive_int)
     init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "
                              "options are used; stage 1 is skipped)", type=str, metavar="CKPT")
-    pica_weight: float = option(1e-3, "lambda, the weight of the cubeness term L_n",
+    pica_weight: float = option(1e-3, "original: lambda, the weight of the cubeness term L_n",
                                 type=cli.nonnegative_float)
     grid: int = option(64, "G: cells per axis of the cubeness grid", type=cli.positive_int)
     grid_width: float = option(0.0, "W: the cubeness grid covers [-W/2, W/2]^3 (0: the scene "

@@ -144,7 +144,9 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
             end_stage(trainer, "stage1", test_views, cfg)
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
-    if trainer.stage == 2:
+    if trainer.stage == 2 and cfg.stage2_method == "deform":
+        deform_stage(trainer, run)
+    elif trainer.stage == 2:
         optimize(trainer, run)
         trainer.save(run / CHECKPOINT)
 
@@ -173,6 +175,25 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
         report.write_report(run, run / STAGE1_CHECKPOINT, run / CHECKPOINT, device=str(device),
                             overwrite=True)
     return metrics
+
+
+def deform_stage(trainer: Trainer, run: Path) -> None:
+    """Stage 2 by deformation: the stage-1 field stays frozen; RUN/checkpoint.pt gains D."""
+    bar = tqdm(total=trainer.cfg.stage2_iters, desc="stage 2 (deform)", dynamic_ncols=True, disable=None)
+
+    def progress(step, _deformed):
+        bar.update(step - bar.n)
+
+    try:
+        summary = trainer.stylize_by_deformation(progress)
+    finally:
+        bar.close()
+    history = summary.pop("history", None)
+    trainer.stage_metrics["stage2_method"] = "deform"
+    trainer.stage_metrics["deform"] = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
+    if history is not None:
+        trainer.stage_metrics["deform_history"] = history
+    trainer.save(run / CHECKPOINT)
 
 
 def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig, psnrs=None):

@@ -15,6 +15,7 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
+from .stylize import Deformation, DeformedField, StylizeConfig, run_stage2
 from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
 
 class NonFiniteLoss(RuntimeError):
@@ -93,6 +94,7 @@ class Trainer:
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
+        self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
@@ -208,7 +210,13 @@ class Trainer:
                 "samples_seen": self.samples_seen, "rays_seen": self.rays_seen,
                 "n_rays": self.n_rays, "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
-                "occupancy": self.grid.state_dict() if self.grid is not None else None}
+                "occupancy": self.grid.state_dict() if self.grid is not None else None,
+                **(self._deformation_state() if self.deformation is not None else {})}
+
+    def _deformation_state(self) -> dict:
+        d = self.deformation
+        return {"deformation": d.deformation.state_dict(), "deformation_config": d.deformation.config(),
+                "stylize_config": self.stylize_config.to_dict()}
 
     def save(self, path: Path) -> None:
         with cli.atomic_path(path) as tmp:
@@ -232,14 +240,31 @@ class Trainer:
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
+        """Render a view of the field (the deformed one after a deform stage 2)."""
         c2w = views.c2w[i] if c2w is None else c2w
-        self.field.eval()
+        field = self.field if self.deformation is None else self.deformation
+        # the occupancy grid knows the stage-1 shape only: a deformed field is sampled in bins
+        sampler = self.sampler if self.deformation is None else StratifiedSampler(self.cfg.samples)
+        field.eval()
         try:
-            return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
-                                views.height, views.width, self.box, self.sampler,
+            return render_image(field, c2w, views.intrinsics[0 if i is None else i],
+                                views.height, views.width, self.box, sampler,
                                 self.background, device=self.device)
         finally:
             self.field.train()
+
+    def trained_field(self) -> "TrainedField":
+        return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step)
+
+    def stylize_by_deformation(self, progress=None) -> dict:
+        """Stage 2 of the deform method: learn x -> x + D(x) on the frozen field; its summary."""
+        scfg = StylizeConfig(lam=self.cfg.stylize_lambda, iters=max(1, self.cfg.stage2_iters),
+                             res=self.cfg.stylize_res, seed=self.cfg.seed)
+        self.field.eval()
+        self.deformation, summary = run_stage2(self.trained_field(), scfg, callback=progress)
+        self.stylize_config = scfg
+        self.step = self.stage_start + scfg.iters
+        return summary
 
 
 def load_checkpoint(path: Path) -> dict:
@@ -255,7 +280,7 @@ def load_checkpoint(path: Path) -> dict:
 class TrainedField:
     """A trained field with what is needed to use it: its scene box and its run's configuration."""
 
-    field: RadianceField
+    field: RadianceField  # or a DeformedField (same calls: .sigma(x), field(x, d))
     box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
     config: TrainConfig
     step: int
@@ -268,6 +293,10 @@ def load_field(path, device="cpu") -> TrainedField:
         raise cli.UserError(f"{path} is not a picawarp checkpoint (no field in it)")
     field = RadianceField(FieldConfig(**state["field_config"]))
     field.load_state_dict(state["field"])
-    field.to(device).eval()
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
+    if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
+        deformation = Deformation(**state["deformation_config"])
+        deformation.load_state_dict(state["deformation"])
+        field = DeformedField(field, deformation, box)
+    field.to(device).eval()
     return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))

@@ -32,6 +32,7 @@ def tiny_run(tmp_path_factory, one_torch_thread):
     """A two-stage built-in-scene run: stage1.pt (40 steps) and checkpoint.pt (40 + 20 of L_n)."""
     run = tmp_path_factory.mktemp("report") / "run"
     train.main(["--out", str(run), "--iters", "40", "--stage2-iters", "20", "--grid", "8",
+                "--stage2-method", "original",
                 "--pica-weight", "1e-2", "--report", "no", *TINY])
     return run
 

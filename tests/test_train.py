@@ -86,6 +86,7 @@ def test_missing_transforms_is_a_one_line_error(tmp_path):
 def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
+                "--stage2-method", "original",
                 "--grid", "12", "--pica-weight", "0.05", "--density-activation", "softplus",
                 "--test-views", "1", "--report", "no", *TINY])
     m = json.loads((out / "metrics.json").read_text())
@@ -97,6 +98,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     # --init starts a new stage-2 run from the stage-1 checkpoint
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
+                "--stage2-method", "original",
                 "--grid", "8", "--test-views", "1", "--turntable-frames", "0"])
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["iterations"] == 125 and m2["config"]["width"] == 64
@@ -109,3 +111,20 @@ def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
     r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *bad)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert bad[0] in r.stderr
+
+
+def test_deform_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path):
+    """The default stage 2 freezes the stage-1 field and learns x -> x + D(x)."""
+    from picawarp.stylize import DeformedField
+    from picawarp.trainer import load_field
+
+    out = tmp_path / "run"
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", "--stage2-iters", "20",
+                "--stylize-res", "32", "--test-views", "1", "--report", "no", *TINY])
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["stages"]["stage2_method"] == "deform" and "cubeness_after" in m["stages"]["deform"]
+    before = torch.load(out / "stage1.pt", weights_only=False)
+    after = load_field(out / "checkpoint.pt")
+    assert isinstance(after.field, DeformedField)
+    for k, v in before["field"].items():  # the stage-1 field itself is untouched
+        assert torch.equal(after.field.base.state_dict()[k], v)
