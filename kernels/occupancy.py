@@ -7,9 +7,9 @@ dt, the first sample at near + u dt (u ~ U[0, 1) per ray, seeded: stratified acr
     t_k = near + (u + k) dt,   k = 0, 1, ...  while t_k < far
     a sample is emitted at t_k iff occupied[cell(o + t_k d)];   its interval is delta_k = dt
 
-(t_k is the midpoint of [t_k - dt/2, t_k + dt/2]). Marching is done twice with the same t_k:
-``march_count`` counts a ray's samples, a prefix sum gives its offset, ``march_emit`` writes
-them packed (ray r owns offsets[r]:offsets[r+1]), as compositing expects.
+(t_k is the midpoint of [t_k - dt/2, t_k + dt/2]). ``march`` runs twice with the same t_k: it
+first counts each ray's samples, a prefix sum gives the offsets, then it writes them packed
+(ray r owns offsets[r]:offsets[r+1]), as compositing expects.
 
 ``early_stop_mask`` keeps, per ray, the samples in front of the point where transmittance
 T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold: the rest contribute < threshold.
@@ -48,7 +48,7 @@ def first_sample(seed: int, ray: int, near: float, dt: float, jitter: int) -> fl
 
 
 @wp.kernel
-def march_count(
+def march(
     origins: wp.array(dtype=wp.vec3),
     dirs: wp.array(dtype=wp.vec3),
     near: wp.array(dtype=float),
@@ -60,37 +60,10 @@ def march_count(
     dt: float,
     seed: int,
     jitter: int,
-    counts: wp.array(dtype=wp.int32),  # out (R,)
-):
-    r = wp.tid()
-    o = origins[r]
-    d = dirs[r]
-    t = first_sample(seed, r, near[r], dt, jitter)
-    n = int(0)
-    while t < far[r]:
-        c = cell_index(o + t * d, lo, inv_cell, res)
-        if c >= 0:
-            if occupied[c] != wp.uint8(0):
-                n += 1
-        t += dt
-    counts[r] = n
-
-
-@wp.kernel
-def march_emit(
-    origins: wp.array(dtype=wp.vec3),
-    dirs: wp.array(dtype=wp.vec3),
-    near: wp.array(dtype=float),
-    far: wp.array(dtype=float),
-    occupied: wp.array(dtype=wp.uint8),
-    lo: wp.vec3,
-    inv_cell: wp.vec3,
-    res: wp.vec3i,
-    dt: float,
-    seed: int,
-    jitter: int,
-    offsets: wp.array(dtype=wp.int32),  # (R + 1,) from march_count's prefix sum
-    t_out: wp.array(dtype=float),  # out (S,)
+    emit: int,  # 0: count each ray's samples into counts; 1: write them from offsets[r] on
+    counts: wp.array(dtype=wp.int32),  # out (R,) when counting
+    offsets: wp.array(dtype=wp.int32),  # (R + 1,), the counts' prefix sum, when emitting
+    t_out: wp.array(dtype=float),  # out (S,) when emitting
     delta_out: wp.array(dtype=float),  # out (S,)
     ray_ids: wp.array(dtype=wp.int32),  # out (S,)
 ):
@@ -98,17 +71,21 @@ def march_emit(
     o = origins[r]
     d = dirs[r]
     t = first_sample(seed, r, near[r], dt, jitter)
-    i = offsets[r]
-    end = offsets[r + 1]
-    while t < far[r] and i < end:
+    i = int(0)
+    if emit != 0:
+        i = offsets[r]
+    while t < far[r]:
         c = cell_index(o + t * d, lo, inv_cell, res)
         if c >= 0:
             if occupied[c] != wp.uint8(0):
-                t_out[i] = t
-                delta_out[i] = dt
-                ray_ids[i] = r
+                if emit != 0:
+                    t_out[i] = t
+                    delta_out[i] = dt
+                    ray_ids[i] = r
                 i += 1
         t += dt
+    if emit == 0:
+        counts[r] = i
 
 
 @wp.kernel

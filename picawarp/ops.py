@@ -121,19 +121,23 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
     inv_cell = wp.vec3(*[1.0 / c for c in cell])
     res_v = wp.vec3i(*[int(r) for r in res])
     occ = view(occupied.to(torch.uint8))
-    common = [view(rays.origins, wp.vec3), view(rays.dirs, wp.vec3), view(rays.near), view(rays.far), occ, lo_v, inv_cell, res_v, float(step_size),
+    common = [view(rays.origins, wp.vec3), view(rays.dirs, wp.vec3), view(rays.near),
+              view(rays.far), occ, lo_v, inv_cell, res_v, float(step_size),
               int(seed) & 0x7FFFFFFF, int(bool(jitter))]
-    counts = torch.empty(n, device=like.device, dtype=torch.int32)
-    bridge.launch(occupancy_kernels.march_count, n, common + [view(counts)], like)
-    offsets = torch.zeros(n + 1, device=like.device, dtype=torch.int32)
+    kw = dict(device=like.device)
+    counts = torch.empty(n, dtype=torch.int32, **kw)
+    offsets = torch.zeros(n + 1, dtype=torch.int32, **kw)
+    none_f, none_i = torch.empty(0, dtype=like.dtype, **kw), torch.empty(0, dtype=torch.int32, **kw)
+    bridge.launch(occupancy_kernels.march, n, common + [0, view(counts), view(offsets), view(none_f),
+                                                       view(none_f), view(none_i)], like)
     offsets[1:] = torch.cumsum(counts, 0)
     total = int(offsets[-1])
-    t = torch.empty(total, device=like.device, dtype=like.dtype)
-    delta = torch.empty(total, device=like.device, dtype=like.dtype)
-    ray_ids = torch.empty(total, device=like.device, dtype=torch.int32)
+    t = torch.empty(total, dtype=like.dtype, **kw)
+    delta = torch.empty(total, dtype=like.dtype, **kw)
+    ray_ids = torch.empty(total, dtype=torch.int32, **kw)
     if total:
-        bridge.launch(occupancy_kernels.march_emit, n,
-                      common + [view(offsets), view(t), view(delta), view(ray_ids)], like)
+        bridge.launch(occupancy_kernels.march, n, common + [1, view(counts), view(offsets), view(t),
+                                                           view(delta), view(ray_ids)], like)
     rid = ray_ids.long()
     positions = rays.origins[rid] + t[:, None] * rays.dirs[rid]
     return Samples(t, delta, positions, rays.dirs[rid], offsets, ray_ids)
