@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+import warp as wp
 
 from picawarp import ops
 from picawarp.occupancy import OccupancyConfig, OccupancyGrid
@@ -21,6 +22,13 @@ def random_rays(gen, n):
     far = torch.maximum(t0, t1).amin(-1)
     hit = far > near
     return ops.Rays(o, d, torch.where(hit, near, 0), torch.where(hit, far, 0), hit)
+
+
+@wp.kernel
+def _ray_offsets(seed: int, u: wp.array(dtype=float)):
+    """The per-ray offset u the marcher draws: Warp's counter RNG at (seed, ray)."""
+    r = wp.tid()
+    u[r] = wp.randf(wp.rand_init(seed, r))
 
 
 def brute_force_march(rays, occupied, dt, u):
@@ -49,12 +57,10 @@ def test_marching_emits_exactly_the_brute_force_samples(rng, jitter):
     occupied = (torch.rand(RES[0] * RES[1] * RES[2], generator=rng) < 0.4).to(torch.uint8)
     dt = 0.037
     s = ops.march_rays(rays, occupied, LO.tolist(), HI.tolist(), RES, dt, seed=7, jitter=jitter)
-    if jitter:  # recover each ray's offset u from its first sample; it must be in [0, 1)
-        u = torch.full((len(rays),), 0.5)
-        for r in range(len(rays)):
-            a, b = int(s.offsets[r]), int(s.offsets[r + 1])
-            if b > a:
-                u[r] = ((s.t[a] - rays.near[r]) / dt) % 1.0
+    if jitter:  # the offsets come from the RNG (not under test); the marching must use them
+        u_wp = wp.zeros(len(rays), dtype=float, device="cpu")
+        wp.launch(_ray_offsets, dim=len(rays), inputs=[7, u_wp], device="cpu")
+        u = torch.from_numpy(u_wp.numpy())
         assert torch.all((u >= 0) & (u < 1)) and u.std() > 0.1
     else:
         u = torch.full((len(rays),), 0.5)
