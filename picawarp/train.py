@@ -145,7 +145,8 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
     if trainer.stage == 2 and cfg.stage2_method == "deform":
-        deform_stage(trainer, run)
+        if trainer.deformation is None:  # (a resumed run may have finished it already)
+            deform_stage(trainer, run)
     elif trainer.stage == 2:
         optimize(trainer, run)
         trainer.save(run / CHECKPOINT)

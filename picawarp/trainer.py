@@ -237,6 +237,12 @@ class Trainer:
         self.n_rays = int(state.get("n_rays", self.cfg.rays))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
+        if "deformation" in state:  # a finished deform stage 2
+            deformation = Deformation(**state["deformation_config"])
+            deformation.load_state_dict(state["deformation"])
+            box = tuple(map(tuple, self.box.tolist()))
+            self.deformation = DeformedField(self.field, deformation.to(self.device), box)
+            self.stylize_config = StylizeConfig(**state["stylize_config"])
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
