@@ -292,18 +292,26 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
 
 # ---- checkpoints ----------------------------------------------------------------------------------
 
+def deformation_state(deformed: DeformedField, cfg: StylizeConfig) -> dict:
+    """What a checkpoint needs of a stylization (a deformation file, or the trainer's checkpoint)."""
+    return {"deformation": deformed.deformation.state_dict(),
+            "box": None if deformed.box is None else deformed.box.tolist(),
+            "deformation_config": deformed.deformation.config(), "stylize_config": cfg.to_dict()}
+
+
+def deformed_from_state(state: dict, base: nn.Module) -> DeformedField:
+    """``base`` seen through the deformation that ``state`` (see :func:`deformation_state`) holds."""
+    d = Deformation(**state["deformation_config"])
+    d.load_state_dict(state["deformation"])
+    return DeformedField(base, d, state.get("box"))
+
+
 def save_deformation(path, deformed: DeformedField, cfg: StylizeConfig, extra: dict | None = None):
-    torch.save({"deformation": deformed.deformation.state_dict(),
-                "box": None if deformed.box is None else deformed.box.tolist(),
-                "deformation_config": deformed.deformation.config(), "stylize_config": cfg.to_dict(),
-                **(extra or {})}, path)
+    torch.save({**deformation_state(deformed, cfg), **(extra or {})}, path)
 
 
 def load_deformed(path, base: nn.Module) -> DeformedField:
-    state = torch.load(path, map_location="cpu", weights_only=False)
-    d = Deformation(**state["deformation_config"])
-    d.load_state_dict(state["deformation"])
-    return DeformedField(base, d, state.get("box")).eval()
+    return deformed_from_state(torch.load(path, map_location="cpu", weights_only=False), base).eval()
 
 
 

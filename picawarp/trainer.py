@@ -15,7 +15,7 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
-from .stylize import Deformation, DeformedField, StylizeConfig, run_stage2
+from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
 from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
 
 class NonFiniteLoss(RuntimeError):
@@ -203,20 +203,17 @@ class Trainer:
 
     # ---- checkpoints --------------------------------------------------------------------
     def state(self) -> dict:
-        return {"config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
+        stylization = (deformation_state(self.deformation, self.stylize_config)
+                       if self.deformation is not None else {})
+        return {**stylization,  # first: the trainer's own "box" below is the one that counts
+                "config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
                 "field_config": self.field.config.to_dict(),
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
                 "samples_seen": self.samples_seen, "rays_seen": self.rays_seen,
                 "n_rays": self.n_rays, "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
-                "occupancy": self.grid.state_dict() if self.grid is not None else None,
-                **(self._deformation_state() if self.deformation is not None else {})}
-
-    def _deformation_state(self) -> dict:
-        d = self.deformation
-        return {"deformation": d.deformation.state_dict(), "deformation_config": d.deformation.config(),
-                "stylize_config": self.stylize_config.to_dict()}
+                "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
     def save(self, path: Path) -> None:
         with cli.atomic_path(path) as tmp:
@@ -238,10 +235,7 @@ class Trainer:
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
         if "deformation" in state:  # a finished deform stage 2
-            deformation = Deformation(**state["deformation_config"])
-            deformation.load_state_dict(state["deformation"])
-            box = tuple(map(tuple, self.box.tolist()))
-            self.deformation = DeformedField(self.field, deformation.to(self.device), box)
+            self.deformation = deformed_from_state(state, self.field).to(self.device)
             self.stylize_config = StylizeConfig(**state["stylize_config"])
 
     # ---- evaluation ---------------------------------------------------------------------
@@ -301,8 +295,6 @@ def load_field(path, device="cpu") -> TrainedField:
     field.load_state_dict(state["field"])
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
     if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
-        deformation = Deformation(**state["deformation_config"])
-        deformation.load_state_dict(state["deformation"])
-        field = DeformedField(field, deformation, box)
+        field = deformed_from_state(state, field)
     field.to(device).eval()
     return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))
