@@ -41,9 +41,6 @@ class OccupancyGrid:
         self.step_size = float(step_size)
         self.occupancy = torch.zeros(self.n_cells, device=self.device)
         self.occupied = torch.ones(self.n_cells, dtype=torch.uint8, device=self.device)  # all, until learnt
-        idx = torch.arange(self.n_cells, device=self.device)
-        r = c.resolution
-        self._cell_ijk = torch.stack([idx // (r * r), (idx // r) % r, idx % r], -1)  # x-major
 
     @property
     def cell_size(self) -> torch.Tensor:
@@ -51,8 +48,10 @@ class OccupancyGrid:
 
     def cell_points(self, cells: torch.Tensor, generator=None) -> torch.Tensor:
         """One point drawn uniformly inside each of ``cells`` (flat indices)."""
+        r = self.config.resolution
+        ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], -1)  # x-major
         u = torch.rand(cells.shape[0], 3, device=self.device, generator=generator)
-        return self.lo + (self._cell_ijk[cells].float() + u) * self.cell_size
+        return self.lo + (ijk.float() + u) * self.cell_size
 
     def cells_to_update(self, step: int, generator=None) -> torch.Tensor:
         if step < self.config.warmup_steps:
