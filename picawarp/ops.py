@@ -48,10 +48,15 @@ class Samples:
         counts = torch.zeros(n_rays, dtype=torch.int32, device=keep.device)
         ray_ids = self.ray_ids[keep]
         counts.index_add_(0, ray_ids.long(), torch.ones_like(ray_ids))
-        offsets = torch.zeros(n_rays + 1, dtype=torch.int32, device=keep.device)
-        offsets[1:] = torch.cumsum(counts, 0)
         return Samples(self.t[keep], self.delta[keep], self.positions[keep], self.directions[keep],
-                       offsets, ray_ids)
+                       offsets_from_counts(counts), ray_ids)
+
+
+def offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
+    """(R + 1,) int32 offsets of packed rays: ray r owns offsets[r]:offsets[r+1]."""
+    offsets = torch.zeros(counts.shape[0] + 1, dtype=torch.int32, device=counts.device)
+    offsets[1:] = torch.cumsum(counts, 0)
+    return offsets
 
 
 def camera_rays(c2w, intrinsics, cam, pixels, box) -> Rays:
@@ -126,11 +131,10 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
               int(seed) & 0x7FFFFFFF, int(bool(jitter))]
     kw = dict(device=like.device)
     counts = torch.empty(n, dtype=torch.int32, **kw)
-    offsets = torch.zeros(n + 1, dtype=torch.int32, **kw)
     none_f, none_i = torch.empty(0, dtype=like.dtype, **kw), torch.empty(0, dtype=torch.int32, **kw)
-    bridge.launch(occupancy_kernels.march, n, common + [0, view(counts), view(offsets), view(none_f),
+    bridge.launch(occupancy_kernels.march, n, common + [0, view(counts), view(none_i), view(none_f),
                                                        view(none_f), view(none_i)], like)
-    offsets[1:] = torch.cumsum(counts, 0)
+    offsets = offsets_from_counts(counts)
     total = int(offsets[-1])
     t = torch.empty(total, dtype=like.dtype, **kw)
     delta = torch.empty(total, dtype=like.dtype, **kw)
