@@ -260,7 +260,8 @@ def _device_name(device: torch.device) -> str:
 
 
 def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Path = None) -> list:
-    """PSNR of each test view (the first --test-views, or all); renders go to run/test/ if given."""
+    """PSNR of each test view (the first --test-views, or all). With ``run``, each render goes to
+    run/test/ and the first three also to run/compare_i.png (ground truth | render | depth)."""
     n = len(views) if cfg.test_views == 0 else min(cfg.test_views, len(views))
     psnrs = []
     for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None, leave=False):
@@ -268,17 +269,16 @@ def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Pat
         psnrs.append(psnr_from_mse(torch.mean((out.color - views.images[i]) ** 2).item()))
         if run is not None:
             visualize.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
+        if run is not None and i < 3:
+            panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
+                                           visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
+            visualize.write_png(run / f"compare_{i}.png", panel)
     return psnrs
 
 
 def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
     """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
     psnrs = test_psnrs(trainer, views, cfg, run)
-    for i in range(min(3, len(psnrs))):
-        out = trainer.render(views, i)
-        panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
-                                       visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
-        visualize.write_png(run / f"compare_{i}.png", panel)
     if cfg.turntable_frames:
         cams = visualize.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
         frames = [trainer.render(views, 0, c2w=c).color.cpu().numpy()
