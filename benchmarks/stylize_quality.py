@@ -40,7 +40,7 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from picawarp import bridge, cubify, geometry, metrics, scenes, stylize, visualize  # noqa: E402
+from picawarp import bridge, cubify, geometry, guided, metrics, scenes, stylize, visualize  # noqa: E402
 from picawarp.render import StratifiedSampler, render_image, render_rays  # noqa: E402
 from picawarp.train import load_views, scene_box  # noqa: E402
 from picawarp.trainer import Trainer, background_color, load_checkpoint, load_field  # noqa: E402
@@ -239,13 +239,21 @@ def run_deform(scene: Scene, args) -> list:
     return history, result.field, result.field.sigma
 
 
+def run_guided(scene: Scene, args) -> list:
+    """picawarp.guided: Liu & Jacobson on the stage-1 mesh (the same --res lattice as the bar's),
+    carried to the field by a lattice deformation."""
+    cfg = guided.GuidedConfig(lam=args.guided_lambda, res=args.res, smooth=args.guided_smooth)
+    result = guided.guided_deformation(scene.trained.field.sigma, scene.box, scene.threshold, cfg)
+    deformed = stylize.DeformedField(scene.trained.field, result.deformation, scene.box).eval()
+    record = scene.measure(deformed, deformed.sigma, result.summary["cubify_iterations"])
+    record.update(result.summary)
+    print(f"  guided: {short(record)}", flush=True)
+    return [record], deformed, deformed.sigma
+
+
 def run_cubify(scene: Scene, mesh) -> dict:
     """Liu & Jacobson at lambda 0.2 on ``mesh``; its shape metrics against that input mesh."""
-    cleaned = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)  # merges duplicates
-    for _ in range(3):  # marching cubes leaves zero-area slivers; merging can make new ones
-        cleaned.update_faces(cleaned.area_faces > 1e-9 * float(np.ptp(cleaned.vertices, 0).max()) ** 2)
-        cleaned.remove_unreferenced_vertices()
-        cleaned.merge_vertices()
+    cleaned = guided.clean_mesh(mesh)
     r = cubify.cubify(np.asarray(cleaned.vertices), np.asarray(cleaned.faces), 0.2)
     out = trimesh.Trimesh(r.vertices, r.faces, process=False)
     n, largest = metrics.connected_components(out)
@@ -267,7 +275,7 @@ def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--scenes", nargs="+", default=["builtin", "bunny00", "cow", "fandisk"])
     p.add_argument("--variants", nargs="+", default=["original", "deform", "cubify"],
-                   choices=["original", "original-blur", "surface", "deform", "cubify"])
+                   choices=["original", "original-blur", "surface", "deform", "guided", "cubify"])
     p.add_argument("--runs", type=Path, default=Path.home() / ".cache" / "picawarp" / "stylize_runs")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "stylize_quality.json")
     p.add_argument("--img-dir", type=Path, default=None, help="pictures per scene and variant")
@@ -287,6 +295,8 @@ def parse_args(argv=None):
     p.add_argument("--deform-normal-step", type=float, default=stylize.StylizeConfig.normal_step)
     p.add_argument("--deform-normals", choices=["rotation", "jacobian"],
                    default=stylize.StylizeConfig.normals)
+    p.add_argument("--guided-lambda", type=float, default=guided.GuidedConfig.lam)
+    p.add_argument("--guided-smooth", type=float, default=guided.GuidedConfig.smooth)
     p.add_argument("--tag", default="", help="appended to the variants' names in the JSON")
     return p.parse_args(argv)
 
@@ -313,10 +323,12 @@ def main(argv=None):
                 continue
             if variant == "deform":
                 history, f, s = run_deform(scene, args)
+            elif variant == "guided":
+                history, f, s = run_guided(scene, args)
             else:
                 history, f, s = run_original(scene, args, 2.0 if variant == "original-blur" else 0.5,
                                              surface=variant == "surface")
-            if variant != "deform" and args.pica_weight != DEFAULT_PICA_WEIGHT:
+            if variant not in ("deform", "guided") and args.pica_weight != DEFAULT_PICA_WEIGHT:
                 variant = f"{variant} (lambda {args.pica_weight:g})"
             variant += args.tag
             entry[variant] = {"history": history, "final": history[-1],
@@ -328,6 +340,29 @@ def main(argv=None):
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1, default=float))
     print_table(results)
+    print_bars(results)
+
+
+def print_bars(results: dict) -> None:
+    """The bar of issue 5 for every stylized variant, against ``cubify`` on the same stage-1 mesh:
+    cubeness <= cubify's + 0.03, Chamfer <= 1.5 x cubify's, largest component >= 99% of the
+    area, test-view opacity within 10% of stage 1."""
+    print("\n| scene | variant | cubeness (bar) | chamfer (bar) | largest area | opacity ratio | met |")
+    print("|---|---|---|---|---|---|---|")
+    for name, entry in results.items():
+        ref = entry.get("cubify")
+        if ref is None:
+            continue
+        for variant, r in entry.items():
+            r = r.get("final", r)
+            if variant.startswith("cubify") or variant == "stage1" or "opacity_ratio" not in r:
+                continue
+            checks = [r["cubeness"] <= ref["cubeness"] + 0.03, r["chamfer"] <= 1.5 * ref["chamfer"],
+                      r["largest_area"] >= 0.99, abs(r["opacity_ratio"] - 1) <= 0.1]
+            print(f"| {name} | {variant} | {r['cubeness']:.3f} ({ref['cubeness'] + 0.03:.3f}) | "
+                  f"{r['chamfer']:.4f} ({1.5 * ref['chamfer']:.4f}) | {r['largest_area']:.3f} | "
+                  f"{r['opacity_ratio']:.3f} | {'yes' if all(checks) else 'no'} "
+                  f"({''.join('y' if c else 'n' for c in checks)}) |")
 
 
 def print_table(results: dict) -> None:

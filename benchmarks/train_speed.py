@@ -51,11 +51,30 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def make_trainer(name, args, device, train_views, box):
+def pipeline_spec(text: str):
+    """"name" or "name:precision" (e.g. stratified:fp32); the seed's torch pipeline is fp32
+    unless told otherwise, picawarp's pipelines take --precision."""
+    name, _, precision = text.partition(":")
+    if name not in PIPELINES or precision not in ("", "auto", "fp32", "bf16"):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected one of {', '.join(PIPELINES)}, "
+                                         "optionally with :fp32, :bf16 or :auto")
+    return text
+
+
+def budget_of(args, index):
+    """--budget: one number for every pipeline, or one per pipeline."""
+    return args.budget[index] if len(args.budget) > 1 else args.budget[0]
+
+
+def make_trainer(spec, args, device, train_views, box, budget=0.0):
+    name, _, precision = spec.partition(":")
     cls, extra = PIPELINES[name]
+    precision = precision or ("fp32" if name == "torch" else args.precision)
     cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=0,
-                             device=device.type, max_seconds=args.budget if args.psnr else 0.0,
-                             march_steps=args.march_steps, occ_res=args.occ_res, **extra)
+                             device=device.type, max_seconds=budget,
+                             march_steps=args.march_steps, occ_res=args.occ_res,
+                             batch_samples=args.batch_samples,
+                             precision=precision, **extra)
     return cls(cfg, train_views, box, device)
 
 
@@ -79,25 +98,37 @@ def mean_test_psnr(trainer, views, n):
                for i in idx) / len(idx)
 
 
-def time_to_psnr(name, trainer, args, device, test_views):
+def time_to_psnr(name, trainer, args, device, test_views, budget):
     """Train for the budget; evaluate every eval_every seconds of training (not counting eval)."""
     curve, reached, trained, next_eval = [], None, 0.0, args.eval_every
-    while trained < args.budget and trainer.step < args.iters:
+    while trained < budget and trainer.step < args.iters:
         t0 = time.perf_counter()
         trainer.train_step()
         sync(device)
         trained += time.perf_counter() - t0
         trainer.train_seconds = trained
-        if trained >= next_eval or trained >= args.budget:
+        if trained >= next_eval or trained >= budget:
             next_eval += args.eval_every
             p = mean_test_psnr(trainer, test_views, args.eval_views)
             curve.append([round(trained, 2), trainer.step, round(p, 3)])
-            print(f"  {name:12s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",
+            print(f"  {name:16s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",
                   flush=True)
             if reached is None and p >= args.psnr:
                 reached = trained
                 break
+    if reached is None and (not curve or curve[-1][1] != trainer.step):  # ended at --iters
+        p = mean_test_psnr(trainer, test_views, args.eval_views)
+        curve.append([round(trained, 2), trainer.step, round(p, 3)])
+        reached = trained if p >= args.psnr else None
     return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None}
+
+
+def write_results(args, device, device_name, rows) -> None:
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"device": str(device), "device_name": device_name,
+                               "argv": sys.argv[1:], "config": vars(args), "results": rows}, indent=2))
+    print(f"wrote {out}")
 
 
 def main(argv=None):
@@ -107,16 +138,23 @@ def main(argv=None):
     p.add_argument("--data", help="a NeRF-synthetic folder (default: the built-in scene rendered at --res)")
     p.add_argument("--res", type=int, default=64)
     p.add_argument("--views", type=int, default=100)
-    p.add_argument("--pipelines", nargs="+", default=list(PIPELINES), choices=list(PIPELINES))
+    p.add_argument("--pipelines", nargs="+", default=list(PIPELINES), type=pipeline_spec,
+                   help=f"of {', '.join(PIPELINES)}, each optionally :fp32 / :bf16")
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="MLP arithmetic of the picawarp pipelines without a :precision")
     p.add_argument("--rays", type=int, default=1024)
     p.add_argument("--samples", type=int, default=64)
-    p.add_argument("--march-steps", type=int, default=512)
+    p.add_argument("--march-steps", type=int, default=0, help="occupancy: 0 = the trainer's default")
     p.add_argument("--occ-res", type=int, default=0, help="occupancy grid resolution (0: the trainer's default)")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--iters", type=int, default=100_000, help="schedule length (and step cap)")
     p.add_argument("--psnr", type=float, default=0.0, help="also measure the time to this test PSNR")
-    p.add_argument("--budget", type=float, default=600.0, help="seconds per pipeline for --psnr")
+    p.add_argument("--budget", type=float, nargs="+", default=[600.0],
+                   help="seconds of training per pipeline for --psnr (one, or one per pipeline); "
+                        "each pipeline's learning-rate schedule follows its budget")
+    p.add_argument("--batch-samples", type=int, default=0,
+                   help="occupancy: samples per batch (0: the trainer's default)")
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")
@@ -140,29 +178,30 @@ def main(argv=None):
           f"{torch.get_num_threads()}")
 
     rows = []
-    for pipe in args.pipelines:
+    if len(args.budget) not in (1, len(args.pipelines)):
+        p.error(f"--budget: give one value or one per pipeline ({len(args.pipelines)})")
+    for i, pipe in enumerate(args.pipelines):
         torch.manual_seed(0)
         row = {"pipeline": pipe, **time_steps(make_trainer(pipe, args, device, train_views, box), args, device)}
         if args.psnr:
-            row.update(time_to_psnr(pipe, make_trainer(pipe, args, device, train_views, box), args, device, test_views))
+            budget = budget_of(args, i)
+            trainer = make_trainer(pipe, args, device, train_views, box, budget)
+            row.update(budget_s=budget, **time_to_psnr(pipe, trainer, args, device, test_views, budget))
         rows.append(row)
-    base = next((r for r in rows if r["pipeline"] == "torch"), rows[0])
-    print(f"\n{'pipeline':12s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} "
+        write_results(args, device, name, rows)  # after each pipeline: a cut-off run keeps its part
+    base = next((r for r in rows if r["pipeline"].startswith("torch")), rows[0])
+    print(f"\n{'pipeline':16s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} "
           f"{'vs ' + base['pipeline']:>11s}"
           + (f" {'s to ' + str(args.psnr) + ' dB':>12s}" if args.psnr else ""))
     for r in rows:
         r["speedup_vs_torch"] = base["ms_per_step"] / r["ms_per_step"]  # vs the first if no torch
-        line = (f"{r['pipeline']:12s} {r['ms_per_step']:9.1f} {r['rays_per_s']:11,.0f} "
+        line = (f"{r['pipeline']:16s} {r['ms_per_step']:9.1f} {r['rays_per_s']:11,.0f} "
                 f"{r['samples_per_s']:12,.0f} {r['speedup_vs_torch']:10.2f}x")
         if args.psnr:
             s = r["seconds_to_psnr"]
             line += f" {('%.1f' % s) if s is not None else 'not reached':>12s}"
         print(line)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": str(device), "device_name": name, "argv": sys.argv[1:],
-                               "config": vars(args), "results": rows}, indent=2))
-    print(f"wrote {out}")
+    write_results(args, device, name, rows)
 
 
 if __name__ == "__main__":

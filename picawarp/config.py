@@ -52,26 +52,34 @@ class TrainConfig:
                                              "(smooth, for the cubeness term)",
                                      choices=["relu", "softplus"])
     # --- optimization ------------------------------------------------------------------------
-    iters: int = option(2000, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
+    iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
                         flag=("--iters", "--stage1-iters"))
-    rays: int = option(512, "rays per batch, drawn from all training images", type=cli.positive_int)
+    rays: int = option(512, "rays per batch, drawn from all training images (occupancy sampler: "
+                            "of the first batch; then --batch-samples sets it)", type=cli.positive_int)
     samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",
                           type=cli.positive_int)
-    sampler: str = option("stratified", "stratified: samples in bins on every ray; occupancy: fixed "
+    sampler: str = option("occupancy", "stratified: samples in bins on every ray; occupancy: fixed "
                                         "steps through the cells an occupancy grid marks occupied, "
                                         "with early ray termination", choices=["stratified", "occupancy"])
-    occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 64 on CPU)",
+    occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 48 on CPU)",
                           type=cli.nonnegative_int)
-    march_steps: int = option(512, "occupancy sampler: marching steps across the scene box's "
-                                   "diagonal (step = diagonal / this)", type=cli.positive_int)
+    march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
+                                 "diagonal (step = diagonal / this; 0: twice the image size, "
+                                 "within 128..1024, so that a step is about a pixel's footprint)",
+                              type=cli.nonnegative_int)
     batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "
-                                   "to keep it (0: --rays x --samples)", type=cli.nonnegative_int)
+                                   "to keep it (0: 8192 on CPU, 65536 on CUDA)",
+                                type=cli.nonnegative_int)
     early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
                                      "below this (0: never)", type=cli.unit_float)
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget or at --iters, whichever comes first, "
                                      "and the learning-rate schedule follows the budget",
                                 type=cli.nonnegative_float)
+    precision: str = option("auto", "arithmetic of the MLP in stage 1: bf16 (autocast: bfloat16 "
+                                    "matmuls, float32 weights and outputs), fp32, or auto (bf16 "
+                                    "where the CPU has AMX/AVX512-BF16 or the GPU has bf16 tensor "
+                                    "cores)", choices=["auto", "fp32", "bf16"])
     lr: float = option(2e-3, "Adam learning rate at the start", type=cli.positive_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=cli.positive_float)
@@ -80,16 +88,22 @@ class TrainConfig:
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
     # --- stage 2: cubic stylization (L_NeRF + lambda L_n) ---------------------------------
-    stage2_iters: int = option(0, "steps of stage 2, after stage 1 (0: none)",
+    stage2_iters: int = option(0, "steps of stage 2, after stage 1 (0: none; guided: the most "
+                                  "Liu & Jacobson iterations, it stops when converged)",
                                type=cli.nonnegative_int)
-    stage2_method: str = option("deform", "deform: freeze the stage-1 field and learn a deformation "
-                                          "x -> x + D(x) (cubeness of the rotated surface normals + "
-                                          "ARAP on its Jacobian; docs/stylization.md); original: "
-                                          "PicaNeRF's L_NeRF + lambda L_n on the field itself",
-                                choices=["deform", "original"])
+    stage2_method: str = option("guided", "guided: freeze the stage-1 field, cubify its extracted "
+                                          "surface (Liu & Jacobson) and move the field with it by a "
+                                          "lattice deformation x -> x + D(x); deform: learn D from "
+                                          "the cubeness of the rotated surface normals + ARAP on its "
+                                          "Jacobian; original: PicaNeRF's L_NeRF + lambda L_n on "
+                                          "the field itself (docs/stylization.md)",
+                                choices=["guided", "deform", "original"])
+    guided_lambda: float = option(0.2, "guided: Liu & Jacobson's lambda (on the unit box)",
+                                  type=cli.nonnegative_float)
     stylize_lambda: float = option(1.0, "deform: weight of the cubeness term against ARAP",
                                    type=cli.nonnegative_float)
-    stylize_res: int = option(128, "deform: lattice of the stage-1 surface extraction",
+    stylize_res: int = option(128, "guided, deform: lattice of the stage-1 surface extraction "
+                                   "(guided: and of D)",
                               type=cli.positive_int)
     init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "
                              "options are used; stage 1 is skipped)", type=str, metavar="CKPT")

@@ -6,6 +6,10 @@ Position branch: ``depth`` ReLU layers of ``width`` on gamma(x) (10 frequencies)
 gamma(x) concatenated again after the first half (NeRF's skip); then sigma = act(linear) and
 a feature. Colour head: feature + gamma(d) (4 frequencies) -> width/2 ReLU -> rgb (sigmoid).
 sigma never depends on d; :meth:`RadianceField.sigma` evaluates the position branch alone.
+
+Mixed precision: under :func:`compute_precision` ("bf16") the layers run in bfloat16 (on CPUs
+with AMX and on tensor-core GPUs a step is 2-3x faster); the weights, the encoding and the
+outputs stay in the dtype of x, so the Warp kernels always see float32.
 """
 
 from __future__ import annotations
@@ -31,6 +35,47 @@ class FieldConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+PRECISIONS = ("fp32", "bf16")
+
+
+def bf16_is_fast(device: torch.device) -> bool:
+    """Whether bfloat16 matmuls have hardware support here (AMX / AVX512-BF16, or CUDA sm80+)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+
+
+def resolve_precision(name: str, device: torch.device) -> str:
+    """"auto" -> "bf16" where bfloat16 is fast on ``device``, else "fp32"."""
+    if name == "auto":
+        return "bf16" if bf16_is_fast(device) else "fp32"
+    if name not in PRECISIONS:
+        raise ValueError(f"unknown precision {name!r}")
+    return name
+
+
+def compute_precision(device: torch.device, precision: str):
+    """Context in which field evaluations run at ``precision`` ("fp32" or "bf16", autocast)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+# oneDNN builds its bfloat16 CPU kernels for each batch shape: with the occupancy sampler's
+# batch size changing every step that cost 40 ms a step (of 95). Batches are padded to a
+# multiple of this under CPU autocast so that a few shapes recur.
+CPU_AUTOCAST_ROWS = 1024
+
+
+def _rows_multiple(x: torch.Tensor) -> int:
+    cpu_autocast = x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+    return CPU_AUTOCAST_ROWS if cpu_autocast else 1
+
+
+def _pad_rows(t: torch.Tensor, multiple: int) -> torch.Tensor:
+    """t (N, C) with zero rows appended up to a multiple of ``multiple``."""
+    extra = -t.shape[0] % multiple
+    return nn.functional.pad(t, (0, 0, 0, extra)) if extra else t
 
 
 def positional_encoding(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
@@ -74,7 +119,8 @@ class RadianceField(nn.Module):
         h = enc
         for i, layer in enumerate(self.position_layers):
             if i == self.skip_at and i > 0:
-                h = torch.cat([h, enc], dim=-1)
+                # under autocast h is bfloat16: cast gamma(x) once, or cat promotes to float32
+                h = torch.cat([h, enc.to(h.dtype)], dim=-1)
             h = torch.relu(layer(h))
         return h
 
@@ -86,12 +132,26 @@ class RadianceField(nn.Module):
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """Density at points x (..., 3): the position branch only, never the colour head."""
-        return self._density(self._position_branch(x))
+        shape, multiple = x.shape[:-1], _rows_multiple(x)
+        if multiple > 1:
+            n, x = shape.numel(), _pad_rows(x.reshape(-1, 3), multiple)
+            return self._density(self._position_branch(x))[:n].to(x.dtype).reshape(shape)
+        return self._density(self._position_branch(x)).to(x.dtype)
 
     def forward(self, x: torch.Tensor, d: torch.Tensor):
         """(sigma (...,), rgb (..., 3)) at points x (..., 3) seen along unit directions d (..., 3)."""
+        shape, multiple = x.shape[:-1], _rows_multiple(x)
+        if multiple > 1:
+            n = shape.numel()
+            x, d = (_pad_rows(t.reshape(-1, 3), multiple) for t in (x, d))
+            sigma, rgb = self._forward(x, d)
+            return sigma[:n].reshape(shape), rgb[:n].reshape(*shape, 3)
+        return self._forward(x, d)
+
+    def _forward(self, x: torch.Tensor, d: torch.Tensor):
         h = self._position_branch(x)
         feature = self.feature_head(h)
         enc_d = positional_encoding(d, self.config.dir_freqs)
-        rgb = torch.sigmoid(self.rgb_head(torch.relu(self.color_layer(torch.cat([feature, enc_d], -1)))))
-        return self._density(h), rgb
+        rgb = torch.sigmoid(self.rgb_head(torch.relu(self.color_layer(
+            torch.cat([feature, enc_d.to(feature.dtype)], -1)))))
+        return self._density(h).to(x.dtype), rgb.to(x.dtype)  # float32 out, even under autocast

@@ -63,7 +63,7 @@ class Deformation(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def config(self) -> dict:
-        return {"freqs": self.freqs, "width": self.out.in_features, "depth": len(self.hidden),
+        return {"kind": "mlp", "freqs": self.freqs, "width": self.out.in_features, "depth": len(self.hidden),
                 "scale": self.scale}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -71,6 +71,32 @@ class Deformation(nn.Module):
         for layer in self.hidden:
             h = torch.nn.functional.softplus(layer(h), beta=10.0)
         return self.out(h) * self.scale
+
+
+class GridDeformation(nn.Module):
+    """D(x) by trilinear interpolation of a (3, n, n, n) lattice of displacements over ``box``
+    (node (i, j, k) at lo + (i, j, k) (hi - lo) / (n - 1)); 0 outside the box's lattice."""
+
+    def __init__(self, box, n: int = 2, values: torch.Tensor | None = None):
+        super().__init__()
+        box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
+        self.register_buffer("lo", box[0].clone())
+        self.register_buffer("hi", box[1].clone())
+        self.register_buffer("values", torch.zeros(3, n, n, n) if values is None
+                             else values.to(torch.float32).reshape(3, n, n, n).clone())
+
+    def config(self) -> dict:
+        return {"kind": "grid", "box": [self.lo.tolist(), self.hi.tolist()],
+                "n": int(self.values.shape[-1])}
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        shape = x.shape
+        u = 2.0 * (x.reshape(-1, 3) - self.lo) / (self.hi - self.lo) - 1.0  # [-1, 1] per axis
+        # grid_sample reads (x, y, z) against a volume laid out (z, y, x): values are [c, i, j, k]
+        volume = self.values.permute(0, 3, 2, 1)[None].to(x.dtype)
+        d = nn.functional.grid_sample(volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
+                                      padding_mode="zeros", align_corners=True)
+        return d.reshape(3, -1).T.reshape(shape)
 
 
 class DeformedField(nn.Module):
@@ -292,16 +318,26 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
 
 # ---- checkpoints ----------------------------------------------------------------------------------
 
-def deformation_state(deformed: DeformedField, cfg: StylizeConfig) -> dict:
-    """What a checkpoint needs of a stylization (a deformation file, or the trainer's checkpoint)."""
+def deformation_state(deformed: DeformedField, cfg) -> dict:
+    """What a checkpoint needs of a stylization (a deformation file, or the trainer's checkpoint);
+    ``cfg``: the method's configuration (a StylizeConfig, a guided.GuidedConfig, or its dict)."""
     return {"deformation": deformed.deformation.state_dict(),
             "box": None if deformed.box is None else deformed.box.tolist(),
-            "deformation_config": deformed.deformation.config(), "stylize_config": cfg.to_dict()}
+            "deformation_config": deformed.deformation.config(),
+            "stylize_config": cfg if isinstance(cfg, dict) else cfg.to_dict()}
+
+
+def deformation_from_config(config: dict) -> nn.Module:
+    """An empty deformation of the kind and size ``config`` (a deformation's ``.config()``) names."""
+    config = dict(config)
+    if config.pop("kind", "mlp") == "grid":
+        return GridDeformation(config["box"], config["n"])
+    return Deformation(**config)
 
 
 def deformed_from_state(state: dict, base: nn.Module) -> DeformedField:
     """``base`` seen through the deformation that ``state`` (see :func:`deformation_state`) holds."""
-    d = Deformation(**state["deformation_config"])
+    d = deformation_from_config(state["deformation_config"])
     d.load_state_dict(state["deformation"])
     return DeformedField(base, d, state.get("box"))
 

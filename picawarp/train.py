@@ -144,7 +144,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
             end_stage(trainer, "stage1", test_views, cfg)
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
-    if trainer.stage == 2 and cfg.stage2_method == "deform":
+    if trainer.stage == 2 and cfg.stage2_method in ("deform", "guided"):
         if trainer.deformation is None:  # (a resumed run may have finished it already)
             deform_stage(trainer, run)
     elif trainer.stage == 2:
@@ -180,20 +180,24 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
 
 def deform_stage(trainer: Trainer, run: Path) -> None:
     """Stage 2 by deformation: the stage-1 field stays frozen; RUN/checkpoint.pt gains D."""
-    bar = tqdm(total=trainer.cfg.stage2_iters, desc="stage 2 (deform)", dynamic_ncols=True, disable=None)
+    method = trainer.cfg.stage2_method
+    what = "Liu & Jacobson on the stage-1 mesh" if method == "guided" else "deform"
+    bar = tqdm(total=trainer.cfg.stage2_iters, desc=f"stage 2 ({what})", dynamic_ncols=True,
+               disable=None)
 
-    def progress(step, _deformed):
-        bar.update(step - bar.n)
+    def progress(done, total):
+        bar.total = total
+        bar.update(done - bar.n)
 
     try:
         summary = trainer.stylize_by_deformation(progress)
     finally:
         bar.close()
     history = summary.pop("history", None)
-    trainer.stage_metrics["stage2_method"] = "deform"
-    trainer.stage_metrics["deform"] = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
+    trainer.stage_metrics["stage2_method"] = method
+    trainer.stage_metrics[method] = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
     if history is not None:
-        trainer.stage_metrics["deform_history"] = history
+        trainer.stage_metrics[f"{method}_history"] = history
     trainer.save(run / CHECKPOINT)
 
 

@@ -12,9 +12,10 @@ import torch
 
 from . import bridge, cli, ops
 from .config import TrainConfig
-from .field import FieldConfig, RadianceField
+from .field import FieldConfig, RadianceField, compute_precision, resolve_precision
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
+from .guided import GuidedConfig, run_guided_stage2
 from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
 from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
 
@@ -68,11 +69,18 @@ def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float = N
     return decay
 
 
-def make_grid(cfg: TrainConfig, box, device: torch.device) -> OccupancyGrid:
-    """The occupancy grid of the occupancy sampler; its marching step is diagonal / march_steps."""
-    res = cfg.occ_res or (128 if device.type == "cuda" else 64)
+def march_steps(cfg: TrainConfig, image_size: int) -> int:
+    """--march-steps, or (0) twice the image size within 128..1024: a step about a pixel's
+    footprint at the object (nerfacc marches 800x800 Blender scenes in ~1000 steps)."""
+    return cfg.march_steps or min(max(2 * image_size, 128), 1024)
+
+
+def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:
+    """The occupancy grid of the occupancy sampler; its marching step is diagonal / march steps."""
+    res = cfg.occ_res or (128 if device.type == "cuda" else 48)
     diagonal = math.dist(box[0], box[1])
-    return OccupancyGrid(box, OccupancyConfig(resolution=res), diagonal / cfg.march_steps, device)
+    step = diagonal / march_steps(cfg, image_size)
+    return OccupancyGrid(box, OccupancyConfig(resolution=res), step, device)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
@@ -94,6 +102,7 @@ class Trainer:
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
+        self.precision = resolve_precision(cfg.precision, device)  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -109,7 +118,7 @@ class Trainer:
         self.n_rays = cfg.rays  # rays of the next batch (adapted by the occupancy sampler)
         self.grid = None
         if cfg.sampler == "occupancy":
-            self.grid = make_grid(cfg, box, device)
+            self.grid = make_grid(cfg, box, device, max(train.height, train.width))
             self.sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
         else:
             self.sampler = StratifiedSampler(cfg.samples)
@@ -157,7 +166,7 @@ class Trainer:
 
     def _adapted_ray_count(self, n_samples: int) -> int:
         """Rays for the next batch so that it holds about --batch-samples samples (nerfacc's rule)."""
-        target = self.cfg.batch_samples or self.cfg.rays * self.cfg.samples
+        target = self.cfg.batch_samples or (1 << 16 if self.device.type == "cuda" else 8192)
         estimate = self.n_rays * target / max(n_samples, 1)
         return int(min(max(estimate, 64), 1 << 16))
 
@@ -185,12 +194,14 @@ class Trainer:
 
     def train_step(self) -> torch.Tensor:
         """One Adam step: L_NeRF, plus lambda L_n (chunked over the grid) in stage 2."""
-        if self.grid is not None:
-            self.grid.maybe_update(self.field.sigma, self.step, self.generator)
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
-        loss = self.photometric_loss()
+        # stage 2 (the original method's derivatives of sigma) stays in float32
+        with compute_precision(self.device, self.precision if self.stage == 1 else "fp32"):
+            if self.grid is not None:
+                self.grid.maybe_update(self.field.sigma, self.step, self.generator)
+            loss = self.photometric_loss()
         loss.backward()
         if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
             self.last_cubeness = cubeness_loss_backward(self.field, self.cubeness, self.step,
@@ -236,7 +247,7 @@ class Trainer:
             self.grid.load_state_dict(state["occupancy"])
         if "deformation" in state:  # a finished deform stage 2
             self.deformation = deformed_from_state(state, self.field).to(self.device)
-            self.stylize_config = StylizeConfig(**state["stylize_config"])
+            self.stylize_config = dict(state["stylize_config"])
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
@@ -257,13 +268,24 @@ class Trainer:
         return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step)
 
     def stylize_by_deformation(self, progress=None) -> dict:
-        """Stage 2 of the deform method: learn x -> x + D(x) on the frozen field; its summary."""
-        scfg = StylizeConfig(lam=self.cfg.stylize_lambda, iters=max(1, self.cfg.stage2_iters),
-                             res=self.cfg.stylize_res, seed=self.cfg.seed)
+        """Stage 2 of the deform or guided method: x -> x + D(x) on the frozen field (learnt, or
+        carried over from Liu & Jacobson on the extracted surface); its summary.
+        ``progress(done, total)`` follows the steps (deform) or L&J's iterations (guided)."""
         self.field.eval()
-        self.deformation, summary = run_stage2(self.trained_field(), scfg, callback=progress)
+        if self.cfg.stage2_method == "guided":
+            scfg = GuidedConfig(lam=self.cfg.guided_lambda, res=self.cfg.stylize_res,
+                                max_cubify_iters=max(1, self.cfg.stage2_iters))
+            self.deformation, summary = run_guided_stage2(self.trained_field(), scfg,
+                                                          progress=progress)
+            iters = summary["cubify_iterations"]
+        else:
+            scfg = StylizeConfig(lam=self.cfg.stylize_lambda, iters=max(1, self.cfg.stage2_iters),
+                                 res=self.cfg.stylize_res, seed=self.cfg.seed)
+            callback = None if progress is None else (lambda step, _: progress(step, scfg.iters))
+            self.deformation, summary = run_stage2(self.trained_field(), scfg, callback=callback)
+            iters = scfg.iters
         self.stylize_config = scfg
-        self.step = self.stage_start + scfg.iters
+        self.step = self.stage_start + iters
         return summary
 
 

@@ -113,16 +113,19 @@ def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
     assert bad[0] in r.stderr
 
 
-def test_deform_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path):
-    """The default stage 2 freezes the stage-1 field and learns x -> x + D(x)."""
+@pytest.mark.parametrize("method", ["deform", "guided"])
+def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path, method):
+    """Stage 2 by deformation (learnt, or guided by Liu & Jacobson on the extracted surface)
+    freezes the stage-1 field and adds x -> x + D(x)."""
     from picawarp.stylize import DeformedField
     from picawarp.trainer import load_field
 
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", "--stage2-iters", "20",
-                "--stylize-res", "32", "--test-views", "1", "--report", "no", *TINY])
+                "--stage2-method", method, "--stylize-res", "32", "--test-views", "1",
+                "--report", "no", *TINY])
     m = json.loads((out / "metrics.json").read_text())
-    assert m["stages"]["stage2_method"] == "deform" and "cubeness_after" in m["stages"]["deform"]
+    assert m["stages"]["stage2_method"] == method and "cubeness_after" in m["stages"][method]
     before = torch.load(out / "stage1.pt", weights_only=False)
     after = load_field(out / "checkpoint.pt")
     assert isinstance(after.field, DeformedField)

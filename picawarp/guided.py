@@ -1,0 +1,200 @@
+"""Stage 2 by a mesh-guided deformation: Liu & Jacobson on the extracted stage-1 surface, carried
+to the field as a backward deformation on a lattice.
+
+The frozen stage-1 field F0 = (sigma0, rgb0) is stylized by moving it, as in ``stylize`` (the
+``deform`` method), but the deformation is not learned from the field's normals: it is the one
+Liu & Jacobson's cubic stylization (``picawarp.cubify``, ARAP + lambda a_i |R_i n_i|_1, per-vertex
+rotations) gives the stage-1 surface itself:
+
+1. S = the stage-1 level set sigma0 = tau, extracted on a res^3 lattice (``geometry``);
+2. v_i -> v'_i: S cubified at lambda (0.2 on the unit box, the paper's default);
+3. the backward map B(x) = x + D(x) must send each stylized vertex back where it came from,
+   B(v'_i) = v_i; D lives on a lattice of the scene box (trilinear) and is the smoothest field
+   that does so, in the least-squares sense
+
+       min_D  sum_i a_i |D(v'_i) - (v_i - v'_i)|^2  +  mu h sum_(a,b) |D_a - D_b|^2
+
+   (a_i the stylized vertex areas, (a, b) the lattice edges, h the lattice step, mu = smooth
+   cells x h, so that D keeps the displacement's detail down to about that many cells and
+   extends it harmonically into empty space and the interior);
+4. sigma'(x) = sigma0(B(x)), rgb'(x, d) = rgb0(B(x), d) (``stylize.DeformedField``): the level set
+   of sigma' is S moved onto the stylized mesh, colour carried along.
+
+Density is only moved: the geometry can neither vaporize nor crumple, and it is exactly as cubic
+as the mesh stylization of the same surface, up to the lattice's interpolation.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+import trimesh
+from torch import nn
+
+from . import cubify, geometry, metrics
+from .stylize import DeformedField, GridDeformation
+
+
+@dataclass
+class GuidedConfig:
+    lam: float = cubify.DEFAULT_LAMBDA  # Liu & Jacobson's lambda (on the unit box)
+    res: int = 128  # lattice of the stage-1 extraction (the surface that is stylized)
+    grid: int = 0  # nodes per axis of the deformation lattice (0: res; a finer lattice than
+    #                the surface's vertices leaves tents between them, measured on a sphere)
+    smooth: float = 0.01  # mu in lattice steps (sphere, 64^3: fit residual 0.3% of the motion)
+    cg_iters: int = 400  # conjugate-gradient iterations at the finest level
+    max_cubify_iters: int = cubify.DEFAULT_MAX_ITERS
+    threshold: float | None = None  # level of the surface; None: geometry's default
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ---- the least-squares lattice fit ------------------------------------------------------------
+
+def trilinear_matrix(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int) -> sp.csr_matrix:
+    """(P, n^3) weights of trilinear interpolation of node values at ``points`` (flat node index
+    (i * n + j) * n + k); points outside the lattice are clamped to it."""
+    u = np.clip((points - lo) / (hi - lo) * (n - 1), 0.0, n - 1 - 1e-9)
+    base = np.floor(u).astype(np.int64)
+    f = u - base
+    rows, cols, vals = [], [], []
+    for corner in range(8):
+        o = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
+        idx = base + o
+        w = np.prod(np.where(o == 1, f, 1.0 - f), axis=1)
+        rows.append(np.arange(len(points)))
+        cols.append((idx[:, 0] * n + idx[:, 1]) * n + idx[:, 2])
+        vals.append(w)
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(len(points), n ** 3))
+
+
+def lattice_laplacian(n: int) -> sp.csr_matrix:
+    """sum over the lattice edges (a, b) of |x_a - x_b|^2 as x^T L x (the graph Laplacian)."""
+    diff = sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n))
+    d1 = (diff.T @ diff).tocsr()
+    eye = sp.identity(n, format="csr")
+    return (sp.kron(sp.kron(d1, eye), eye) + sp.kron(sp.kron(eye, d1), eye)
+            + sp.kron(sp.kron(eye, eye), d1)).tocsr()
+
+
+def upsample_lattice(values: np.ndarray, n: int) -> np.ndarray:
+    """(3, m, m, m) node values -> (3, n, n, n) by trilinear interpolation (coarse-to-fine start)."""
+    v = torch.as_tensor(values, dtype=torch.float64)[None]
+    return nn.functional.interpolate(v, size=(n, n, n), mode="trilinear",
+                                     align_corners=True)[0].numpy()
+
+
+def fit_lattice(points: np.ndarray, targets: np.ndarray, weights: np.ndarray, box, n: int,
+                smooth: float, iters: int, x0: np.ndarray | None = None) -> np.ndarray:
+    """(3, n, n, n) lattice D minimizing sum_i w_i |D(p_i) - t_i|^2 + mu h sum_edges |D_a - D_b|^2
+    (w_i areas: the first sum is the surface integral of the misfit; mu h sum_edges |dD|^2 is
+    mu times the volume integral of |grad D|^2; mu = smooth h), by Jacobi-preconditioned
+    conjugate gradients on the normal equations."""
+    lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
+    h = float(np.max(hi - lo)) / (n - 1)
+    A = trilinear_matrix(points, lo, hi, n)
+    W = sp.diags(weights)
+    M = (A.T @ W @ A + (smooth * h * h) * lattice_laplacian(n)).tocsr()
+    precond = sp.diags(1.0 / np.maximum(M.diagonal(), 1e-30))
+    out = np.empty((3, n ** 3))
+    for c in range(3):
+        b = A.T @ (weights * targets[:, c])
+        start = None if x0 is None else x0[c].reshape(-1)
+        out[c], _ = spla.cg(M, b, x0=start, M=precond, maxiter=iters, rtol=1e-8)
+    return out.reshape(3, n, n, n)
+
+
+def fit_deformation(points, targets, weights, box, n: int, smooth: float, iters: int) -> np.ndarray:
+    """:func:`fit_lattice` coarse to fine (n/4, n/2, n), each level started from the last one
+    upsampled: the harmonic extension far from the surface converges on the coarse lattices."""
+    levels = [m for m in (n // 4, n // 2) if m >= 8] + [n]
+    values = None
+    for m in levels:
+        start = None if values is None else upsample_lattice(values, m)
+        values = fit_lattice(points, targets, weights, box, m, smooth, iters, start)
+    return values
+
+
+# ---- the method ---------------------------------------------------------------------------------
+
+def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """The extracted mesh made fit for Liu & Jacobson: duplicate vertices merged, the zero-area
+    slivers marching cubes leaves removed (merging can make new ones: three rounds)."""
+    cleaned = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    for _ in range(3):
+        scale = float(np.ptp(cleaned.vertices, 0).max())
+        cleaned.update_faces(cleaned.area_faces > 1e-9 * scale ** 2)
+        cleaned.remove_unreferenced_vertices()
+        cleaned.merge_vertices()
+    return cleaned
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Barycentric vertex areas (a third of each incident face's area)."""
+    area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                         vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    out = np.zeros(len(vertices))
+    np.add.at(out, faces.reshape(-1), np.repeat(area / 3.0, 3))
+    return out
+
+
+@dataclass
+class GuidedResult:
+    deformation: GridDeformation
+    rest_mesh: trimesh.Trimesh  # the stage-1 surface that was stylized (scene coordinates)
+    stylized_mesh: trimesh.Trimesh  # Liu & Jacobson's result on it
+    summary: dict
+
+
+def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
+                       progress=None) -> GuidedResult:
+    """Steps 1-3 of the module docstring: the lattice deformation D for the field ``sigma_fn``."""
+    t0 = time.perf_counter()
+    ext = geometry.extract_mesh(sigma_fn, box, threshold, cfg.res)
+    rest = clean_mesh(ext.scene_mesh)
+    vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
+    callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
+    styl = cubify.cubify(vertices, faces, cfg.lam, max_iters=cfg.max_cubify_iters, callback=callback)
+    t1 = time.perf_counter()
+    moved = styl.vertices
+    areas = vertex_areas(moved, faces)
+    n = cfg.grid or cfg.res
+    values = fit_deformation(moved, vertices - moved, areas, box, n, cfg.smooth, cfg.cg_iters)
+    deformation = GridDeformation(box, n, torch.from_numpy(values))
+    with torch.no_grad():
+        fitted = deformation(torch.from_numpy(moved).float()).double().numpy() + moved
+    residual = np.linalg.norm(fitted - vertices, axis=1)
+    stylized = trimesh.Trimesh(moved, faces, process=False)
+    summary = {"cubify_iterations": styl.iterations, "cubify_seconds": t1 - t0,
+               "fit_seconds": time.perf_counter() - t1,
+               "cubeness_rest": metrics.mesh_cubeness(rest),
+               "cubeness_stylized_mesh": metrics.mesh_cubeness(stylized),
+               "fit_residual_mean": float(np.average(residual, weights=areas)),
+               "fit_residual_max": float(residual.max()),
+               "displacement_mean": float(np.average(np.linalg.norm(vertices - moved, axis=1),
+                                                     weights=areas))}
+    return GuidedResult(deformation, rest, stylized, summary)
+
+
+def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold: float | None = None,
+                      progress=None) -> tuple[DeformedField, dict]:
+    """Stylize a ``trainer.TrainedField`` (frozen) by the guided method: (DeformedField, summary)
+    with the extracted meshes' cubeness and shape metrics before and after (as
+    ``stylize.run_stage2``). ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
+    if threshold is None:
+        threshold = cfg.threshold or geometry.default_threshold(trained.box, trained.config.samples)
+    result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress)
+    deformed = DeformedField(trained.field, result.deformation, trained.box)
+    before = geometry.extract_mesh(trained.field.sigma, trained.box, threshold, cfg.res)
+    after = geometry.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
+    summary = {"threshold": threshold, **result.summary,
+               "cubeness_before": before.mesh_cubeness, "cubeness_after": after.mesh_cubeness,
+               **metrics.shape_report(after.scene_mesh, before.scene_mesh)}
+    return deformed, summary
