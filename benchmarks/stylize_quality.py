@@ -122,6 +122,7 @@ class Scene:
         n, largest = metrics.connected_components(mesh)
         smooth = trimesh.smoothing.filter_taubin(mesh.copy(), iterations=20)
         return {"cubeness": metrics.mesh_cubeness(mesh), "cubeness_smooth": metrics.mesh_cubeness(smooth),
+                "euler_largest": geometry.largest_component(mesh).euler_number,
                 "chamfer": metrics.chamfer_distance(mesh, self.stage1_mesh),
                 "hausdorff": metrics.hausdorff_distance(mesh, self.stage1_mesh),
                 "volume_ratio": metrics.volume_ratio(mesh, self.stage1_mesh),
@@ -242,9 +243,10 @@ def run_deform(scene: Scene, args) -> list:
 def run_guided(scene: Scene, args) -> list:
     """picawarp.guided: Liu & Jacobson on the stage-1 mesh (the same --res lattice as the bar's),
     carried to the field by a lattice deformation."""
-    cfg = guided.GuidedConfig(lam=args.guided_lambda, res=args.res, smooth=args.guided_smooth)
+    cfg = guided.GuidedConfig(lam=args.guided_lambda, res=args.res, smooth=args.guided_smooth,
+                              floaters=args.guided_floaters)
     result = guided.guided_deformation(scene.trained.field.sigma, scene.box, scene.threshold, cfg)
-    deformed = stylize.DeformedField(scene.trained.field, result.deformation, scene.box).eval()
+    deformed = guided.guided_field(scene.trained.field, result, scene.box).eval()
     record = scene.measure(deformed, deformed.sigma, result.summary["cubify_iterations"])
     record.update(result.summary)
     print(f"  guided: {short(record)}", flush=True)
@@ -297,6 +299,8 @@ def parse_args(argv=None):
                    default=stylize.StylizeConfig.normals)
     p.add_argument("--guided-lambda", type=float, default=guided.GuidedConfig.lam)
     p.add_argument("--guided-smooth", type=float, default=guided.GuidedConfig.smooth)
+    p.add_argument("--guided-floaters", type=float, default=guided.GuidedConfig.floaters,
+                   help="guided: pieces under this share of the stage-1 volume are left out (0: none)")
     p.add_argument("--tag", default="", help="appended to the variants' names in the JSON")
     return p.parse_args(argv)
 

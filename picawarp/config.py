@@ -73,8 +73,8 @@ class TrainConfig:
     early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
                                      "below this (0: never)", type=cli.unit_float)
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
-                                     "stops at the budget or at --iters, whichever comes first, "
-                                     "and the learning-rate schedule follows the budget",
+                                     "stops at the budget (or at --iters, if given too, whichever "
+                                     "comes first), and the learning-rate schedule follows the budget",
                                 type=cli.nonnegative_float)
     precision: str = option("auto", "arithmetic of the MLP in stage 1: bf16 (autocast: bfloat16 "
                                     "matmuls, float32 weights and outputs), fp32, or auto (bf16 "

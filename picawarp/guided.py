@@ -6,7 +6,11 @@ The frozen stage-1 field F0 = (sigma0, rgb0) is stylized by moving it, as in ``s
 Liu & Jacobson's cubic stylization (``picawarp.cubify``, ARAP + lambda a_i |R_i n_i|_1, per-vertex
 rotations) gives the stage-1 surface itself:
 
-1. S = the stage-1 level set sigma0 = tau, extracted on a res^3 lattice (``geometry``);
+0. the stage-1 density is resampled on the res^3 extraction lattice (trilinear between nodes,
+   ``stylize.LatticeDensityField``): the NeRF's bumps below the lattice scale would otherwise
+   come back when the moved field is extracted again (bunny: 1.458 against the stylized mesh's
+   1.408 with the MLP's density, 1.357 with the lattice's);
+1. S = its level set sigma0 = tau, extracted on that lattice (``geometry``);
 2. v_i -> v'_i: S cubified at lambda (0.2 on the unit box, the paper's default);
 3. the backward map B(x) = x + D(x) must send each stylized vertex back where it came from,
    B(v'_i) = v_i; D lives on a lattice of the scene box (trilinear) and is the smoothest field
@@ -17,8 +21,14 @@ rotations) gives the stage-1 surface itself:
    (a_i the stylized vertex areas, (a, b) the lattice edges, h the lattice step, mu = smooth
    cells x h, so that D keeps the displacement's detail down to about that many cells and
    extends it harmonically into empty space and the interior);
-4. sigma'(x) = sigma0(B(x)), rgb'(x, d) = rgb0(B(x), d) (``stylize.DeformedField``): the level set
+4. sigma'(x) = sigma0(B(x)) (the lattice's), rgb'(x, d) = rgb0(B(x), d) (the MLP's;
+   ``stylize.DeformedField``): the level set
    of sigma' is S moved onto the stylized mesh, colour carried along.
+
+Floaters and bubbles: the small pieces of {sigma0 > tau} (each under ``floaters`` = 1% of it)
+are left out of the stylized field (its density is 0 where B(x) falls near them), and the
+cavities inside solids (lattice nodes below tau enclosed by occupied ones) are filled, so the
+stylized scene is its objects alone: Liu & Jacobson stylize a clean mesh, not a NeRF's haze.
 
 Density is only moved: the geometry can neither vaporize nor crumple, and it is exactly as cubic
 as the mesh stylization of the same surface, up to the lattice's interpolation.
@@ -30,6 +40,7 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
+import scipy.ndimage as ndimage
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
@@ -37,7 +48,7 @@ import trimesh
 from torch import nn
 
 from . import cubify, geometry, metrics
-from .stylize import DeformedField, GridDeformation
+from .stylize import DeformedField, GridDeformation, LatticeDensityField
 
 
 @dataclass
@@ -50,6 +61,10 @@ class GuidedConfig:
     cg_iters: int = 400  # conjugate-gradient iterations at the finest level
     max_cubify_iters: int = cubify.DEFAULT_MAX_ITERS
     threshold: float | None = None  # level of the surface; None: geometry's default
+    floaters: float = 0.01  # density is left out of the pieces of {sigma0 > tau} holding less
+    #                         than this share of it (NeRF floaters; 0: keep everything)
+    floater_margin: int = 2  # lattice nodes left out around a floater
+    fill_cavities: bool = True  # fill the bubbles inside solids (unseen, but extra surfaces)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -124,6 +139,39 @@ def fit_deformation(points, targets, weights, box, n: int, smooth: float, iters:
 
 # ---- the method ---------------------------------------------------------------------------------
 
+def keep_mask(lattice: torch.Tensor, threshold: float, min_share: float, margin: int) -> np.ndarray:
+    """(n, n, n) bool, False around the floaters: the connected pieces (26-neighbours) of
+    {sigma > threshold} holding less than ``min_share`` of its nodes, grown by ``margin``
+    nodes but never into a piece that stays."""
+    occupied = lattice.cpu().numpy() > threshold
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        return np.ones_like(occupied)
+    sizes = np.bincount(labels.ravel())[1:]
+    big = np.nonzero(sizes >= min_share * sizes.sum())[0] + 1
+    kept = np.isin(labels, big)
+    floaters = occupied & ~kept
+    if margin:
+        floaters = ndimage.binary_dilation(floaters, structure=np.ones((3, 3, 3)), iterations=margin)
+    return ~floaters | kept
+
+
+def fill_cavities(lattice: torch.Tensor, threshold: float) -> tuple[torch.Tensor, int]:
+    """The lattice with its cavities filled: nodes below ``threshold`` that no path of such
+    nodes joins to the box's boundary (bubbles inside a solid, which no camera sees but whose
+    walls are extra surface pieces) get the density of their nearest occupied node. Returns
+    (lattice, number of filled nodes)."""
+    occupied = lattice.cpu().numpy() > threshold
+    cavities = ndimage.binary_fill_holes(occupied) & ~occupied
+    if not cavities.any():
+        return lattice, 0
+    _, nearest = ndimage.distance_transform_edt(~occupied, return_indices=True)
+    values = lattice.cpu().numpy().copy()
+    idx = tuple(nearest[k][cavities] for k in range(3))
+    values[cavities] = values[idx]
+    return torch.from_numpy(values).to(lattice), int(cavities.sum())
+
+
 def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The extracted mesh made fit for Liu & Jacobson: duplicate vertices merged, the zero-area
     slivers marching cubes leaves removed (merging can make new ones: three rounds)."""
@@ -145,9 +193,22 @@ def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
+def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
+    """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
+    lo, hi = (np.asarray(c, np.float64) for c in box)
+    n = keep.shape[0]
+    ijk = np.clip(np.rint((mesh.triangles_center - lo) / (hi - lo) * (n - 1)).astype(int), 0, n - 1)
+    out = mesh.copy()
+    out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
+    out.remove_unreferenced_vertices()
+    return out
+
+
 @dataclass
 class GuidedResult:
+    lattice: torch.Tensor  # (res^3) stage-1 densities at the extraction lattice's nodes
     deformation: GridDeformation
+    keep: np.ndarray | None  # (res^3) bool lattice: where density is kept (None: everywhere)
     rest_mesh: trimesh.Trimesh  # the stage-1 surface that was stylized (scene coordinates)
     stylized_mesh: trimesh.Trimesh  # Liu & Jacobson's result on it
     summary: dict
@@ -155,10 +216,20 @@ class GuidedResult:
 
 def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
                        progress=None) -> GuidedResult:
-    """Steps 1-3 of the module docstring: the lattice deformation D for the field ``sigma_fn``."""
+    """Steps 0-3 of the module docstring: the density lattice and the deformation D for the
+    field ``sigma_fn``."""
     t0 = time.perf_counter()
-    ext = geometry.extract_mesh(sigma_fn, box, threshold, cfg.res)
+    lattice = geometry.density_lattice(sigma_fn, box, cfg.res)
+    filled = 0
+    if cfg.fill_cavities:
+        lattice, filled = fill_cavities(lattice, threshold)
+    rest_density = LatticeDensityField(None, lattice, box)
+    ext = geometry.extract_mesh(rest_density.sigma, box, threshold, cfg.res)
     rest = clean_mesh(ext.scene_mesh)
+    keep = None
+    if cfg.floaters > 0:
+        keep = keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin)
+        rest = drop_floaters(rest, keep, box)
     vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
     callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
     styl = cubify.cubify(vertices, faces, cfg.lam, max_iters=cfg.max_cubify_iters, callback=callback)
@@ -180,7 +251,17 @@ def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = Guid
                "fit_residual_max": float(residual.max()),
                "displacement_mean": float(np.average(np.linalg.norm(vertices - moved, axis=1),
                                                      weights=areas))}
-    return GuidedResult(deformation, rest, stylized, summary)
+    summary["cavity_nodes_filled"] = filled
+    if keep is not None:
+        summary["kept_fraction"] = float(keep.mean())
+    return GuidedResult(lattice, deformation, keep, rest, stylized, summary)
+
+
+def guided_field(base: nn.Module, result: GuidedResult, box) -> DeformedField:
+    """The stylized field: ``base``'s density resampled on the lattice, moved by B, floaters out;
+    colour rgb0(B(x), d)."""
+    return DeformedField(LatticeDensityField(base, result.lattice, box), result.deformation, box,
+                         result.keep)
 
 
 def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold: float | None = None,
@@ -191,7 +272,7 @@ def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold:
     if threshold is None:
         threshold = cfg.threshold or geometry.default_threshold(trained.box, trained.config.samples)
     result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress)
-    deformed = DeformedField(trained.field, result.deformation, trained.box)
+    deformed = guided_field(trained.field, result, trained.box)
     before = geometry.extract_mesh(trained.field.sigma, trained.box, threshold, cfg.res)
     after = geometry.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
     summary = {"threshold": threshold, **result.summary,

@@ -99,14 +99,47 @@ class GridDeformation(nn.Module):
         return d.reshape(3, -1).T.reshape(shape)
 
 
+class LatticeDensityField(nn.Module):
+    """A field whose density is the trilinear interpolation of a (n, n, n) lattice of densities
+    over ``box`` (node [i, j, k] at lo + (i, j, k) (hi - lo) / (n - 1), as geometry's lattices;
+    0 outside the box) and whose colour is ``base``'s: the stage-1 density resampled at the
+    extraction's resolution (as DVGO or Plenoxels store density), without the NeRF's sub-lattice
+    bumps, which a deformation at that resolution can't flatten."""
+
+    def __init__(self, base: nn.Module, values: torch.Tensor, box):
+        super().__init__()
+        self.base = base
+        box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
+        self.register_buffer("lo", box[0].clone())
+        self.register_buffer("hi", box[1].clone())
+        self.register_buffer("values", torch.as_tensor(values, dtype=torch.float32).clone())
+
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        u = 2.0 * (x.reshape(-1, 3) - self.lo) / (self.hi - self.lo) - 1.0
+        volume = self.values.permute(2, 1, 0)[None, None].to(x.dtype)  # (x, y, z) -> [z, y, x]
+        s = nn.functional.grid_sample(volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
+                                      padding_mode="zeros", align_corners=True)
+        return s.reshape(x.shape[:-1])
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor):
+        _, rgb = self.base(x, d)
+        return self.sigma(x), rgb
+
+
 class DeformedField(nn.Module):
     """sigma'(x) = sigma0(x + D(x)), rgb'(x, d) = rgb0(x + D(x), d): a field callable for
-    ``render.render_rays`` / ``render_image`` and ``geometry.extract_mesh`` (``.sigma``)."""
+    ``render.render_rays`` / ``render_image`` and ``geometry.extract_mesh`` (``.sigma``).
 
-    def __init__(self, base: nn.Module, deformation: Deformation, box=None):
+    ``keep``: an optional (n, n, n) bool lattice over ``box`` in the stage-1 (rest) space; density
+    is kept only where B(x) falls on a true node (nearest), e.g. to leave out floaters."""
+
+    def __init__(self, base: nn.Module, deformation: Deformation, box=None, keep=None):
         super().__init__()
         self.base, self.deformation = base, deformation
         self.box = None if box is None else torch.tensor(box, dtype=torch.float32).reshape(2, 3)
+        self.keep = None if keep is None else torch.as_tensor(keep).to(torch.bool)
+        if self.keep is not None and self.box is None:
+            raise ValueError("a keep lattice needs the box it covers")
         for p in self.base.parameters():
             p.requires_grad_(False)
 
@@ -116,11 +149,18 @@ class DeformedField(nn.Module):
 
     def _inside(self, b: torch.Tensor) -> torch.Tensor:
         """1 where B(x) lies in the scene box (the stage-1 field was never trained outside it:
-        the renderer saw no density there), else 0; all ones without a box."""
+        the renderer saw no density there) and on a kept node, else 0; all ones without a box."""
         if self.box is None:
             return torch.ones_like(b[..., 0])
         lo, hi = self.box.to(b)
-        return ((b >= lo) & (b <= hi)).all(-1).to(b.dtype)
+        inside = (b >= lo) & (b <= hi)
+        inside = inside.all(-1)
+        if self.keep is not None:
+            n = self.keep.shape[0]
+            ijk = ((b - lo) / (hi - lo) * (n - 1)).round().long().clamp(0, n - 1)
+            keep = self.keep.to(b.device)
+            inside = inside & keep[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+        return inside.to(b.dtype)
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         b = self.warp(x)
@@ -321,8 +361,11 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
 def deformation_state(deformed: DeformedField, cfg) -> dict:
     """What a checkpoint needs of a stylization (a deformation file, or the trainer's checkpoint);
     ``cfg``: the method's configuration (a StylizeConfig, a guided.GuidedConfig, or its dict)."""
+    lattice = deformed.base.values.cpu() if isinstance(deformed.base, LatticeDensityField) else None
     return {"deformation": deformed.deformation.state_dict(),
             "box": None if deformed.box is None else deformed.box.tolist(),
+            "density_lattice": lattice,
+            "keep": None if deformed.keep is None else deformed.keep.to(torch.uint8).cpu(),
             "deformation_config": deformed.deformation.config(),
             "stylize_config": cfg if isinstance(cfg, dict) else cfg.to_dict()}
 
@@ -339,7 +382,9 @@ def deformed_from_state(state: dict, base: nn.Module) -> DeformedField:
     """``base`` seen through the deformation that ``state`` (see :func:`deformation_state`) holds."""
     d = deformation_from_config(state["deformation_config"])
     d.load_state_dict(state["deformation"])
-    return DeformedField(base, d, state.get("box"))
+    if state.get("density_lattice") is not None:  # the guided method's resampled density
+        base = LatticeDensityField(base, state["density_lattice"], state["box"])
+    return DeformedField(base, d, state.get("box"), state.get("keep"))
 
 
 def save_deformation(path, deformed: DeformedField, cfg: StylizeConfig, extra: dict | None = None):

@@ -83,6 +83,8 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
 
 
+UNCAPPED_ITERS = 10**9  # --iters of a run given --max-seconds alone
+
 # Options a stage-2 run started with --init takes from its stage-1 checkpoint.
 INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
              "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
@@ -117,6 +119,8 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
         cfg.iters = int(init["step"])
         if cfg.stage2_iters == 0:
             raise cli.UserError("--init starts stage 2: give --stage2-iters too")
+    if cfg.max_seconds > 0 and not init and not _given(argv, "--iters", "--stage1-iters"):
+        cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
     check_config(cfg)
     cli.prepare_output_dir(run, overwrite=args.overwrite)
     return cfg, run, None, init
@@ -218,7 +222,10 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
     loss stops the run with the last good checkpoint kept."""
     cfg = trainer.cfg
     stage_steps = cfg.iters if trainer.stage == 1 else cfg.stage2_iters
-    bar = tqdm(total=stage_steps, initial=trainer.step - trainer.stage_start,
+    by_time = trainer.stage == 1 and cfg.max_seconds > 0 and cfg.iters >= UNCAPPED_ITERS
+    bar = tqdm(total=round(cfg.max_seconds) if by_time else stage_steps,
+               initial=round(trainer.train_seconds) if by_time else trainer.step - trainer.stage_start,
+               unit="s" if by_time else "it",
                desc=f"stage {trainer.stage}" if cfg.stage2_iters else "train", dynamic_ncols=True,
                disable=None)
     try:
@@ -236,8 +243,9 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
             trainer.train_seconds += dt
             if not torch.isfinite(losses).all():
                 raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
-            bar.update(len(losses))
-            postfix = dict(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
+            bar.update(round(trainer.train_seconds) - bar.n if by_time else len(losses))
+            postfix = dict(step=trainer.step) if by_time else {}
+            postfix.update(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
                            rays_s=f"{(trainer.rays_seen - rays) / dt:,.0f}",
                            samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
             if trainer.grid is not None:

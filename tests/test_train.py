@@ -129,5 +129,17 @@ def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset,
     before = torch.load(out / "stage1.pt", weights_only=False)
     after = load_field(out / "checkpoint.pt")
     assert isinstance(after.field, DeformedField)
+    base = after.field.base  # guided: the stage-1 field inside its density lattice
+    base = getattr(base, "base", base)
     for k, v in before["field"].items():  # the stage-1 field itself is untouched
-        assert torch.equal(after.field.base.state_dict()[k], v)
+        assert torch.equal(base.state_dict()[k], v)
+
+
+def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path):
+    """--max-seconds without --iters: the budget, not the default step count, ends the run."""
+    out = tmp_path / "run"
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--max-seconds", "4",
+                "--test-views", "1", *TINY])
+    m = json.loads((out / "metrics.json").read_text())
+    assert 4.0 <= m["train_seconds"] < 8.0
+    assert 10 < m["iterations"] < m["config"]["iters"]
