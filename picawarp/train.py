@@ -174,11 +174,13 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     })
     with cli.atomic_path(run / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))
-    if trainer.stage == 2 and (run / STAGE1_CHECKPOINT).exists() and cfg.report:
+    before = run / STAGE1_CHECKPOINT
+    if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
+        before = Path(cfg.init)
+    if trainer.stage == 2 and before.exists() and cfg.report:
         from . import report  # geometry and pictures of the stylization: before | after
 
-        report.write_report(run, run / STAGE1_CHECKPOINT, run / CHECKPOINT, device=str(device),
-                            overwrite=True)
+        report.write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True)
     return metrics
 
 

@@ -99,7 +99,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
                 "--stage2-method", "original",
-                "--grid", "8", "--test-views", "1", "--turntable-frames", "0"])
+                "--grid", "8", "--test-views", "1", "--turntable-frames", "0", "--report", "no"])
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["iterations"] == 125 and m2["config"]["width"] == 64
 
