@@ -1,0 +1,123 @@
+"""Where an occupancy-sampler training step spends its time: grid update, marching, the no-grad
+early-termination pass, and the rest (field forward + backward, compositing, Adam).
+
+    python benchmarks/occupancy_profile.py --device cpu --steps 1200 --every 200
+    python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 600 --every 100
+
+Each phase is timed with a device sync around it (so the phases add up to the step, and the
+step is a little slower than unprofiled). Prints a table per window of ``--every`` steps and
+writes JSON (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from picawarp import bridge, config, ops, scenes
+from picawarp.train import load_views, scene_box
+from picawarp.trainer import Trainer
+
+
+class PhaseClock:
+    def __init__(self, device):
+        self.device, self.seconds, self.counts = device, {}, {}
+
+    def sync(self):
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+    def timed(self, name, fn, *args, **kwargs):
+        self.sync()
+        t0 = time.perf_counter()
+        out = fn(*args, **kwargs)
+        self.sync()
+        self.seconds[name] = self.seconds.get(name, 0.0) + time.perf_counter() - t0
+        return out
+
+    def count(self, name, n):
+        self.counts[name] = self.counts.get(name, 0) + n
+
+    def reset(self):
+        self.seconds, self.counts = {}, {}
+
+
+def instrument(trainer: Trainer, clock: PhaseClock) -> None:
+    """Wrap the trainer's grid update and sampler so that their phases are timed."""
+    grid, sampler = trainer.grid, trainer.sampler
+    update = grid.update
+    grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
+
+    def sample(rays, seed, jitter):
+        marched = clock.timed("march", grid.march, rays, seed=seed, jitter=jitter)
+
+        def early_stop():
+            with torch.no_grad():
+                sigma = sampler.sigma_fn(marched.positions)
+            keep = ops.early_stop_mask(sigma, marched.delta, marched.offsets, sampler.min_transmittance)
+            return marched.select(keep)
+
+        kept = clock.timed("early-stop pass", early_stop)
+        clock.count("rays", rays.origins.shape[0])
+        clock.count("marched", marched.t.shape[0])
+        clock.count("kept", kept.t.shape[0])
+        return kept
+
+    trainer.sampler = sample
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--data", help="a NeRF-synthetic folder (default: the built-in scene at --res)")
+    p.add_argument("--res", type=int, default=64)
+    p.add_argument("--steps", type=int, default=1200)
+    p.add_argument("--every", type=int, default=200)
+    p.add_argument("--out", default="benchmarks/results/occupancy_profile.json")
+    args = p.parse_args(argv)
+    bridge.init_warp()
+    device = torch.device(args.device)
+    root = Path(args.data) if args.data else Path.home() / ".cache" / "picawarp" / "datasets" / f"builtin{args.res}_100"
+    if not args.data and not (root / "transforms_train.json").exists():
+        scenes.builtin_dataset(root, res=args.res, n_train=100, overwrite=True)
+    cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0)
+    train_views, split = load_views(root, "train", cfg, device)
+    trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
+    clock = PhaseClock(device)
+    instrument(trainer, clock)
+    rows, t_window = [], time.perf_counter()
+    names = ("grid update", "march", "early-stop pass")
+    print(f"{'steps':>11s} {'ms/step':>8s} " + " ".join(f"{n:>15s}" for n in names)
+          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'occupied':>8s}")
+    for step in range(1, args.steps + 1):
+        trainer.train_step()
+        if step % args.every == 0:
+            clock.sync()
+            total = (time.perf_counter() - t_window) / args.every * 1e3
+            phase = {n: clock.seconds.get(n, 0.0) / args.every * 1e3 for n in names}
+            rays = clock.counts["rays"]
+            row = {"steps": [step - args.every + 1, step], "ms_per_step": total,
+                   **{f"{n} ms": v for n, v in phase.items()}, "rest ms": total - sum(phase.values()),
+                   "rays_per_step": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
+                   "kept_per_ray": clock.counts["kept"] / rays, "occupied": trainer.grid.occupied_fraction()}
+            rows.append(row)
+            print(f"{step - args.every + 1:5d}-{step:<5d} {total:8.1f} "
+                  + " ".join(f"{phase[n]:15.1f}" for n in names)
+                  + f" {row['rest ms']:7.1f} {row['rays_per_step']:6.0f} {row['marched_per_ray']:11.1f}"
+                  f" {row['kept_per_ray']:8.1f} {row['occupied']:8.1%}", flush=True)
+            clock.reset()
+            t_window = time.perf_counter()
+    name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"device": name, "data": str(root), "config": cfg.to_dict(),
+                               "windows": rows}, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
