@@ -44,7 +44,8 @@ def bf16_is_fast(device: torch.device) -> bool:
     """Whether bfloat16 matmuls have hardware support here (AMX / AVX512-BF16, or CUDA sm80+)."""
     if device.type == "cuda":
         return torch.cuda.is_bf16_supported()
-    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # private, torch >= 2.3
+    return any(getattr(torch.cpu, name, lambda: False)() for name in checks)
 
 
 def resolve_precision(name: str, device: torch.device) -> str:

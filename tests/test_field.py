@@ -42,3 +42,27 @@ def test_untrained_density_is_positive_so_relu_trains(rng):
         assert (s > 0).float().mean() > 0.9
         s.sum().backward()
         assert f.sigma_head.weight.grad.abs().sum() > 0
+
+
+def test_bf16_autocast_gives_float32_outputs_close_to_fp32_and_padding_is_invisible():
+    """Under compute_precision("bf16") the outputs are float32, of the input's shape (1500 rows:
+    padded to 2048 inside and cut back), within bfloat16 rounding of the fp32 field, and
+    gradients reach every parameter."""
+    from picawarp.field import compute_precision, resolve_precision
+
+    torch.manual_seed(0)
+    f = RadianceField(FieldConfig(width=64, depth=4))
+    x = torch.rand(1500, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(1500, 3), dim=-1)
+    s32, c32 = f(x, d)
+    with compute_precision(torch.device("cpu"), "bf16"):
+        s16, c16 = f(x, d)
+        s_only = f.sigma(x)
+    assert s16.dtype == c16.dtype == torch.float32
+    assert s16.shape == (1500,) and c16.shape == (1500, 3)
+    assert torch.equal(s_only, s16)
+    assert (c16 - c32).abs().max() < 0.02
+    assert (s16 - s32).abs().max() < 0.05 * s32.abs().max() + 0.02
+    (s16.sum() + c16.sum()).backward()
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in f.parameters())
+    assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
