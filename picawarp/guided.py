@@ -184,15 +184,6 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return cleaned
 
 
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Barycentric vertex areas (a third of each incident face's area)."""
-    area = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                                         vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
-    out = np.zeros(len(vertices))
-    np.add.at(out, faces.reshape(-1), np.repeat(area / 3.0, 3))
-    return out
-
-
 def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
     """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
     lo, hi = (np.asarray(c, np.float64) for c in box)
@@ -215,17 +206,17 @@ class GuidedResult:
 
 
 def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
-                       progress=None) -> GuidedResult:
+                       progress=None, lattice: torch.Tensor | None = None) -> GuidedResult:
     """Steps 0-3 of the module docstring: the density lattice and the deformation D for the
-    field ``sigma_fn``."""
+    field ``sigma_fn`` (``lattice``: its cfg.res^3 density lattice, if already evaluated)."""
     t0 = time.perf_counter()
-    lattice = geometry.density_lattice(sigma_fn, box, cfg.res)
+    if lattice is None:
+        lattice = geometry.density_lattice(sigma_fn, box, cfg.res)
     filled = 0
     if cfg.fill_cavities:
         lattice, filled = fill_cavities(lattice, threshold)
-    rest_density = LatticeDensityField(None, lattice, box)
-    ext = geometry.extract_mesh(rest_density.sigma, box, threshold, cfg.res)
-    rest = clean_mesh(ext.scene_mesh)
+    rest = clean_mesh(trimesh.Trimesh(*geometry.marching_cubes(lattice, box, threshold),
+                                      process=False))
     keep = None
     if cfg.floaters > 0:
         keep = keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin)
@@ -235,7 +226,7 @@ def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = Guid
     styl = cubify.cubify(vertices, faces, cfg.lam, max_iters=cfg.max_cubify_iters, callback=callback)
     t1 = time.perf_counter()
     moved = styl.vertices
-    areas = vertex_areas(moved, faces)
+    areas = cubify.barycentric_areas(moved, faces)
     n = cfg.grid or cfg.res
     values = fit_deformation(moved, vertices - moved, areas, box, n, cfg.smooth, cfg.cg_iters)
     deformation = GridDeformation(box, n, torch.from_numpy(values))
@@ -250,8 +241,8 @@ def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = Guid
                "fit_residual_mean": float(np.average(residual, weights=areas)),
                "fit_residual_max": float(residual.max()),
                "displacement_mean": float(np.average(np.linalg.norm(vertices - moved, axis=1),
-                                                     weights=areas))}
-    summary["cavity_nodes_filled"] = filled
+                                                     weights=areas)),
+               "cavity_nodes_filled": filled}
     if keep is not None:
         summary["kept_fraction"] = float(keep.mean())
     return GuidedResult(lattice, deformation, keep, rest, stylized, summary)
@@ -271,11 +262,14 @@ def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold:
     ``stylize.run_stage2``). ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
     if threshold is None:
         threshold = cfg.threshold or geometry.default_threshold(trained.box, trained.config.samples)
-    result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress)
+    # the stage-1 lattice is evaluated once: for the mesh before, and for the method itself
+    lattice = geometry.density_lattice(trained.field.sigma, trained.box, cfg.res)
+    before = trimesh.Trimesh(*geometry.marching_cubes(lattice, trained.box, threshold), process=False)
+    result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress, lattice)
     deformed = guided_field(trained.field, result, trained.box)
-    before = geometry.extract_mesh(trained.field.sigma, trained.box, threshold, cfg.res)
     after = geometry.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
     summary = {"threshold": threshold, **result.summary,
-               "cubeness_before": before.mesh_cubeness, "cubeness_after": after.mesh_cubeness,
-               **metrics.shape_report(after.scene_mesh, before.scene_mesh)}
+               "cubeness_before": metrics.mesh_cubeness(before),
+               "cubeness_after": after.mesh_cubeness,
+               **metrics.shape_report(after.scene_mesh, before)}
     return deformed, summary

@@ -73,6 +73,19 @@ class Deformation(nn.Module):
         return self.out(h) * self.scale
 
 
+def sample_lattice(values: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                   x: torch.Tensor) -> torch.Tensor:
+    """(N, C): trilinear interpolation at points x (N, 3) of a (C, n, n, n) lattice of node
+    values [c, i, j, k] over the box lo..hi (node (i, j, k) at lo + (i, j, k) (hi - lo) / (n - 1));
+    0 outside the box."""
+    u = 2.0 * (x - lo) / (hi - lo) - 1.0  # [-1, 1] per axis
+    # grid_sample reads (x, y, z) against a volume laid out (z, y, x)
+    volume = values.permute(0, 3, 2, 1)[None].to(x.dtype)
+    out = nn.functional.grid_sample(volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
+                                    padding_mode="zeros", align_corners=True)
+    return out.reshape(values.shape[0], -1).T
+
+
 class GridDeformation(nn.Module):
     """D(x) by trilinear interpolation of a (3, n, n, n) lattice of displacements over ``box``
     (node (i, j, k) at lo + (i, j, k) (hi - lo) / (n - 1)); 0 outside the box's lattice."""
@@ -90,13 +103,7 @@ class GridDeformation(nn.Module):
                 "n": int(self.values.shape[-1])}
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        shape = x.shape
-        u = 2.0 * (x.reshape(-1, 3) - self.lo) / (self.hi - self.lo) - 1.0  # [-1, 1] per axis
-        # grid_sample reads (x, y, z) against a volume laid out (z, y, x): values are [c, i, j, k]
-        volume = self.values.permute(0, 3, 2, 1)[None].to(x.dtype)
-        d = nn.functional.grid_sample(volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
-                                      padding_mode="zeros", align_corners=True)
-        return d.reshape(3, -1).T.reshape(shape)
+        return sample_lattice(self.values, self.lo, self.hi, x.reshape(-1, 3)).reshape(x.shape)
 
 
 class LatticeDensityField(nn.Module):
@@ -115,11 +122,7 @@ class LatticeDensityField(nn.Module):
         self.register_buffer("values", torch.as_tensor(values, dtype=torch.float32).clone())
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
-        u = 2.0 * (x.reshape(-1, 3) - self.lo) / (self.hi - self.lo) - 1.0
-        volume = self.values.permute(2, 1, 0)[None, None].to(x.dtype)  # (x, y, z) -> [z, y, x]
-        s = nn.functional.grid_sample(volume, u.reshape(1, -1, 1, 1, 3), mode="bilinear",
-                                      padding_mode="zeros", align_corners=True)
-        return s.reshape(x.shape[:-1])
+        return sample_lattice(self.values[None], self.lo, self.hi, x.reshape(-1, 3)).reshape(x.shape[:-1])
 
     def forward(self, x: torch.Tensor, d: torch.Tensor):
         _, rgb = self.base(x, d)
