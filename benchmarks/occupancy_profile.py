@@ -4,8 +4,9 @@ early-termination pass, and the rest (field forward + backward, compositing, Ada
     python benchmarks/occupancy_profile.py --device cpu --steps 1200 --every 200
     python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 600 --every 100
 
-Each phase is timed with a device sync around it (so the phases add up to the step, and the
-step is a little slower than unprofiled). Prints a table per window of ``--every`` steps and
+Each phase is timed with a device sync around it, and the sample counts are read every step
+(so the phases add up to the step, and the step is slower than unprofiled: a training step
+itself has no host sync). Prints a table per window of ``--every`` steps and
 writes JSON (``--out``).
 """
 
@@ -47,27 +48,23 @@ class PhaseClock:
 
 
 def instrument(trainer: Trainer, clock: PhaseClock) -> None:
-    """Wrap the trainer's grid update and sampler so that their phases are timed."""
+    """Wrap the trainer's grid update, marching and no-grad density pass so that they are timed,
+    and count rays and samples from the sampler's statistics of complete rays."""
     grid, sampler = trainer.grid, trainer.sampler
-    update = grid.update
+    update, march, sigma_fn = grid.update, grid.march, sampler.sigma_fn
     grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
+    grid.march = lambda *a, **k: clock.timed("march", march, *a, **k)
+    sampler.sigma_fn = lambda x: clock.timed("early-stop pass", sigma_fn, x)
+    record = trainer.planner.record
 
-    def sample(rays, seed, jitter):
-        marched = clock.timed("march", grid.march, rays, seed=seed, jitter=jitter)
+    def counted(counts):
+        rays, marched, kept = counts.tolist()
+        clock.count("rays", rays)
+        clock.count("marched", marched)
+        clock.count("kept", kept)
+        record(counts)
 
-        def early_stop():
-            with torch.no_grad():
-                sigma = sampler.sigma_fn(marched.positions)
-            keep = ops.early_stop_mask(sigma, marched.delta, marched.offsets, sampler.min_transmittance)
-            return marched.select(keep)
-
-        kept = clock.timed("early-stop pass", early_stop)
-        clock.count("rays", rays.origins.shape[0])
-        clock.count("marched", marched.t.shape[0])
-        clock.count("kept", kept.t.shape[0])
-        return kept
-
-    trainer.sampler = sample
+    trainer.planner.record = counted
 
 
 def main(argv=None):
@@ -102,7 +99,7 @@ def main(argv=None):
             rays = clock.counts["rays"]
             row = {"steps": [step - args.every + 1, step], "ms_per_step": total,
                    **{f"{n} ms": v for n, v in phase.items()}, "rest ms": total - sum(phase.values()),
-                   "rays_per_step": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
+                   "rays_per_step": trainer.n_rays, "complete_rays": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
                    "kept_per_ray": clock.counts["kept"] / rays, "occupied": trainer.grid.occupied_fraction()}
             rows.append(row)
             print(f"{step - args.every + 1:5d}-{step:<5d} {total:8.1f} "

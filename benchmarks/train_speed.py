@@ -99,16 +99,25 @@ def mean_test_psnr(trainer, views, n):
 
 
 def time_to_psnr(name, trainer, args, device, test_views, budget):
-    """Train for the budget; evaluate every eval_every seconds of training (not counting eval)."""
+    """Train for the budget; evaluate every eval_every seconds of training (not counting eval).
+
+    The device is synced only before an evaluation (a sync per step would stall the GPU's
+    queue, which a training run does not do); the steps in between are timed on the host, and
+    the sync's wait is counted with them.
+    """
     curve, reached, trained, next_eval = [], None, 0.0, args.eval_every
     while trained < budget and trainer.step < args.iters:
         t0 = time.perf_counter()
-        trainer.train_step()
+        while trainer.step < args.iters:
+            trainer.train_step()
+            trainer.train_seconds = trained + time.perf_counter() - t0  # the schedule follows it
+            if trainer.train_seconds >= min(next_eval, budget):
+                break
         sync(device)
         trained += time.perf_counter() - t0
         trainer.train_seconds = trained
         if trained >= next_eval or trained >= budget:
-            next_eval += args.eval_every
+            next_eval = max(next_eval + args.eval_every, trained)
             p = mean_test_psnr(trainer, test_views, args.eval_views)
             curve.append([round(trained, 2), trainer.step, round(p, 3)])
             print(f"  {name:16s} {trained:7.1f} s  step {trainer.step:6d}  {p:6.2f} dB",

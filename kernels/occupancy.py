@@ -9,10 +9,14 @@ dt, the first sample at near + u dt (u ~ U[0, 1) per ray, seeded: stratified acr
 
 (t_k is the midpoint of [t_k - dt/2, t_k + dt/2]). ``march`` runs twice with the same t_k: it
 first counts each ray's samples, a prefix sum gives the offsets, then it writes them packed
-(ray r owns offsets[r]:offsets[r+1]), as compositing expects.
+(ray r owns offsets[r]:offsets[r+1]), as compositing expects. The packed buffer has a fixed
+``capacity``: samples past it are not written (a training step then needs no host sync to
+size it; the rays cut off are left out of the loss).
 
-``early_stop_mask`` keeps, per ray, the samples in front of the point where transmittance
-T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold: the rest contribute < threshold.
+Early ray termination keeps, per ray, the samples in front of the point where transmittance
+T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold (the rest contribute less than
+it): ``early_stop_counts`` counts that prefix of each ray, ``compact_prefix`` packs the prefixes
+into a buffer of fixed capacity (as the index of each kept sample in the marched buffer).
 """
 
 from typing import Any
@@ -61,6 +65,7 @@ def march(
     seed: int,
     jitter: int,
     emit: int,  # 0: count each ray's samples into counts; 1: write them from offsets[r] on
+    capacity: int,  # when emitting: samples at packed index >= capacity are not written
     counts: wp.array(dtype=wp.int32),  # out (R,) when counting
     offsets: wp.array(dtype=wp.int32),  # (R + 1,), the counts' prefix sum, when emitting
     t_out: wp.array(dtype=float),  # out (S,) when emitting
@@ -78,7 +83,7 @@ def march(
         c = cell_index(o + t * d, lo, inv_cell, res)
         if c >= 0:
             if occupied[c] != wp.uint8(0):
-                if emit != 0:
+                if emit != 0 and i < capacity:
                     t_out[i] = t
                     delta_out[i] = dt
                     ray_ids[i] = r
@@ -89,31 +94,49 @@ def march(
 
 
 @wp.kernel
-def early_stop_mask(
+def early_stop_counts(
     sigma: wp.array(dtype=Any),
     delta: wp.array(dtype=Any),
     offsets: wp.array(dtype=wp.int32),
     min_transmittance: float,
-    keep: wp.array(dtype=wp.uint8),  # out (S,)
+    kept: wp.array(dtype=wp.int32),  # out (R,)
 ):
+    """kept[r] = #{i of ray r : T_i >= min_transmittance}, T_i = exp(-sum_{j<i} sigma_j delta_j);
+    T only falls along a ray, so these are its first kept[r] samples."""
     r = wp.tid()
     optical_depth = sigma.dtype(0.0)
     limit = -wp.log(sigma.dtype(min_transmittance))  # T_i < thr  <=>  sum_{j<i} sigma_j delta_j > -ln thr
+    n = int(0)
     for i in range(offsets[r], offsets[r + 1]):
         if optical_depth > limit:
-            keep[i] = wp.uint8(0)
-        else:
-            keep[i] = wp.uint8(1)
+            break
+        n += 1
         optical_depth += sigma[i] * delta[i]
+    kept[r] = n
 
 
 overload_floats(
-    early_stop_mask,
+    early_stop_counts,
     lambda T: {
         "sigma": wp.array(dtype=T),
         "delta": wp.array(dtype=T),
         "offsets": wp.array(dtype=wp.int32),
         "min_transmittance": float,
-        "keep": wp.array(dtype=wp.uint8),
+        "kept": wp.array(dtype=wp.int32),
     },
 )
+
+
+@wp.kernel
+def compact_prefix(
+    offsets: wp.array(dtype=wp.int32),  # (R + 1,) of the source buffer
+    kept: wp.array(dtype=wp.int32),  # (R,) each ray keeps its first kept[r] samples
+    new_offsets: wp.array(dtype=wp.int32),  # (R + 1,) prefix sum of kept
+    capacity: int,
+    source: wp.array(dtype=wp.int32),  # out (capacity,): source[new_offsets[r] + k] = offsets[r] + k
+):
+    r = wp.tid()
+    for k in range(kept[r]):
+        j = new_offsets[r] + k
+        if j < capacity:
+            source[j] = offsets[r] + k

@@ -86,9 +86,10 @@ class OccupancyGrid:
         self.update(sigma_fn, step, generator)
         return True
 
-    def march(self, rays: ops.Rays, seed: int = 0, jitter: bool = True) -> ops.Samples:
+    def march(self, rays: ops.Rays, seed: int = 0, jitter: bool = True,
+              capacity: int = None) -> ops.Samples:
         return ops.march_rays(rays, self.occupied, self.lo, self.hi, self.res, self.step_size,
-                              seed=seed, jitter=jitter)
+                              seed=seed, jitter=jitter, capacity=capacity)
 
     def state_dict(self) -> dict:
         return {"occupancy": self.occupancy.cpu(), "occupied": self.occupied.cpu()}

@@ -35,21 +35,22 @@ class Rays:
 
 @dataclass
 class Samples:
+    """Samples packed by ray: ray r owns offsets[r]:offsets[r+1]. A buffer of fixed capacity
+    may hold more entries than offsets[-1] (padding, never composited) and may have cut rays
+    short (``complete`` false for them)."""
+
     t: torch.Tensor  # (S,) distance along the ray
     delta: torch.Tensor  # (S,) length of the sample's interval
     positions: torch.Tensor  # (S, 3)
     directions: torch.Tensor  # (S, 3)
     offsets: torch.Tensor  # (R + 1,) int32: samples of ray r are offsets[r]:offsets[r+1]
     ray_ids: torch.Tensor = None  # (S,) int32 ray of each sample (packed samples)
+    complete: torch.Tensor = None  # (R,) bool: all of the ray's samples are here (None: all are)
 
-    def select(self, keep: torch.Tensor) -> "Samples":
-        """The samples where ``keep`` (S,) is true, still packed by ray."""
-        n_rays = self.offsets.shape[0] - 1
-        counts = torch.zeros(n_rays, dtype=torch.int32, device=keep.device)
-        ray_ids = self.ray_ids[keep]
-        counts.index_add_(0, ray_ids.long(), torch.ones_like(ray_ids))
-        return Samples(self.t[keep], self.delta[keep], self.positions[keep], self.directions[keep],
-                       offsets_from_counts(counts), ray_ids)
+    @property
+    def count(self) -> torch.Tensor:
+        """Samples in use, offsets[-1] (a 0-dim tensor on the device: reading it syncs)."""
+        return self.offsets[-1]
 
 
 def offsets_from_counts(counts: torch.Tensor) -> torch.Tensor:
@@ -111,11 +112,12 @@ def stratified_samples(rays: Rays, n_samples: int, seed: int = 0, jitter: bool =
 
 
 def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 0,
-               jitter: bool = True) -> Samples:
+               jitter: bool = True, capacity: int = None) -> Samples:
     """Fixed-step samples of every ray inside the occupied cells of a grid (kernels/occupancy.py).
 
     ``occupied``: (res_x * res_y * res_z,) uint8, x-major; ``lo``/``hi``: the grid's box.
-    One host sync: the total sample count sizes the packed output.
+    ``capacity``: the size of the packed buffer; samples past it are dropped and their rays marked
+    incomplete. None: exactly the samples there are (one host sync reads their number).
     """
     like = rays.origins
     if like.dtype != torch.float32:
@@ -132,28 +134,59 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
     kw = dict(device=like.device)
     counts = torch.empty(n, dtype=torch.int32, **kw)
     none_f, none_i = torch.empty(0, dtype=like.dtype, **kw), torch.empty(0, dtype=torch.int32, **kw)
-    bridge.launch(occupancy_kernels.march, n, common + [0, view(counts), view(none_i), view(none_f),
+    bridge.launch(occupancy_kernels.march, n, common + [0, 0, view(counts), view(none_i), view(none_f),
                                                        view(none_f), view(none_i)], like)
     offsets = offsets_from_counts(counts)
-    total = int(offsets[-1])
-    t = torch.empty(total, dtype=like.dtype, **kw)
-    delta = torch.empty(total, dtype=like.dtype, **kw)
-    ray_ids = torch.empty(total, dtype=torch.int32, **kw)
-    if total:
-        bridge.launch(occupancy_kernels.march, n, common + [1, view(counts), view(offsets), view(t),
-                                                           view(delta), view(ray_ids)], like)
+    capacity = int(offsets[-1]) if capacity is None else int(capacity)
+    t = torch.zeros(capacity, dtype=like.dtype, **kw)
+    delta = torch.zeros(capacity, dtype=like.dtype, **kw)
+    ray_ids = torch.zeros(capacity, dtype=torch.int32, **kw)
+    if capacity:
+        bridge.launch(occupancy_kernels.march, n, common + [1, capacity, view(counts), view(offsets),
+                                                           view(t), view(delta), view(ray_ids)], like)
     rid = ray_ids.long()
     positions = rays.origins[rid] + t[:, None] * rays.dirs[rid]
-    return Samples(t, delta, positions, rays.dirs[rid], offsets, ray_ids)
+    return Samples(t, delta, positions, rays.dirs[rid], offsets.clamp(max=capacity), ray_ids,
+                   complete=offsets[1:] <= capacity)
 
 
-def early_stop_mask(sigma, delta, offsets, min_transmittance: float = 1e-4) -> torch.Tensor:
-    """(S,) bool: the samples whose transmittance T_i is still above ``min_transmittance``."""
-    keep = torch.empty(sigma.shape[0], dtype=torch.uint8, device=sigma.device)
-    bridge.launch(occupancy_kernels.early_stop_mask, offsets.shape[0] - 1,
-                  [view(sigma), view(delta), view(offsets.to(torch.int32)), float(min_transmittance),
-                   view(keep)], sigma)
-    return keep.bool()
+def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float = 1e-4,
+               capacity: int = None) -> Samples:
+    """The samples of each ray in front of where its transmittance falls below
+    ``min_transmittance`` (``sigma``: the density at every sample), packed again.
+
+    ``capacity``: as in :func:`march_rays` (None: exactly the kept samples, one host sync).
+    A ray is complete if all its marched samples were there or it stopped before they ran out,
+    and its kept samples fit.
+    """
+    offsets = samples.offsets
+    n_rays = offsets.shape[0] - 1
+    kept = torch.empty(n_rays, dtype=torch.int32, device=sigma.device)
+    bridge.launch(occupancy_kernels.early_stop_counts, n_rays,
+                  [view(sigma), view(samples.delta.to(sigma.dtype)), view(offsets),
+                   float(min_transmittance), view(kept)], sigma)
+    new_offsets = offsets_from_counts(kept)
+    capacity = int(new_offsets[-1]) if capacity is None else int(capacity)
+    source = torch.zeros(capacity, dtype=torch.int32, device=sigma.device)
+    if capacity and samples.t.shape[0]:
+        bridge.launch(occupancy_kernels.compact_prefix, n_rays,
+                      [view(offsets), view(kept), view(new_offsets), capacity, view(source)], sigma)
+    if samples.t.shape[0] == 0:  # nothing marched: the padding gathers one zero sample
+        samples = _padded(samples, 1)
+    src = source.long()
+    stopped = kept < offsets[1:] - offsets[:-1]  # stopped before its marched samples ran out
+    marched_all = torch.ones_like(stopped) if samples.complete is None else samples.complete | stopped
+    return Samples(samples.t[src], samples.delta[src], samples.positions[src],
+                   samples.directions[src], new_offsets.clamp(max=capacity), samples.ray_ids[src],
+                   complete=marched_all & (new_offsets[1:] <= capacity))
+
+
+def _padded(samples: Samples, n: int) -> Samples:
+    """``samples`` with ``n`` zero entries appended to its buffers (offsets unchanged)."""
+    def pad(x):
+        return torch.cat([x, x.new_zeros((n, *x.shape[1:]))])
+    return Samples(pad(samples.t), pad(samples.delta), pad(samples.positions),
+                   pad(samples.directions), samples.offsets, pad(samples.ray_ids), samples.complete)
 
 
 class _Composite(torch.autograd.Function):

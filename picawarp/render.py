@@ -16,32 +16,107 @@ from . import ops
 
 
 @dataclass
+class SampleBudget:
+    """Fixed buffer sizes of a training step, so that it needs no host sync to size them."""
+
+    marched: int  # samples marched (all of them get the no-grad density pass)
+    kept: int  # samples kept after early termination (the field's training batch)
+
+
+@dataclass
 class StratifiedSampler:
     """``n_samples`` stratified samples in [near, far] of every ray."""
 
     n_samples: int
 
-    def __call__(self, rays: ops.Rays, seed: int, jitter: bool) -> ops.Samples:
+    def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
         return ops.stratified_samples(rays, self.n_samples, seed=seed, jitter=jitter)
 
 
 @dataclass
 class OccupancySampler:
     """Fixed steps through occupied cells of ``grid``; then, from a no-grad density pass,
-    only the samples in front of where transmittance drops below ``min_transmittance``."""
+    only the samples in front of where transmittance drops below ``min_transmittance``.
+
+    With a :class:`SampleBudget` the buffers have its sizes (rays that do not fit are marked
+    incomplete) and ``last_counts`` holds, as a device tensor, (complete rays, their marched
+    samples, their kept samples) of the last call, from which the budget is adapted.
+    """
 
     grid: "object"  # picawarp.occupancy.OccupancyGrid
     sigma_fn: "object"  # points (N, 3) -> sigma (N,)
     min_transmittance: float = 1e-4
+    last_counts: torch.Tensor = None
 
-    def __call__(self, rays: ops.Rays, seed: int, jitter: bool) -> ops.Samples:
-        samples = self.grid.march(rays, seed=seed, jitter=jitter)
-        if self.min_transmittance <= 0 or samples.t.shape[0] == 0:
-            return samples
-        with torch.no_grad():
-            sigma = self.sigma_fn(samples.positions)
-        keep = ops.early_stop_mask(sigma, samples.delta, samples.offsets, self.min_transmittance)
-        return samples.select(keep)
+    def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
+        early_stop = self.min_transmittance > 0
+        capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
+        marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
+        samples = marched
+        if early_stop:
+            with torch.no_grad():
+                sigma = self.sigma_fn(marched.positions)
+            samples = ops.early_stop(marched, sigma, self.min_transmittance,
+                                     capacity=None if budget is None else budget.kept)
+        if budget is not None:
+            self.last_counts = _complete_ray_counts(marched, samples)
+        return samples
+
+
+def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tensor:
+    """(complete rays, their marched samples, their kept samples), float, on the device."""
+    ok = kept.complete
+    return torch.stack([ok.sum(), (marched.offsets.diff() * ok).sum(),
+                        (kept.offsets.diff() * ok).sum()]).float()
+
+
+class BatchPlanner:
+    """Rays per batch and the sample buffers of the occupancy sampler, adapted so that a batch
+    keeps about ``target`` samples (nerfacc's rule) while the buffers keep fixed sizes between
+    adaptations: no step reads a count back from the device.
+
+    Statistics of the complete rays accumulate on the device; :meth:`adapt` reads them (one host
+    sync) after 1, 2, 4, 8 and 16 steps, then every ``every`` steps, and sets
+    rays = fill * target / (kept per ray),  marched buffer = slack * rays * (marched per ray).
+    """
+
+    def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
+                 every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16):
+        self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
+        self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
+        self.start_from(n_rays)
+
+    def start_from(self, n_rays: int) -> None:
+        """Begin (again) with ``n_rays`` rays and a marched buffer that every ray fits."""
+        self.n_rays = int(n_rays)
+        self.marched = self._round(self.n_rays * self.max_per_ray)
+        self.totals = None
+        self.recorded = 0
+
+    def _round(self, n: float) -> int:
+        return max(self.multiple, -(-int(n) // self.multiple) * self.multiple)
+
+    def budget(self) -> SampleBudget:
+        return SampleBudget(marched=self.marched, kept=self.target)
+
+    def record(self, counts: torch.Tensor) -> None:
+        """Add one batch's (complete rays, marched, kept) and adapt when it is time."""
+        self.totals = counts if self.totals is None else self.totals + counts
+        self.recorded += 1
+        n = self.recorded
+        if (n & (n - 1) == 0 and n <= self.every) or n % self.every == 0:
+            self.adapt()
+
+    def adapt(self) -> None:
+        rays, marched, kept = self.totals.tolist()
+        self.totals = None
+        if rays == 0:  # no ray fitted: fewer of them
+            self.n_rays = max(64, self.n_rays // 2)
+            return
+        kept_per_ray = max(kept / rays, 1e-3)
+        self.n_rays = int(min(max(self.fill * self.target / kept_per_ray, 64), self.max_rays))
+        per_ray = min(self.slack * marched / rays, self.max_per_ray)
+        self.marched = self._round(self.n_rays * per_ray)
 
 
 @dataclass
@@ -49,21 +124,23 @@ class RenderOutput:
     color: torch.Tensor  # (R, 3)
     opacity: torch.Tensor  # (R,)
     depth: torch.Tensor  # (R,) expected termination distance (0 where nothing is hit)
-    n_samples: int  # samples evaluated by the field
+    n_samples: torch.Tensor  # samples evaluated by the field (0-dim, on the device)
+    complete: torch.Tensor = None  # (R,) bool: the ray had all its samples (None: every ray)
 
 
 def render_rays(field_fn, rays: ops.Rays, sampler, background: torch.Tensor,
-                seed: int = 0, jitter: bool = True) -> RenderOutput:
+                seed: int = 0, jitter: bool = True, budget: SampleBudget = None) -> RenderOutput:
     """Volume rendering of ``rays`` (differentiable through the field's outputs).
 
     ``sampler``: a sampler above, or an int (that many stratified samples per ray).
+    ``budget``: fixed sample buffers (occupancy sampler; see :class:`SampleBudget`).
     """
     if isinstance(sampler, int):
         sampler = StratifiedSampler(sampler)
-    samples = sampler(rays, seed, jitter)
+    samples = sampler(rays, seed, jitter, budget)
     sigma, rgb = field_fn(samples.positions, samples.directions)
     out = ops.composite(sigma, rgb, samples.t, samples.delta, samples.offsets, background)
-    return RenderOutput(out.color, out.opacity, out.depth, samples.t.shape[0])
+    return RenderOutput(out.color, out.opacity, out.depth, samples.count, samples.complete)
 
 
 @torch.no_grad()
@@ -91,4 +168,4 @@ def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, backgro
     color = torch.cat([p.color for p in parts]).reshape(height, width, 3)
     opacity = torch.cat([p.opacity for p in parts]).reshape(height, width)
     depth = torch.cat([p.depth for p in parts]).reshape(height, width)
-    return RenderOutput(color, opacity, depth, sum(p.n_samples for p in parts))
+    return RenderOutput(color, opacity, depth, torch.stack([p.n_samples for p in parts]).sum())

@@ -17,7 +17,7 @@ from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
 from .guided import GuidedConfig, run_guided_stage2
 from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
-from .render import OccupancySampler, StratifiedSampler, render_image, render_rays
+from .render import BatchPlanner, OccupancySampler, StratifiedSampler, render_image, render_rays
 
 class NonFiniteLoss(RuntimeError):
     pass
@@ -83,6 +83,14 @@ def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> O
     return OccupancyGrid(box, OccupancyConfig(resolution=res), step, device)
 
 
+def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
+    """Rays and sample buffers of the occupancy sampler for --batch-samples kept samples
+    (0: 8192 on the CPU, 65536 on CUDA); a ray marches at most --march-steps + 1 samples."""
+    target = cfg.batch_samples or (1 << 16 if device.type == "cuda" else 8192)
+    multiple = 8192 if device.type == "cuda" else 1024
+    return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=multiple)
+
+
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
     """The grid pass of stage 2; W defaults to the scene box's largest extent."""
     width = cfg.grid_width or 2.0 * max(abs(v) for corner in box for v in corner)
@@ -104,7 +112,8 @@ class Trainer:
         self.field = make_field(cfg, box).to(device)
         self.precision = resolve_precision(cfg.precision, device)  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
-        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15)
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15,
+                                          fused=device.type == "cuda")  # one kernel for all weights
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
         self.stage = 1
@@ -113,13 +122,14 @@ class Trainer:
         self.stage_metrics = {}  # "stage1" / "stage2": test PSNR, L_n, steps, seconds at its end
         self.cubeness = cubeness_config(cfg, box)
         self.train_seconds = 0.0  # of optimization, kept across --resume
-        self.samples_seen = 0
+        self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
-        self.n_rays = cfg.rays  # rays of the next batch (adapted by the occupancy sampler)
-        self.grid = None
+        self.grid = self.planner = None
         if cfg.sampler == "occupancy":
-            self.grid = make_grid(cfg, box, device, max(train.height, train.width))
+            image_size = max(train.height, train.width)
+            self.grid = make_grid(cfg, box, device, image_size)
             self.sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
+            self.planner = make_planner(cfg, device, image_size)
         else:
             self.sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
@@ -146,6 +156,20 @@ class Trainer:
         pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
         return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
 
+    @property
+    def samples_seen(self) -> int:
+        """Samples the field has been trained on (reading it syncs with the device)."""
+        return int(self._samples_seen)
+
+    @samples_seen.setter
+    def samples_seen(self, value: int) -> None:
+        self._samples_seen = value
+
+    @property
+    def n_rays(self) -> int:
+        """Rays of the next batch: --rays, or as the occupancy sampler's planner adapts them."""
+        return self.cfg.rays if self.planner is None else self.planner.n_rays
+
     def _batch(self):
         pick = torch.randint(0, self.hit_pixels.shape[0], (self.n_rays,), device=self.device,
                              generator=self.generator)
@@ -155,20 +179,20 @@ class Trainer:
 
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
+        """Mean squared error of a batch's colours (over the rays that had all their samples)."""
         rays, target = self._batch()
+        budget = None if self.planner is None else self.planner.budget()
         out = render_rays(self.field, rays, self.sampler, self.background,
-                          seed=self.cfg.seed * 1_000_003 + self.step)
-        self.samples_seen += out.n_samples
-        self.rays_seen += self.n_rays
-        if self.grid is not None:
-            self.n_rays = self._adapted_ray_count(out.n_samples)
-        return torch.mean((out.color - target) ** 2)
-
-    def _adapted_ray_count(self, n_samples: int) -> int:
-        """Rays for the next batch so that it holds about --batch-samples samples (nerfacc's rule)."""
-        target = self.cfg.batch_samples or (1 << 16 if self.device.type == "cuda" else 8192)
-        estimate = self.n_rays * target / max(n_samples, 1)
-        return int(min(max(estimate, 64), 1 << 16))
+                          seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
+        self._samples_seen = self._samples_seen + out.n_samples
+        self.rays_seen += len(rays)
+        error = ((out.color - target) ** 2).mean(-1)
+        if out.complete is None:
+            return error.mean()
+        if self.planner is not None:
+            self.planner.record(self.sampler.last_counts)
+        ok = out.complete.to(error.dtype)
+        return (error * ok).sum() / ok.sum().clamp(min=1.0)
 
     def progress(self) -> float:
         """How far the current stage is, 0 -> 1: stage 1 by steps, or by the --max-seconds budget
@@ -242,7 +266,8 @@ class Trainer:
         self.stage_metrics = dict(state.get("stage_metrics", {}))
         self.samples_seen = int(state.get("samples_seen", 0))
         self.rays_seen = int(state.get("rays_seen", 0))
-        self.n_rays = int(state.get("n_rays", self.cfg.rays))
+        if self.planner is not None and "n_rays" in state:
+            self.planner.start_from(int(state["n_rays"]))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
         if "deformation" in state:  # a finished deform stage 2

@@ -74,19 +74,80 @@ def test_marching_emits_exactly_the_brute_force_samples(rng, jitter):
     torch.testing.assert_close(s.positions, rays.origins[r_ref.long()] + s.t[:, None] * rays.dirs[r_ref.long()])
 
 
+def packed_samples(gen, counts, dtype=torch.float64):
+    offsets = ops.offsets_from_counts(torch.tensor(counts, dtype=torch.int32))
+    n = int(offsets[-1])
+    t = torch.rand(n, generator=gen, dtype=dtype)
+    delta = torch.rand(n, generator=gen, dtype=dtype) * 0.05
+    positions, directions = torch.randn(n, 3, generator=gen, dtype=dtype), torch.randn(n, 3, generator=gen, dtype=dtype)
+    ray_ids = torch.repeat_interleave(torch.arange(len(counts), dtype=torch.int32), torch.tensor(counts))
+    return ops.Samples(t, delta, positions, directions, offsets, ray_ids)
+
+
+def brute_force_early_stop(samples, sigma, thr):
+    """Boolean mask: T_i = exp(-sum_{j<i} sigma_j delta_j) >= thr, ray by ray."""
+    keep = torch.zeros(sigma.shape[0], dtype=torch.bool)
+    for r in range(samples.offsets.shape[0] - 1):
+        a, b = int(samples.offsets[r]), int(samples.offsets[r + 1])
+        tau = sigma[a:b] * samples.delta[a:b]
+        keep[a:b] = torch.exp(-(torch.cumsum(tau, 0) - tau)) >= thr
+    return keep
+
+
 def test_early_stop_keeps_samples_until_transmittance_drops(rng):
-    counts = torch.tensor([5, 0, 30, 12])
-    offsets = torch.zeros(5, dtype=torch.int32)
-    offsets[1:] = torch.cumsum(counts, 0)
-    sigma = torch.rand(int(offsets[-1]), generator=rng, dtype=torch.float64) * 40
-    delta = torch.rand(int(offsets[-1]), generator=rng, dtype=torch.float64) * 0.05
-    keep = ops.early_stop_mask(sigma, delta, offsets, 1e-3)
-    for r in range(4):
-        a, b = int(offsets[r]), int(offsets[r + 1])
-        tau_before = torch.cumsum(sigma[a:b] * delta[a:b], 0) - sigma[a:b] * delta[a:b]
-        expected = torch.exp(-tau_before) >= 1e-3
-        assert torch.equal(keep[a:b], expected)
-    assert not keep.all() and keep.any()
+    counts = [5, 0, 30, 12, 1, 40]
+    s = packed_samples(rng, counts)
+    sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 40
+    keep = brute_force_early_stop(s, sigma, 1e-3)
+    assert not keep.all() and keep.any()  # a real test: some rays stop, some samples stay
+    out = ops.early_stop(s, sigma, 1e-3)
+    for name in ("t", "delta", "positions", "directions", "ray_ids"):
+        assert torch.equal(getattr(out, name), getattr(s, name)[keep]), name
+    kept = torch.bincount(s.ray_ids[keep].long(), minlength=len(counts)).to(torch.int32)
+    assert torch.equal(out.offsets, ops.offsets_from_counts(kept))
+    assert out.complete.all() and int(out.count) == int(keep.sum())
+
+
+def test_early_stop_into_a_fixed_buffer_keeps_the_rays_that_fit(rng):
+    counts = [5, 0, 30, 12, 1, 40]
+    s = packed_samples(rng, counts)
+    sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 40
+    exact = ops.early_stop(s, sigma, 1e-3)
+    capacity = int(exact.offsets[3]) + 2  # rays 0..2 fit, ray 3 is cut, the rest are dropped
+    out = ops.early_stop(s, sigma, 1e-3, capacity=capacity)
+    assert out.t.shape[0] == capacity
+    assert torch.equal(out.offsets, exact.offsets.clamp(max=capacity))
+    assert torch.equal(out.complete, exact.offsets[1:] <= capacity)
+    n = int(out.count)
+    assert torch.equal(out.t[:n], exact.t[:n]) and torch.equal(out.ray_ids[:n], exact.ray_ids[:n])
+
+
+def test_early_stop_after_a_cut_march_completes_only_rays_that_stopped(rng):
+    """A ray whose march was cut off is complete only if it stopped before the cut."""
+    s = packed_samples(rng, [20, 20])
+    s.offsets = torch.tensor([0, 20, 30], dtype=torch.int32)  # ray 1 lost its last 10 samples
+    s.complete = torch.tensor([True, False])
+    for density, expected in ((1000.0, True), (0.0, False)):  # ray 1 stops at once / never
+        sigma = torch.full((40,), density, dtype=torch.float64)
+        out = ops.early_stop(s, sigma, 1e-3)
+        assert out.complete.tolist() == [True, expected]
+
+
+def test_marching_into_a_fixed_buffer_writes_its_prefix(rng):
+    rays = random_rays(rng, 40)
+    occupied = (torch.rand(RES[0] * RES[1] * RES[2], generator=rng) < 0.5).to(torch.uint8)
+    args = (rays, occupied, LO.tolist(), HI.tolist(), RES, 0.03)
+    exact = ops.march_rays(*args, seed=3)
+    capacity = int(exact.count) // 2
+    cut = ops.march_rays(*args, seed=3, capacity=capacity)
+    assert cut.t.shape[0] == capacity and exact.complete.all()
+    assert torch.equal(cut.offsets, exact.offsets.clamp(max=capacity))
+    assert torch.equal(cut.complete, exact.offsets[1:] <= capacity)
+    assert not cut.complete.all() and cut.complete.any()
+    assert torch.equal(cut.t, exact.t[:capacity]) and torch.equal(cut.ray_ids, exact.ray_ids[:capacity])
+    roomy = ops.march_rays(*args, seed=3, capacity=int(exact.count) + 100)  # padding: zero, unused
+    assert torch.equal(roomy.t[:int(exact.count)], exact.t) and torch.all(roomy.delta[int(exact.count):] == 0)
+    assert roomy.complete.all()
 
 
 def _grid(res=8):
@@ -124,3 +185,55 @@ def test_after_warmup_a_quarter_random_and_a_quarter_occupied_cells_are_updated(
     cells = grid.cells_to_update(step=10_000, generator=rng)
     assert cells.shape[0] == 2 * (grid.n_cells // 4)
     assert torch.all(cells[grid.n_cells // 4:] < 10)
+
+
+def _ball_field(x, d=None):
+    """Density 30 inside a ball of radius 0.4, colour from the position (an analytic field)."""
+    sigma = 30.0 * (x.norm(dim=-1) < 0.4).to(x.dtype)
+    return sigma if d is None else (sigma, torch.sigmoid(x + 0.3 * d))
+
+
+def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
+    """Training's fixed buffers change nothing for the rays they hold; the others are flagged."""
+    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+
+    grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
+    grid.update(_ball_field, step=0, generator=rng)
+    sampler = OccupancySampler(grid, _ball_field, 1e-3)
+    o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.4 - o, dim=-1)
+    rays = ops.Rays(o, d, torch.full((300,), 1.5), torch.full((300,), 4.5), torch.ones(300, dtype=torch.bool))
+    bg = torch.ones(3)
+    exact = render_rays(_ball_field, rays, sampler, bg, seed=5)
+    assert exact.complete.all() and 0.2 < exact.opacity.gt(0.5).float().mean() < 0.9
+    budget = SampleBudget(marched=int(exact.n_samples) * 4, kept=int(exact.n_samples) * 2 // 3)
+    cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=budget)
+    ok = cut.complete
+    assert 0.3 < ok.float().mean() < 0.95  # some rays fit, some did not
+    torch.testing.assert_close(cut.color[ok], exact.color[ok], rtol=0, atol=0)
+    rays_ok, marched, kept = sampler.last_counts.tolist()
+    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched
+    assert marched > kept > 0
+
+
+def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
+    from picawarp.render import BatchPlanner
+
+    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=16)
+    assert p.budget().marched == 21_000 and p.budget().kept == 10_000  # every ray fits at first
+    p.record(torch.tensor([100.0, 100 * 40.0, 100 * 10.0]))  # step 1: adapts at once
+    assert p.n_rays == int(0.94 * 10_000 / 10) and p.budget().marched == 1000 * -(-int(940 * 1.15 * 40) // 1000)
+    for _ in range(3):  # steps 2..4 adapt (powers of two), then only every 16th
+        p.record(torch.tensor([100.0, 100 * 20.0, 100 * 5.0]))
+    assert p.n_rays == 1880
+    for _ in range(3):  # steps 5..7: not yet
+        p.record(torch.tensor([100.0, 100 * 100.0, 100 * 100.0]))
+    assert p.n_rays == 1880
+    p.record(torch.tensor([100.0, 100 * 100.0, 100 * 20.0]))  # step 8: the mean of steps 5..8
+    assert p.n_rays == int(0.94 * 10_000 / 80) and p.budget().marched == 12_000  # 117 rays x 101, the most a ray marches
+    for _ in range(8):  # steps 9..16 adapt at 16; after it, only every 16th (32, 48, ...)
+        p.record(torch.tensor([100.0, 100 * 50.0, 100 * 50.0]))
+    assert p.n_rays == 188
+    for _ in range(15):
+        p.record(torch.tensor([100.0, 100 * 10.0, 100 * 10.0]))
+    assert p.n_rays == 188
