@@ -80,6 +80,9 @@ class TrainConfig:
                                     "matmuls, float32 weights and outputs), fp32, or auto (bf16 "
                                     "where the CPU has AMX/AVX512-BF16 or the GPU has bf16 tensor "
                                     "cores)", choices=["auto", "fp32", "bf16"])
+    cuda_graphs: bool = option(True, "on CUDA, replay the MLP's training forward/backward and its "
+                                     "density passes as CUDA graphs (fixed batch shapes; removes "
+                                     "the kernel-launch overhead that bounds a step)", type=_bool)
     lr: float = option(2e-3, "Adam learning rate at the start", type=cli.positive_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=cli.positive_float)

@@ -58,8 +58,12 @@ def resolve_precision(name: str, device: torch.device) -> str:
 
 
 def compute_precision(device: torch.device, precision: str):
-    """Context in which field evaluations run at ``precision`` ("fp32" or "bf16", autocast)."""
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    """Context in which field evaluations run at ``precision`` ("fp32" or "bf16", autocast).
+
+    Without autocast's weight-cast cache: CUDA graphs (``picawarp.graphs``) can't capture it, and
+    each weight is cast once per pass anyway."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16",
+                          cache_enabled=False)
 
 
 # oneDNN builds its bfloat16 CPU kernels for each batch shape: with the occupancy sampler's

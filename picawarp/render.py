@@ -77,12 +77,16 @@ class BatchPlanner:
 
     Statistics of the complete rays accumulate on the device; :meth:`adapt` reads them (one host
     sync) after 1, 2, 4, 8 and 16 steps, then every ``every`` steps, and sets
-    rays = fill * target / (kept per ray),  marched buffer = slack * rays * (marched per ray).
+    rays = fill * target / (kept per ray),  marched buffer = slack * rays * (marched per ray),
+    the buffer rounded up to a multiple of ``multiple`` (and, with ``buckets_per_octave`` b, to
+    one of b sizes per power of two, so that few sizes recur).
     """
 
     def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
-                 every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16):
+                 every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16,
+                 buckets_per_octave: int = 0):
         self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
+        self.buckets = int(buckets_per_octave)
         self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
         self.start_from(n_rays)
 
@@ -94,7 +98,10 @@ class BatchPlanner:
         self.recorded = 0
 
     def _round(self, n: float) -> int:
-        return max(self.multiple, -(-int(n) // self.multiple) * self.multiple)
+        step = self.multiple
+        if self.buckets and n > self.multiple:
+            step = max(step, (1 << (int(n).bit_length() - 1)) // self.buckets)
+        return max(self.multiple, -(-int(n) // step) * step)
 
     def budget(self) -> SampleBudget:
         return SampleBudget(marched=self.marched, kept=self.target)

@@ -15,6 +15,7 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField, compute_precision, resolve_precision
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
+from .graphs import GraphedField
 from .guided import GuidedConfig, run_guided_stage2
 from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
 from .render import BatchPlanner, OccupancySampler, StratifiedSampler, render_image, render_rays
@@ -80,15 +81,18 @@ def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> O
     res = cfg.occ_res or (128 if device.type == "cuda" else 48)
     diagonal = math.dist(box[0], box[1])
     step = diagonal / march_steps(cfg, image_size)
-    return OccupancyGrid(box, OccupancyConfig(resolution=res), step, device)
+    chunk = 1 << 18 if device.type == "cuda" else 1 << 16  # points per density pass of an update
+    return OccupancyGrid(box, OccupancyConfig(resolution=res, eval_chunk=chunk), step, device)
 
 
 def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
     """Rays and sample buffers of the occupancy sampler for --batch-samples kept samples
     (0: 8192 on the CPU, 65536 on CUDA); a ray marches at most --march-steps + 1 samples."""
     target = cfg.batch_samples or (1 << 16 if device.type == "cuda" else 8192)
-    multiple = 8192 if device.type == "cuda" else 1024
-    return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=multiple)
+    if device.type == "cuda":  # few distinct buffer sizes: each is a CUDA graph to capture
+        return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=8192,
+                            buckets_per_octave=4)
+    return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=1024)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
@@ -124,14 +128,18 @@ class Trainer:
         self.train_seconds = 0.0  # of optimization, kept across --resume
         self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
+        # what a training step evaluates: the field, or its passes replayed as CUDA graphs
+        self.training_field = (GraphedField(self.field) if cfg.cuda_graphs and device.type == "cuda"
+                               else self.field)
         self.grid = self.planner = None
         if cfg.sampler == "occupancy":
             image_size = max(train.height, train.width)
             self.grid = make_grid(cfg, box, device, image_size)
-            self.sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
+            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, cfg.early_stop)
+            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
             self.planner = make_planner(cfg, device, image_size)
         else:
-            self.sampler = StratifiedSampler(cfg.samples)
+            self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
 
     # ---- batches ------------------------------------------------------------------------
@@ -182,7 +190,7 @@ class Trainer:
         """Mean squared error of a batch's colours (over the rays that had all their samples)."""
         rays, target = self._batch()
         budget = None if self.planner is None else self.planner.budget()
-        out = render_rays(self.field, rays, self.sampler, self.background,
+        out = render_rays(self.training_field, rays, self.sampler, self.background,
                           seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
@@ -224,7 +232,7 @@ class Trainer:
         # stage 2 (the original method's derivatives of sigma) stays in float32
         with compute_precision(self.device, self.precision if self.stage == 1 else "fp32"):
             if self.grid is not None:
-                self.grid.maybe_update(self.field.sigma, self.step, self.generator)
+                self.grid.maybe_update(self.training_field.sigma, self.step, self.generator)
             loss = self.photometric_loss()
         loss.backward()
         if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
@@ -280,7 +288,7 @@ class Trainer:
         c2w = views.c2w[i] if c2w is None else c2w
         field = self.field if self.deformation is None else self.deformation
         # the occupancy grid knows the stage-1 shape only: a deformed field is sampled in bins
-        sampler = self.sampler if self.deformation is None else StratifiedSampler(self.cfg.samples)
+        sampler = self.render_sampler if self.deformation is None else StratifiedSampler(self.cfg.samples)
         field.eval()
         try:
             return render_image(field, c2w, views.intrinsics[0 if i is None else i],

@@ -237,3 +237,12 @@ def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
     for _ in range(15):
         p.record(torch.tensor([100.0, 100 * 10.0, 100 * 10.0]))
     assert p.n_rays == 188
+
+
+def test_planner_buckets_give_few_distinct_buffer_sizes():
+    from picawarp.render import BatchPlanner
+
+    p = BatchPlanner(target=65536, max_per_ray=801, n_rays=512, multiple=8192, buckets_per_octave=4)
+    assert [p._round(n) for n in (1, 8192, 8193, 300_000, 410_112)] == [8192, 8192, 16384, 327_680, 458_752]
+    sizes = {p._round(n) for n in range(8192, 1 << 22, 997)}
+    assert len(sizes) <= 4 * 10 and all(p._round(n) >= n for n in range(1, 1 << 20, 1009))

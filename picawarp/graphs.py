@@ -1,0 +1,96 @@
+"""The field's training passes replayed as CUDA graphs.
+
+On a GPU a training step of this MLP is bound by the host, not the device: eager PyTorch
+launches ~250 kernels a step, one at a time from Python (an H100 profile: 17 ms of host time
+against 3.9 ms of GPU time at 65,536 samples). The occupancy sampler's buffers have fixed sizes
+(see ``render.BatchPlanner``), so each pass has a recurring shape and can be captured once and
+replayed as one launch:
+
+- ``graphs(x, d)``: the training forward and backward (``torch.cuda.make_graphed_callables``),
+  one graph per batch size and precision;
+- ``graphs.sigma(x)``: a no-grad density pass (early termination, grid updates), one graph per
+  batch size and precision, sharing one memory pool.
+
+The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
+Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class _TrainingPass(nn.Module):
+    """The field's (sigma, rgb) forward as a module of its own, so that graphing it leaves the
+    field's own ``forward`` (rendering, other batch sizes) untouched."""
+
+    def __init__(self, field: nn.Module):
+        super().__init__()
+        self.field = field
+
+    def forward(self, x, d):
+        return self.field(x, d)
+
+
+class GraphedField:
+    """Callable like the field (``(x, d) -> (sigma, rgb)`` and ``.sigma(x)``) on CUDA tensors,
+    each distinct batch shape captured as a CUDA graph on first use (``max_graphs`` per kind;
+    beyond that, shapes run eagerly)."""
+
+    def __init__(self, field: nn.Module, max_graphs: int = 16, warmup: int = 3):
+        self.field = field
+        self.max_graphs, self.warmup = max_graphs, warmup
+        self._training = {}  # (n, autocast dtype or None) -> graphed callable
+        self._density = {}  # same key -> (graph, static x, static sigma)
+        self._pool = None
+
+    @staticmethod
+    def _key(x: torch.Tensor):
+        dtype = torch.get_autocast_dtype("cuda") if torch.is_autocast_enabled("cuda") else None
+        return x.shape[0], dtype
+
+    def __call__(self, x: torch.Tensor, d: torch.Tensor):
+        key = self._key(x)
+        graphed = self._training.get(key)
+        if graphed is None:
+            if len(self._training) >= self.max_graphs or not torch.is_grad_enabled():
+                return self.field(x, d)
+            graphed = torch.cuda.make_graphed_callables(
+                _TrainingPass(self.field), (x.detach().clone(), d.detach().clone()),
+                num_warmup_iters=self.warmup)
+            self._training[key] = graphed
+        return graphed(x.contiguous(), d.contiguous())
+
+    @torch.no_grad()
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        key = self._key(x)
+        entry = self._density.get(key)
+        if entry is None:
+            if len(self._density) >= self.max_graphs:
+                return self.field.sigma(x)
+            entry = self._density[key] = self._capture_density(x)
+        graph, static_x, static_sigma = entry
+        static_x.copy_(x)
+        graph.replay()
+        return static_sigma.clone()  # the next replay overwrites the static output
+
+    def _capture_density(self, x: torch.Tensor):
+        if self._pool is None:
+            self._pool = torch.cuda.graph_pool_handle()
+        static_x = x.detach().clone()
+        side = torch.cuda.Stream()
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):  # warm-up (cuBLAS handles, autotuning) off the capture
+            for _ in range(self.warmup):
+                self.field.sigma(static_x)
+        torch.cuda.current_stream().wait_stream(side)
+        graph = torch.cuda.CUDAGraph()
+        with torch.cuda.graph(graph, pool=self._pool):
+            static_sigma = self.field.sigma(static_x)
+        return graph, static_x, static_sigma
+
+    def clear(self) -> None:
+        """Drop every graph (e.g. before the parameters are replaced by new tensors)."""
+        self._training.clear()
+        self._density.clear()

@@ -1,0 +1,41 @@
+"""CUDA graphs of the field's training passes replay exactly what eager PyTorch computes."""
+
+import pytest
+import torch
+
+from picawarp.field import FieldConfig, RadianceField, compute_precision
+
+cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+
+
+@cuda
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision):
+    from picawarp.graphs import GraphedField
+
+    torch.manual_seed(0)
+    device = torch.device("cuda")
+    field = RadianceField(FieldConfig(width=64, depth=4)).to(device)
+    graphed = GraphedField(field)
+    for step in range(3):  # fresh inputs each time: the graph must read them, not its capture's
+        x = torch.rand(4096, 3, device=device) * 2 - 1
+        d = torch.nn.functional.normalize(torch.randn(4096, 3, device=device), dim=-1)
+        w = torch.rand(4096, 4, device=device)
+        grads = []
+        for fn in (field, graphed):
+            field.zero_grad(set_to_none=True)
+            with compute_precision(device, precision):
+                sigma, rgb = fn(x, d)
+            ((sigma * w[:, 0]).sum() + (rgb * w[:, 1:]).sum()).backward()
+            grads.append(([p.grad.clone() for p in field.parameters()], sigma.detach(), rgb.detach()))
+        (g_eager, s_eager, c_eager), (g_graph, s_graph, c_graph) = grads
+        torch.testing.assert_close(s_graph, s_eager, rtol=0, atol=0)
+        torch.testing.assert_close(c_graph, c_eager, rtol=0, atol=0)
+        for a, b in zip(g_graph, g_eager):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        with torch.no_grad():  # an optimizer step in place: the next replay must see it
+            for p in field.parameters():
+                p.add_(0.01 * torch.randn_like(p))
+        with compute_precision(device, precision):
+            torch.testing.assert_close(graphed.sigma(x), field.sigma(x), rtol=0, atol=0)
+    assert len(graphed._training) == 1 and len(graphed._density) == 1
