@@ -10,7 +10,8 @@ def overload_floats(kernel, signature):
 
     ``signature(T)`` returns the argument-name -> Warp type mapping for scalar type ``T``.
     All overloads are declared at import, before any launch, so a module compiles once.
+    They are kept as ``kernel.float_overloads[T]``: launching one directly skips Warp's type
+    inference from the arguments (which bare ctype arguments can't give).
     """
-    for T in FLOAT_TYPES:
-        wp.overload(kernel, signature(T))
+    kernel.float_overloads = {T: wp.overload(kernel, signature(T)) for T in FLOAT_TYPES}
     return kernel

@@ -1,9 +1,11 @@
 """Where torch tensors become Warp arrays: initialization, devices, streams, dtypes.
 
 Every torch <-> Warp hand-over goes through :func:`warp_view` (zero-copy ``wp.from_torch``
-of a detached, contiguous tensor, so that Warp never allocates or aliases ``.grad``) and
-every launch through :func:`launch`, which runs on torch's current CUDA stream, so that a
-training step has no host round trip and no device-wide sync.
+of a detached, contiguous tensor, so that Warp never allocates or aliases ``.grad``) or, for a
+kernel argument, :func:`launch_arg` (the same view as a bare ctype: 4x cheaper on the host,
+which matters on a GPU, where a training step is bound by launch overhead), and every launch
+goes through :func:`launch`, which runs on torch's current CUDA stream, so that a training step
+has no host round trip and no device-wide sync.
 """
 
 from __future__ import annotations
@@ -78,6 +80,25 @@ def warp_view(tensor: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(tensor.detach().contiguous(), dtype=dtype, requires_grad=False)
 
 
+def launch_arg(tensor: torch.Tensor, dtype=None):
+    """Zero-copy view of ``tensor`` that only :func:`launch` may take (``return_ctype``)."""
+    return wp.from_torch(tensor.detach().contiguous(), dtype=dtype, requires_grad=False,
+                         return_ctype=True)
+
+
+_streams = {}  # (device index, torch stream pointer) -> wp.Stream
+
+
+def _warp_stream(tensor: torch.Tensor):
+    """Warp's handle of torch's current stream on ``tensor``'s device (made once per stream)."""
+    torch_stream_now = torch.cuda.current_stream(tensor.device)
+    key = (torch_stream_now.device.index, torch_stream_now.cuda_stream)
+    stream = _streams.get(key)
+    if stream is None:
+        stream = _streams[key] = wp.stream_from_torch(torch_stream_now)
+    return stream
+
+
 @contextlib.contextmanager
 def torch_stream(tensor: torch.Tensor):
     """Run the enclosed Warp launches on torch's current stream of ``tensor``'s device."""
@@ -88,9 +109,19 @@ def torch_stream(tensor: torch.Tensor):
         yield
 
 
+_WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}
+
+
 def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
-    """Launch ``kernel`` over ``dim`` threads on the device (and stream) of ``like``."""
+    """Launch ``kernel`` over ``dim`` threads on the device (and stream) of ``like``; a kernel
+    declared for float32 and float64 (``kernels._generic``) runs in the float type of ``like``."""
     if dim == 0:
         return
-    with torch_stream(like):
-        wp.launch(kernel, dim=dim, inputs=inputs, device=warp_device(like))
+    overloads = getattr(kernel, "float_overloads", None)
+    if overloads is not None:
+        kernel = overloads[_WARP_FLOATS[like.dtype]]
+    if like.device.type == "cuda":
+        stream = _warp_stream(like)
+        wp.launch(kernel, dim=dim, inputs=inputs, device=stream.device, stream=stream)
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")

@@ -18,7 +18,7 @@ from .kernels import occupancy as occupancy_kernels
 from .kernels import rays as ray_kernels
 from .kernels import sampling as sampling_kernels
 
-view = bridge.warp_view
+view = bridge.launch_arg  # kernel arguments only
 
 
 @dataclass

@@ -57,7 +57,7 @@ from .cli import UserError
 from .kernels import cubeness as cubeness_kernels
 from .kernels import grid as grid_kernels
 
-view = bridge.warp_view
+view = bridge.launch_arg  # kernel arguments only
 
 MODES = ("fd", "autograd")
 FD_STEP_CELLS = 0.5  # default h in cells

@@ -184,7 +184,7 @@ class MeshRenderer:
         out = dict(depth=torch.empty(n, **kw), hit=torch.empty(n, device=self.device, dtype=torch.int32),
                    face=torch.empty(n, device=self.device, dtype=torch.int32),
                    normal=torch.empty(n, 3, **kw), bary=torch.empty(n, 3, **kw))
-        v = bridge.warp_view
+        v = bridge.launch_arg
         bridge.launch(raycast_kernels.raycast, n,
                       [self.mesh.id, v(origins), v(dirs), float(max_t), v(out["depth"]), v(out["hit"]),
                        v(out["face"]), v(out["normal"]), v(out["bary"])], origins)
@@ -193,7 +193,7 @@ class MeshRenderer:
     def shade(self, dirs: torch.Tensor, hits: dict) -> torch.Tensor:
         """(R, 3) Lambert colour of the hits of ``cast`` (0 on a miss)."""
         rgb = torch.empty(dirs.shape[0], 3, device=self.device, dtype=torch.float32)
-        v = bridge.warp_view
+        v = bridge.launch_arg
         bridge.launch(raycast_kernels.shade_lambert, dirs.shape[0],
                       [v(dirs), v(hits["hit"]), v(hits["face"]), v(hits["normal"]), v(hits["bary"]),
                        v(self.colors), v(self.light_dirs), v(self.light_power), self.ambient, v(rgb)], dirs)
@@ -224,7 +224,7 @@ class MeshRenderer:
 
     def _render_rows(self, c2w, intrinsics, y0, y1, W, n, seed, rgba, depth):
         """Rows y0:y1 of a view into the flat (H W, 4) ``rgba`` and (H W,) ``depth``."""
-        v = bridge.warp_view
+        v = bridge.launch_arg
         n_pix = (y1 - y0) * W
         rays_per_pixel = 1 if n == 1 else n * n + 1
         pixels = torch.empty(n_pix * rays_per_pixel, 2, device=self.device, dtype=torch.float32)

@@ -29,13 +29,16 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision):
             ((sigma * w[:, 0]).sum() + (rgb * w[:, 1:]).sum()).backward()
             grads.append(([p.grad.clone() for p in field.parameters()], sigma.detach(), rgb.detach()))
         (g_eager, s_eager, c_eager), (g_graph, s_graph, c_graph) = grads
-        torch.testing.assert_close(s_graph, s_eager, rtol=0, atol=0)
-        torch.testing.assert_close(c_graph, c_eager, rtol=0, atol=0)
+        # cuBLAS may pick other kernels under capture: equal up to rounding, not bit for bit
+        tol = dict(rtol=1e-4, atol=1e-5) if precision == "fp32" else dict(rtol=2e-2, atol=2e-3)
+        torch.testing.assert_close(s_graph, s_eager, **tol)
+        torch.testing.assert_close(c_graph, c_eager, **tol)
         for a, b in zip(g_graph, g_eager):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+            scale = b.abs().max().item() + 1e-12
+            torch.testing.assert_close(a / scale, b / scale, **tol)
         with torch.no_grad():  # an optimizer step in place: the next replay must see it
             for p in field.parameters():
                 p.add_(0.01 * torch.randn_like(p))
         with compute_precision(device, precision):
-            torch.testing.assert_close(graphed.sigma(x), field.sigma(x), rtol=0, atol=0)
+            torch.testing.assert_close(graphed.sigma(x), field.sigma(x), **tol)
     assert len(graphed._training) == 1 and len(graphed._density) == 1
