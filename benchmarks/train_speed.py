@@ -73,7 +73,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
     cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=0,
                              device=device.type, max_seconds=budget,
                              march_steps=args.march_steps, occ_res=args.occ_res,
-                             batch_samples=args.batch_samples, lr=args.lr,
+                             batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              cuda_graphs=args.cuda_graphs, precision=precision, **extra)
     return cls(cfg, train_views, box, device)
 
@@ -164,7 +164,9 @@ def main(argv=None):
                         "each pipeline's learning-rate schedule follows its budget")
     p.add_argument("--batch-samples", type=int, default=0,
                    help="occupancy: samples per batch (0: the trainer's default)")
-    p.add_argument("--lr", type=float, default=config.TrainConfig.lr, help="Adam's starting learning rate")
+    p.add_argument("--lr", type=float, default=0.0, help="Adam's starting learning rate (0: the trainer's default)")
+    p.add_argument("--lr-warmup", type=int, default=config.TrainConfig.warmup,
+                   help="steps of linear learning-rate warm-up")
     p.add_argument("--cuda-graphs", type=int, default=1, choices=[0, 1],
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
     p.add_argument("--eval-every", type=float, default=15.0)

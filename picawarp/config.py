@@ -68,7 +68,7 @@ class TrainConfig:
                                  "within 128..1024, so that a step is about a pixel's footprint)",
                               type=cli.nonnegative_int)
     batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "
-                                   "to keep it (0: 8192 on CPU, 65536 on CUDA)",
+                                   "to keep it (0: 8192 on CPU, 262144 on CUDA)",
                                 type=cli.nonnegative_int)
     early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
                                      "below this (0: never)", type=cli.unit_float)
@@ -83,7 +83,9 @@ class TrainConfig:
     cuda_graphs: bool = option(True, "on CUDA, replay the MLP's training forward/backward and its "
                                      "density passes as CUDA graphs (fixed batch shapes; removes "
                                      "the kernel-launch overhead that bounds a step)", type=_bool)
-    lr: float = option(2e-3, "Adam learning rate at the start", type=cli.positive_float)
+    lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 for occupancy batches of "
+                            "2^17 samples or more, as on CUDA by default; else 2e-3)",
+                       type=cli.nonnegative_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=cli.positive_float)
     warmup: int = option(100, "steps of linear learning-rate warm-up", type=cli.nonnegative_int)

@@ -79,7 +79,7 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise cli.UserError(f"--data {cfg.data}: no such folder")
     if cfg.mesh and not Path(cfg.mesh).is_file():
         raise cli.UserError(f"--mesh {cfg.mesh}: no such file")
-    if cfg.lr_final > cfg.lr:
+    if cfg.lr and cfg.lr_final > cfg.lr:
         raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
 
 

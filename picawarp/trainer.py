@@ -58,11 +58,10 @@ def make_field(cfg: TrainConfig, box) -> RadianceField:
     return RadianceField(fc)
 
 
-def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float = None,
+def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float,
                   warmup: int = None) -> float:
-    """Linear warm-up over the first steps, then exponential decay from ``start`` (--lr) to
+    """Linear warm-up over the first steps, then exponential decay from ``start`` to
     --lr-final as the stage's ``progress`` (0 -> 1: steps, or seconds of a budget) goes on."""
-    start = cfg.lr if start is None else start
     warmup = cfg.warmup if warmup is None else warmup
     decay = start * (min(cfg.lr_final, start) / start) ** min(1.0, max(0.0, progress))
     if step < warmup:
@@ -85,10 +84,25 @@ def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> O
     return OccupancyGrid(box, OccupancyConfig(resolution=res, eval_chunk=chunk), step, device)
 
 
+def batch_samples(cfg: TrainConfig, device: torch.device) -> int:
+    """--batch-samples, or (0) 8192 on the CPU and 2^18 on CUDA (where a step costs about the
+    same up to there: an H200 reached 30 dB in 6-8 s at 2^18 against 10 s at 2^16)."""
+    return cfg.batch_samples or (1 << 18 if device.type == "cuda" else 8192)
+
+
+def base_learning_rate(cfg: TrainConfig, device: torch.device) -> float:
+    """--lr, or (0) 6e-3 for occupancy batches of 2^17 samples or more, else 2e-3 (measured on
+    an H200 at 2^18: 30 dB after 6 s at 6e-3, 6-8.5 s at 4e-3, 8 s at 2e-3)."""
+    if cfg.lr:
+        return cfg.lr
+    big = cfg.sampler == "occupancy" and batch_samples(cfg, device) >= 1 << 17
+    return 6e-3 if big else 2e-3
+
+
 def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
-    """Rays and sample buffers of the occupancy sampler for --batch-samples kept samples
-    (0: 8192 on the CPU, 65536 on CUDA); a ray marches at most --march-steps + 1 samples."""
-    target = cfg.batch_samples or (1 << 16 if device.type == "cuda" else 8192)
+    """Rays and sample buffers of the occupancy sampler for :func:`batch_samples` kept samples;
+    a ray marches at most --march-steps + 1 samples."""
+    target = batch_samples(cfg, device)
     if device.type == "cuda":  # few distinct buffer sizes: each is a CUDA graph to capture
         return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=8192,
                             buckets_per_octave=4)
@@ -116,7 +130,8 @@ class Trainer:
         self.field = make_field(cfg, box).to(device)
         self.precision = resolve_precision(cfg.precision, device)  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
-        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15,
+        self.base_lr = base_learning_rate(cfg, device)  # of stage 1
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
                                           fused=device.type == "cuda")  # one kernel for all weights
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
@@ -222,7 +237,7 @@ class Trainer:
         if self.stage == 2:
             return learning_rate(self.cfg, self.step - self.stage_start, self.progress(),
                                  start=self.cfg.stage2_lr, warmup=0)
-        return learning_rate(self.cfg, self.step, self.progress())
+        return learning_rate(self.cfg, self.step, self.progress(), start=self.base_lr)
 
     def train_step(self) -> torch.Tensor:
         """One Adam step: L_NeRF, plus lambda L_n (chunked over the grid) in stage 2."""
