@@ -21,13 +21,16 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision):
         x = torch.rand(4096, 3, device=device) * 2 - 1
         d = torch.nn.functional.normalize(torch.randn(4096, 3, device=device), dim=-1)
         w = torch.rand(4096, 4, device=device)
-        grads = []
-        for fn in (field, graphed):
+
+        def run(fn):  # in a function: no autograd graph of the eager pass outlives it (a live one
+            # would tie the parameters' AccumulateGrad nodes to the legacy stream during capture)
             field.zero_grad(set_to_none=True)
             with compute_precision(device, precision):
                 sigma, rgb = fn(x, d)
             ((sigma * w[:, 0]).sum() + (rgb * w[:, 1:]).sum()).backward()
-            grads.append(([p.grad.clone() for p in field.parameters()], sigma.detach(), rgb.detach()))
+            return [p.grad.clone() for p in field.parameters()], sigma.detach(), rgb.detach()
+
+        grads = [run(field), run(graphed)]
         (g_eager, s_eager, c_eager), (g_graph, s_graph, c_graph) = grads
         # cuBLAS may pick other kernels under capture: equal up to rounding, not bit for bit
         tol = dict(rtol=1e-4, atol=1e-5) if precision == "fp32" else dict(rtol=2e-2, atol=2e-3)
