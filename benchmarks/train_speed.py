@@ -42,7 +42,8 @@ class SeedTrainer(Trainer):
         return torch.mean((color - target) ** 2)
 
 
-PIPELINES = {"torch": (SeedTrainer, {}), "stratified": (Trainer, {}),
+PIPELINES = {"torch": (SeedTrainer, {"sampler": "stratified"}),
+             "stratified": (Trainer, {"sampler": "stratified"}),
              "occupancy": (Trainer, {"sampler": "occupancy"})}
 
 
@@ -70,7 +71,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
     name, _, precision = spec.partition(":")
     cls, extra = PIPELINES[name]
     precision = precision or ("fp32" if name == "torch" else args.precision)
-    cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=0,
+    cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=args.seed,
                              device=device.type, max_seconds=budget,
                              march_steps=args.march_steps, occ_res=args.occ_res,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
@@ -164,6 +165,7 @@ def main(argv=None):
                         "each pipeline's learning-rate schedule follows its budget")
     p.add_argument("--batch-samples", type=int, default=0,
                    help="occupancy: samples per batch (0: the trainer's default)")
+    p.add_argument("--seed", type=int, default=0, help="weights, batches and samples")
     p.add_argument("--lr", type=float, default=0.0, help="Adam's starting learning rate (0: the trainer's default)")
     p.add_argument("--lr-warmup", type=int, default=config.TrainConfig.warmup,
                    help="steps of linear learning-rate warm-up")
@@ -195,7 +197,7 @@ def main(argv=None):
     if len(args.budget) not in (1, len(args.pipelines)):
         p.error(f"--budget: give one value or one per pipeline ({len(args.pipelines)})")
     for i, pipe in enumerate(args.pipelines):
-        torch.manual_seed(0)
+        torch.manual_seed(args.seed)
         row = {"pipeline": pipe, **time_steps(make_trainer(pipe, args, device, train_views, box), args, device)}
         if args.psnr:
             budget = budget_of(args, i)
