@@ -88,11 +88,7 @@ class BatchPlanner:
         self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
         self.buckets = int(buckets_per_octave)
         self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
-        self.start_from(n_rays)
-
-    def start_from(self, n_rays: int) -> None:
-        """Begin (again) with ``n_rays`` rays and a marched buffer that every ray fits."""
-        self.n_rays = int(n_rays)
+        self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
         self.totals = None
         self.recorded = 0

@@ -289,8 +289,8 @@ class Trainer:
         self.stage_metrics = dict(state.get("stage_metrics", {}))
         self.samples_seen = int(state.get("samples_seen", 0))
         self.rays_seen = int(state.get("rays_seen", 0))
-        if self.planner is not None and "n_rays" in state:
-            self.planner.start_from(int(state["n_rays"]))
+        # the planner starts again from --rays: with the saved ray count, the first marched
+        # buffer (every ray's longest march) could hold tens of millions of samples
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
         if "deformation" in state:  # a finished deform stage 2
