@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from picawarp import bridge, config, ops, scenes
+from picawarp import bridge, config, scenes
 from picawarp.train import load_views, scene_box
 from picawarp.trainer import Trainer
 

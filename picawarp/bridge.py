@@ -103,7 +103,7 @@ def _warp_stream(tensor: torch.Tensor):
 def torch_stream(tensor: torch.Tensor):
     """Run the enclosed Warp launches on torch's current stream of ``tensor``'s device."""
     if tensor.device.type == "cuda":
-        with wp.ScopedStream(wp.stream_from_torch(tensor.device)):
+        with wp.ScopedStream(_warp_stream(tensor)):
             yield
     else:
         yield

@@ -89,8 +89,3 @@ class GraphedField:
         with torch.cuda.graph(graph, pool=self._pool):
             static_sigma = self.field.sigma(static_x)
         return graph, static_x, static_sigma
-
-    def clear(self) -> None:
-        """Drop every graph (e.g. before the parameters are replaced by new tensors)."""
-        self._training.clear()
-        self._density.clear()

@@ -210,10 +210,9 @@ class Trainer:
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
         error = ((out.color - target) ** 2).mean(-1)
-        if out.complete is None:
+        if out.complete is None:  # stratified: every ray has all its samples
             return error.mean()
-        if self.planner is not None:
-            self.planner.record(self.sampler.last_counts)
+        self.planner.record(self.sampler.last_counts)
         ok = out.complete.to(error.dtype)
         return (error * ok).sum() / ok.sum().clamp(min=1.0)
 
@@ -269,7 +268,7 @@ class Trainer:
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
                 "samples_seen": self.samples_seen, "rays_seen": self.rays_seen,
-                "n_rays": self.n_rays, "stage": self.stage,
+                "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
                 "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
@@ -289,8 +288,6 @@ class Trainer:
         self.stage_metrics = dict(state.get("stage_metrics", {}))
         self.samples_seen = int(state.get("samples_seen", 0))
         self.rays_seen = int(state.get("rays_seen", 0))
-        # the planner starts again from --rays: with the saved ray count, the first marched
-        # buffer (every ray's longest march) could hold tens of millions of samples
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
         if "deformation" in state:  # a finished deform stage 2
