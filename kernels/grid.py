@@ -17,6 +17,10 @@ Central differences, with e_k the unit vector of axis k and step h:
 The assembly is linear in sigma, so its backward is the transpose:
 
     dL/dsigma(q_{6c+2k}) = dL/dg_{c,k} / 2h,   dL/dsigma(q_{6c+2k+1}) = -dL/dg_{c,k} / 2h
+
+Skipping empty space: ``near_occupied`` marks the cells whose extent, grown by a margin (the
+stencil's reach and some slack), meets a cell that an occupancy grid marks occupied; it reads a
+summed-area table of the occupancy grid, so a cell costs 8 lookups whatever its size.
 """
 
 from typing import Any
@@ -30,14 +34,14 @@ STENCIL_POINTS = wp.constant(6)  # points of the central-difference stencil per 
 
 @wp.kernel
 def cell_samples(
-    start: int,  # first cell index of the chunk
+    cells: wp.array(dtype=wp.int32),  # (n,) cell indices c
     grid: int,  # G
     width: Any,  # W
     seed: int,
-    p: wp.array2d(dtype=Any),  # out (n, 3): sample of cell start + tid
+    p: wp.array2d(dtype=Any),  # out (n, 3): sample of cell cells[tid]
 ):
     t = wp.tid()
-    c = start + t
+    c = cells[t]
     a = width / type(width)(grid)  # cell side W / G
     lo = -width / type(width)(2.0)
     ijk = wp.vec3i(c // (grid * grid), (c // grid) % grid, c % grid)
@@ -86,9 +90,54 @@ def fd_gradient_backward(
     grad_sigma[plus + 1] = -d  # d g_k / d sigma(p - h e_k) = -1 / 2h
 
 
+@wp.func
+def _axis_range(x0: float, x1: float, lo: float, inv_cell: float, res: int) -> wp.vec2i:
+    """Half-open range [a, b) of the occupancy cells along one axis that meet [x0, x1]."""
+    a = wp.clamp(int(wp.floor((x0 - lo) * inv_cell)), 0, res)
+    b = wp.clamp(int(wp.floor((x1 - lo) * inv_cell)) + 1, 0, res)
+    return wp.vec2i(a, b)
+
+
+@wp.kernel
+def near_occupied(
+    start: int,  # first cubeness cell of the block
+    grid: int,  # G
+    width: float,  # W
+    margin: float,  # how far outside its cell a cell's evaluations reach (stencil h + slack)
+    counts: wp.array3d(dtype=wp.int32),  # (R+1)^3 summed-area table: occupied cells < (i, j, k)
+    lo: wp.vec3,  # occupancy grid box corner
+    inv_cell: wp.vec3,  # 1 / occupancy cell size
+    near: wp.array(dtype=wp.uint8),  # out (n,): 1 where cubeness cell start + tid meets an occupied cell
+):
+    """Cubeness cell c spans [-W/2 + ijk a, -W/2 + (ijk + 1) a] (a = W/G); grown by ``margin``
+    it meets the occupancy cells [i0, i1) x [j0, j1) x [k0, k1); their occupied count is
+
+        S[i1,j1,k1] - S[i0,j1,k1] - S[i1,j0,k1] - S[i1,j1,k0] + S[i0,j0,k1] + S[i0,j1,k0] + S[i1,j0,k0] - S[i0,j0,k0]
+    """
+    t = wp.tid()
+    c = start + t
+    a = width / float(grid)
+    ijk = wp.vec3i(c // (grid * grid), (c // grid) % grid, c % grid)
+    res = wp.vec3i(counts.shape[0] - 1, counts.shape[1] - 1, counts.shape[2] - 1)
+    r = wp.vec3i(0, 0, 0)
+    s = wp.vec3i(0, 0, 0)
+    for k in range(3):
+        x0 = -0.5 * width + float(ijk[k]) * a - margin
+        ab = _axis_range(x0, x0 + a + 2.0 * margin, lo[k], inv_cell[k], res[k])
+        r[k] = ab[0]
+        s[k] = ab[1]
+    n = (counts[s[0], s[1], s[2]] - counts[r[0], s[1], s[2]] - counts[s[0], r[1], s[2]]
+         - counts[s[0], s[1], r[2]] + counts[r[0], r[1], s[2]] + counts[r[0], s[1], r[2]]
+         + counts[s[0], r[1], r[2]] - counts[r[0], r[1], r[2]])
+    near[t] = wp.uint8(0)
+    if n > 0:
+        near[t] = wp.uint8(1)
+
+
 overload_floats(
     cell_samples,
-    lambda T: {"start": int, "grid": int, "width": T, "seed": int, "p": wp.array2d(dtype=T)},
+    lambda T: {"cells": wp.array(dtype=wp.int32), "grid": int, "width": T, "seed": int,
+               "p": wp.array2d(dtype=T)},
 )
 overload_floats(stencil, lambda T: {"p": wp.array2d(dtype=T), "h": T, "q": wp.array2d(dtype=T)})
 overload_floats(fd_gradient, lambda T: {"sigma": wp.array(dtype=T), "h": T, "g": wp.array2d(dtype=T)})

@@ -127,6 +127,13 @@ class TrainConfig:
                             type=cli.nonnegative_float)
     grid_chunk: int = option(8192, "cells per forward/backward chunk of the grid pass (sets the "
                                    "peak memory, whatever G is)", type=cli.positive_int)
+    grid_cells: str = option("auto", "original: the cells L_n is evaluated in: all of the grid "
+                                     "(as PicaNeRF), occupied: only those near the cells the "
+                                     "occupancy grid marks occupied (--sampler occupancy; the "
+                                     "same L_n, since empty space has no density gradient, at a "
+                                     "cost that follows the occupied volume), or auto: occupied "
+                                     "with the occupancy sampler, else all",
+                             choices=["auto", "all", "occupied"])
     pica_every: int = option(1, "apply L_n every k steps of stage 2", type=cli.positive_int)
     stage2_lr: float = option(5e-4, "learning rate at the start of stage 2 (decays to "
                                     "--lr-final)", type=cli.positive_float)

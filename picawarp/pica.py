@@ -36,6 +36,12 @@ on an H100, 131072 cells took 1.4 GiB (autograd) and 4.5 GiB (fd), and G = 512 r
 35 s. On a GPU a small chunk underfills the card (G = 128: 0.26 s chunked against 0.15 s for
 the unchunked graph of 23 GiB), so pick the largest chunk that the memory allows there.
 
+Empty space (``occupancy=``, the trainer's ``--grid-cells occupied``). Where the occupancy grid of
+the occupancy sampler says a cell is empty, the density is (nearly) zero, so |grad sigma| <= s
+and the cell's term is 0. Given that grid, the passes evaluate only the cells near occupied ones
+(``kernels/grid.py: near_occupied``), with the same samples p_c as the full pass: the cost then
+follows the occupied volume, not G^3.
+
 The step h (``fd_step``) defaults to half a cell, h = 0.5 W/G: the stencil then spans one cell
 (2h = W/G), so fd measures the gradient at the resolution the grid samples the field at. A
 smaller h resolves positional-encoding wiggles finer than the grid, which L_n should not chase,
@@ -178,10 +184,49 @@ def cell_samples(config: CubenessConfig, start: int, n: int, step: int = 0, *,
     """(n, 3) jittered samples p_c of cells start .. start + n - 1 (no gradient)."""
     if start < 0 or start + n > config.cells:
         raise ValueError(f"cells {start}..{start + n} outside the grid of {config.cells}")
-    p = torch.empty(n, 3, device=device, dtype=dtype)
-    bridge.launch(grid_kernels.cell_samples, n,
-                  [int(start), int(config.grid), _scalar(config.width, p), step_seed(config.seed, step), view(p)], p)
+    cells = torch.arange(start, start + n, device=device, dtype=torch.int32)
+    return samples_of_cells(config, cells, step, dtype=dtype)
+
+
+def samples_of_cells(config: CubenessConfig, cells: torch.Tensor, step: int = 0, *,
+                     dtype=torch.float32) -> torch.Tensor:
+    """(n, 3) jittered samples p_c of the cells ``cells`` (int32 indices; no gradient): the same
+    point for a cell whichever other cells it is drawn with."""
+    p = torch.empty(cells.shape[0], 3, device=cells.device, dtype=dtype)
+    bridge.launch(grid_kernels.cell_samples, cells.shape[0],
+                  [view(cells), int(config.grid), _scalar(config.width, p), step_seed(config.seed, step), view(p)], p)
     return p
+
+
+def occupancy_margin(config: CubenessConfig, occupancy) -> float:
+    """How far outside its cell a cubeness cell may still see an occupied one and count: the fd
+    stencil's reach h, plus one occupancy cell (density that grew since the grid's last update,
+    and cells the grid's one jittered sample per update missed)."""
+    reach = config.step_h if config.mode == "fd" else 0.0
+    return reach + float(occupancy.cell_size.max())
+
+
+def _occupied_counts(occupancy) -> torch.Tensor:
+    """(R+1)^3 int32 summed-area table S[i, j, k] = occupied cells with index < (i, j, k)."""
+    occupied = occupancy.occupied.reshape(occupancy.res).to(torch.int32)
+    counts = torch.zeros(tuple(r + 1 for r in occupancy.res), dtype=torch.int32, device=occupied.device)
+    counts[1:, 1:, 1:] = occupied.cumsum(0, dtype=torch.int32).cumsum(1, dtype=torch.int32).cumsum(
+        2, dtype=torch.int32)
+    return counts
+
+
+def cells_near_occupied(config: CubenessConfig, occupancy, start: int, n: int,
+                        counts: torch.Tensor = None) -> torch.Tensor:
+    """(n,) uint8: 1 for the cells start .. start + n - 1 whose extent, grown by
+    :func:`occupancy_margin`, meets a cell that ``occupancy`` (an ``OccupancyGrid``) marks
+    occupied. Cells elsewhere, outside the grid's box included, are empty space."""
+    counts = _occupied_counts(occupancy) if counts is None else counts
+    near = torch.empty(n, dtype=torch.uint8, device=counts.device)
+    inv_cell = (1.0 / occupancy.cell_size).tolist()
+    bridge.launch(grid_kernels.near_occupied, n,
+                  [int(start), int(config.grid), float(config.width), occupancy_margin(config, occupancy),
+                   view(counts), wp.vec3(*occupancy.lo.tolist()), wp.vec3(*inv_cell), view(near)], near)
+    return near
 
 
 def stencil_points(p: torch.Tensor, h: float) -> torch.Tensor:
@@ -270,9 +315,25 @@ def density_gradients(field, p: torch.Tensor, config: CubenessConfig, create_gra
     return g if create_graph else g.detach()
 
 
-def _chunks(config: CubenessConfig):
-    for start in range(0, config.cells, config.chunk):
-        yield start, min(config.chunk, config.cells - start)
+SCAN_CHUNKS = 16  # cells tested against the occupancy grid at a time, in chunks
+
+
+def _cell_chunks(config: CubenessConfig, device, occupancy=None):
+    """The cells a pass evaluates, as int32 index tensors of at most ``config.chunk`` cells:
+    all of them, or (``occupancy``: an ``OccupancyGrid``) those near its occupied cells, found
+    ``SCAN_CHUNKS`` chunks at a time (memory stays bounded by the chunk, not by G)."""
+    if occupancy is None:
+        for start in range(0, config.cells, config.chunk):
+            n = min(config.chunk, config.cells - start)
+            yield torch.arange(start, start + n, device=device, dtype=torch.int32)
+        return
+    counts = _occupied_counts(occupancy)
+    block = SCAN_CHUNKS * config.chunk
+    for start in range(0, config.cells, block):
+        near = cells_near_occupied(config, occupancy, start, min(block, config.cells - start), counts)
+        cells = (torch.nonzero(near).flatten() + start).to(device=device, dtype=torch.int32)
+        for i in range(0, cells.shape[0], config.chunk):
+            yield cells[i:i + config.chunk]
 
 
 def _dtype_device(field, dtype, device):
@@ -287,43 +348,52 @@ def _dtype_device(field, dtype, device):
     return dtype or torch.float32, torch.device(device or "cpu")
 
 
-def grid_threshold(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None) -> torch.Tensor:
+def grid_threshold(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None,
+                   occupancy=None) -> torch.Tensor:
     """s of this step as a (1,) tensor: the fixed value, or the mean |grad sigma| over the grid.
 
     The mean is a chunked pass without a parameter graph (cost: see the module docstring); it
-    stays on the device (no host sync) and adds nothing to any ``.grad``.
+    adds nothing to any ``.grad``. With ``occupancy`` the cells of empty space are not evaluated
+    and count as |grad sigma| = 0 (the mean stays one over all G^3 cells).
     """
     dtype, device = _dtype_device(field, dtype, device)
     if config.threshold != "mean":
         return torch.tensor([float(config.threshold)], device=device, dtype=dtype)
     total = torch.zeros((), device=device, dtype=torch.float64)
-    for start, n in _chunks(config):
-        p = cell_samples(config, start, n, step, device=device, dtype=dtype)
-        g = density_gradients(field, p, config, create_graph=False)
+    for cells in _cell_chunks(config, device, occupancy):
+        g = density_gradients(field, samples_of_cells(config, cells, step, dtype=dtype), config,
+                              create_graph=False)
         total += torch.linalg.vector_norm(g, dim=1).sum(dtype=torch.float64)
     return (total / config.cells).to(dtype).reshape(1)
 
 
-def _chunk_loss(field, config, start, n, step, threshold, dtype, device) -> torch.Tensor:
-    """sum of the terms of cells start .. start + n - 1, with the graph to the parameters."""
-    p = cell_samples(config, start, n, step, device=device, dtype=dtype)
+def _chunk_loss(field, config, cells, step, threshold, dtype) -> torch.Tensor:
+    """sum of the terms of the cells ``cells``, with the graph to the parameters."""
+    p = samples_of_cells(config, cells, step, dtype=dtype)
     g = density_gradients(field, p, config, create_graph=True)
     return cubeness_terms(g, threshold, config.volume).sum()
 
 
-def cubeness_loss(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None) -> torch.Tensor:
+def cubeness_loss(field, config: CubenessConfig, step: int = 0, *, dtype=None, device=None,
+                  occupancy=None) -> torch.Tensor:
     """L_n of the whole grid as one differentiable graph: for small G and for tests.
 
-    Memory grows with G^3; training uses :func:`cubeness_loss_backward`.
+    Memory grows with G^3; training uses :func:`cubeness_loss_backward`. ``occupancy``: as there.
     """
     config.validate()
     dtype, device = _dtype_device(field, dtype, device)
-    threshold = grid_threshold(field, config, step, dtype=dtype, device=device)
-    return _chunk_loss(field, config, 0, config.cells, step, threshold, dtype, device)
+    threshold = grid_threshold(field, config, step, dtype=dtype, device=device, occupancy=occupancy)
+    if occupancy is None:
+        cells = torch.arange(config.cells, device=device, dtype=torch.int32)
+    else:
+        whole = CubenessConfig(**{**config.to_dict(), "chunk": config.cells})
+        cells = torch.cat([torch.zeros(0, dtype=torch.int32, device=device),
+                           *_cell_chunks(whole, device, occupancy)])
+    return _chunk_loss(field, config, cells, step, threshold, dtype)
 
 
 def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight: float = 1.0, *,
-                           dtype=None, device=None) -> torch.Tensor:
+                           dtype=None, device=None, occupancy=None) -> torch.Tensor:
     """Add weight * dL_n/dtheta to the ``.grad`` of the field's parameters; return L_n.
 
     The grid is processed ``config.chunk`` cells at a time, each chunk's forward followed at once
@@ -331,16 +401,22 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
     ACCUMULATE into ``.grad`` like any ``.backward()``: the caller zeroes them before the step
     (``optimizer.zero_grad()``), may add other losses' backward before or after, then calls
     ``optimizer.step()``. Returns L_n (unweighted) as a detached 0-dim tensor on the field's
-    device (no host sync). Same samples and value as :func:`cubeness_loss` for the same step.
+    device. Same samples and value as :func:`cubeness_loss` for the same step.
+
+    ``occupancy`` (an ``OccupancyGrid`` over the scene): evaluate only the cells near the cells
+    it marks occupied (:func:`cells_near_occupied`). Elsewhere the density is (nearly) zero, so
+    grad sigma is below any threshold and a cell's term is 0: skipping them changes L_n only by
+    what density the grid has not seen yet, and costs the pass in proportion to the occupied
+    space instead of G^3 (finding the cells reads one count a chunk back to the host).
     """
     config.validate()
     if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not math.isfinite(weight) or weight < 0:
         raise UserError(f"cubeness weight (lambda) must be a finite number >= 0, not {weight!r}")
     dtype, device = _dtype_device(field, dtype, device)
-    threshold = grid_threshold(field, config, step, dtype=dtype, device=device)
+    threshold = grid_threshold(field, config, step, dtype=dtype, device=device, occupancy=occupancy)
     total = torch.zeros((), device=device, dtype=torch.float64)
-    for start, n in _chunks(config):
-        loss = _chunk_loss(field, config, start, n, step, threshold, dtype, device)
+    for cells in _cell_chunks(config, device, occupancy):
+        loss = _chunk_loss(field, config, cells, step, threshold, dtype)
         if weight > 0 and loss.requires_grad:
             (float(weight) * loss).backward()
         total += loss.detach()
@@ -349,6 +425,6 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
 
 __all__ = [
     "CubenessConfig", "MODES", "FD_STEP_CELLS", "threshold_arg", "step_seed",
-    "cell_samples", "stencil_points", "fd_gradient", "cubeness_terms", "density_gradients",
+    "cell_samples", "samples_of_cells", "cells_near_occupied", "occupancy_margin", "stencil_points", "fd_gradient", "cubeness_terms", "density_gradients",
     "grid_threshold", "cubeness_loss", "cubeness_loss_backward",
 ]

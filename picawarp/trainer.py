@@ -250,8 +250,10 @@ class Trainer:
             loss = self.photometric_loss()
         loss.backward()
         if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
+            empty_space = self.grid if self.cfg.grid_cells != "all" else None  # None: stratified
             self.last_cubeness = cubeness_loss_backward(self.field, self.cubeness, self.step,
-                                                        weight=self.cfg.pica_weight)
+                                                        weight=self.cfg.pica_weight,
+                                                        occupancy=empty_space)
             if self.step == self.stage_start:  # L_n of the stage-1 field
                 self.stage_metrics["cubeness_loss_start"] = float(self.last_cubeness)
         self.optimizer.step()

@@ -295,6 +295,106 @@ def test_a_few_steps_on_the_loss_make_the_field_cubier():
     assert sum(losses[-5:]) / 5 < 0.9 * sum(losses[:5]) / 5
 
 
+# ---- empty space: only the cells near occupied ones ----------------------------------------
+
+class Bumps:
+    """sigma(x) = sum_k a_k relu(1 - |x - c_k|^2 / r_k^2)^2: zero outside the balls |x - c_k| < r_k."""
+
+    def __init__(self, centers, radii, amps):
+        self.centers, self.radii, self.amps = centers, radii, amps
+
+    def parameters(self):
+        return [self.centers, self.radii, self.amps]
+
+    def sigma(self, x):
+        q = ((x[:, None, :] - self.centers[None]) ** 2).sum(-1) / self.radii**2
+        return (self.amps * torch.relu(1 - q) ** 2).sum(-1)
+
+
+def occupancy_of(box, res, occupied_cells):
+    from picawarp.occupancy import OccupancyConfig, OccupancyGrid
+
+    grid = OccupancyGrid(box, OccupancyConfig(resolution=res), 0.01, "cpu")
+    grid.occupied = occupied_cells.reshape(-1).to(torch.uint8)
+    return grid
+
+
+def near_occupied_reference(cfg, box, occupied, margin):
+    """float64 brute force: cubeness cell c counts where [cell - margin, cell + margin] overlaps
+    an occupied occupancy cell; also how close each cell is to flipping (the least overlap)."""
+    res = occupied.shape[0]
+    lo, hi = (torch.tensor(v, dtype=torch.float64) for v in box)
+    size = (hi - lo) / res
+    c = torch.arange(cfg.cells)
+    ijk = torch.stack([c // cfg.grid**2, (c // cfg.grid) % cfg.grid, c % cfg.grid], 1).double()
+    x0 = -cfg.width / 2 + ijk * cfg.cell_size - margin  # (C, 3)
+    x1 = x0 + cfg.cell_size + 2 * margin
+    occ = torch.nonzero(occupied).double()  # (M, 3) occupied ijk
+    o0, o1 = lo + occ * size, lo + (occ + 1) * size
+    overlap = torch.minimum(x1[:, None], o1[None]) - torch.maximum(x0[:, None], o0[None])  # (C, M, 3)
+    least = overlap.amin(-1)  # > 0: the boxes overlap
+    return (least > 0).any(1), least.abs().amin(1)
+
+
+def test_cells_near_occupied_match_a_brute_force_reference(rng):
+    for trial in range(4):
+        res = int(torch.randint(6, 13, (1,), generator=rng))
+        lo = torch.rand(3, generator=rng, dtype=torch.float64) * -1.0 - 0.3
+        hi = torch.rand(3, generator=rng, dtype=torch.float64) * 1.0 + 0.3
+        box = (tuple(lo.tolist()), tuple(hi.tolist()))
+        occupied = torch.rand(res, res, res, generator=rng) < 0.01
+        occupied[tuple(torch.randint(0, res, (3,), generator=rng))] = True
+        cfg = pica.CubenessConfig(grid=int(torch.randint(8, 15, (1,), generator=rng)), width=2.2,
+                                  mode=("fd", "autograd")[trial % 2], fd_step=0.02 * (trial + 1))
+        grid = occupancy_of(box, res, occupied)
+        margin = pica.occupancy_margin(cfg, grid)
+        assert margin == pytest.approx((cfg.step_h if cfg.mode == "fd" else 0) + float(((hi - lo) / res).max()), rel=1e-6)
+        expected, least = near_occupied_reference(cfg, box, occupied, margin)
+        got = torch.cat([pica.cells_near_occupied(cfg, grid, s, min(50, cfg.cells - s))
+                         for s in range(0, cfg.cells, 50)]).bool()
+        clear = least > 1e-5  # float32 in the kernel: leave out near-ties
+        assert torch.equal(got[clear], expected[clear])
+        assert 0 < int(expected.sum()) < cfg.cells  # the test has both kinds of cells
+
+
+@pytest.mark.parametrize("mode,threshold", [("fd", "mean"), ("autograd", "mean"), ("fd", 0.05)])
+def test_skipping_empty_cells_changes_nothing_where_the_density_is_zero(rng, mode, threshold):
+    c = (torch.rand(2, 3, generator=rng, dtype=torch.float64) - 0.5) * 0.8
+    r = torch.rand(2, generator=rng, dtype=torch.float64) * 0.1 + 0.15
+    a = torch.rand(2, generator=rng, dtype=torch.float64) * 3 + 1
+    field = Bumps(*(t.requires_grad_(True) for t in (c, r, a)))
+    box, res = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), 24
+    centres = -1 + (torch.stack(torch.meshgrid(*[torch.arange(res)] * 3, indexing="ij"), -1).double() + 0.5) * 2 / res
+    half_diagonal = math.sqrt(3) / res
+    dist = torch.linalg.vector_norm(centres[..., None, :] - c.detach(), dim=-1)  # (res, res, res, 2)
+    grid = occupancy_of(box, res, (dist < r.detach() + half_diagonal).any(-1))  # every cell a ball meets
+    cfg = pica.CubenessConfig(grid=16, width=2.0, mode=mode, threshold=threshold, chunk=97, seed=4)
+    full = pica.cubeness_loss_backward(field, cfg, step=3)
+    expected = [q.grad.clone() for q in field.parameters()]
+    for q in field.parameters():
+        q.grad = None
+    skipped = pica.cubeness_loss_backward(field, cfg, step=3, occupancy=grid)
+    assert float(full) > 0
+    torch.testing.assert_close(skipped, full, rtol=1e-12, atol=0)
+    for q, g in zip(field.parameters(), expected):
+        torch.testing.assert_close(q.grad, g, rtol=1e-10, atol=1e-12)
+    torch.testing.assert_close(pica.cubeness_loss(field, cfg, step=3, occupancy=grid), full, rtol=1e-12, atol=0)
+    assert int(pica.cells_near_occupied(cfg, grid, 0, cfg.cells).sum()) < 0.5 * cfg.cells  # and most of the grid was skipped
+
+
+def test_skipping_drops_the_terms_of_density_the_grid_calls_empty(rng):
+    """A wrong mask shows: with one ball left out of the occupancy grid, its cells' terms go."""
+    c = torch.tensor([[-0.65, 0.0, 0.0], [0.65, 0.0, 0.0]], dtype=torch.float64)
+    field = Bumps(c, torch.tensor([0.25, 0.25], dtype=torch.float64), torch.tensor([2.0, 2.0], dtype=torch.float64))
+    box, res = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), 8
+    occupied = torch.zeros(res, res, res, dtype=torch.bool)
+    occupied[: res // 2] = True  # x < 0: the first ball only
+    cfg = pica.CubenessConfig(grid=16, width=2.0, mode="fd", threshold=0.0, seed=1)
+    full = float(pica.cubeness_loss_backward(field, cfg, weight=0.0))
+    half = float(pica.cubeness_loss_backward(field, cfg, weight=0.0, occupancy=occupancy_of(box, res, occupied)))
+    assert half == pytest.approx(full / 2, rel=0.05)  # the balls are mirror images
+
+
 # ---- bad input -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("kwargs", [

@@ -98,7 +98,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     # --init starts a new stage-2 run from the stage-1 checkpoint
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
-                "--stage2-method", "original",
+                "--stage2-method", "original", "--grid-cells", "all",
                 "--grid", "8", "--test-views", "1", "--turntable-frames", "0", "--report", "no"])
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["iterations"] == 125 and m2["config"]["width"] == 64
@@ -106,7 +106,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
 
 @pytest.mark.parametrize("bad", [["--grid", "0"], ["--grid-width", "-1"], ["--pica-weight", "-0.1"],
                                  ["--grad-threshold", "-1"], ["--grid-chunk", "0"],
-                                 ["--grad-mode", "spline"]])
+                                 ["--grad-mode", "spline"], ["--grid-cells", "occupied", "--sampler", "stratified"]])
 def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
     r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *bad)
     assert r.returncode == 2 and "Traceback" not in r.stderr
