@@ -76,6 +76,12 @@ def lattice_points(box, res: int, start: int, stop: int, device="cpu") -> torch.
     return (lo_t + ijk * step).to(torch.float32)
 
 
+def nearest_node(points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, res: int) -> torch.Tensor:
+    """(..., 3) int64 index (i, j, k) of the node of a res^3 lattice over [lo, hi] nearest to
+    each of ``points`` (..., 3), clamped into the lattice."""
+    return ((points - lo) / (hi - lo) * (res - 1)).round().long().clamp(0, res - 1)
+
+
 def _check_res(res) -> int:
     if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 2:
         raise UserError(f"lattice resolution must be an integer >= 2, not {res!r}")

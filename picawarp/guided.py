@@ -186,9 +186,9 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
     """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
-    lo, hi = (np.asarray(c, np.float64) for c in box)
-    n = keep.shape[0]
-    ijk = np.clip(np.rint((mesh.triangles_center - lo) / (hi - lo) * (n - 1)).astype(int), 0, n - 1)
+    lo, hi = (torch.as_tensor(c, dtype=torch.float64) for c in box)
+    centres = torch.from_numpy(np.asarray(mesh.triangles_center, np.float64))
+    ijk = geometry.nearest_node(centres, lo, hi, keep.shape[0]).numpy()
     out = mesh.copy()
     out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
     out.remove_unreferenced_vertices()

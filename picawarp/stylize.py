@@ -159,8 +159,7 @@ class DeformedField(nn.Module):
         inside = (b >= lo) & (b <= hi)
         inside = inside.all(-1)
         if self.keep is not None:
-            n = self.keep.shape[0]
-            ijk = ((b - lo) / (hi - lo) * (n - 1)).round().long().clamp(0, n - 1)
+            ijk = geometry.nearest_node(b, lo, hi, self.keep.shape[0])
             keep = self.keep.to(b.device)
             inside = inside & keep[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
         return inside.to(b.dtype)
