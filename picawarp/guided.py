@@ -187,7 +187,7 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
     """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
     lo, hi = (torch.as_tensor(c, dtype=torch.float64) for c in box)
-    centres = torch.from_numpy(np.asarray(mesh.triangles_center, np.float64))
+    centres = torch.tensor(mesh.triangles_center, dtype=torch.float64)
     ijk = geometry.nearest_node(centres, lo, hi, keep.shape[0]).numpy()
     out = mesh.copy()
     out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
