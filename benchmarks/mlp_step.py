@@ -1,9 +1,21 @@
-"""The MLP's training step alone (forward, backward, fused Adam) eager against CUDA graphs.
+"""The MLP's training step alone (forward, backward, fused Adam) eager against CUDA graphs, and
+the no-grad density pass of early termination, for formulations of the same MLP.
 
     python benchmarks/mlp_step.py --batches 65536 262144
+    python benchmarks/mlp_step.py --batches 262144 --precisions bf16 --variants plain aligned fused
 
-A GPU training step of this small MLP is bound by kernel launches from the host: this isolates
-what ``picawarp.graphs`` gains, per batch size and precision. Prints a table and writes JSON.
+A GPU training step of this small MLP is bound by kernel launches from the host at small
+batches, and by memory traffic of its activations at large ones. Variants (same weights, same
+function; each is checked against ``plain`` on the device before it is timed):
+
+- ``plain``: ``picawarp.field.RadianceField`` as it is.
+- ``aligned``: the encodings (63 and 27 columns, and the skip's 191) zero-padded to a multiple of
+  8 columns, the weights padded to match, so that every bf16 GEMM has 16-byte aligned rows.
+- ``fused``: aligned, and each hidden layer relu(x W^T + b) as one cuBLASLt GEMM with a ReLU
+  epilogue (``torch._addmm_activation``) with a hand-written backward (threshold, two GEMMs,
+  bias sum): one pass less over each layer's activations.
+
+Prints a table and writes JSON.
 """
 
 from __future__ import annotations
@@ -14,9 +26,94 @@ import time
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
-from picawarp.field import FieldConfig, RadianceField, compute_precision
+from picawarp.field import FieldConfig, RadianceField, compute_precision, positional_encoding
 from picawarp.graphs import GraphedField
+
+
+def _pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:
+    extra = -t.shape[-1] % multiple
+    return F.pad(t, (0, extra)) if extra else t
+
+
+class _LinearReLU(torch.autograd.Function):
+    """y = relu(x W^T + b) in one GEMM; backward g' = g [y > 0], dx = g' W, dW = g'^T x, db = sum g'."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):
+        y = torch._addmm_activation(b, x, w.t())
+        ctx.save_for_backward(x, w, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        x, w, y = ctx.saved_tensors
+        g = torch.ops.aten.threshold_backward(g, y, 0)
+        return g @ w, g.t() @ x, g.sum(0)
+
+
+class AlignedField(RadianceField):
+    """The same MLP with its inputs padded to multiples of 8 columns (``fused``: and each hidden
+    layer's GEMM + bias + ReLU as one kernel)."""
+
+    fused = False
+
+    @staticmethod
+    def _weight(layer, h):
+        """The layer's weight with zero columns for the padding at the end of its input (the skip
+        layer's input is [h, gamma(x), padding], so its padding is at the end too)."""
+        return F.pad(layer.weight, (0, h.shape[-1] - layer.weight.shape[1]))
+
+    def _hidden(self, layer, h):
+        w = self._weight(layer, h)
+        if not self.fused:
+            return torch.relu(F.linear(h, w, layer.bias))
+        dtype = torch.get_autocast_dtype(h.device.type) if torch.is_autocast_enabled(h.device.type) else h.dtype
+        with torch.autocast(h.device.type, enabled=False):
+            return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
+
+    def _position_branch(self, x):
+        enc = _pad_columns(positional_encoding(x / self.config.scene_scale, self.config.pos_freqs))
+        h = enc
+        for i, layer in enumerate(self.position_layers):
+            if i == self.skip_at and i > 0:
+                h = torch.cat([h, enc.to(h.dtype)], dim=-1)
+            h = self._hidden(layer, h)
+        return h
+
+    def _forward(self, x, d):
+        h = self._position_branch(x)
+        feature = self.feature_head(h)
+        enc_d = positional_encoding(d, self.config.dir_freqs)
+        z = _pad_columns(torch.cat([feature, enc_d.to(feature.dtype)], -1))
+        rgb = torch.sigmoid(self.rgb_head(torch.relu(F.linear(z, self._weight(self.color_layer, z),
+                                                               self.color_layer.bias))))
+        return self._density(h).to(x.dtype), rgb.to(x.dtype)
+
+
+class FusedField(AlignedField):
+    fused = True
+
+
+VARIANTS = {"plain": RadianceField, "aligned": AlignedField, "fused": FusedField}
+
+
+def check_variant(cls, device) -> float:
+    """Largest difference of outputs and gradients (relative to the largest entry) from the
+    plain field with the same weights, in float32 on ``device``."""
+    torch.manual_seed(0)
+    plain = RadianceField(FieldConfig()).to(device)
+    other = cls(FieldConfig()).to(device)
+    other.load_state_dict(plain.state_dict())
+    x = torch.rand(4096, 3, device=device) * 2 - 1
+    d = F.normalize(torch.randn(4096, 3, device=device), dim=-1)
+    outs = []
+    for f in (plain, other):
+        sigma, rgb = f(x, d)
+        (sigma.square().mean() + rgb.square().mean()).backward()
+        outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
+    return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
 
 
 def time_step(fn, field, optimizer, x, d, device, precision, steps, warmup=5) -> float:
@@ -38,29 +135,60 @@ def time_step(fn, field, optimizer, x, d, device, precision, steps, warmup=5) ->
     return 1e3 * (time.perf_counter() - t0) / steps
 
 
+@torch.no_grad()
+def time_density(sigma_fn, x, device, precision, steps, warmup=5) -> float:
+    """ms per no-grad density pass (early termination's) of ``sigma_fn`` on x."""
+    with compute_precision(device, precision):
+        for _ in range(warmup):
+            sigma_fn(x)
+        torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            sigma_fn(x)
+        torch.cuda.synchronize()
+    return 1e3 * (time.perf_counter() - t0) / steps
+
+
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--batches", type=int, nargs="+", default=[65536, 262144])
     p.add_argument("--precisions", nargs="+", default=["bf16", "fp32"], choices=["bf16", "fp32"])
+    p.add_argument("--variants", nargs="+", default=["plain"], choices=list(VARIANTS))
+    p.add_argument("--density-factor", type=float, default=1.5,
+                   help="the density pass runs on this many times the batch (marched / kept samples)")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--out", default="benchmarks/results/mlp_step.json")
     args = p.parse_args(argv)
     if not torch.cuda.is_available():
         p.error("needs a CUDA device (CUDA graphs)")
     device = torch.device("cuda")
+    errors = {}
+    for name in args.variants:
+        errors[name] = check_variant(VARIANTS[name], device)
+        if errors[name] > 1e-4:
+            p.error(f"variant {name} differs from plain by {errors[name]:.1e}: not timed")
     rows = []
-    print(f"{'batch':>8s} {'precision':>9s} {'eager ms':>9s} {'graphed ms':>10s} {'speedup':>8s}")
+    print(f"{'batch':>8s} {'precision':>9s} {'variant':>8s} {'eager ms':>9s} {'graphed ms':>10s} "
+          f"{'speedup':>8s} {'density ms':>10s}")
     for n in args.batches:
         for precision in args.precisions:
-            torch.manual_seed(0)
-            field = RadianceField(FieldConfig()).to(device)
-            optimizer = torch.optim.Adam(field.parameters(), lr=1e-3, fused=True)
-            x = torch.rand(n, 3, device=device) * 2 - 1
-            d = torch.nn.functional.normalize(torch.randn(n, 3, device=device), dim=-1)
-            eager = time_step(field, field, optimizer, x, d, device, precision, args.steps)
-            graphed = time_step(GraphedField(field), field, optimizer, x, d, device, precision, args.steps)
-            rows.append({"batch": n, "precision": precision, "eager_ms": eager, "graphed_ms": graphed})
-            print(f"{n:8d} {precision:>9s} {eager:9.2f} {graphed:10.2f} {eager / graphed:7.2f}x", flush=True)
+            for name in args.variants:
+                torch.manual_seed(0)
+                field = VARIANTS[name](FieldConfig()).to(device)
+                optimizer = torch.optim.Adam(field.parameters(), lr=1e-3, fused=True)
+                x = torch.rand(n, 3, device=device) * 2 - 1
+                d = F.normalize(torch.randn(n, 3, device=device), dim=-1)
+                eager = time_step(field, field, optimizer, x, d, device, precision, args.steps)
+                graphed_field = GraphedField(field)
+                graphed = time_step(graphed_field, field, optimizer, x, d, device, precision, args.steps)
+                marched = torch.rand(int(n * args.density_factor), 3, device=device) * 2 - 1
+                density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
+                rows.append({"batch": n, "precision": precision, "variant": name, "eager_ms": eager,
+                             "graphed_ms": graphed, "density_ms": density,
+                             "density_batch": marched.shape[0], "max_rel_diff_vs_plain": errors[name]})
+                print(f"{n:8d} {precision:>9s} {name:>8s} {eager:9.2f} {graphed:10.2f} "
+                      f"{eager / graphed:7.2f}x {density:10.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "results": rows}, indent=2))
