@@ -129,9 +129,10 @@ class TrainConfig:
                                    "peak memory, whatever G is)", type=cli.positive_int)
     grid_cells: str = option("auto", "original: the cells L_n is evaluated in: all of the grid "
                                      "(as PicaNeRF), occupied: only those near the cells the "
-                                     "occupancy grid marks occupied (--sampler occupancy; the "
-                                     "same L_n, since empty space has no density gradient, at a "
-                                     "cost that follows the occupied volume), or auto: occupied "
+                                     "occupancy grid marks occupied (--sampler occupancy; "
+                                     "nearly the same L_n, since empty space has almost no "
+                                     "density gradient, at a cost that follows the occupied "
+                                     "volume: 3-3.6x less on CPU), or auto: occupied "
                                      "with the occupancy sampler, else all",
                              choices=["auto", "all", "occupied"])
     pica_every: int = option(1, "apply L_n every k steps of stage 2", type=cli.positive_int)
