@@ -383,12 +383,8 @@ def cubeness_loss(field, config: CubenessConfig, step: int = 0, *, dtype=None, d
     config.validate()
     dtype, device = _dtype_device(field, dtype, device)
     threshold = grid_threshold(field, config, step, dtype=dtype, device=device, occupancy=occupancy)
-    if occupancy is None:
-        cells = torch.arange(config.cells, device=device, dtype=torch.int32)
-    else:
-        whole = CubenessConfig(**{**config.to_dict(), "chunk": config.cells})
-        cells = torch.cat([torch.zeros(0, dtype=torch.int32, device=device),
-                           *_cell_chunks(whole, device, occupancy)])
+    none = torch.zeros(0, dtype=torch.int32, device=device)  # with occupancy, maybe no cell at all
+    cells = torch.cat([none, *_cell_chunks(config, device, occupancy)])
     return _chunk_loss(field, config, cells, step, threshold, dtype)
 
 
@@ -425,6 +421,7 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
 
 __all__ = [
     "CubenessConfig", "MODES", "FD_STEP_CELLS", "threshold_arg", "step_seed",
-    "cell_samples", "samples_of_cells", "cells_near_occupied", "occupancy_margin", "stencil_points", "fd_gradient", "cubeness_terms", "density_gradients",
+    "cell_samples", "samples_of_cells", "cells_near_occupied", "occupancy_margin", "stencil_points",
+    "fd_gradient", "cubeness_terms", "density_gradients",
     "grid_threshold", "cubeness_loss", "cubeness_loss_backward",
 ]

@@ -250,7 +250,8 @@ class Trainer:
             loss = self.photometric_loss()
         loss.backward()
         if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
-            empty_space = self.grid if self.cfg.grid_cells != "all" else None  # None: stratified
+            # auto and occupied skip empty space where there is an occupancy grid (never stratified)
+            empty_space = self.grid if self.cfg.grid_cells != "all" else None
             self.last_cubeness = cubeness_loss_backward(self.field, self.cubeness, self.step,
                                                         weight=self.cfg.pica_weight,
                                                         occupancy=empty_space)
