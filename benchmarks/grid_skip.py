@@ -22,7 +22,7 @@ import torch
 
 from picawarp import bridge, pica
 from picawarp.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.trainer import load_checkpoint, load_field
+from picawarp.trainer import field_from_state, load_checkpoint
 
 
 def occupancy_of(state: dict, box, device) -> OccupancyGrid:
@@ -62,7 +62,7 @@ def main(argv=None):
     state = load_checkpoint(args.checkpoint)
     if state.get("occupancy") is None:
         p.error(f"{args.checkpoint} has no occupancy grid (train it with --sampler occupancy)")
-    trained = load_field(args.checkpoint, device)
+    trained = field_from_state(state, device, source=args.checkpoint)
     field = trained.field.float()
     for q in field.parameters():
         q.requires_grad_(True)

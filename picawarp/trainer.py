@@ -358,9 +358,13 @@ class TrainedField:
 
 def load_field(path, device="cpu") -> TrainedField:
     """The field of a checkpoint (``RUN/checkpoint.pt`` or any ``*.pt`` the trainer wrote), in eval mode."""
-    state = load_checkpoint(Path(path))
+    return field_from_state(load_checkpoint(Path(path)), device, source=path)
+
+
+def field_from_state(state: dict, device="cpu", source="the checkpoint") -> TrainedField:
+    """:func:`load_field` of a checkpoint already read (``source`` names it in errors)."""
     if "field" not in state or "field_config" not in state:
-        raise cli.UserError(f"{path} is not a picawarp checkpoint (no field in it)")
+        raise cli.UserError(f"{source} is not a picawarp checkpoint (no field in it)")
     field = RadianceField(FieldConfig(**state["field_config"]))
     field.load_state_dict(state["field"])
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
