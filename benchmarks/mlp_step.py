@@ -2,18 +2,21 @@
 the no-grad density pass of early termination, for formulations of the same MLP.
 
     python benchmarks/mlp_step.py --batches 65536 262144
-    python benchmarks/mlp_step.py --batches 262144 --precisions bf16 --variants plain aligned fused
+    python benchmarks/mlp_step.py --batches 262144 --precisions bf16 --variants plain fused
 
 A GPU training step of this small MLP is bound by kernel launches from the host at small
 batches, and by memory traffic of its activations at large ones. Variants (same weights, same
 function; each is checked against ``plain`` on the device before it is timed):
 
-- ``plain``: ``picawarp.field.RadianceField`` as it is.
-- ``aligned``: the encodings (63 and 27 columns, and the skip's 191) zero-padded to a multiple of
-  8 columns, the weights padded to match, so that every bf16 GEMM has 16-byte aligned rows.
-- ``fused``: aligned, and each hidden layer relu(x W^T + b) as one cuBLASLt GEMM with a ReLU
-  epilogue (``torch._addmm_activation``) with a hand-written backward (threshold, two GEMMs,
-  bias sum): one pass less over each layer's activations.
+- ``plain``: each layer a GEMM, then a ReLU (``RadianceField.fused_layers = False``).
+- ``fused``: the encodings (63 and 27 columns, and the skip's 191) zero-padded to a multiple of
+  8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
+  GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
+  pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
+
+Measured on an H100 in bf16 (2026-12-14; an ``aligned`` variant, padding alone, was 4% faster
+at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.14 ms a graphed
+training step at 2^18 samples, 1.72 against 2.44 ms a density pass of 1.5 x 2^18.
 
 Prints a table and writes JSON.
 """
@@ -28,83 +31,25 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from picawarp.field import FieldConfig, RadianceField, compute_precision, positional_encoding
+from picawarp.field import FieldConfig, RadianceField, compute_precision
 from picawarp.graphs import GraphedField
 
 
-def _pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:
-    extra = -t.shape[-1] % multiple
-    return F.pad(t, (0, extra)) if extra else t
+def make_variant(name: str) -> RadianceField:
+    field = RadianceField(FieldConfig())
+    field.fused_layers = name == "fused"
+    return field
 
 
-class _LinearReLU(torch.autograd.Function):
-    """y = relu(x W^T + b) in one GEMM; backward g' = g [y > 0], dx = g' W, dW = g'^T x, db = sum g'."""
-
-    @staticmethod
-    def forward(ctx, x, w, b):
-        y = torch._addmm_activation(b, x, w.t())
-        ctx.save_for_backward(x, w, y)
-        return y
-
-    @staticmethod
-    def backward(ctx, g):
-        x, w, y = ctx.saved_tensors
-        g = torch.ops.aten.threshold_backward(g, y, 0)
-        return g @ w, g.t() @ x, g.sum(0)
+VARIANTS = ("plain", "fused")
 
 
-class AlignedField(RadianceField):
-    """The same MLP with its inputs padded to multiples of 8 columns (``fused``: and each hidden
-    layer's GEMM + bias + ReLU as one kernel)."""
-
-    fused = False
-
-    @staticmethod
-    def _weight(layer, h):
-        """The layer's weight with zero columns for the padding at the end of its input (the skip
-        layer's input is [h, gamma(x), padding], so its padding is at the end too)."""
-        return F.pad(layer.weight, (0, h.shape[-1] - layer.weight.shape[1]))
-
-    def _hidden(self, layer, h):
-        w = self._weight(layer, h)
-        if not self.fused:
-            return torch.relu(F.linear(h, w, layer.bias))
-        dtype = torch.get_autocast_dtype(h.device.type) if torch.is_autocast_enabled(h.device.type) else h.dtype
-        with torch.autocast(h.device.type, enabled=False):
-            return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
-
-    def _position_branch(self, x):
-        enc = _pad_columns(positional_encoding(x / self.config.scene_scale, self.config.pos_freqs))
-        h = enc
-        for i, layer in enumerate(self.position_layers):
-            if i == self.skip_at and i > 0:
-                h = torch.cat([h, enc.to(h.dtype)], dim=-1)
-            h = self._hidden(layer, h)
-        return h
-
-    def _forward(self, x, d):
-        h = self._position_branch(x)
-        feature = self.feature_head(h)
-        enc_d = positional_encoding(d, self.config.dir_freqs)
-        z = _pad_columns(torch.cat([feature, enc_d.to(feature.dtype)], -1))
-        rgb = torch.sigmoid(self.rgb_head(torch.relu(F.linear(z, self._weight(self.color_layer, z),
-                                                               self.color_layer.bias))))
-        return self._density(h).to(x.dtype), rgb.to(x.dtype)
-
-
-class FusedField(AlignedField):
-    fused = True
-
-
-VARIANTS = {"plain": RadianceField, "aligned": AlignedField, "fused": FusedField}
-
-
-def check_variant(cls, device) -> float:
+def check_variant(name, device) -> float:
     """Largest difference of outputs and gradients (relative to the largest entry) from the
     plain field with the same weights, in float32 on ``device``."""
     torch.manual_seed(0)
-    plain = RadianceField(FieldConfig()).to(device)
-    other = cls(FieldConfig()).to(device)
+    plain = make_variant("plain").to(device)
+    other = make_variant(name).to(device)
     other.load_state_dict(plain.state_dict())
     x = torch.rand(4096, 3, device=device) * 2 - 1
     d = F.normalize(torch.randn(4096, 3, device=device), dim=-1)
@@ -154,7 +99,7 @@ def main(argv=None):
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--batches", type=int, nargs="+", default=[65536, 262144])
     p.add_argument("--precisions", nargs="+", default=["bf16", "fp32"], choices=["bf16", "fp32"])
-    p.add_argument("--variants", nargs="+", default=["plain"], choices=list(VARIANTS))
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--density-factor", type=float, default=1.5,
                    help="the density pass runs on this many times the batch (marched / kept samples)")
     p.add_argument("--steps", type=int, default=50)
@@ -165,7 +110,7 @@ def main(argv=None):
     device = torch.device("cuda")
     errors = {}
     for name in args.variants:
-        errors[name] = check_variant(VARIANTS[name], device)
+        errors[name] = check_variant(name, device)
         if errors[name] > 1e-4:
             p.error(f"variant {name} differs from plain by {errors[name]:.1e}: not timed")
     rows = []
@@ -175,7 +120,7 @@ def main(argv=None):
         for precision in args.precisions:
             for name in args.variants:
                 torch.manual_seed(0)
-                field = VARIANTS[name](FieldConfig()).to(device)
+                field = make_variant(name).to(device)
                 optimizer = torch.optim.Adam(field.parameters(), lr=1e-3, fused=True)
                 x = torch.rand(n, 3, device=device) * 2 - 1
                 d = F.normalize(torch.randn(n, 3, device=device), dim=-1)

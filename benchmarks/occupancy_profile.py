@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from picawarp import bridge, config, scenes
+from picawarp import bridge, config, render, scenes
 from picawarp.train import load_views, scene_box
 from picawarp.trainer import Trainer
 
@@ -54,7 +54,12 @@ def instrument(trainer: Trainer, clock: PhaseClock) -> None:
     update, march, sigma_fn = grid.update, grid.march, sampler.sigma_fn
     grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
     grid.march = lambda *a, **k: clock.timed("march", march, *a, **k)
-    sampler.sigma_fn = lambda x: clock.timed("early-stop pass", sigma_fn, x)
+
+    def early_stop_pass(x):
+        clock.count("early-stop steps", 1)
+        return clock.timed("early-stop pass", sigma_fn, x)
+
+    sampler.sigma_fn = early_stop_pass
     record = trainer.planner.record
 
     def counted(counts):
@@ -74,6 +79,9 @@ def main(argv=None):
     p.add_argument("--res", type=int, default=64)
     p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--every", type=int, default=200)
+    p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
+                   help="run early termination while it keeps under this fraction of the marched "
+                        "samples (above 1: always)")
     p.add_argument("--out", default="benchmarks/results/occupancy_profile.json")
     args = p.parse_args(argv)
     bridge.init_warp()
@@ -84,12 +92,14 @@ def main(argv=None):
     cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0)
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
+    trainer.planner.early_stop_below = args.early_stop_below
     clock = PhaseClock(device)
     instrument(trainer, clock)
     rows, t_window = [], time.perf_counter()
     names = ("grid update", "march", "early-stop pass")
     print(f"{'steps':>11s} {'ms/step':>8s} " + " ".join(f"{n:>15s}" for n in names)
-          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'occupied':>8s}")
+          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'occupied':>8s}"
+          + f" {'early-stop steps':>16s}")
     for step in range(1, args.steps + 1):
         trainer.train_step()
         if step % args.every == 0:
@@ -100,12 +110,14 @@ def main(argv=None):
             row = {"steps": [step - args.every + 1, step], "ms_per_step": total,
                    **{f"{n} ms": v for n, v in phase.items()}, "rest ms": total - sum(phase.values()),
                    "rays_per_step": trainer.n_rays, "complete_rays": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
-                   "kept_per_ray": clock.counts["kept"] / rays, "occupied": trainer.grid.occupied_fraction()}
+                   "kept_per_ray": clock.counts["kept"] / rays, "occupied": trainer.grid.occupied_fraction(),
+                   "early_stop_steps": clock.counts.get("early-stop steps", 0)}
             rows.append(row)
             print(f"{step - args.every + 1:5d}-{step:<5d} {total:8.1f} "
                   + " ".join(f"{phase[n]:15.1f}" for n in names)
                   + f" {row['rest ms']:7.1f} {row['rays_per_step']:6.0f} {row['marched_per_ray']:11.1f}"
-                  f" {row['kept_per_ray']:8.1f} {row['occupied']:8.1%}", flush=True)
+                  f" {row['kept_per_ray']:8.1f} {row['occupied']:8.1%}"
+                  f" {row['early_stop_steps']:16d}", flush=True)
             clock.reset()
             t_window = time.perf_counter()
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"

@@ -21,6 +21,7 @@ class SampleBudget:
 
     marched: int  # samples marched (all of them get the no-grad density pass)
     kept: int  # samples kept after early termination (the field's training batch)
+    early_stop: bool = True  # run early termination (else the marched samples are the batch)
 
 
 @dataclass
@@ -40,7 +41,8 @@ class OccupancySampler:
 
     With a :class:`SampleBudget` the buffers have its sizes (rays that do not fit are marked
     incomplete) and ``last_counts`` holds, as a device tensor, (complete rays, their marched
-    samples, their kept samples) of the last call, from which the budget is adapted.
+    samples, their kept samples) of the last call, from which the budget is adapted. A budget
+    with ``early_stop=False`` skips the density pass: the marched samples are the batch.
     """
 
     grid: "object"  # picawarp.occupancy.OccupancyGrid
@@ -49,7 +51,7 @@ class OccupancySampler:
     last_counts: torch.Tensor = None
 
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
-        early_stop = self.min_transmittance > 0
+        early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
         samples = marched
@@ -70,6 +72,16 @@ def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tenso
                         (kept.offsets.diff() * ok).sum()]).float()
 
 
+# Early termination costs a no-grad density pass over every marched sample, about a third of
+# what training on a sample costs (forward only, position branch only). So it pays only while it
+# drops a good share of the samples: per marched sample, c_density + kept/marched c_train has to
+# stay under c_train. Early in training (density still thin) and in scenes seen through loose
+# grids it drops almost nothing (bunny 100x100, CPU: 48 of 48 samples a ray kept at first, 18.9
+# of 19.3 after 600 steps), and the pass is a quarter of the step.
+EARLY_STOP_PAYS_BELOW = 0.7  # kept / marched under which the density pass is worth its cost
+EARLY_STOP_PROBE_EVERY = 4  # while it is off: adaptations before one window measures it again
+
+
 class BatchPlanner:
     """Rays per batch and the sample buffers of the occupancy sampler, adapted so that a batch
     keeps about ``target`` samples (nerfacc's rule) while the buffers keep fixed sizes between
@@ -77,19 +89,27 @@ class BatchPlanner:
 
     Statistics of the complete rays accumulate on the device; :meth:`adapt` reads them (one host
     sync) after 1, 2, 4, 8 and 16 steps, then every ``every`` steps, and sets
-    rays = fill * target / (kept per ray),  marched buffer = slack * rays * (marched per ray),
+    rays = fill * target / (batch samples per ray),  marched buffer = slack * rays * (marched per ray),
     the buffer rounded up to a multiple of ``multiple`` (and, with ``buckets_per_octave`` b, to
     one of b sizes per power of two, so that few sizes recur).
+
+    It also decides whether the next window of steps runs early termination: only while that
+    keeps under ``early_stop_below`` of the marched samples (measured in the last window that ran
+    it; while it is off, one window in ``probe_every`` runs it to measure again).
     """
 
     def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
                  every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16,
-                 buckets_per_octave: int = 0):
+                 buckets_per_octave: int = 0, early_stop_below: float = EARLY_STOP_PAYS_BELOW,
+                 probe_every: int = EARLY_STOP_PROBE_EVERY):
         self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
         self.buckets = int(buckets_per_octave)
         self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
+        self.early_stop_below, self.probe_every = early_stop_below, int(probe_every)
         self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
+        self.early_stop = True  # of the current window (the first one measures it)
+        self.windows_without = 0  # adaptations since early termination last ran
         self.totals = None
         self.recorded = 0
 
@@ -100,7 +120,7 @@ class BatchPlanner:
         return max(self.multiple, -(-int(n) // step) * step)
 
     def budget(self) -> SampleBudget:
-        return SampleBudget(marched=self.marched, kept=self.target)
+        return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop)
 
     def record(self, counts: torch.Tensor) -> None:
         """Add one batch's (complete rays, marched, kept) and adapt when it is time."""
@@ -116,10 +136,20 @@ class BatchPlanner:
         if rays == 0:  # no ray fitted: fewer of them
             self.n_rays = max(64, self.n_rays // 2)
             return
-        kept_per_ray = max(kept / rays, 1e-3)
-        self.n_rays = int(min(max(self.fill * self.target / kept_per_ray, 64), self.max_rays))
+        self._choose_early_stop(kept / max(marched, 1.0))
+        # the batch holds the kept samples, or with early termination off the marched ones
+        batch_per_ray = max((kept if self.early_stop else marched) / rays, 1e-3)
+        self.n_rays = int(min(max(self.fill * self.target / batch_per_ray, 64), self.max_rays))
         per_ray = min(self.slack * marched / rays, self.max_per_ray)
         self.marched = self._round(self.n_rays * per_ray)
+
+    def _choose_early_stop(self, kept_fraction: float) -> None:
+        if self.early_stop:  # measured in the window that just ended
+            self.early_stop = kept_fraction < self.early_stop_below
+            self.windows_without = 0
+        else:
+            self.windows_without += 1
+            self.early_stop = self.windows_without >= self.probe_every
 
 
 @dataclass

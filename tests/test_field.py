@@ -66,3 +66,42 @@ def test_bf16_autocast_gives_float32_outputs_close_to_fp32_and_padding_is_invisi
     (s16.sum() + c16.sum()).backward()
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in f.parameters())
     assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
+
+
+def test_fused_gemm_relu_layer_gradcheck(rng):
+    """The hand-written backward of relu(x W^T + b) in one GEMM, against finite differences."""
+    from picawarp.field import _LinearReLU
+
+    x = torch.randn(9, 5, generator=rng, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(4, 5, generator=rng, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(4, generator=rng, dtype=torch.float64, requires_grad=True)
+    y = _LinearReLU.apply(x, w, b)
+    assert 0 < (y > 0).sum() < y.numel()  # both sides of the ReLU are tested
+    torch.testing.assert_close(y, torch.relu(x @ w.t() + b), rtol=0, atol=1e-14)
+    assert torch.autograd.gradcheck(_LinearReLU.apply, (x, w, b))
+
+
+def test_fused_padded_layers_are_the_same_field(rng):
+    """fused_layers (CUDA's bf16 path: padded inputs, GEMM + ReLU epilogue) changes no output and
+    no gradient, in float64 on fresh random weights."""
+    f = RadianceField(FieldConfig()).double()
+    with torch.no_grad():
+        for p in f.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=rng, dtype=p.dtype))
+    x = torch.rand(300, 3, generator=rng, dtype=torch.float64) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng, dtype=torch.float64), dim=-1)
+    results = []
+    for fused in (False, True):
+        f.fused_layers = fused
+        f.zero_grad()
+        sigma, rgb = f(x, d)
+        (sigma.square().mean() + (rgb * torch.linspace(0, 1, 3, dtype=rgb.dtype)).sum(-1).mean()).backward()
+        results.append([sigma.detach(), rgb.detach(), f.sigma(x).detach()]
+                       + [p.grad.clone() for p in f.parameters()])
+    assert results[0][0].gt(0).float().mean() > 0.2  # a density that is not all clipped
+    for a, b in zip(*results):
+        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+    f.fused_layers = None  # the default: plain on the CPU, even under autocast
+    assert not f._fused(x)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not f._fused(x.float())

@@ -216,10 +216,51 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     assert marched > kept > 0
 
 
+def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
+    """early_stop=False: no density pass at all, and the batch is exactly what marching gave."""
+    from picawarp.render import OccupancySampler, SampleBudget
+
+    grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
+    grid.update(_ball_field, step=0, generator=rng)
+    calls = []
+    sampler = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3)
+    o = torch.randn(200, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
+    d = torch.nn.functional.normalize(torch.randn(200, 3, generator=rng) * 0.4 - o, dim=-1)
+    rays = ops.Rays(o, d, torch.full((200,), 1.5), torch.full((200,), 4.5), torch.ones(200, dtype=torch.bool))
+    marched = grid.march(rays, seed=3)
+    out = sampler(rays, 3, True, SampleBudget(marched=1, kept=int(marched.count) + 100, early_stop=False))
+    assert not calls and out.complete.all()
+    torch.testing.assert_close(out.t[:int(out.count)], marched.t, rtol=0, atol=0)
+    torch.testing.assert_close(out.offsets, marched.offsets, rtol=0, atol=0)
+    rays_ok, n_marched, n_kept = sampler.last_counts.tolist()
+    assert rays_ok == 200 and n_marched == n_kept == int(marched.count)
+    with_stop = sampler(rays, 3, True, SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count)))
+    assert len(calls) == 1 and int(with_stop.count) < int(marched.count)  # the ball stops rays
+
+
+def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
+    from picawarp.render import BatchPlanner
+
+    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
+                     early_stop_below=0.7, probe_every=3)
+    seen = []
+    for kept in (40, 10, 10, 10, 20, 30):  # of 40 marched a ray
+        seen.append(p.budget().early_stop)
+        p.record(torch.tensor([100.0, 100 * 40.0, 100.0 * kept]))
+        if len(seen) == 5:
+            assert p.n_rays == int(0.94 * 10_000 / 20)  # early termination on: 20 kept a ray
+    # on, keeps all -> off for 3 windows (what they keep says nothing) -> a probe keeps half ->
+    # on, keeps 3/4 -> off
+    assert seen == [True, False, False, False, True, True]
+    assert p.budget().early_stop is False
+    assert p.n_rays == int(0.94 * 10_000 / 40)  # a batch of marched samples now: 40 a ray
+
+
 def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
     from picawarp.render import BatchPlanner
 
-    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=16)
+    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=16,
+                     early_stop_below=2.0)  # early termination always on (see the next test)
     assert p.budget().marched == 21_000 and p.budget().kept == 10_000  # every ray fits at first
     p.record(torch.tensor([100.0, 100 * 40.0, 100 * 10.0]))  # step 1: adapts at once
     assert p.n_rays == int(0.94 * 10_000 / 10) and p.budget().marched == 1000 * -(-int(940 * 1.15 * 40) // 1000)
