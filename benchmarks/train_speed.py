@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-from picawarp import bridge, config, scenes, torch_reference
+from picawarp import bridge, config, render, scenes, torch_reference
 from picawarp.train import load_views, scene_box
 from picawarp.trainer import Trainer, psnr_from_mse
 
@@ -76,7 +76,12 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              march_steps=args.march_steps, occ_res=args.occ_res,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              cuda_graphs=args.cuda_graphs, precision=precision, **extra)
-    return cls(cfg, train_views, box, device)
+    trainer = cls(cfg, train_views, box, device)
+    fused = {"auto": None, "on": True, "off": False}[args.fused_layers]
+    trainer.field.fused_layers = False if name == "torch" else fused  # the seed's plain layers
+    if trainer.planner is not None:
+        trainer.planner.early_stop_below = args.early_stop_below
+    return trainer
 
 
 def time_steps(trainer, args, device):
@@ -171,6 +176,12 @@ def main(argv=None):
                    help="steps of linear learning-rate warm-up")
     p.add_argument("--cuda-graphs", type=int, default=1, choices=[0, 1],
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
+    p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
+                   help="occupancy: run early termination while it keeps under this fraction of "
+                        "the marched samples (above 1: always, as before 2026-12-14)")
+    p.add_argument("--fused-layers", default="auto", choices=["auto", "on", "off"],
+                   help="picawarp pipelines: GEMM + ReLU epilogue layers (auto: on CUDA in bf16; "
+                        "off: plain layers, as before 2026-12-14)")
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")

@@ -64,7 +64,7 @@ class TrainConfig:
     occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 48 on CPU)",
                           type=cli.nonnegative_int)
     march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
-                                 "diagonal (step = diagonal / this; 0: twice the image size, "
+                                 "diagonal (step = diagonal / this; 0: the image size, "
                                  "within 128..1024, so that a step is about a pixel's footprint)",
                               type=cli.nonnegative_int)
     batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "

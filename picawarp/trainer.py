@@ -70,9 +70,11 @@ def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float,
 
 
 def march_steps(cfg: TrainConfig, image_size: int) -> int:
-    """--march-steps, or (0) twice the image size within 128..1024: a step about a pixel's
-    footprint at the object (nerfacc marches 800x800 Blender scenes in ~1000 steps)."""
-    return cfg.march_steps or min(max(2 * image_size, 128), 1024)
+    """--march-steps, or (0) the image size within 128..1024: a step about a pixel's footprint
+    at the object (nerfacc marches 800x800 Blender scenes in ~1000 steps). Twice as many steps
+    cost twice the samples a ray and bought nothing (H100, bunny 400x400: 38.17 dB after 40 s
+    with 800 steps, 38.33 dB with 400; 30 dB at 6.0 / 5.0 s against 4.5 / 4.5 s)."""
+    return cfg.march_steps or min(max(image_size, 128), 1024)
 
 
 def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:
