@@ -75,6 +75,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              device=device.type, max_seconds=budget,
                              march_steps=args.march_steps, occ_res=args.occ_res,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
+                             adam_beta2=args.adam_beta2,
                              cuda_graphs=args.cuda_graphs, precision=precision, **extra)
     trainer = cls(cfg, train_views, box, device)
     fused = {"auto": None, "on": True, "off": False}[args.fused_layers]
@@ -174,6 +175,7 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=0.0, help="Adam's starting learning rate (0: the trainer's default)")
     p.add_argument("--lr-warmup", type=int, default=config.TrainConfig.warmup,
                    help="steps of linear learning-rate warm-up")
+    p.add_argument("--adam-beta2", type=float, default=config.TrainConfig.adam_beta2)
     p.add_argument("--cuda-graphs", type=int, default=1, choices=[0, 1],
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,

@@ -90,6 +90,9 @@ class TrainConfig:
                              type=cli.positive_float)
     warmup: int = option(30, "steps of linear learning-rate warm-up (30 reached 29.7 dB 10-20%% "
                              "sooner than 100 on the CPU's default run)", type=cli.nonnegative_int)
+    adam_beta2: float = option(0.99, "Adam's beta2 (instant-ngp's 0.99; 0.999, torch's default, "
+                                     "ended the CPU's default run 0.75 dB lower)",
+                               type=cli.positive_float)
     seed: int = option(0, "random seed (weights, batches, samples)", type=int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])

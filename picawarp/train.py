@@ -81,6 +81,8 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise cli.UserError(f"--mesh {cfg.mesh}: no such file")
     if cfg.lr and cfg.lr_final > cfg.lr:
         raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
+    if not cfg.adam_beta2 < 1:
+        raise cli.UserError(f"--adam-beta2 {cfg.adam_beta2}: must be below 1")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
         raise cli.UserError("--grid-cells occupied needs the occupancy grid of --sampler occupancy")
 

@@ -134,6 +134,7 @@ class Trainer:
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
         self.base_lr = base_learning_rate(cfg, device)  # of stage 1
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
+                                          betas=(0.9, cfg.adam_beta2),
                                           fused=device.type == "cuda")  # one kernel for all weights
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0

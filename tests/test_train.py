@@ -106,7 +106,8 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
 
 @pytest.mark.parametrize("bad", [["--grid", "0"], ["--grid-width", "-1"], ["--pica-weight", "-0.1"],
                                  ["--grad-threshold", "-1"], ["--grid-chunk", "0"],
-                                 ["--grad-mode", "spline"], ["--grid-cells", "occupied", "--sampler", "stratified"]])
+                                 ["--grad-mode", "spline"], ["--grid-cells", "occupied", "--sampler", "stratified"],
+                                 ["--adam-beta2", "1"], ["--adam-beta2", "0"]])
 def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
     r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *bad)
     assert r.returncode == 2 and "Traceback" not in r.stderr
