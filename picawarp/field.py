@@ -189,11 +189,11 @@ class RadianceField(nn.Module):
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """Density at points x (..., 3): the position branch only, never the colour head."""
-        shape, multiple = x.shape[:-1], _rows_multiple(x)
+        shape, multiple, fused = x.shape[:-1], _rows_multiple(x), self._fused(x)
         if multiple > 1:
             n, x = shape.numel(), _pad_rows(x.reshape(-1, 3), multiple)
-            return self._density(self._position_branch(x, self._fused(x)))[:n].to(x.dtype).reshape(shape)
-        return self._density(self._position_branch(x, self._fused(x))).to(x.dtype)
+            return self._density(self._position_branch(x, fused))[:n].to(x.dtype).reshape(shape)
+        return self._density(self._position_branch(x, fused)).to(x.dtype)
 
     def forward(self, x: torch.Tensor, d: torch.Tensor):
         """(sigma (...,), rgb (..., 3)) at points x (..., 3) seen along unit directions d (..., 3)."""

@@ -72,12 +72,13 @@ def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tenso
                         (kept.offsets.diff() * ok).sum()]).float()
 
 
-# Early termination costs a no-grad density pass over every marched sample, about a third of
-# what training on a sample costs (forward only, position branch only). So it pays only while it
-# drops a good share of the samples: per marched sample, c_density + kept/marched c_train has to
-# stay under c_train. Early in training (density still thin) and in scenes seen through loose
-# grids it drops almost nothing (bunny 100x100, CPU: 48 of 48 samples a ray kept at first, 18.9
-# of 19.3 after 600 steps), and the pass is a quarter of the step.
+# Early termination costs a no-grad density pass over every marched sample, about a quarter of
+# what training on a sample costs (forward only, position branch only; H100 bf16: 0.26, 0.21 with
+# the fused layers). So it pays only while it drops a good share of the samples: per marched
+# sample, c_density + kept/marched c_train has to stay under c_train. Early in training (density
+# still thin) and in scenes seen through loose grids it drops almost nothing (bunny 100x100, CPU:
+# 48 of 48 samples a ray kept at first, 18.9 of 19.3 after 600 steps), while the pass is a
+# quarter of the step.
 EARLY_STOP_PAYS_BELOW = 0.7  # kept / marched under which the density pass is worth its cost
 EARLY_STOP_PROBE_EVERY = 4  # while it is off: adaptations before one window measures it again
 
