@@ -13,6 +13,8 @@ function; each is checked against ``plain`` on the device before it is timed):
   8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
   GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
   pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
+- ``kernel``: ``fused``, and the density pass as one Warp tile kernel (``picawarp.fused_density``:
+  the activations stay in shared memory). The field's default on CUDA under bf16 autocast.
 
 Measured on an H100 in bf16 (2026-12-14; an ``aligned`` variant, padding alone, was 4% faster
 at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.14 ms a graphed
@@ -31,17 +33,19 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from picawarp import bridge
 from picawarp.field import FieldConfig, RadianceField, compute_precision
 from picawarp.graphs import GraphedField
 
 
 def make_variant(name: str) -> RadianceField:
     field = RadianceField(FieldConfig())
-    field.fused_layers = name == "fused"
+    field.fused_layers = name in ("fused", "kernel")
+    field.density_kernel = name == "kernel"
     return field
 
 
-VARIANTS = ("plain", "fused")
+VARIANTS = ("plain", "fused", "kernel")
 
 
 def check_variant(name, device) -> float:
@@ -59,6 +63,20 @@ def check_variant(name, device) -> float:
         (sigma.square().mean() + rgb.square().mean()).backward()
         outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
     return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
+
+
+@torch.no_grad()
+def check_density(name, device) -> float:
+    """Largest difference (relative to the largest entry) of the variant's bf16 density pass
+    from the plain field's, same weights."""
+    torch.manual_seed(0)
+    plain = make_variant("plain").to(device)
+    other = make_variant(name).to(device)
+    other.load_state_dict(plain.state_dict())
+    x = torch.rand(100_000, 3, device=device) * 2 - 1
+    with compute_precision(device, "bf16"):
+        a, b = plain.sigma(x), other.sigma(x)
+    return float((a - b).abs().max() / a.abs().max().clamp(min=1e-12))
 
 
 def time_step(fn, field, optimizer, x, d, device, precision, steps, warmup=5) -> float:
@@ -108,11 +126,15 @@ def main(argv=None):
     if not torch.cuda.is_available():
         p.error("needs a CUDA device (CUDA graphs)")
     device = torch.device("cuda")
-    errors = {}
+    bridge.init_warp()
+    errors, density_errors = {}, {}
     for name in args.variants:
         errors[name] = check_variant(name, device)
-        if errors[name] > 1e-4:
-            p.error(f"variant {name} differs from plain by {errors[name]:.1e}: not timed")
+        density_errors[name] = check_density(name, device)
+        print(f"{name}: max relative difference from plain {errors[name]:.1e} (fp32), "
+              f"density pass {density_errors[name]:.1e} (bf16)")
+        if errors[name] > 1e-4 or density_errors[name] > 3e-2:
+            p.error(f"variant {name} differs from plain: not timed")
     rows = []
     print(f"{'batch':>8s} {'precision':>9s} {'variant':>8s} {'eager ms':>9s} {'graphed ms':>10s} "
           f"{'speedup':>8s} {'density ms':>10s}")
@@ -131,7 +153,8 @@ def main(argv=None):
                 density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
                 rows.append({"batch": n, "precision": precision, "variant": name, "eager_ms": eager,
                              "graphed_ms": graphed, "density_ms": density,
-                             "density_batch": marched.shape[0], "max_rel_diff_vs_plain": errors[name]})
+                             "density_batch": marched.shape[0], "max_rel_diff_vs_plain": errors[name],
+                             "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
                 print(f"{n:8d} {precision:>9s} {name:>8s} {eager:9.2f} {graphed:10.2f} "
                       f"{eager / graphed:7.2f}x {density:10.2f}", flush=True)
     out = Path(args.out)

@@ -3,11 +3,16 @@ early-termination pass, and the rest (field forward + backward, compositing, Ada
 
     python benchmarks/occupancy_profile.py --device cpu --steps 1200 --every 200
     python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 600 --every 100
+    python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 300 --trace-steps 20
 
 Each phase is timed with a device sync around it, and the sample counts are read every step
 (so the phases add up to the step, and the step is slower than unprofiled: a training step
 itself has no host sync). Prints a table per window of ``--every`` steps and
 writes JSON (``--out``).
+
+``--trace-steps N`` then runs N more steps as a training run does (no phase syncs) under
+``torch.profiler`` and prints where the device's time goes, kernel by kernel (Warp's kernels
+included), against the wall time of a step: whether a step is bound by the device or the host.
 """
 
 from __future__ import annotations
@@ -47,11 +52,18 @@ class PhaseClock:
         self.seconds, self.counts = {}, {}
 
 
-def instrument(trainer: Trainer, clock: PhaseClock) -> None:
+def instrument(trainer: Trainer, clock: PhaseClock):
     """Wrap the trainer's grid update, marching and no-grad density pass so that they are timed,
-    and count rays and samples from the sampler's statistics of complete rays."""
+    and count rays and samples from the sampler's statistics of complete rays. Returns a
+    function that takes the wrappers off again."""
     grid, sampler = trainer.grid, trainer.sampler
     update, march, sigma_fn = grid.update, grid.march, sampler.sigma_fn
+    record = trainer.planner.record
+
+    def undo():
+        grid.update, grid.march, sampler.sigma_fn = update, march, sigma_fn
+        trainer.planner.record = record
+
     grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
     grid.march = lambda *a, **k: clock.timed("march", march, *a, **k)
 
@@ -60,7 +72,6 @@ def instrument(trainer: Trainer, clock: PhaseClock) -> None:
         return clock.timed("early-stop pass", sigma_fn, x)
 
     sampler.sigma_fn = early_stop_pass
-    record = trainer.planner.record
 
     def counted(counts):
         rays, marched, kept = counts.tolist()
@@ -70,6 +81,41 @@ def instrument(trainer: Trainer, clock: PhaseClock) -> None:
         record(counts)
 
     trainer.planner.record = counted
+    return undo
+
+
+def device_time_us(event) -> float:
+    return getattr(event, "device_time_total", None) or getattr(event, "cuda_time_total", 0.0)
+
+
+def trace(trainer: Trainer, steps: int, device, top: int = 25, trace_out: str = None) -> dict:
+    """``steps`` unsynced training steps under torch.profiler: wall ms a step, and the device's
+    ms a step in each kernel (summed over launches), most expensive first."""
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    torch.cuda.synchronize() if device.type == "cuda" else None
+    with profile(activities=activities) as prof:
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            trainer.train_step()
+        torch.cuda.synchronize() if device.type == "cuda" else None
+        wall = (time.perf_counter() - t0) / steps * 1e3
+    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+    kernels.sort(key=device_time_us, reverse=True)
+    rows = [{"kernel": e.key, "launches_per_step": e.count / steps,
+             "ms_per_step": device_time_us(e) / steps / 1e3} for e in kernels]
+    busy = sum(r["ms_per_step"] for r in rows)
+    print(f"\n{steps} steps from step {trainer.step - steps}: {wall:.2f} ms/step wall, "
+          f"{busy:.2f} ms/step in {sum(r['launches_per_step'] for r in rows):.0f} kernel launches")
+    print(f"{'ms/step':>8s} {'share':>6s} {'launches':>8s}  kernel")
+    for r in rows[:top]:
+        print(f"{r['ms_per_step']:8.3f} {r['ms_per_step'] / max(busy, 1e-9):6.1%} "
+              f"{r['launches_per_step']:8.1f}  {r['kernel'][:110]}")
+    if trace_out:
+        prof.export_chrome_trace(trace_out)
+    return {"from_step": trainer.step - steps, "steps": steps, "wall_ms_per_step": wall,
+            "kernel_ms_per_step": busy, "kernels": rows}
 
 
 def main(argv=None):
@@ -82,6 +128,11 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
+    p.add_argument("--density-kernel", default="auto", choices=["auto", "on", "off"],
+                   help="no-grad density passes as one Warp tile kernel (auto: on CUDA in bf16)")
+    p.add_argument("--trace-steps", type=int, default=0,
+                   help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
+    p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")
     p.add_argument("--out", default="benchmarks/results/occupancy_profile.json")
     args = p.parse_args(argv)
     bridge.init_warp()
@@ -93,8 +144,9 @@ def main(argv=None):
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below
+    trainer.field.density_kernel = {"auto": None, "on": True, "off": False}[args.density_kernel]
     clock = PhaseClock(device)
-    instrument(trainer, clock)
+    undo = instrument(trainer, clock)
     rows, t_window = [], time.perf_counter()
     names = ("grid update", "march", "early-stop pass")
     print(f"{'steps':>11s} {'ms/step':>8s} " + " ".join(f"{n:>15s}" for n in names)
@@ -120,11 +172,13 @@ def main(argv=None):
                   f" {row['early_stop_steps']:16d}", flush=True)
             clock.reset()
             t_window = time.perf_counter()
+    undo()
+    traced = trace(trainer, args.trace_steps, device, trace_out=args.trace_out) if args.trace_steps else None
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": name, "data": str(root), "config": cfg.to_dict(),
-                               "windows": rows}, indent=1))
+                               "windows": rows, "trace": traced}, indent=1))
     print(f"wrote {out}")
 
 

@@ -125,3 +125,15 @@ def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
         wp.launch(kernel, dim=dim, inputs=inputs, device=stream.device, stream=stream)
     else:
         wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+
+
+def launch_tiled(kernel, blocks: int, block_dim: int, inputs, like: torch.Tensor) -> None:
+    """Launch a tile kernel over ``blocks`` blocks of ``block_dim`` threads, as :func:`launch`."""
+    if blocks == 0:
+        return
+    if like.device.type == "cuda":
+        stream = _warp_stream(like)
+        wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs,
+                        device=stream.device, stream=stream)
+    else:
+        wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs, device="cpu")

@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from .fused_density import fused_sigma
+
 
 SIGMA_BIAS_INIT = 0.5
 
@@ -141,6 +143,9 @@ class RadianceField(nn.Module):
     # fused GEMM + ReLU layers with padded inputs: None = on CUDA under autocast (bf16 training
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
+    # no-grad density passes as one fused Warp kernel in bfloat16 (picawarp.fused_density):
+    # None = on CUDA under autocast
+    density_kernel: bool | None = None
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
@@ -182,13 +187,23 @@ class RadianceField(nn.Module):
         return h
 
     def _density(self, h: torch.Tensor) -> torch.Tensor:
-        raw = self.sigma_head(h).squeeze(-1)
+        return self.activate_density(self.sigma_head(h).squeeze(-1))
+
+    def activate_density(self, raw: torch.Tensor) -> torch.Tensor:
+        """sigma from the sigma head's output."""
         if self.config.density_activation == "softplus":
             return nn.functional.softplus(raw)
         return torch.relu(raw)
 
+    def _use_density_kernel(self, x: torch.Tensor) -> bool:
+        if self.density_kernel is not None:
+            return self.density_kernel and not torch.is_grad_enabled()
+        return x.is_cuda and torch.is_autocast_enabled("cuda") and not torch.is_grad_enabled()
+
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """Density at points x (..., 3): the position branch only, never the colour head."""
+        if self._use_density_kernel(x):
+            return fused_sigma(self, x)
         shape, multiple, fused = x.shape[:-1], _rows_multiple(x), self._fused(x)
         if multiple > 1:
             n, x = shape.numel(), _pad_rows(x.reshape(-1, 3), multiple)
