@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from picawarp import bridge
+from picawarp import bridge, fused_density
 from picawarp.field import FieldConfig, RadianceField, compute_precision
 from picawarp.graphs import GraphedField
 
@@ -120,6 +120,8 @@ def main(argv=None):
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--density-factor", type=float, default=1.5,
                    help="the density pass runs on this many times the batch (marched / kept samples)")
+    p.add_argument("--kernel-blocks", nargs="+", default=["64x128"],
+                   help="kernel variant: POINTSxTHREADS block shapes of the density kernel to time")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--out", default="benchmarks/results/mlp_step.json")
     args = p.parse_args(argv)
@@ -136,7 +138,7 @@ def main(argv=None):
         if errors[name] > 1e-4 or density_errors[name] > 3e-2:
             p.error(f"variant {name} differs from plain: not timed")
     rows = []
-    print(f"{'batch':>8s} {'precision':>9s} {'variant':>8s} {'eager ms':>9s} {'graphed ms':>10s} "
+    print(f"{'batch':>8s} {'precision':>9s} {'variant':>14s} {'eager ms':>9s} {'graphed ms':>10s} "
           f"{'speedup':>8s} {'density ms':>10s}")
     for n in args.batches:
         for precision in args.precisions:
@@ -150,13 +152,20 @@ def main(argv=None):
                 graphed_field = GraphedField(field)
                 graphed = time_step(graphed_field, field, optimizer, x, d, device, precision, args.steps)
                 marched = torch.rand(int(n * args.density_factor), 3, device=device) * 2 - 1
-                density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
-                rows.append({"batch": n, "precision": precision, "variant": name, "eager_ms": eager,
-                             "graphed_ms": graphed, "density_ms": density,
-                             "density_batch": marched.shape[0], "max_rel_diff_vs_plain": errors[name],
-                             "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
-                print(f"{n:8d} {precision:>9s} {name:>8s} {eager:9.2f} {graphed:10.2f} "
-                      f"{eager / graphed:7.2f}x {density:10.2f}", flush=True)
+                blocks = args.kernel_blocks if name == "kernel" else [None]
+                for block in blocks:
+                    label = name if block is None else f"{name} {block}"
+                    if block is not None:
+                        fused_density.BLOCK = tuple(int(v) for v in block.split("x"))
+                        graphed_field = GraphedField(field)  # fresh graphs for this block shape
+                    density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
+                    rows.append({"batch": n, "precision": precision, "variant": label,
+                                 "eager_ms": eager, "graphed_ms": graphed, "density_ms": density,
+                                 "density_batch": marched.shape[0],
+                                 "max_rel_diff_vs_plain": errors[name],
+                                 "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
+                    print(f"{n:8d} {precision:>9s} {label:>14s} {eager:9.2f} {graphed:10.2f} "
+                          f"{eager / graphed:7.2f}x {density:10.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "results": rows}, indent=2))

@@ -1,9 +1,9 @@
 """The density MLP in one launch: the position branch of the field and its sigma head, evaluated
 block by block in shared memory with Warp's tile matmuls (cuBLASDx on a GPU).
 
-Each block of threads takes ``POINTS`` points, feature-major: h is a (width, POINTS) tile.
+Each block of threads takes ``points`` points, feature-major: h is a (width, points) tile.
 
-    h_0 = gamma(x)                                          (ENC, POINTS), zero-padded rows
+    h_0 = gamma(x)                                          (ENC, points), zero-padded rows
     h_{l+1} = relu(W_l h_l + b_l)            l = 0 .. depth-1
               relu(W_l [h_l; gamma(x)] + b_l)  at the skip layer (two matmuls into one sum)
     sigma = relu(w_sigma h_depth + b_sigma)
@@ -21,8 +21,8 @@ import functools
 
 import warp as wp
 
-POINTS = 64  # points per block (the tiles' column count)
-THREADS = 128  # threads per block: four warps share each tile matmul
+POINTS = 64  # points per block by default (the tiles' column count)
+THREADS = 128  # threads per block by default: four warps share each tile matmul
 HEAD_ROWS = 16  # the sigma head's weight is padded to this many rows (row 0 is sigma)
 
 
@@ -33,15 +33,16 @@ def encoded_rows(n_freqs: int) -> int:
 
 def default_kernels():
     """The kernels of the default field (width 128, depth 8, skip at 4, 10 frequencies), bf16."""
-    return density_mlp(wp.bfloat16, 128, encoded_rows(10), 8, 4)
+    return density_mlp(wp.bfloat16, 128, encoded_rows(10), 8, 4, POINTS)
 
 
 @functools.cache
-def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int):
+def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: int = POINTS):
     """(encode, mlp): the kernels for operands of ``dtype`` and these layer sizes (made once).
 
     ``encode`` writes gamma(x) of N points into ``enc_in``; ``mlp``, launched tiled over
-    N / POINTS blocks of THREADS threads, takes ``enc_in`` (enc, N) the encoded points, feature-major, N a multiple of POINTS;
+    N / points blocks (of THREADS threads, or any block size), takes ``enc_in`` (enc, N), the
+    encoded points, feature-major, N a multiple of ``points``;
     ``w_first`` (width, enc); ``w_hidden`` (depth - 1, width, width): the other layers' weights
     on h (for the skip layer, its columns on h); ``w_skip`` (width, enc): the skip layer's
     columns on gamma(x); ``biases`` (depth, width, 1) float; ``w_head`` (HEAD_ROWS, width) and
@@ -66,13 +67,13 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int):
         n_layers: int,  # = depth; a runtime bound, so that the layer loop is not unrolled and
         raw: wp.array2d(dtype=acc_t),  # its tiles reuse one set of shared memory
     ):
-        col = wp.tid() * POINTS
-        gamma = wp.tile_load(enc_in, shape=(enc, POINTS), offset=(0, col), storage="shared")
+        col = wp.tid() * points
+        gamma = wp.tile_load(enc_in, shape=(enc, points), offset=(0, col), storage="shared")
         # h_1 = relu(W_0 gamma(x) + b_0)
-        acc = wp.tile_zeros(shape=(width, POINTS), dtype=acc_t, storage="shared")
+        acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
         wp.tile_matmul(wp.tile_load(w_first, shape=(width, enc), storage="shared"), gamma, acc)
         b = wp.tile_load(biases[0], shape=(width, 1))
-        h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, POINTS)))
+        h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, points)))
         for layer in range(1, n_layers):
             w = wp.tile_load(w_hidden[layer - 1], shape=(width, width), storage="shared")
             wp.tile_matmul(w, h, acc, acc_t(1.0), acc_t(0.0))  # acc = W_l h (overwritten)
@@ -80,12 +81,12 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int):
                 ws = wp.tile_load(w_skip, shape=(width, enc), storage="shared")
                 wp.tile_matmul(ws, gamma, acc)
             b = wp.tile_load(biases[layer], shape=(width, 1))
-            h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, POINTS)))
+            h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, points)))
         # the raw density w_sigma h + b_sigma (row 0 of the padded head)
-        head = wp.tile_zeros(shape=(HEAD_ROWS, POINTS), dtype=acc_t, storage="shared")
+        head = wp.tile_zeros(shape=(HEAD_ROWS, points), dtype=acc_t, storage="shared")
         wp.tile_matmul(wp.tile_load(w_head, shape=(HEAD_ROWS, width), storage="shared"), h, head)
         b = wp.tile_load(b_head, shape=(HEAD_ROWS, 1))
-        wp.tile_store(raw, head + wp.tile_broadcast(b, shape=(HEAD_ROWS, POINTS)), offset=(0, col))
+        wp.tile_store(raw, head + wp.tile_broadcast(b, shape=(HEAD_ROWS, points)), offset=(0, col))
 
     @wp.kernel(enable_backward=False, module="unique")
     def encode_kernel(

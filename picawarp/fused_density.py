@@ -44,29 +44,36 @@ def packed_weights(field, dtype: torch.dtype) -> dict:
 
 
 @torch.no_grad()
-def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16) -> torch.Tensor:
+def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
+                points: int = mlp_kernels.POINTS, threads: int = mlp_kernels.THREADS) -> torch.Tensor:
     """The pre-activation of sigma at points x (N, 3), with the kernel's operands in ``dtype``
-    (bfloat16; float32 or float64 with x of that type, for tests). Returns (N,), x's dtype."""
+    (bfloat16; float32 or float64 with x of that type, for tests), blocks of ``threads``
+    threads taking ``points`` points each. Returns (N,), x's dtype."""
     c = field.config
-    n, points = x.shape[0], mlp_kernels.POINTS
+    n = x.shape[0]
     padded_n = max(points, -(-n // points) * points)
     enc_rows = mlp_kernels.encoded_rows(c.pos_freqs)
     acc = torch.float64 if dtype == torch.float64 else torch.float32
-    encode, mlp = mlp_kernels.density_mlp(_WARP_DTYPES[dtype], c.width, enc_rows, c.depth, field.skip_at)
+    encode, mlp = mlp_kernels.density_mlp(_WARP_DTYPES[dtype], c.width, enc_rows, c.depth,
+                                           field.skip_at, points)
     enc = torch.zeros(enc_rows, padded_n, dtype=dtype, device=x.device)
     raw = torch.empty(mlp_kernels.HEAD_ROWS, padded_n, dtype=acc, device=x.device)
     w = packed_weights(field, dtype)
     view = bridge.launch_arg
     bridge.launch(encode, n, [view(x.to(acc), dtype=wp.types.vector(3, _WARP_DTYPES[acc])),
                               1.0 / c.scene_scale, c.pos_freqs, view(enc)], like=x)
-    bridge.launch_tiled(mlp, padded_n // points, mlp_kernels.THREADS,
+    bridge.launch_tiled(mlp, padded_n // points, threads,
                         [view(enc), view(w["w_first"]), view(w["w_hidden"]), view(w["w_skip"]),
                          view(w["biases"]), view(w["w_head"]), view(w["b_head"]), c.depth, view(raw)],
                         like=x)
     return raw[0, :n].to(x.dtype)
 
 
+# blocks of the kernel in training: (points, threads) a block (benchmarks/mlp_step.py sweeps them)
+BLOCK = (mlp_kernels.POINTS, mlp_kernels.THREADS)
+
+
 def fused_sigma(field, x: torch.Tensor) -> torch.Tensor:
     """sigma(x) of ``field`` at points x (..., 3) float32, in bfloat16 in one kernel (no grad)."""
-    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16)
+    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16, *BLOCK)
     return field.activate_density(raw).reshape(x.shape[:-1])

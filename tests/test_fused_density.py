@@ -45,6 +45,15 @@ def test_float64_kernel_equals_the_torch_layers(config):
     assert torch.allclose(got, ref, rtol=0, atol=1e-11 * ref.abs().max())
 
 
+@pytest.mark.parametrize("points,threads", [(16, 32), (32, 128)])
+def test_other_block_shapes(points, threads):
+    field = random_field(width=16, depth=4, pos_freqs=2)
+    x = torch.rand(77, 3, dtype=torch.float64) * 2 - 1
+    ref = reference_raw(field, x)
+    got = fused_density.raw_density(field, x, torch.float64, points=points, threads=threads)
+    assert torch.allclose(got, ref, rtol=0, atol=1e-11 * ref.abs().max())
+
+
 def test_every_layer_matters():
     """A change to any one weight or bias (the skip's columns on gamma(x) included) changes the
     kernel's output as it changes the torch layers'."""
