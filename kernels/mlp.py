@@ -46,7 +46,8 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: i
     ``w_first`` (width, enc); ``w_hidden`` (depth - 1, width, width): the other layers' weights
     on h (for the skip layer, its columns on h); ``w_skip`` (width, enc): the skip layer's
     columns on gamma(x); ``biases`` (depth, width, 1) float; ``w_head`` (HEAD_ROWS, width) and
-    ``b_head`` (HEAD_ROWS, 1) float: the head, row 0 of them sigma's; ``n_layers`` = depth; out ``raw`` (HEAD_ROWS, N) float: row 0 is the pre-activation of sigma.
+    ``b_head`` (HEAD_ROWS, 1) float: the head, row 0 of them sigma's; ``n_layers`` = depth;
+    out ``raw`` (HEAD_ROWS, N) float: row 0 is the pre-activation of sigma.
     """
     acc_t = wp.float64 if dtype == wp.float64 else wp.float32  # also the points' float type
     point_t = wp.types.vector(3, acc_t)
