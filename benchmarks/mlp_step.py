@@ -13,8 +13,10 @@ function; each is checked against ``plain`` on the device before it is timed):
   8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
   GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
   pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
-- ``kernel``: ``fused``, and the density pass as one Warp tile kernel (``picawarp.fused_density``:
-  the activations stay in shared memory). The field's default on CUDA under bf16 autocast.
+- ``kernel``: ``fused``, and the density pass as one Warp tile kernel (``picawarp.fused_field``:
+  the activations stay in shared memory).
+- ``mlp``: ``kernel``, and the training pass too as Warp tile kernels (forward, and backward to
+  each layer's gradient; weight gradients as one batched GEMM).
 
 Measured on an H100 in bf16 (2026-12-14; an ``aligned`` variant, padding alone, was 4% faster
 at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.14 ms a graphed
@@ -33,19 +35,20 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from picawarp import bridge, fused_density
+from picawarp import bridge, fused_field
 from picawarp.field import FieldConfig, RadianceField, compute_precision
 from picawarp.graphs import GraphedField
 
 
 def make_variant(name: str) -> RadianceField:
     field = RadianceField(FieldConfig())
-    field.fused_layers = name in ("fused", "kernel")
-    field.density_kernel = name == "kernel"
+    field.fused_layers = name in ("fused", "kernel", "mlp")
+    field.density_kernel = name in ("kernel", "mlp")
+    field.fused_mlp = name == "mlp"
     return field
 
 
-VARIANTS = ("plain", "fused", "kernel")
+VARIANTS = ("plain", "fused", "kernel", "mlp")
 
 
 def check_variant(name, device) -> float:
@@ -60,6 +63,24 @@ def check_variant(name, device) -> float:
     outs = []
     for f in (plain, other):
         sigma, rgb = f(x, d)
+        (sigma.square().mean() + rgb.square().mean()).backward()
+        outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
+    return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
+
+
+def check_training_bf16(name, device) -> float:
+    """Largest difference (relative to the largest entry) of the variant's bf16 outputs and
+    parameter gradients from the plain field's in bf16, same weights."""
+    torch.manual_seed(0)
+    plain = make_variant("plain").to(device)
+    other = make_variant(name).to(device)
+    other.load_state_dict(plain.state_dict())
+    x = torch.rand(65536, 3, device=device) * 2 - 1
+    d = F.normalize(torch.randn(65536, 3, device=device), dim=-1)
+    outs = []
+    for f in (plain, other):
+        with compute_precision(device, "bf16"):
+            sigma, rgb = f(x, d)
         (sigma.square().mean() + rgb.square().mean()).backward()
         outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
     return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
@@ -133,9 +154,10 @@ def main(argv=None):
     for name in args.variants:
         errors[name] = check_variant(name, device)
         density_errors[name] = check_density(name, device)
+        bf16_error = check_training_bf16(name, device)
         print(f"{name}: max relative difference from plain {errors[name]:.1e} (fp32), "
-              f"density pass {density_errors[name]:.1e} (bf16)")
-        if errors[name] > 1e-4 or density_errors[name] > 3e-2:
+              f"{bf16_error:.1e} (bf16 training pass), density pass {density_errors[name]:.1e} (bf16)")
+        if errors[name] > 1e-4 or density_errors[name] > 3e-2 or bf16_error > 5e-2:
             p.error(f"variant {name} differs from plain: not timed")
     rows = []
     print(f"{'batch':>8s} {'precision':>9s} {'variant':>14s} {'eager ms':>9s} {'graphed ms':>10s} "
@@ -152,11 +174,11 @@ def main(argv=None):
                 graphed_field = GraphedField(field)
                 graphed = time_step(graphed_field, field, optimizer, x, d, device, precision, args.steps)
                 marched = torch.rand(int(n * args.density_factor), 3, device=device) * 2 - 1
-                blocks = args.kernel_blocks if name == "kernel" else [None]
+                blocks = args.kernel_blocks if name in ("kernel", "mlp") else [None]
                 for block in blocks:
                     label = name if block is None else f"{name} {block}"
                     if block is not None:
-                        fused_density.BLOCK = tuple(int(v) for v in block.split("x"))
+                        fused_field.BLOCK = tuple(int(v) for v in block.split("x"))
                         graphed_field = GraphedField(field)  # fresh graphs for this block shape
                     density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
                     rows.append({"batch": n, "precision": precision, "variant": label,

@@ -130,6 +130,8 @@ def main(argv=None):
                         "samples (above 1: always)")
     p.add_argument("--density-kernel", default="auto", choices=["auto", "on", "off"],
                    help="no-grad density passes as one Warp tile kernel (auto: on CUDA in bf16)")
+    p.add_argument("--fused-mlp", default="auto", choices=["auto", "on", "off"],
+                   help="training passes as Warp tile kernels (auto: on CUDA in bf16)")
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
     p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")
@@ -145,6 +147,7 @@ def main(argv=None):
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below
     trainer.field.density_kernel = {"auto": None, "on": True, "off": False}[args.density_kernel]
+    trainer.field.fused_mlp = {"auto": None, "on": True, "off": False}[args.fused_mlp]
     clock = PhaseClock(device)
     undo = instrument(trainer, clock)
     rows, t_window = [], time.perf_counter()

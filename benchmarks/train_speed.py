@@ -82,6 +82,8 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
     trainer.field.fused_layers = False if name == "torch" else fused  # the seed's plain layers
     kernel = {"auto": None, "on": True, "off": False}[args.density_kernel]
     trainer.field.density_kernel = False if name == "torch" else kernel
+    mlp = {"auto": None, "on": True, "off": False}[args.fused_mlp]
+    trainer.field.fused_mlp = False if name == "torch" else mlp
     if trainer.planner is not None:
         trainer.planner.early_stop_below = args.early_stop_below
     return trainer
@@ -189,6 +191,8 @@ def main(argv=None):
     p.add_argument("--density-kernel", default="auto", choices=["auto", "on", "off"],
                    help="picawarp's no-grad density passes as one Warp tile kernel (auto: on CUDA "
                         "in bf16)")
+    p.add_argument("--fused-mlp", default="auto", choices=["auto", "on", "off"],
+                   help="picawarp's training passes as Warp tile kernels (auto: on CUDA in bf16)")
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")

@@ -18,6 +18,8 @@ torch's layers, whose backward torch provides.
 """
 
 import functools
+from types import SimpleNamespace
+from typing import NamedTuple
 
 import warp as wp
 
@@ -32,41 +34,93 @@ def encoded_rows(n_freqs: int) -> int:
 
 
 def default_kernels():
-    """The kernels of the default field (width 128, depth 8, skip at 4, 10 frequencies), bf16."""
-    return density_mlp(wp.bfloat16, 128, encoded_rows(10), 8, 4, POINTS)
+    """The kernels of the default field (width 128, depth 8, skip at 4, 10 and 4 frequencies)
+    in bfloat16."""
+    k = mlp_kernels(wp.bfloat16, DEFAULT_SHAPE, POINTS)
+    return k.encode, k.forward, k.backward
+
+
+class MLPShape(NamedTuple):
+    """Layer sizes of the field's MLP as the kernels take them (encodings padded to 16 rows)."""
+
+    width: int  # hidden units of the position branch
+    enc: int  # rows of gamma(x)
+    enc_dir: int  # rows of gamma(d)
+    depth: int  # position layers
+    skip_at: int  # the layer that takes [h; gamma(x)]
+    color_width: int  # hidden units of the colour head
+
+
+DEFAULT_SHAPE = MLPShape(width=128, enc=encoded_rows(10), enc_dir=encoded_rows(4), depth=8,
+                         skip_at=4, color_width=64)
 
 
 @functools.cache
-def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: int = POINTS):
-    """(encode, mlp): the kernels for operands of ``dtype`` and these layer sizes (made once).
+def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
+    """The field's kernels for operands of ``dtype``, made once per shape:
 
-    ``encode`` writes gamma(x) of N points into ``enc_in``; ``mlp``, launched tiled over
-    N / points blocks (of THREADS threads, or any block size), takes ``enc_in`` (enc, N), the
-    encoded points, feature-major, N a multiple of ``points``;
-    ``w_first`` (width, enc); ``w_hidden`` (depth - 1, width, width): the other layers' weights
-    on h (for the skip layer, its columns on h); ``w_skip`` (width, enc): the skip layer's
-    columns on gamma(x); ``biases`` (depth, width, 1) float; ``w_head`` (HEAD_ROWS, width) and
-    ``b_head`` (HEAD_ROWS, 1) float: the head, row 0 of them sigma's; ``n_layers`` = depth;
-    out ``raw`` (HEAD_ROWS, N) float: row 0 is the pre-activation of sigma.
+    - ``encode(x, inv_scale, n_freqs, enc_out)``: gamma(x / scale) of N points, feature-major;
+    - ``forward``, launched tiled over N / points blocks (any block size): the position branch and
+      the sigma head, and with ``color`` the feature and colour heads; with ``save`` it stores
+      every layer's output for ``backward``;
+    - ``backward``: from the gradients at the sigma head's and rgb head's pre-activations, the
+      gradient at every layer's pre-activation (each weight's gradient is then one GEMM of it
+      with that layer's input, over all points: ``picawarp.fused_field``).
+
+    Arrays (N a multiple of ``points``; weights (out, in) as nn.Linear keeps them, zero-padded):
+    ``enc_in`` (enc, N), ``enc_dir`` (enc_dir, N); ``w_first`` (width, enc); ``w_hidden``
+    (depth - 1, width, width): the other layers' weights on h (the skip layer's columns on h);
+    ``w_skip`` (width, enc): the skip layer's columns on gamma(x); ``biases`` (depth, width, 1);
+    ``w_head`` (HEAD_ROWS, width), ``b_head`` (HEAD_ROWS, 1): row 0 is sigma's;
+    ``w_feature`` (width, width), ``b_feature`` (width, 1); ``w_color`` (color_width, width),
+    ``w_color_dir`` (color_width, enc_dir), ``b_color`` (color_width, 1): the colour layer on
+    [feature; gamma(d)]; ``w_rgb`` (HEAD_ROWS, color_width), ``b_rgb`` (HEAD_ROWS, 1): rows 0-2.
+    Biases are float (float64 for float64 operands), as are ``raw`` and ``rgb`` out.
     """
     acc_t = wp.float64 if dtype == wp.float64 else wp.float32  # also the points' float type
     point_t = wp.types.vector(3, acc_t)
+    width, enc, enc_dir, depth, skip_at, cw = shape
 
     @wp.func
     def relu_to(a: acc_t):
         return dtype(wp.max(a, acc_t(0.0)))
 
+    @wp.func
+    def relu_grad_to(g: acc_t, out: dtype):
+        """The gradient g at a ReLU's input, from its output (relu'(z) = [relu(z) > 0])."""
+        if acc_t(out) > acc_t(0.0):
+            return dtype(g)
+        return dtype(0.0)
+
+    @wp.func
+    def sigmoid(a: acc_t):
+        return acc_t(1.0) / (acc_t(1.0) + wp.exp(-a))
+
     @wp.kernel(enable_backward=False, module="unique")
-    def density_mlp_kernel(
+    def forward(
         enc_in: wp.array2d(dtype=dtype),
+        enc_dir_in: wp.array2d(dtype=dtype),
         w_first: wp.array2d(dtype=dtype),
         w_hidden: wp.array3d(dtype=dtype),
         w_skip: wp.array2d(dtype=dtype),
         biases: wp.array3d(dtype=acc_t),
         w_head: wp.array2d(dtype=dtype),
         b_head: wp.array2d(dtype=acc_t),
-        n_layers: int,  # = depth; a runtime bound, so that the layer loop is not unrolled and
-        raw: wp.array2d(dtype=acc_t),  # its tiles reuse one set of shared memory
+        w_feature: wp.array2d(dtype=dtype),
+        b_feature: wp.array2d(dtype=acc_t),
+        w_color: wp.array2d(dtype=dtype),
+        w_color_dir: wp.array2d(dtype=dtype),
+        b_color: wp.array2d(dtype=acc_t),
+        w_rgb: wp.array2d(dtype=dtype),
+        b_rgb: wp.array2d(dtype=acc_t),
+        n_layers: int,  # = depth, a runtime bound: the layer loop is not unrolled, and its
+        color: int,  # tiles reuse one set of shared memory; color: 0 = density only
+        save: int,  # 1: store every layer's output (acts, feature, color_out) for backward
+        raw: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N): row 0 is sigma's pre-activation
+        rgb: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N) with color: rows 0-2 are rgb
+        acts: wp.array3d(dtype=dtype),  # out (depth, width, N) with save: h_1 .. h_depth
+        feature_out: wp.array2d(dtype=dtype),  # out (width, N) with save
+        color_out: wp.array2d(dtype=dtype),  # out (color_width, N) with save
     ):
         col = wp.tid() * points
         gamma = wp.tile_load(enc_in, shape=(enc, points), offset=(0, col), storage="shared")
@@ -75,7 +129,9 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: i
         wp.tile_matmul(wp.tile_load(w_first, shape=(width, enc), storage="shared"), gamma, acc)
         b = wp.tile_load(biases[0], shape=(width, 1))
         h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, points)))
-        for layer in range(1, n_layers):
+        if save != 0:
+            wp.tile_store(acts[0], h, offset=(0, col))
+        for layer in range(1, n_layers):  # h_{l+1} = relu(W_l h_l + b_l)
             w = wp.tile_load(w_hidden[layer - 1], shape=(width, width), storage="shared")
             wp.tile_matmul(w, h, acc, acc_t(1.0), acc_t(0.0))  # acc = W_l h (overwritten)
             if layer == skip_at:  # NeRF's skip: W [h; gamma(x)] = W_h h + W_gamma gamma(x)
@@ -83,11 +139,82 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: i
                 wp.tile_matmul(ws, gamma, acc)
             b = wp.tile_load(biases[layer], shape=(width, 1))
             h = wp.tile_map(relu_to, acc + wp.tile_broadcast(b, shape=(width, points)))
+            if save != 0:
+                wp.tile_store(acts[layer], h, offset=(0, col))
         # the raw density w_sigma h + b_sigma (row 0 of the padded head)
         head = wp.tile_zeros(shape=(HEAD_ROWS, points), dtype=acc_t, storage="shared")
         wp.tile_matmul(wp.tile_load(w_head, shape=(HEAD_ROWS, width), storage="shared"), h, head)
         b = wp.tile_load(b_head, shape=(HEAD_ROWS, 1))
         wp.tile_store(raw, head + wp.tile_broadcast(b, shape=(HEAD_ROWS, points)), offset=(0, col))
+        if color != 0:
+            # feature = W_f h + b_f (no activation)
+            wf = wp.tile_load(w_feature, shape=(width, width), storage="shared")
+            wp.tile_matmul(wf, h, acc, acc_t(1.0), acc_t(0.0))
+            b = wp.tile_load(b_feature, shape=(width, 1))
+            feature = wp.tile_astype(acc + wp.tile_broadcast(b, shape=(width, points)), dtype)
+            # c = relu(W_c [feature; gamma(d)] + b_c)
+            cacc = wp.tile_zeros(shape=(cw, points), dtype=acc_t, storage="shared")
+            wp.tile_matmul(wp.tile_load(w_color, shape=(cw, width), storage="shared"), feature, cacc)
+            gamma_d = wp.tile_load(enc_dir_in, shape=(enc_dir, points), offset=(0, col), storage="shared")
+            wp.tile_matmul(wp.tile_load(w_color_dir, shape=(cw, enc_dir), storage="shared"), gamma_d, cacc)
+            b = wp.tile_load(b_color, shape=(cw, 1))
+            c = wp.tile_map(relu_to, cacc + wp.tile_broadcast(b, shape=(cw, points)))
+            # rgb = sigmoid(W_rgb c + b_rgb)
+            racc = wp.tile_zeros(shape=(HEAD_ROWS, points), dtype=acc_t, storage="shared")
+            wp.tile_matmul(wp.tile_load(w_rgb, shape=(HEAD_ROWS, cw), storage="shared"), c, racc)
+            b = wp.tile_load(b_rgb, shape=(HEAD_ROWS, 1))
+            wp.tile_store(rgb, wp.tile_map(sigmoid, racc + wp.tile_broadcast(b, shape=(HEAD_ROWS, points))),
+                          offset=(0, col))
+            if save != 0:
+                wp.tile_store(feature_out, feature, offset=(0, col))
+                wp.tile_store(color_out, c, offset=(0, col))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def backward(
+        g_head: wp.array2d(dtype=dtype),  # (HEAD_ROWS, N): dL/d(sigma's pre-activation) in row 0
+        g_rgb: wp.array2d(dtype=dtype),  # (HEAD_ROWS, N): dL/d(rgb's pre-activation), rows 0-2
+        acts: wp.array3d(dtype=dtype),  # (depth, width, N) from forward
+        color_in: wp.array2d(dtype=dtype),  # (color_width, N) from forward
+        w_hidden: wp.array3d(dtype=dtype),
+        w_head: wp.array2d(dtype=dtype),
+        w_feature: wp.array2d(dtype=dtype),
+        w_color: wp.array2d(dtype=dtype),
+        w_rgb: wp.array2d(dtype=dtype),
+        n_layers: int,
+        g_acts: wp.array3d(dtype=dtype),  # out (depth, width, N): dL/d(pre-activation of layer l)
+        g_feature: wp.array2d(dtype=dtype),  # out (width, N): dL/d feature
+        g_color: wp.array2d(dtype=dtype),  # out (color_width, N): dL/d(colour pre-activation)
+    ):
+        col = wp.tid() * points
+        # through the rgb head and the colour layer: g_c = (W_rgb^T g_rgb) [c > 0]
+        gr = wp.tile_load(g_rgb, shape=(HEAD_ROWS, points), offset=(0, col), storage="shared")
+        cacc = wp.tile_zeros(shape=(cw, points), dtype=acc_t, storage="shared")
+        wrgb = wp.tile_load(w_rgb, shape=(HEAD_ROWS, cw), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(wrgb), gr, cacc)
+        c = wp.tile_load(color_in, shape=(cw, points), offset=(0, col))
+        gc = wp.tile_map(relu_grad_to, cacc, c)
+        wp.tile_store(g_color, gc, offset=(0, col))
+        # the feature: g_f = W_c^T g_c (its columns on the feature)
+        acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
+        wc = wp.tile_load(w_color, shape=(cw, width), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(wc), gc, acc)
+        gf = wp.tile_astype(acc, dtype)
+        wp.tile_store(g_feature, gf, offset=(0, col))
+        # h_depth feeds the feature head and the sigma head: W_f^T g_f + W_sigma^T g_sigma
+        wf = wp.tile_load(w_feature, shape=(width, width), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(wf), gf, acc, acc_t(1.0), acc_t(0.0))
+        gh = wp.tile_load(g_head, shape=(HEAD_ROWS, points), offset=(0, col), storage="shared")
+        whead = wp.tile_load(w_head, shape=(HEAD_ROWS, width), storage="shared")
+        wp.tile_matmul(wp.tile_transpose(whead), gh, acc)
+        # down the position branch: g_l = (dL/dh_{l+1}) [h_{l+1} > 0], dL/dh_l = W_l^T g_l
+        for i in range(n_layers):
+            layer = n_layers - 1 - i
+            h = wp.tile_load(acts[layer], shape=(width, points), offset=(0, col))
+            g = wp.tile_map(relu_grad_to, acc, h)
+            wp.tile_store(g_acts[layer], g, offset=(0, col))
+            if layer > 0:  # (gamma(x) needs no gradient: the points are not trained)
+                w = wp.tile_load(w_hidden[layer - 1], shape=(width, width), storage="shared")
+                wp.tile_matmul(wp.tile_transpose(w), g, acc, acc_t(1.0), acc_t(0.0))
 
     @wp.kernel(enable_backward=False, module="unique")
     def encode_kernel(
@@ -108,6 +235,6 @@ def density_mlp(dtype, width: int, enc: int, depth: int, skip_at: int, points: i
                 enc_out[3 + 3 * k + j, i] = dtype(wp.sin(p[j] * f))
                 enc_out[3 + 3 * (n_freqs + k) + j, i] = dtype(wp.cos(p[j] * f))
 
-    for kernel in (encode_kernel, density_mlp_kernel):  # bfloat16 matmuls need this module-wide
+    for kernel in (encode_kernel, forward, backward):  # bfloat16 matmuls need this module-wide
         kernel.module.options["enable_backward"] = False
-    return encode_kernel, density_mlp_kernel
+    return SimpleNamespace(encode=encode_kernel, forward=forward, backward=backward)

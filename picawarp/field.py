@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .fused_density import fused_sigma
+from .fused_field import fused_forward, fused_sigma
 
 
 SIGMA_BIAS_INIT = 0.5
@@ -143,9 +143,12 @@ class RadianceField(nn.Module):
     # fused GEMM + ReLU layers with padded inputs: None = on CUDA under autocast (bf16 training
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
-    # no-grad density passes as one fused Warp kernel in bfloat16 (picawarp.fused_density):
+    # no-grad density passes as one fused Warp kernel in bfloat16 (picawarp.fused_field):
     # None = on CUDA under autocast
     density_kernel: bool | None = None
+    # training passes (sigma, rgb and their backward) as fused Warp kernels in bfloat16
+    # (picawarp.fused_field): None = on CUDA under autocast, where the points need no gradient
+    fused_mlp: bool | None = None
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
@@ -195,6 +198,13 @@ class RadianceField(nn.Module):
             return nn.functional.softplus(raw)
         return torch.relu(raw)
 
+    def _use_fused_mlp(self, x: torch.Tensor) -> bool:
+        if x.requires_grad:  # stage 2's derivatives of sigma: torch's layers
+            return False
+        if self.fused_mlp is not None:
+            return self.fused_mlp
+        return x.is_cuda and torch.is_autocast_enabled("cuda")
+
     def _use_density_kernel(self, x: torch.Tensor) -> bool:
         if self.density_kernel is not None:
             return self.density_kernel and not torch.is_grad_enabled()
@@ -221,6 +231,8 @@ class RadianceField(nn.Module):
         return self._forward(x, d)
 
     def _forward(self, x: torch.Tensor, d: torch.Tensor):
+        if self._use_fused_mlp(x):
+            return fused_forward(self, x, d)
         fused = self._fused(x)
         h = self._position_branch(x, fused)
         feature = self.feature_head(h)

@@ -6,7 +6,7 @@ is asked for."""
 import pytest
 import torch
 
-from picawarp import fused_density
+from picawarp import fused_field as fused_density
 from picawarp.field import FieldConfig, RadianceField
 
 

@@ -1,0 +1,232 @@
+"""The field's MLP as fused Warp tile kernels (``kernels/mlp.py``), bridged to torch.
+
+Through torch each layer of the MLP is a GEMM that writes its activations to global memory and
+reads them back, and its backward is three more passes over them. The fused kernels keep each
+block's activations in shared memory from the encoding to the heads; same function, same
+rounding points as autocast's bfloat16 layers (operands rounded to bfloat16, float32
+accumulation, bias and activation before the rounding).
+
+- :func:`fused_sigma`: a no-grad density pass (early termination, grid updates): one kernel.
+- :func:`fused_forward`: (sigma, rgb) for training, a ``torch.autograd.Function``: the forward
+  kernel stores each layer's output; the backward kernel walks the layers back to the gradient
+  at each layer's pre-activation, and each weight's gradient is then one GEMM of that gradient
+  with the layer's input over all points (batched over the hidden layers).
+
+The weights are packed for the kernels on every call (a few small copies), so that a CUDA graph
+that captured a call reads the current weights on every replay. The points and directions get
+no gradient (training never asks for one; stage 2's derivatives of sigma keep torch's layers).
+"""
+
+from __future__ import annotations
+
+import torch
+import warp as wp
+
+from . import bridge
+from .kernels import mlp as mlp_kernels
+
+_WARP_DTYPES = {torch.float64: wp.float64, torch.float32: wp.float32, torch.bfloat16: wp.bfloat16}
+HEAD_ROWS = mlp_kernels.HEAD_ROWS
+
+# blocks of the kernels in training: (points, threads) a block (benchmarks/mlp_step.py sweeps them)
+BLOCK = (mlp_kernels.POINTS, mlp_kernels.THREADS)
+
+
+def accumulator(dtype: torch.dtype) -> torch.dtype:
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
+def mlp_shape(field) -> mlp_kernels.MLPShape:
+    c = field.config
+    return mlp_kernels.MLPShape(width=c.width, enc=mlp_kernels.encoded_rows(c.pos_freqs),
+                                enc_dir=mlp_kernels.encoded_rows(c.dir_freqs), depth=c.depth,
+                                skip_at=field.skip_at, color_width=field.color_layer.out_features)
+
+
+def _padded(w: torch.Tensor, rows: int = None, cols: int = None) -> torch.Tensor:
+    """w (r, k) with zero rows and columns appended up to (rows, cols)."""
+    return torch.nn.functional.pad(w, (0, (cols or w.shape[1]) - w.shape[1],
+                                       0, (rows or w.shape[0]) - w.shape[0]))
+
+
+def packed_weights(field, dtype: torch.dtype) -> dict:
+    """The field's weights as the kernels take them (see ``kernels.mlp.mlp_kernels``)."""
+    shape, layers = mlp_shape(field), field.position_layers
+    width, acc = shape.width, accumulator(dtype)
+
+    def weight(w, rows=None, cols=None):
+        return _padded(w, rows, cols).to(dtype).contiguous()
+
+    def bias(b, rows=None):
+        return _padded(b.reshape(-1, 1), rows).to(acc).contiguous()
+
+    color_w = field.color_layer.weight
+    return {
+        "w_first": weight(layers[0].weight, cols=shape.enc),
+        "w_hidden": torch.stack([layer.weight[:, :width] for layer in layers[1:]]).to(dtype).contiguous(),
+        "w_skip": weight(layers[field.skip_at].weight[:, width:], cols=shape.enc),
+        "biases": torch.stack([layer.bias for layer in layers]).to(acc).unsqueeze(-1).contiguous(),
+        "w_head": weight(field.sigma_head.weight, rows=HEAD_ROWS),
+        "b_head": bias(field.sigma_head.bias, rows=HEAD_ROWS),
+        "w_feature": weight(field.feature_head.weight), "b_feature": bias(field.feature_head.bias),
+        "w_color": weight(color_w[:, :width]),
+        "w_color_dir": weight(color_w[:, width:], cols=shape.enc_dir),
+        "b_color": bias(field.color_layer.bias),
+        "w_rgb": weight(field.rgb_head.weight, rows=HEAD_ROWS),
+        "b_rgb": bias(field.rgb_head.bias, rows=HEAD_ROWS),
+    }
+
+
+FORWARD_WEIGHTS = ("w_first", "w_hidden", "w_skip", "biases", "w_head", "b_head", "w_feature",
+                   "b_feature", "w_color", "w_color_dir", "b_color", "w_rgb", "b_rgb")
+BACKWARD_WEIGHTS = ("w_hidden", "w_head", "w_feature", "w_color", "w_rgb")
+
+
+def padded_count(n: int, points: int) -> int:
+    return max(points, -(-n // points) * points)
+
+
+def encode(kernels, p: torch.Tensor, inv_scale: float, n_freqs: int, rows: int, columns: int,
+           dtype: torch.dtype) -> torch.Tensor:
+    """gamma(p * inv_scale) of points p (N, 3): (rows, columns) feature-major, zero-padded."""
+    acc = accumulator(dtype)
+    out = torch.zeros(rows, columns, dtype=dtype, device=p.device)
+    bridge.launch(kernels.encode, p.shape[0],
+                  [bridge.launch_arg(p.to(acc), dtype=wp.types.vector(3, _WARP_DTYPES[acc])),
+                   inv_scale, n_freqs, bridge.launch_arg(out)], like=p)
+    return out
+
+
+def _unused(ndim: int, dtype, device) -> torch.Tensor:
+    return torch.empty((1,) * ndim, dtype=dtype, device=device)
+
+
+@torch.no_grad()
+def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
+                points: int = mlp_kernels.POINTS, threads: int = mlp_kernels.THREADS) -> torch.Tensor:
+    """The pre-activation of sigma at points x (N, 3), with the kernel's operands in ``dtype``
+    (bfloat16; float32 or float64 with x of that type, for tests), blocks of ``threads``
+    threads taking ``points`` points each. Returns (N,), x's dtype."""
+    shape, c = mlp_shape(field), field.config
+    kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
+    n, acc = x.shape[0], accumulator(dtype)
+    columns = padded_count(n, points)
+    enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype)
+    raw = torch.empty(HEAD_ROWS, columns, dtype=acc, device=x.device)
+    w = packed_weights(field, dtype)
+    view = bridge.launch_arg
+    unused2, unused3 = _unused(2, dtype, x.device), _unused(3, dtype, x.device)
+    bridge.launch_tiled(kernels.forward, columns // points, threads,
+                        [view(enc), view(unused2)] + [view(w[k]) for k in FORWARD_WEIGHTS]
+                        + [c.depth, 0, 0, view(raw), view(_unused(2, acc, x.device)),
+                           view(unused3), view(unused2), view(unused2)], like=x)
+    return raw[0, :n].to(x.dtype)
+
+
+def fused_sigma(field, x: torch.Tensor) -> torch.Tensor:
+    """sigma(x) of ``field`` at points x (..., 3) float32, in bfloat16 in one kernel (no grad)."""
+    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16, *BLOCK)
+    return field.activate_density(raw).reshape(x.shape[:-1])
+
+
+def _activation_grad(field, raw: torch.Tensor) -> torch.Tensor:
+    """d sigma / d raw of the field's density activation."""
+    if field.config.density_activation == "softplus":
+        return torch.sigmoid(raw)
+    return (raw > 0).to(raw.dtype)
+
+
+def _sum(g: torch.Tensor, dim: int) -> torch.Tensor:
+    return torch.sum(g, dim, dtype=torch.float32 if g.dtype == torch.bfloat16 else g.dtype)
+
+
+class _FusedMLP(torch.autograd.Function):
+    """(sigma, rgb) of the field at x, d through the fused kernels; gradients for its parameters."""
+
+    @staticmethod
+    def forward(ctx, field, dtype, block, x, d, *params):
+        shape, c = mlp_shape(field), field.config
+        points, threads = block
+        kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
+        n, acc, dev = x.shape[0], accumulator(dtype), x.device
+        columns = padded_count(n, points)
+        enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype)
+        enc_dir = encode(kernels, d, 1.0, c.dir_freqs, shape.enc_dir, columns, dtype)
+        w = packed_weights(field, dtype)
+        raw = torch.empty(HEAD_ROWS, columns, dtype=acc, device=dev)
+        rgb = torch.empty(HEAD_ROWS, columns, dtype=acc, device=dev)
+        acts = torch.empty(shape.depth, shape.width, columns, dtype=dtype, device=dev)
+        feature = torch.empty(shape.width, columns, dtype=dtype, device=dev)
+        color = torch.empty(shape.color_width, columns, dtype=dtype, device=dev)
+        view = bridge.launch_arg
+        bridge.launch_tiled(kernels.forward, columns // points, threads,
+                            [view(enc), view(enc_dir)] + [view(w[k]) for k in FORWARD_WEIGHTS]
+                            + [c.depth, 1, 1, view(raw), view(rgb), view(acts), view(feature),
+                               view(color)], like=x)
+        ctx.save_for_backward(enc, enc_dir, acts, feature, color, raw, rgb,
+                              *[w[k] for k in BACKWARD_WEIGHTS])
+        ctx.field, ctx.dtype, ctx.block, ctx.n, ctx.kernels = field, dtype, block, n, kernels
+        sigma = field.activate_density(raw[0, :n])
+        return sigma.to(x.dtype), rgb[:3, :n].t().to(x.dtype).contiguous()
+
+    @staticmethod
+    def backward(ctx, g_sigma, g_rgb):
+        enc, enc_dir, acts, feature, color, raw, rgb, *weights = ctx.saved_tensors
+        field, dtype, n, (points, threads) = ctx.field, ctx.dtype, ctx.n, ctx.block
+        shape, columns, dev = mlp_shape(field), acts.shape[-1], acts.device
+        # gradients at the heads' pre-activations (zero in the padding columns)
+        g_head = torch.zeros(HEAD_ROWS, columns, dtype=dtype, device=dev)
+        g_head[0, :n] = g_sigma.to(raw.dtype) * _activation_grad(field, raw[0, :n])
+        s = rgb[:3, :n]
+        g_rgb_pre = torch.zeros(HEAD_ROWS, columns, dtype=dtype, device=dev)
+        g_rgb_pre[:3, :n] = g_rgb.t().to(s.dtype) * s * (1 - s)
+        g_acts = torch.empty_like(acts)
+        g_feature = torch.empty_like(feature)
+        g_color = torch.empty_like(color)
+        view = bridge.launch_arg
+        bridge.launch_tiled(ctx.kernels.backward, columns // points, threads,
+                            [view(g_head), view(g_rgb_pre), view(acts), view(color)]
+                            + [view(w) for w in weights]
+                            + [shape.depth, view(g_acts), view(g_feature), view(g_color)], like=acts)
+        grads = _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rgb_pre,
+                              g_acts, g_feature, g_color)
+        params = [grads[name].to(p.dtype) for name, p in field.named_parameters()]
+        return (None, None, None, None, None, *params)
+
+
+def _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rgb, g_acts,
+                  g_feature, g_color) -> dict:
+    """dL/dW = g x^T and dL/db = sum g over all points, each layer's g its pre-activation's
+    gradient and x its input (feature-major, so both are one GEMM over the point axis)."""
+    width, skip, c = shape.width, field.skip_at, field.config
+    enc_true, dir_true = 3 * (1 + 2 * c.pos_freqs), 3 * (1 + 2 * c.dir_freqs)
+    h_last = acts[-1]
+    hidden = torch.bmm(g_acts[1:], acts[:-1].transpose(1, 2))  # layers 1 .. depth-1, on h
+    grads = {}
+    for layer in range(shape.depth):
+        if layer == 0:
+            w = (g_acts[0] @ enc.t())[:, :enc_true]
+        elif layer == skip:
+            w = torch.cat([hidden[layer - 1], (g_acts[layer] @ enc.t())[:, :enc_true]], 1)
+        else:
+            w = hidden[layer - 1]
+        grads[f"position_layers.{layer}.weight"] = w
+        grads[f"position_layers.{layer}.bias"] = _sum(g_acts[layer], 1)
+    grads["sigma_head.weight"] = g_head[:1] @ h_last.t()
+    grads["sigma_head.bias"] = _sum(g_head[:1], 1)
+    grads["feature_head.weight"] = g_feature @ h_last.t()
+    grads["feature_head.bias"] = _sum(g_feature, 1)
+    grads["color_layer.weight"] = torch.cat([g_color @ feature.t(),
+                                             (g_color @ enc_dir.t())[:, :dir_true]], 1)
+    grads["color_layer.bias"] = _sum(g_color, 1)
+    grads["rgb_head.weight"] = g_rgb[:3] @ color.t()
+    grads["rgb_head.bias"] = _sum(g_rgb[:3], 1)
+    return grads
+
+
+def fused_forward(field, x: torch.Tensor, d: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
+                  block=None):
+    """(sigma (N,), rgb (N, 3)) of ``field`` at points x (N, 3) seen along d (N, 3), through the
+    fused kernels with operands in ``dtype``; differentiable in the field's parameters."""
+    return _FusedMLP.apply(field, dtype, tuple(block or BLOCK), x.detach(), d.detach(),
+                           *field.parameters())
