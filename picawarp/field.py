@@ -147,8 +147,9 @@ class RadianceField(nn.Module):
     # None = on CUDA under autocast
     density_kernel: bool | None = None
     # training passes (sigma, rgb and their backward) as fused Warp kernels in bfloat16
-    # (picawarp.fused_field): None = on CUDA under autocast, where the points need no gradient
-    fused_mlp: bool | None = None
+    # (picawarp.fused_field): None = on CUDA under autocast, where the points need no gradient.
+    # Off until measured on a GPU.
+    fused_mlp: bool | None = False
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
