@@ -1,12 +1,12 @@
-"""The fused density kernel (kernels/mlp.py via picawarp.fused_density) against the field's torch
-layers: exact in float64 (shapes that differ from the default included), within bfloat16's
-rounding at the default shape, and dispatched by ``RadianceField.sigma`` only where no gradient
-is asked for."""
+"""The fused kernels (kernels/mlp.py via picawarp.fused_field) against the field's torch layers:
+the density pass and the training pass (outputs and every parameter's gradient) exact in float64
+(shapes that differ from the default included), within bfloat16's rounding at the default shape,
+gradcheck of the training pass's backward, and the field's dispatch to them."""
 
 import pytest
 import torch
 
-from picawarp import fused_field as fused_density
+from picawarp import fused_field
 from picawarp.field import FieldConfig, RadianceField
 
 
@@ -23,7 +23,8 @@ def random_field(dtype=torch.float64, **config) -> RadianceField:
 def centre_density(field, x) -> None:
     """Shift the sigma head's bias so that the raw density's median over x is 0 (both signs)."""
     with torch.no_grad():
-        field.sigma_head.bias -= reference_raw(field, x).median().to(field.sigma_head.bias.dtype)
+        centre = reference_raw(field, x).median() - 1e-3  # no point at a ReLU's kink
+        field.sigma_head.bias -= centre.to(field.sigma_head.bias.dtype)
 
 
 def reference_raw(field, x):
@@ -39,7 +40,7 @@ def test_float64_kernel_equals_the_torch_layers(config):
     x = torch.rand(203, 3, dtype=torch.float64) * 2.6 - 1.3  # not a multiple of a block's points
     centre_density(field, x)
     ref = reference_raw(field, x)
-    got = fused_density.raw_density(field, x, torch.float64)
+    got = fused_field.raw_density(field, x, torch.float64)
     assert got.dtype == torch.float64 and got.shape == (203,)
     assert (ref > 0).float().mean() > 0.2 and (ref < 0).float().mean() > 0.2  # both signs seen
     assert torch.allclose(got, ref, rtol=0, atol=1e-11 * ref.abs().max())
@@ -50,24 +51,27 @@ def test_other_block_shapes(points, threads):
     field = random_field(width=16, depth=4, pos_freqs=2)
     x = torch.rand(77, 3, dtype=torch.float64) * 2 - 1
     ref = reference_raw(field, x)
-    got = fused_density.raw_density(field, x, torch.float64, points=points, threads=threads)
+    got = fused_field.raw_density(field, x, torch.float64, points=points, threads=threads)
     assert torch.allclose(got, ref, rtol=0, atol=1e-11 * ref.abs().max())
 
 
 def test_every_layer_matters():
-    """A change to any one weight or bias (the skip's columns on gamma(x) included) changes the
-    kernel's output as it changes the torch layers'."""
+    """A change to any one weight or bias of the position branch or the sigma head (and to the
+    skip layer's columns on gamma(x) alone) changes the kernel's output as it changes the torch
+    layers'."""
     field = random_field(width=16, depth=4, pos_freqs=3)
     x = torch.rand(64, 3, dtype=torch.float64) * 2 - 1
-    base = fused_density.raw_density(field, x, torch.float64)
-    for name, p in field.named_parameters():
-        if not (name.startswith("position_layers") or name.startswith("sigma_head")):
-            continue
+    base = fused_field.raw_density(field, x, torch.float64)
+    skip_gamma = field.position_layers[field.skip_at].weight[:, field.config.width:]
+    parts = [(name, p) for name, p in field.named_parameters()
+             if name.startswith(("position_layers", "sigma_head"))] + [("skip on gamma(x)", skip_gamma)]
+    for name, part in parts:
+        change = 0.3 * torch.randn_like(part)
         with torch.no_grad():
-            p.view(-1)[-1] += 0.5  # the last entry: the skip's gamma(x) columns for its weight
-            moved = fused_density.raw_density(field, x, torch.float64)
+            part += change
+            moved = fused_field.raw_density(field, x, torch.float64)
             ref = reference_raw(field, x)
-            p.view(-1)[-1] -= 0.5
+            part -= change
         assert not torch.allclose(moved, base), name
         assert torch.allclose(moved, ref, atol=1e-11 * ref.abs().max()), name
 
@@ -77,7 +81,7 @@ def test_bfloat16_kernel_is_within_bfloat16_rounding():
     x = torch.rand(150, 3) * 2.6 - 1.3
     exact = reference_raw(field.double(), x.double())
     field.float()
-    got = fused_density.raw_density(field, x, torch.bfloat16)
+    got = fused_field.raw_density(field, x, torch.bfloat16)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         autocast = reference_raw(field, x).float()
     scale = exact.abs().max()
@@ -98,7 +102,7 @@ def test_field_sigma_dispatches_the_kernel_without_grad(activation):
     with torch.no_grad():
         fused = field.sigma(x)
     assert fused.shape == (4, 25)
-    raw = fused_density.raw_density(field, x.reshape(-1, 3), torch.bfloat16).reshape(4, 25)
+    raw = fused_field.raw_density(field, x.reshape(-1, 3), torch.bfloat16).reshape(4, 25)
     assert torch.equal(fused, field.activate_density(raw))
     # with a gradient asked for, the torch layers run (the kernel has no backward)
     x.requires_grad_(True)
@@ -113,3 +117,92 @@ def test_kernel_is_off_by_default_on_the_cpu():
     x = torch.rand(10, 3)
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         assert torch.equal(field.sigma(x), field._density(field._position_branch(x, False)).float())
+
+
+def training_pass(field, x, d, fn):
+    """Outputs and parameter gradients of a fixed random linear loss of (sigma, rgb)."""
+    gen = torch.Generator().manual_seed(7)
+    w_sigma = torch.randn(x.shape[0], generator=gen, dtype=x.dtype)
+    w_rgb = torch.randn(x.shape[0], 3, generator=gen, dtype=x.dtype)
+    field.zero_grad()
+    sigma, rgb = fn(x, d)
+    ((sigma * w_sigma).sum() + (rgb * w_rgb).sum()).backward()
+    return [sigma.detach(), rgb.detach()] + [p.grad.clone() for p in field.parameters()]
+
+
+def directions(n, dtype=torch.float64):
+    return torch.nn.functional.normalize(torch.randn(n, 3, dtype=dtype), dim=-1)
+
+
+@pytest.mark.parametrize("config", [dict(width=32), dict(width=16, depth=4, pos_freqs=6, dir_freqs=2),
+                                    dict(width=32, depth=6, density_activation="softplus")])
+def test_float64_training_pass_equals_the_torch_layers(config):
+    field = random_field(**config)
+    x = torch.rand(141, 3, dtype=torch.float64) * 2.6 - 1.3
+    d = directions(141)
+    centre_density(field, x)
+    ref = training_pass(field, x, d, field._forward)
+    got = training_pass(field, x, d, lambda x, d: fused_field.fused_forward(field, x, d, torch.float64))
+    names = ["sigma", "rgb"] + [name for name, _ in field.named_parameters()]
+    for name, a, b in zip(names, ref, got):
+        assert a.shape == b.shape, name
+        assert a.abs().max() > 0, name
+        assert torch.allclose(b, a, rtol=0, atol=1e-11 * a.abs().max()), name
+
+
+def test_training_pass_gradcheck():
+    field = random_field(width=8, depth=2, pos_freqs=1, dir_freqs=1)
+    x = torch.rand(20, 3, dtype=torch.float64) * 2 - 1
+    d = directions(20)
+    centre_density(field, x)
+    params = tuple(field.parameters())  # gradcheck perturbs them in place: the field sees it
+
+    def outputs(*_):
+        sigma, rgb = fused_field.fused_forward(field, x, d, torch.float64, block=(16, 16))
+        return sigma, rgb
+
+    assert torch.autograd.gradcheck(outputs, params, eps=1e-6, atol=1e-7)
+
+
+def test_bfloat16_training_pass_is_within_bfloat16_rounding():
+    # softplus: with a ReLU at the head, the points nearest its kink switch sides with rounding
+    # (each switch moves the head bias's gradient by that point's whole weight)
+    field = random_field(dtype=torch.float32, density_activation="softplus")
+    x = torch.rand(130, 3) * 2.6 - 1.3
+    d = directions(130, torch.float32)
+    centre_density(field, x)
+    exact = training_pass(field.double(), x.double(), d.double(), field._forward)
+    field.float()
+    got = training_pass(field, x, d, lambda x, d: fused_field.fused_forward(field, x, d))
+
+    def autocast_forward(x, d):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return field._forward(x, d)
+
+    autocast = training_pass(field, x, d, autocast_forward)
+    for a, b, e in zip(exact, got, autocast):
+        scale = a.abs().max()
+        kernel_error = float((b.double() - a).abs().max() / scale)
+        autocast_error = float((e.double() - a).abs().max() / scale)
+        assert kernel_error < 3 * autocast_error + 2e-3
+
+
+def test_field_forward_dispatches_the_training_kernels():
+    field = random_field(dtype=torch.float32, width=32)
+    x, d = torch.rand(50, 3), directions(50, torch.float32)
+    centre_density(field, x)
+    field.fused_mlp = True
+    dispatched = training_pass(field, x, d, field)
+    direct = training_pass(field, x, d, lambda x, d: fused_field.fused_forward(field, x, d))
+    assert all(torch.equal(a, b) for a, b in zip(dispatched, direct))
+    field.fused_mlp = False
+    plain = training_pass(field, x, d, field)
+    torch_layers = training_pass(field, x, d, lambda x, d: field._forward(x, d))
+    assert all(torch.equal(a, b) for a, b in zip(plain, torch_layers))
+    assert not torch.equal(plain[1], dispatched[1])  # bf16 kernels: not the float32 layers
+    # points that want a gradient (stage 2) keep torch's layers
+    field.fused_mlp = True
+    xg = x.clone().requires_grad_(True)
+    sigma, _ = field(xg, d)
+    sigma.sum().backward()
+    assert xg.grad is not None and xg.grad.abs().sum() > 0
