@@ -1,20 +1,28 @@
-"""The density MLP in one launch: the position branch of the field and its sigma head, evaluated
-block by block in shared memory with Warp's tile matmuls (cuBLASDx on a GPU).
+"""The field's MLP in fused launches: evaluated block by block in shared memory with Warp's tile
+matmuls (cuBLASDx on a GPU), feature-major: each block takes ``points`` points, h is a
+(width, points) tile.
 
-Each block of threads takes ``points`` points, feature-major: h is a (width, points) tile.
+Forward (the density pass is its first half):
 
-    h_0 = gamma(x)                                          (ENC, points), zero-padded rows
-    h_{l+1} = relu(W_l h_l + b_l)            l = 0 .. depth-1
+    h_0 = gamma(x)                                            (enc, points), zero-padded rows
+    h_{l+1} = relu(W_l h_l + b_l)              l = 0 .. depth-1
               relu(W_l [h_l; gamma(x)] + b_l)  at the skip layer (two matmuls into one sum)
-    sigma = relu(w_sigma h_depth + b_sigma)
+    sigma_raw = w_sigma h_depth + b_sigma      (sigma = act(sigma_raw), applied by the caller)
+    f = W_f h_depth + b_f,   c = relu(W_c [f; gamma(d)] + b_c),   rgb = sigmoid(W_rgb c + b_rgb)
+
+Backward, from g_sigma = dL/dsigma_raw and g_rgb = dL/d(W_rgb c + b_rgb):
+
+    g_c = (W_rgb^T g_rgb) [c > 0],   g_f = W_c^T g_c (its columns on f)
+    dL/dh_depth = W_f^T g_f + w_sigma^T g_sigma
+    g_l = dL/dh_{l+1} [h_{l+1} > 0],   dL/dh_l = W_l^T g_l (the skip's columns on h)
+
+Every g is written out: each weight's gradient, dL/dW = g x^T over all points (x the layer's
+input), is then one GEMM over the point axis (``picawarp.fused_field``).
 
 The matmuls read their operands in ``dtype`` (bfloat16 in training, float32 or float64 in tests)
-and accumulate in float32 (float64 for float64 operands); bias and ReLU are added to the
-accumulator before it is rounded to ``dtype`` for the next layer, as a cuBLASLt ReLU epilogue
-does. No activation leaves the block: a layer costs a pass over shared memory, not global memory.
-
-Only the no-grad density pass (early termination, grid updates) runs here; training keeps
-torch's layers, whose backward torch provides.
+and accumulate in float32 (float64 for float64 operands); bias and activation are applied to the
+accumulator before it is rounded to ``dtype`` for the next layer, as a cuBLASLt epilogue does.
+Within a launch no activation leaves the block but the ones the backward needs.
 """
 
 import functools

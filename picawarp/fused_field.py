@@ -202,6 +202,7 @@ def _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rg
     enc_true, dir_true = 3 * (1 + 2 * c.pos_freqs), 3 * (1 + 2 * c.dir_freqs)
     h_last = acts[-1]
     hidden = torch.bmm(g_acts[1:], acts[:-1].transpose(1, 2))  # layers 1 .. depth-1, on h
+    biases = _sum(g_acts, 2)  # (depth, width)
     grads = {}
     for layer in range(shape.depth):
         if layer == 0:
@@ -211,7 +212,7 @@ def _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rg
         else:
             w = hidden[layer - 1]
         grads[f"position_layers.{layer}.weight"] = w
-        grads[f"position_layers.{layer}.bias"] = _sum(g_acts[layer], 1)
+        grads[f"position_layers.{layer}.bias"] = biases[layer]
     grads["sigma_head.weight"] = g_head[:1] @ h_last.t()
     grads["sigma_head.bias"] = _sum(g_head[:1], 1)
     grads["feature_head.weight"] = g_feature @ h_last.t()
