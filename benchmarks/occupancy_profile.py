@@ -67,9 +67,11 @@ def instrument(trainer: Trainer, clock: PhaseClock):
     grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
     grid.march = lambda *a, **k: clock.timed("march", march, *a, **k)
 
-    def early_stop_pass(x):
+    def early_stop_pass(x, n_valid=None):
         clock.count("early-stop steps", 1)
-        return clock.timed("early-stop pass", sigma_fn, x)
+        if n_valid is None:
+            return clock.timed("early-stop pass", sigma_fn, x)
+        return clock.timed("early-stop pass", sigma_fn, x, n_valid=n_valid)
 
     sampler.sigma_fn = early_stop_pass
 

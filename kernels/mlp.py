@@ -124,6 +124,7 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         n_layers: int,  # = depth, a runtime bound: the layer loop is not unrolled, and its
         color: int,  # tiles reuse one set of shared memory; color: 0 = density only
         save: int,  # 1: store every layer's output (acts, feature, color_out) for backward
+        n_valid: wp.array(dtype=wp.int32),  # (1,): points past n_valid[0] are left out
         raw: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N): row 0 is sigma's pre-activation
         rgb: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N) with color: rows 0-2 are rgb
         acts: wp.array3d(dtype=dtype),  # out (depth, width, N) with save: h_1 .. h_depth
@@ -131,6 +132,8 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         color_out: wp.array2d(dtype=dtype),  # out (color_width, N) with save
     ):
         col = wp.tid() * points
+        if col >= n_valid[0]:  # the whole block is padding (a buffer's unused capacity)
+            return
         gamma = wp.tile_load(enc_in, shape=(enc, points), offset=(0, col), storage="shared")
         # h_1 = relu(W_0 gamma(x) + b_0)
         acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
@@ -229,11 +232,14 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         x: wp.array(dtype=point_t),
         inv_scale: acc_t,
         n_freqs: int,
+        n_valid: wp.array(dtype=wp.int32),  # (1,): points past n_valid[0] are left out
         enc_out: wp.array2d(dtype=dtype),  # out (enc, N), feature-major; rows past 3 (1 + 2L) stay 0
     ):
         """gamma(x / scale) = (p, sin(2^k pi p) for k < L, cos(2^k pi p) for k < L), p = x / scale,
         in blocks of three rows (x, y, z), as ``field.positional_encoding`` orders them."""
         i = wp.tid()
+        if i >= n_valid[0]:
+            return
         p = x[i] * inv_scale
         for j in range(3):
             enc_out[j, i] = dtype(p[j])

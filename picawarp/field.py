@@ -211,10 +211,14 @@ class RadianceField(nn.Module):
             return self.density_kernel and not torch.is_grad_enabled()
         return x.is_cuda and torch.is_autocast_enabled("cuda") and not torch.is_grad_enabled()
 
-    def sigma(self, x: torch.Tensor) -> torch.Tensor:
-        """Density at points x (..., 3): the position branch only, never the colour head."""
+    def sigma(self, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
+        """Density at points x (..., 3): the position branch only, never the colour head.
+
+        ``n_valid``: a device tensor holding how many rows of x (N, 3) are in use (a sample
+        buffer's count); the density kernel then skips the rest (their sigma is 0). The torch
+        layers evaluate every row."""
         if self._use_density_kernel(x):
-            return fused_sigma(self, x)
+            return fused_sigma(self, x, n_valid)
         shape, multiple, fused = x.shape[:-1], _rows_multiple(x), self._fused(x)
         if multiple > 1:
             n, x = shape.numel(), _pad_rows(x.reshape(-1, 3), multiple)

@@ -87,14 +87,22 @@ def padded_count(n: int, points: int) -> int:
 
 
 def encode(kernels, p: torch.Tensor, inv_scale: float, n_freqs: int, rows: int, columns: int,
-           dtype: torch.dtype) -> torch.Tensor:
-    """gamma(p * inv_scale) of points p (N, 3): (rows, columns) feature-major, zero-padded."""
+           dtype: torch.dtype, n_valid: torch.Tensor) -> torch.Tensor:
+    """gamma(p * inv_scale) of the first n_valid[0] points p (N, 3): (rows, columns)
+    feature-major, zero-padded."""
     acc = accumulator(dtype)
     out = torch.zeros(rows, columns, dtype=dtype, device=p.device)
     bridge.launch(kernels.encode, p.shape[0],
                   [bridge.launch_arg(p.to(acc), dtype=wp.types.vector(3, _WARP_DTYPES[acc])),
-                   inv_scale, n_freqs, bridge.launch_arg(out)], like=p)
+                   inv_scale, n_freqs, bridge.launch_arg(n_valid), bridge.launch_arg(out)], like=p)
     return out
+
+
+def valid_count(n_valid, n: int, device) -> torch.Tensor:
+    """(1,) int32 on the device: ``n_valid`` (a device tensor of one element) or n."""
+    if n_valid is None:
+        return torch.full((1,), n, dtype=torch.int32, device=device)
+    return n_valid.reshape(1).to(torch.int32)
 
 
 def _unused(ndim: int, dtype, device) -> torch.Tensor:
@@ -103,29 +111,35 @@ def _unused(ndim: int, dtype, device) -> torch.Tensor:
 
 @torch.no_grad()
 def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
-                points: int = mlp_kernels.POINTS, threads: int = mlp_kernels.THREADS) -> torch.Tensor:
+                points: int = mlp_kernels.POINTS, threads: int = mlp_kernels.THREADS,
+                n_valid: torch.Tensor = None) -> torch.Tensor:
     """The pre-activation of sigma at points x (N, 3), with the kernel's operands in ``dtype``
     (bfloat16; float32 or float64 with x of that type, for tests), blocks of ``threads``
-    threads taking ``points`` points each. Returns (N,), x's dtype."""
+    threads taking ``points`` points each. Returns (N,), x's dtype.
+
+    ``n_valid``: a device tensor holding how many of the points are in use (a sample buffer's
+    count): whole blocks past it are skipped, and their rows are 0."""
     shape, c = mlp_shape(field), field.config
     kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
     n, acc = x.shape[0], accumulator(dtype)
     columns = padded_count(n, points)
-    enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype)
-    raw = torch.empty(HEAD_ROWS, columns, dtype=acc, device=x.device)
+    count = valid_count(n_valid, n, x.device)
+    enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
+    raw = torch.zeros(HEAD_ROWS, columns, dtype=acc, device=x.device)
     w = packed_weights(field, dtype)
     view = bridge.launch_arg
     unused2, unused3 = _unused(2, dtype, x.device), _unused(3, dtype, x.device)
     bridge.launch_tiled(kernels.forward, columns // points, threads,
                         [view(enc), view(unused2)] + [view(w[k]) for k in FORWARD_WEIGHTS]
-                        + [c.depth, 0, 0, view(raw), view(_unused(2, acc, x.device)),
+                        + [c.depth, 0, 0, view(count), view(raw), view(_unused(2, acc, x.device)),
                            view(unused3), view(unused2), view(unused2)], like=x)
     return raw[0, :n].to(x.dtype)
 
 
-def fused_sigma(field, x: torch.Tensor) -> torch.Tensor:
-    """sigma(x) of ``field`` at points x (..., 3) float32, in bfloat16 in one kernel (no grad)."""
-    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16, *BLOCK)
+def fused_sigma(field, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
+    """sigma(x) of ``field`` at points x (..., 3) float32, in bfloat16 in one kernel (no grad);
+    ``n_valid`` as in :func:`raw_density`."""
+    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16, *BLOCK, n_valid=n_valid)
     return field.activate_density(raw).reshape(x.shape[:-1])
 
 
@@ -150,8 +164,9 @@ class _FusedMLP(torch.autograd.Function):
         kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
         n, acc, dev = x.shape[0], accumulator(dtype), x.device
         columns = padded_count(n, points)
-        enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype)
-        enc_dir = encode(kernels, d, 1.0, c.dir_freqs, shape.enc_dir, columns, dtype)
+        count = valid_count(None, n, dev)
+        enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
+        enc_dir = encode(kernels, d, 1.0, c.dir_freqs, shape.enc_dir, columns, dtype, count)
         w = packed_weights(field, dtype)
         raw = torch.empty(HEAD_ROWS, columns, dtype=acc, device=dev)
         rgb = torch.empty(HEAD_ROWS, columns, dtype=acc, device=dev)
@@ -161,7 +176,7 @@ class _FusedMLP(torch.autograd.Function):
         view = bridge.launch_arg
         bridge.launch_tiled(kernels.forward, columns // points, threads,
                             [view(enc), view(enc_dir)] + [view(w[k]) for k in FORWARD_WEIGHTS]
-                            + [c.depth, 1, 1, view(raw), view(rgb), view(acts), view(feature),
+                            + [c.depth, 1, 1, view(count), view(raw), view(rgb), view(acts), view(feature),
                                view(color)], like=x)
         ctx.save_for_backward(enc, enc_dir, acts, feature, color, raw, rgb,
                               *[w[k] for k in BACKWARD_WEIGHTS])

@@ -8,6 +8,7 @@ the occupied cells of an occupancy grid with early ray termination.
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
 
 import torch
@@ -50,6 +51,14 @@ class OccupancySampler:
     min_transmittance: float = 1e-4
     last_counts: torch.Tensor = None
 
+    @property
+    def takes_count(self) -> bool:
+        """Whether sigma_fn takes ``n_valid`` (the field's and its graphs' do; see field.sigma)."""
+        try:
+            return "n_valid" in inspect.signature(self.sigma_fn).parameters
+        except (TypeError, ValueError):
+            return False
+
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
@@ -57,7 +66,10 @@ class OccupancySampler:
         samples = marched
         if early_stop:
             with torch.no_grad():
-                sigma = self.sigma_fn(marched.positions)
+                if self.takes_count:  # the density kernel skips the buffer's unused capacity
+                    sigma = self.sigma_fn(marched.positions, n_valid=marched.offsets[-1:])
+                else:
+                    sigma = self.sigma_fn(marched.positions)
             samples = ops.early_stop(marched, sigma, self.min_transmittance,
                                      capacity=None if budget is None else budget.kept)
         if budget is not None:

@@ -55,6 +55,19 @@ def test_other_block_shapes(points, threads):
     assert torch.allclose(got, ref, rtol=0, atol=1e-11 * ref.abs().max())
 
 
+def test_density_skips_the_blocks_past_the_valid_count():
+    field = random_field(width=16, depth=4, pos_freqs=2)
+    x = torch.rand(300, 3, dtype=torch.float64) * 2 - 1
+    full = fused_field.raw_density(field, x, torch.float64, points=16, threads=16)
+    count = torch.tensor([70], dtype=torch.int32)  # blocks of 16: rows 70..79 in a valid block
+    part = fused_field.raw_density(field, x, torch.float64, points=16, threads=16, n_valid=count)
+    assert torch.equal(part[:70], full[:70])
+    assert torch.all(part[80:] == 0) and not torch.all(full[80:] == 0)  # skipped blocks
+    x[70:] = float("nan")  # never read
+    again = fused_field.raw_density(field, x, torch.float64, points=16, threads=16, n_valid=count)
+    assert torch.equal(again[:70], full[:70]) and not again.isnan().any()
+
+
 def test_every_layer_matters():
     """A change to any one weight or bias of the position branch or the sigma head (and to the
     skip layer's columns on gamma(x) alone) changes the kernel's output as it changes the torch
