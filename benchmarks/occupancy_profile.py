@@ -130,10 +130,12 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
-    p.add_argument("--density-kernel", default="auto", choices=["auto", "on", "off"],
-                   help="no-grad density passes as one Warp tile kernel (auto: on CUDA in bf16)")
-    p.add_argument("--fused-mlp", default="auto", choices=["auto", "on", "off"],
-                   help="training passes as Warp tile kernels (auto: on CUDA in bf16)")
+    p.add_argument("--density-kernel", default="off", choices=["off", "on", "auto"],
+                   help="no-grad density passes as one Warp tile kernel (auto: on CUDA in bf16; "
+                        "off: the trainer's default)")
+    p.add_argument("--fused-mlp", default="off", choices=["off", "on", "auto"],
+                   help="training passes as Warp tile kernels (auto: on CUDA in bf16; off: the "
+                        "trainer's default)")
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
     p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")

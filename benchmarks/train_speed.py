@@ -188,11 +188,12 @@ def main(argv=None):
     p.add_argument("--fused-layers", default="auto", choices=["auto", "on", "off"],
                    help="picawarp pipelines: GEMM + ReLU epilogue layers (auto: on CUDA in bf16; "
                         "off: plain layers, as before 2026-12-14)")
-    p.add_argument("--density-kernel", default="auto", choices=["auto", "on", "off"],
+    p.add_argument("--density-kernel", default="off", choices=["off", "on", "auto"],
                    help="picawarp's no-grad density passes as one Warp tile kernel (auto: on CUDA "
-                        "in bf16)")
-    p.add_argument("--fused-mlp", default="auto", choices=["auto", "on", "off"],
-                   help="picawarp's training passes as Warp tile kernels (auto: on CUDA in bf16)")
+                        "in bf16; off: the trainer's default, torch's layers)")
+    p.add_argument("--fused-mlp", default="off", choices=["off", "on", "auto"],
+                   help="picawarp's training passes as Warp tile kernels (auto: on CUDA in bf16; "
+                        "off: the trainer's default)")
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")

@@ -144,11 +144,11 @@ class RadianceField(nn.Module):
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
     # no-grad density passes as one fused Warp kernel in bfloat16 (picawarp.fused_field):
-    # None = on CUDA under autocast
-    density_kernel: bool | None = None
+    # None = on CUDA under autocast. Off (False) until measured on a GPU: verified on the CPU only.
+    density_kernel: bool | None = False
     # training passes (sigma, rgb and their backward) as fused Warp kernels in bfloat16
     # (picawarp.fused_field): None = on CUDA under autocast, where the points need no gradient.
-    # Off until measured on a GPU.
+    # Off until measured on a GPU, as above.
     fused_mlp: bool | None = False
 
     def __init__(self, config: FieldConfig | None = None):
