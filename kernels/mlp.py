@@ -44,8 +44,7 @@ def encoded_rows(n_freqs: int) -> int:
 def default_kernels():
     """The kernels of the default field (width 128, depth 8, skip at 4, 10 and 4 frequencies)
     in bfloat16."""
-    k = mlp_kernels(wp.bfloat16, DEFAULT_SHAPE, POINTS)
-    return k.encode, k.forward, k.backward
+    return list(vars(mlp_kernels(wp.bfloat16, DEFAULT_SHAPE, POINTS)).values())
 
 
 class MLPShape(NamedTuple):
@@ -67,13 +66,17 @@ DEFAULT_SHAPE = MLPShape(width=128, enc=encoded_rows(10), enc_dir=encoded_rows(4
 def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
     """The field's kernels for operands of ``dtype``, made once per shape:
 
-    - ``encode(x, inv_scale, n_freqs, enc_out)``: gamma(x / scale) of N points, feature-major;
-    - ``forward``, launched tiled over N / points blocks (any block size): the position branch and
-      the sigma head, and with ``color`` the feature and colour heads; with ``save`` it stores
-      every layer's output for ``backward``;
-    - ``backward``: from the gradients at the sigma head's and rgb head's pre-activations, the
-      gradient at every layer's pre-activation (each weight's gradient is then one GEMM of it
-      with that layer's input, over all points: ``picawarp.fused_field``).
+    - ``encode(x, inv_scale, n_freqs, n_valid, enc_out)``: gamma(x / scale), feature-major;
+    - ``position_forward``: the position branch and the sigma head (the density pass), with
+      ``save`` storing every layer's output; ``color_forward``: the colour head on h_depth;
+    - ``color_backward``, then ``position_backward``: from the gradients at the heads'
+      pre-activations, the gradient at every layer's pre-activation (each weight's gradient is
+      then one GEMM of it with that layer's input over all points: ``picawarp.fused_field``).
+
+    The tile kernels launch tiled over N / points blocks (any block size). They are four, not
+    two, for shared memory: a kernel needs the sum of its shared tiles (a layer loop's tiles
+    once), and the whole forward in one kernel needed 237 KB at 64 points, over the 227 KB a
+    block may have on an H100 (``tests/test_fused_field.py`` checks the bound).
 
     Arrays (N a multiple of ``points``; weights (out, in) as nn.Linear keeps them, zero-padded):
     ``enc_in`` (enc, N), ``enc_dir`` (enc_dir, N); ``w_first`` (width, enc); ``w_hidden``
@@ -105,32 +108,21 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         return acc_t(1.0) / (acc_t(1.0) + wp.exp(-a))
 
     @wp.kernel(enable_backward=False, module="unique")
-    def forward(
+    def position_forward(
         enc_in: wp.array2d(dtype=dtype),
-        enc_dir_in: wp.array2d(dtype=dtype),
         w_first: wp.array2d(dtype=dtype),
         w_hidden: wp.array3d(dtype=dtype),
         w_skip: wp.array2d(dtype=dtype),
         biases: wp.array3d(dtype=acc_t),
         w_head: wp.array2d(dtype=dtype),
         b_head: wp.array2d(dtype=acc_t),
-        w_feature: wp.array2d(dtype=dtype),
-        b_feature: wp.array2d(dtype=acc_t),
-        w_color: wp.array2d(dtype=dtype),
-        w_color_dir: wp.array2d(dtype=dtype),
-        b_color: wp.array2d(dtype=acc_t),
-        w_rgb: wp.array2d(dtype=dtype),
-        b_rgb: wp.array2d(dtype=acc_t),
         n_layers: int,  # = depth, a runtime bound: the layer loop is not unrolled, and its
-        color: int,  # tiles reuse one set of shared memory; color: 0 = density only
-        save: int,  # 1: store every layer's output (acts, feature, color_out) for backward
+        save: int,  # tiles reuse one set of shared memory; save 1: store h_1 .. h_depth
         n_valid: wp.array(dtype=wp.int32),  # (1,): points past n_valid[0] are left out
         raw: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N): row 0 is sigma's pre-activation
-        rgb: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N) with color: rows 0-2 are rgb
         acts: wp.array3d(dtype=dtype),  # out (depth, width, N) with save: h_1 .. h_depth
-        feature_out: wp.array2d(dtype=dtype),  # out (width, N) with save
-        color_out: wp.array2d(dtype=dtype),  # out (color_width, N) with save
     ):
+        """The position branch and the sigma head: the density pass, and training's first half."""
         col = wp.tid() * points
         if col >= n_valid[0]:  # the whole block is padding (a buffer's unused capacity)
             return
@@ -157,47 +149,63 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         wp.tile_matmul(wp.tile_load(w_head, shape=(HEAD_ROWS, width), storage="shared"), h, head)
         b = wp.tile_load(b_head, shape=(HEAD_ROWS, 1))
         wp.tile_store(raw, head + wp.tile_broadcast(b, shape=(HEAD_ROWS, points)), offset=(0, col))
-        if color != 0:
-            # feature = W_f h + b_f (no activation)
-            wf = wp.tile_load(w_feature, shape=(width, width), storage="shared")
-            wp.tile_matmul(wf, h, acc, acc_t(1.0), acc_t(0.0))
-            b = wp.tile_load(b_feature, shape=(width, 1))
-            feature = wp.tile_astype(acc + wp.tile_broadcast(b, shape=(width, points)), dtype)
-            # c = relu(W_c [feature; gamma(d)] + b_c)
-            cacc = wp.tile_zeros(shape=(cw, points), dtype=acc_t, storage="shared")
-            wp.tile_matmul(wp.tile_load(w_color, shape=(cw, width), storage="shared"), feature, cacc)
-            gamma_d = wp.tile_load(enc_dir_in, shape=(enc_dir, points), offset=(0, col), storage="shared")
-            wp.tile_matmul(wp.tile_load(w_color_dir, shape=(cw, enc_dir), storage="shared"), gamma_d, cacc)
-            b = wp.tile_load(b_color, shape=(cw, 1))
-            c = wp.tile_map(relu_to, cacc + wp.tile_broadcast(b, shape=(cw, points)))
-            # rgb = sigmoid(W_rgb c + b_rgb)
-            racc = wp.tile_zeros(shape=(HEAD_ROWS, points), dtype=acc_t, storage="shared")
-            wp.tile_matmul(wp.tile_load(w_rgb, shape=(HEAD_ROWS, cw), storage="shared"), c, racc)
-            b = wp.tile_load(b_rgb, shape=(HEAD_ROWS, 1))
-            wp.tile_store(rgb, wp.tile_map(sigmoid, racc + wp.tile_broadcast(b, shape=(HEAD_ROWS, points))),
-                          offset=(0, col))
-            if save != 0:
-                wp.tile_store(feature_out, feature, offset=(0, col))
-                wp.tile_store(color_out, c, offset=(0, col))
 
     @wp.kernel(enable_backward=False, module="unique")
-    def backward(
+    def color_forward(
+        acts: wp.array3d(dtype=dtype),  # (depth, width, N) from position_forward
+        enc_dir_in: wp.array2d(dtype=dtype),
+        w_feature: wp.array2d(dtype=dtype),
+        b_feature: wp.array2d(dtype=acc_t),
+        w_color: wp.array2d(dtype=dtype),
+        w_color_dir: wp.array2d(dtype=dtype),
+        b_color: wp.array2d(dtype=acc_t),
+        w_rgb: wp.array2d(dtype=dtype),
+        b_rgb: wp.array2d(dtype=acc_t),
+        n_layers: int,
+        rgb: wp.array2d(dtype=acc_t),  # out (HEAD_ROWS, N): rows 0-2 are rgb
+        feature_out: wp.array2d(dtype=dtype),  # out (width, N)
+        color_out: wp.array2d(dtype=dtype),  # out (color_width, N)
+    ):
+        """The colour head on h_depth: feature, colour layer, rgb (training's second half)."""
+        col = wp.tid() * points
+        h = wp.tile_load(acts[n_layers - 1], shape=(width, points), offset=(0, col), storage="shared")
+        # feature = W_f h + b_f (no activation)
+        acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
+        wp.tile_matmul(wp.tile_load(w_feature, shape=(width, width), storage="shared"), h, acc)
+        b = wp.tile_load(b_feature, shape=(width, 1))
+        feature = wp.tile_astype(acc + wp.tile_broadcast(b, shape=(width, points)), dtype)
+        wp.tile_store(feature_out, feature, offset=(0, col))
+        # c = relu(W_c [feature; gamma(d)] + b_c)
+        cacc = wp.tile_zeros(shape=(cw, points), dtype=acc_t, storage="shared")
+        wp.tile_matmul(wp.tile_load(w_color, shape=(cw, width), storage="shared"), feature, cacc)
+        gamma_d = wp.tile_load(enc_dir_in, shape=(enc_dir, points), offset=(0, col), storage="shared")
+        wp.tile_matmul(wp.tile_load(w_color_dir, shape=(cw, enc_dir), storage="shared"), gamma_d, cacc)
+        b = wp.tile_load(b_color, shape=(cw, 1))
+        c = wp.tile_map(relu_to, cacc + wp.tile_broadcast(b, shape=(cw, points)))
+        wp.tile_store(color_out, c, offset=(0, col))
+        # rgb = sigmoid(W_rgb c + b_rgb)
+        racc = wp.tile_zeros(shape=(HEAD_ROWS, points), dtype=acc_t, storage="shared")
+        wp.tile_matmul(wp.tile_load(w_rgb, shape=(HEAD_ROWS, cw), storage="shared"), c, racc)
+        b = wp.tile_load(b_rgb, shape=(HEAD_ROWS, 1))
+        wp.tile_store(rgb, wp.tile_map(sigmoid, racc + wp.tile_broadcast(b, shape=(HEAD_ROWS, points))),
+                      offset=(0, col))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def color_backward(
         g_head: wp.array2d(dtype=dtype),  # (HEAD_ROWS, N): dL/d(sigma's pre-activation) in row 0
         g_rgb: wp.array2d(dtype=dtype),  # (HEAD_ROWS, N): dL/d(rgb's pre-activation), rows 0-2
-        acts: wp.array3d(dtype=dtype),  # (depth, width, N) from forward
-        color_in: wp.array2d(dtype=dtype),  # (color_width, N) from forward
-        w_hidden: wp.array3d(dtype=dtype),
+        color_in: wp.array2d(dtype=dtype),  # (color_width, N) from color_forward
         w_head: wp.array2d(dtype=dtype),
         w_feature: wp.array2d(dtype=dtype),
         w_color: wp.array2d(dtype=dtype),
         w_rgb: wp.array2d(dtype=dtype),
-        n_layers: int,
-        g_acts: wp.array3d(dtype=dtype),  # out (depth, width, N): dL/d(pre-activation of layer l)
-        g_feature: wp.array2d(dtype=dtype),  # out (width, N): dL/d feature
         g_color: wp.array2d(dtype=dtype),  # out (color_width, N): dL/d(colour pre-activation)
+        g_feature: wp.array2d(dtype=dtype),  # out (width, N): dL/d feature
+        g_top: wp.array2d(dtype=dtype),  # out (width, N): dL/dh_depth, from both heads
     ):
+        """Back through the rgb head, the colour layer and the feature head, and the sigma head."""
         col = wp.tid() * points
-        # through the rgb head and the colour layer: g_c = (W_rgb^T g_rgb) [c > 0]
+        # g_c = (W_rgb^T g_rgb) [c > 0]
         gr = wp.tile_load(g_rgb, shape=(HEAD_ROWS, points), offset=(0, col), storage="shared")
         cacc = wp.tile_zeros(shape=(cw, points), dtype=acc_t, storage="shared")
         wrgb = wp.tile_load(w_rgb, shape=(HEAD_ROWS, cw), storage="shared")
@@ -205,27 +213,41 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         c = wp.tile_load(color_in, shape=(cw, points), offset=(0, col))
         gc = wp.tile_map(relu_grad_to, cacc, c)
         wp.tile_store(g_color, gc, offset=(0, col))
-        # the feature: g_f = W_c^T g_c (its columns on the feature)
+        # g_f = W_c^T g_c (the colour layer's columns on the feature)
         acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
         wc = wp.tile_load(w_color, shape=(cw, width), storage="shared")
         wp.tile_matmul(wp.tile_transpose(wc), gc, acc)
         gf = wp.tile_astype(acc, dtype)
         wp.tile_store(g_feature, gf, offset=(0, col))
-        # h_depth feeds the feature head and the sigma head: W_f^T g_f + W_sigma^T g_sigma
+        # dL/dh_depth = W_f^T g_f + w_sigma^T g_sigma
         wf = wp.tile_load(w_feature, shape=(width, width), storage="shared")
         wp.tile_matmul(wp.tile_transpose(wf), gf, acc, acc_t(1.0), acc_t(0.0))
         gh = wp.tile_load(g_head, shape=(HEAD_ROWS, points), offset=(0, col), storage="shared")
         whead = wp.tile_load(w_head, shape=(HEAD_ROWS, width), storage="shared")
         wp.tile_matmul(wp.tile_transpose(whead), gh, acc)
-        # down the position branch: g_l = (dL/dh_{l+1}) [h_{l+1} > 0], dL/dh_l = W_l^T g_l
+        wp.tile_store(g_top, wp.tile_astype(acc, dtype), offset=(0, col))
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def position_backward(
+        g_top: wp.array2d(dtype=dtype),  # (width, N): dL/dh_depth from color_backward
+        acts: wp.array3d(dtype=dtype),  # (depth, width, N) from position_forward
+        w_hidden: wp.array3d(dtype=dtype),
+        n_layers: int,
+        g_acts: wp.array3d(dtype=dtype),  # out (depth, width, N): dL/d(pre-activation of layer l)
+    ):
+        """Down the position branch: g_l = dL/dh_{l+1} [h_{l+1} > 0], dL/dh_l = W_l^T g_l."""
+        col = wp.tid() * points
+        acc = wp.tile_zeros(shape=(width, points), dtype=acc_t, storage="shared")
+        dh = wp.tile_load(g_top, shape=(width, points), offset=(0, col))
         for i in range(n_layers):
             layer = n_layers - 1 - i
             h = wp.tile_load(acts[layer], shape=(width, points), offset=(0, col))
-            g = wp.tile_map(relu_grad_to, acc, h)
+            g = wp.tile_map(relu_grad_to, wp.tile_astype(dh, acc_t), h)
             wp.tile_store(g_acts[layer], g, offset=(0, col))
             if layer > 0:  # (gamma(x) needs no gradient: the points are not trained)
                 w = wp.tile_load(w_hidden[layer - 1], shape=(width, width), storage="shared")
                 wp.tile_matmul(wp.tile_transpose(w), g, acc, acc_t(1.0), acc_t(0.0))
+                dh = wp.tile_astype(acc, dtype)
 
     @wp.kernel(enable_backward=False, module="unique")
     def encode_kernel(
@@ -249,6 +271,9 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
                 enc_out[3 + 3 * k + j, i] = dtype(wp.sin(p[j] * f))
                 enc_out[3 + 3 * (n_freqs + k) + j, i] = dtype(wp.cos(p[j] * f))
 
-    for kernel in (encode_kernel, forward, backward):  # bfloat16 matmuls need this module-wide
+    kernels = SimpleNamespace(encode=encode_kernel, position_forward=position_forward,
+                              color_forward=color_forward, color_backward=color_backward,
+                              position_backward=position_backward)
+    for kernel in vars(kernels).values():  # bfloat16 matmuls need this module-wide
         kernel.module.options["enable_backward"] = False
-    return SimpleNamespace(encode=encode_kernel, forward=forward, backward=backward)
+    return kernels

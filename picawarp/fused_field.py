@@ -8,9 +8,10 @@ accumulation, bias and activation before the rounding).
 
 - :func:`fused_sigma`: a no-grad density pass (early termination, grid updates): one kernel.
 - :func:`fused_forward`: (sigma, rgb) for training, a ``torch.autograd.Function``: the forward
-  kernel stores each layer's output; the backward kernel walks the layers back to the gradient
-  at each layer's pre-activation, and each weight's gradient is then one GEMM of that gradient
-  with the layer's input over all points (batched over the hidden layers).
+  kernels (position branch, colour head) store each layer's output; the backward kernels walk
+  the layers back to the gradient at each layer's pre-activation, and each weight's gradient is
+  then one GEMM of that gradient with the layer's input over all points (batched over the
+  hidden layers).
 
 The weights are packed for the kernels on every call (a few small copies), so that a CUDA graph
 that captured a call reads the current weights on every replay. The points and directions get
@@ -77,9 +78,14 @@ def packed_weights(field, dtype: torch.dtype) -> dict:
     }
 
 
-FORWARD_WEIGHTS = ("w_first", "w_hidden", "w_skip", "biases", "w_head", "b_head", "w_feature",
-                   "b_feature", "w_color", "w_color_dir", "b_color", "w_rgb", "b_rgb")
-BACKWARD_WEIGHTS = ("w_hidden", "w_head", "w_feature", "w_color", "w_rgb")
+POSITION_WEIGHTS = ("w_first", "w_hidden", "w_skip", "biases", "w_head", "b_head")
+COLOR_WEIGHTS = ("w_feature", "b_feature", "w_color", "w_color_dir", "b_color", "w_rgb", "b_rgb")
+COLOR_BACKWARD_WEIGHTS = ("w_head", "w_feature", "w_color", "w_rgb")
+
+
+def kernels_for(field, dtype: torch.dtype, points: int = None):
+    """The kernels (``kernels.mlp.mlp_kernels``) of this field's shape, operands in ``dtype``."""
+    return mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], mlp_shape(field), points or BLOCK[0])
 
 
 def padded_count(n: int, points: int) -> int:
@@ -106,6 +112,7 @@ def valid_count(n_valid, n: int, device) -> torch.Tensor:
 
 
 def _unused(ndim: int, dtype, device) -> torch.Tensor:
+    """A placeholder for an output array the launch does not write."""
     return torch.empty((1,) * ndim, dtype=dtype, device=device)
 
 
@@ -120,7 +127,7 @@ def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
     ``n_valid``: a device tensor holding how many of the points are in use (a sample buffer's
     count): whole blocks past it are skipped, and their rows are 0."""
     shape, c = mlp_shape(field), field.config
-    kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
+    kernels = kernels_for(field, dtype, points)
     n, acc = x.shape[0], accumulator(dtype)
     columns = padded_count(n, points)
     count = valid_count(n_valid, n, x.device)
@@ -128,11 +135,10 @@ def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
     raw = torch.zeros(HEAD_ROWS, columns, dtype=acc, device=x.device)
     w = packed_weights(field, dtype)
     view = bridge.launch_arg
-    unused2, unused3 = _unused(2, dtype, x.device), _unused(3, dtype, x.device)
-    bridge.launch_tiled(kernels.forward, columns // points, threads,
-                        [view(enc), view(unused2)] + [view(w[k]) for k in FORWARD_WEIGHTS]
-                        + [c.depth, 0, 0, view(count), view(raw), view(_unused(2, acc, x.device)),
-                           view(unused3), view(unused2), view(unused2)], like=x)
+    bridge.launch_tiled(kernels.position_forward, columns // points, threads,
+                        [view(enc)] + [view(w[k]) for k in POSITION_WEIGHTS]
+                        + [c.depth, 0, view(count), view(raw), view(_unused(3, dtype, x.device))],
+                        like=x)
     return raw[0, :n].to(x.dtype)
 
 
@@ -161,7 +167,7 @@ class _FusedMLP(torch.autograd.Function):
     def forward(ctx, field, dtype, block, x, d, *params):
         shape, c = mlp_shape(field), field.config
         points, threads = block
-        kernels = mlp_kernels.mlp_kernels(_WARP_DTYPES[dtype], shape, points)
+        kernels = kernels_for(field, dtype, points)
         n, acc, dev = x.shape[0], accumulator(dtype), x.device
         columns = padded_count(n, points)
         count = valid_count(None, n, dev)
@@ -174,19 +180,22 @@ class _FusedMLP(torch.autograd.Function):
         feature = torch.empty(shape.width, columns, dtype=dtype, device=dev)
         color = torch.empty(shape.color_width, columns, dtype=dtype, device=dev)
         view = bridge.launch_arg
-        bridge.launch_tiled(kernels.forward, columns // points, threads,
-                            [view(enc), view(enc_dir)] + [view(w[k]) for k in FORWARD_WEIGHTS]
-                            + [c.depth, 1, 1, view(count), view(raw), view(rgb), view(acts), view(feature),
-                               view(color)], like=x)
-        ctx.save_for_backward(enc, enc_dir, acts, feature, color, raw, rgb,
-                              *[w[k] for k in BACKWARD_WEIGHTS])
+        blocks = columns // points
+        bridge.launch_tiled(kernels.position_forward, blocks, threads,
+                            [view(enc)] + [view(w[k]) for k in POSITION_WEIGHTS]
+                            + [c.depth, 1, view(count), view(raw), view(acts)], like=x)
+        bridge.launch_tiled(kernels.color_forward, blocks, threads,
+                            [view(acts), view(enc_dir)] + [view(w[k]) for k in COLOR_WEIGHTS]
+                            + [c.depth, view(rgb), view(feature), view(color)], like=x)
+        ctx.save_for_backward(enc, enc_dir, acts, feature, color, raw, rgb, w["w_hidden"],
+                              *[w[k] for k in COLOR_BACKWARD_WEIGHTS])
         ctx.field, ctx.dtype, ctx.block, ctx.n, ctx.kernels = field, dtype, block, n, kernels
         sigma = field.activate_density(raw[0, :n])
         return sigma.to(x.dtype), rgb[:3, :n].t().to(x.dtype).contiguous()
 
     @staticmethod
     def backward(ctx, g_sigma, g_rgb):
-        enc, enc_dir, acts, feature, color, raw, rgb, *weights = ctx.saved_tensors
+        enc, enc_dir, acts, feature, color, raw, rgb, w_hidden, *color_weights = ctx.saved_tensors
         field, dtype, n, (points, threads) = ctx.field, ctx.dtype, ctx.n, ctx.block
         shape, columns, dev = mlp_shape(field), acts.shape[-1], acts.device
         # gradients at the heads' pre-activations (zero in the padding columns)
@@ -196,13 +205,17 @@ class _FusedMLP(torch.autograd.Function):
         g_rgb_pre = torch.zeros(HEAD_ROWS, columns, dtype=dtype, device=dev)
         g_rgb_pre[:3, :n] = g_rgb.t().to(s.dtype) * s * (1 - s)
         g_acts = torch.empty_like(acts)
-        g_feature = torch.empty_like(feature)
+        g_feature, g_top = torch.empty_like(feature), torch.empty_like(feature)
         g_color = torch.empty_like(color)
         view = bridge.launch_arg
-        bridge.launch_tiled(ctx.kernels.backward, columns // points, threads,
-                            [view(g_head), view(g_rgb_pre), view(acts), view(color)]
-                            + [view(w) for w in weights]
-                            + [shape.depth, view(g_acts), view(g_feature), view(g_color)], like=acts)
+        blocks = columns // points
+        bridge.launch_tiled(ctx.kernels.color_backward, blocks, threads,
+                            [view(g_head), view(g_rgb_pre), view(color)]
+                            + [view(w) for w in color_weights]
+                            + [view(g_color), view(g_feature), view(g_top)], like=acts)
+        bridge.launch_tiled(ctx.kernels.position_backward, blocks, threads,
+                            [view(g_top), view(acts), view(w_hidden), shape.depth, view(g_acts)],
+                            like=acts)
         grads = _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rgb_pre,
                               g_acts, g_feature, g_color)
         params = [grads[name].to(p.dtype) for name, p in field.named_parameters()]

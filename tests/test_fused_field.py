@@ -219,3 +219,24 @@ def test_field_forward_dispatches_the_training_kernels():
     sigma, _ = field(xg, d)
     sigma.sum().backward()
     assert xg.grad is not None and xg.grad.abs().sum() > 0
+
+
+# the most shared memory a block may have on an H100 or H200 (opt-in, per block)
+MAX_SHARED_PER_BLOCK = 227 * 1024
+
+
+def test_default_kernels_fit_a_blocks_shared_memory_on_a_gpu():
+    """A tile kernel needs the sum of its shared tiles for the whole block (Warp sizes the CUDA
+    launch from it, also when it builds for the CPU): the default field's kernels must fit."""
+    field = RadianceField(FieldConfig())
+    x, d = torch.rand(64, 3), directions(64, torch.float32)
+    sigma, rgb = fused_field.fused_forward(field, x, d)  # builds every kernel of the default shape
+    (sigma.sum() + rgb.sum()).backward()
+    kernels = vars(fused_field.kernels_for(field, torch.bfloat16))
+    needs = {}
+    for name, kernel in kernels.items():
+        for module_exec in kernel.module.execs.values():  # Warp's per-launch metadata
+            needs[name] = max(v for k, v in module_exec.meta.items() if k.endswith("_smem_bytes"))
+    assert set(needs) == set(kernels)
+    assert max(needs.values()) <= MAX_SHARED_PER_BLOCK, needs
+    assert needs["position_forward"] > 64 * 1024  # the measure is the tiles' (not 0)
