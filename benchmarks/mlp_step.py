@@ -133,6 +133,23 @@ def time_density(sigma_fn, x, device, precision, steps, warmup=5) -> float:
     return 1e3 * (time.perf_counter() - t0) / steps
 
 
+def time_variant(name, n, precision, device, args) -> dict:
+    """ms of the variant's training step (eager and graphed) at n samples, and of its density
+    pass at density_factor x n."""
+    torch.manual_seed(0)
+    field = make_variant(name).to(device)
+    optimizer = torch.optim.Adam(field.parameters(), lr=1e-3, fused=True)
+    x = torch.rand(n, 3, device=device) * 2 - 1
+    d = F.normalize(torch.randn(n, 3, device=device), dim=-1)
+    eager = time_step(field, field, optimizer, x, d, device, precision, args.steps)
+    graphed_field = GraphedField(field)
+    graphed = time_step(graphed_field, field, optimizer, x, d, device, precision, args.steps)
+    marched = torch.rand(int(n * args.density_factor), 3, device=device) * 2 - 1
+    density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
+    return {"eager_ms": eager, "graphed_ms": graphed, "density_ms": density,
+            "density_batch": marched.shape[0]}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -165,29 +182,19 @@ def main(argv=None):
     for n in args.batches:
         for precision in args.precisions:
             for name in args.variants:
-                torch.manual_seed(0)
-                field = make_variant(name).to(device)
-                optimizer = torch.optim.Adam(field.parameters(), lr=1e-3, fused=True)
-                x = torch.rand(n, 3, device=device) * 2 - 1
-                d = F.normalize(torch.randn(n, 3, device=device), dim=-1)
-                eager = time_step(field, field, optimizer, x, d, device, precision, args.steps)
-                graphed_field = GraphedField(field)
-                graphed = time_step(graphed_field, field, optimizer, x, d, device, precision, args.steps)
-                marched = torch.rand(int(n * args.density_factor), 3, device=device) * 2 - 1
                 blocks = args.kernel_blocks if name in ("kernel", "mlp") else [None]
-                for block in blocks:
+                for block in blocks:  # the kernels' block shape: every pass is timed with it
                     label = name if block is None else f"{name} {block}"
                     if block is not None:
                         fused_field.BLOCK = tuple(int(v) for v in block.split("x"))
-                        graphed_field = GraphedField(field)  # fresh graphs for this block shape
-                    density = time_density(graphed_field.sigma, marched, device, precision, args.steps)
                     rows.append({"batch": n, "precision": precision, "variant": label,
-                                 "eager_ms": eager, "graphed_ms": graphed, "density_ms": density,
-                                 "density_batch": marched.shape[0],
+                                 **time_variant(name, n, precision, device, args),
                                  "max_rel_diff_vs_plain": errors[name],
                                  "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
-                    print(f"{n:8d} {precision:>9s} {label:>14s} {eager:9.2f} {graphed:10.2f} "
-                          f"{eager / graphed:7.2f}x {density:10.2f}", flush=True)
+                    r = rows[-1]
+                    print(f"{n:8d} {precision:>9s} {label:>14s} {r['eager_ms']:9.2f} "
+                          f"{r['graphed_ms']:10.2f} {r['eager_ms'] / r['graphed_ms']:7.2f}x "
+                          f"{r['density_ms']:10.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "results": rows}, indent=2))

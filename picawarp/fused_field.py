@@ -226,7 +226,7 @@ def _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rg
                   g_feature, g_color) -> dict:
     """dL/dW = g x^T and dL/db = sum g over all points, each layer's g its pre-activation's
     gradient and x its input (feature-major, so both are one GEMM over the point axis)."""
-    width, skip, c = shape.width, field.skip_at, field.config
+    skip, c = field.skip_at, field.config
     enc_true, dir_true = 3 * (1 + 2 * c.pos_freqs), 3 * (1 + 2 * c.dir_freqs)
     h_last = acts[-1]
     hidden = torch.bmm(g_acts[1:], acts[:-1].transpose(1, 2))  # layers 1 .. depth-1, on h
