@@ -66,7 +66,7 @@ DEFAULT_SHAPE = MLPShape(width=128, enc=encoded_rows(10), enc_dir=encoded_rows(4
 def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
     """The field's kernels for operands of ``dtype``, made once per shape:
 
-    - ``encode(x, inv_scale, n_freqs, n_valid, enc_out)``: gamma(x / scale), feature-major;
+    - ``encode(x, scale, n_freqs, n_valid, enc_out)``: gamma(x / scale), feature-major;
     - ``position_forward``: the position branch and the sigma head (the density pass), with
       ``save`` storing every layer's output; ``color_forward``: the colour head on h_depth;
     - ``color_backward``, then ``position_backward``: from the gradients at the heads'
@@ -252,7 +252,7 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
     @wp.kernel(enable_backward=False, module="unique")
     def encode_kernel(
         x: wp.array(dtype=point_t),
-        inv_scale: acc_t,
+        scale: acc_t,
         n_freqs: int,
         n_valid: wp.array(dtype=wp.int32),  # (1,): points past n_valid[0] are left out
         enc_out: wp.array2d(dtype=dtype),  # out (enc, N), feature-major; rows past 3 (1 + 2L) stay 0
@@ -262,7 +262,7 @@ def mlp_kernels(dtype, shape: MLPShape, points: int = POINTS):
         i = wp.tid()
         if i >= n_valid[0]:
             return
-        p = x[i] * inv_scale
+        p = x[i] / scale  # divided, as torch does: the top frequencies amplify a rounding 1000x
         for j in range(3):
             enc_out[j, i] = dtype(p[j])
         for k in range(n_freqs):

@@ -92,15 +92,15 @@ def padded_count(n: int, points: int) -> int:
     return max(points, -(-n // points) * points)
 
 
-def encode(kernels, p: torch.Tensor, inv_scale: float, n_freqs: int, rows: int, columns: int,
+def encode(kernels, p: torch.Tensor, scale: float, n_freqs: int, rows: int, columns: int,
            dtype: torch.dtype, n_valid: torch.Tensor) -> torch.Tensor:
-    """gamma(p * inv_scale) of the first n_valid[0] points p (N, 3): (rows, columns)
-    feature-major, zero-padded."""
+    """gamma(p / scale) of the first n_valid[0] points p (N, 3): (rows, columns) feature-major,
+    zero-padded."""
     acc = accumulator(dtype)
     out = torch.zeros(rows, columns, dtype=dtype, device=p.device)
     bridge.launch(kernels.encode, p.shape[0],
                   [bridge.launch_arg(p.to(acc), dtype=wp.types.vector(3, _WARP_DTYPES[acc])),
-                   inv_scale, n_freqs, bridge.launch_arg(n_valid), bridge.launch_arg(out)], like=p)
+                   scale, n_freqs, bridge.launch_arg(n_valid), bridge.launch_arg(out)], like=p)
     return out
 
 
@@ -131,7 +131,7 @@ def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
     n, acc = x.shape[0], accumulator(dtype)
     columns = padded_count(n, points)
     count = valid_count(n_valid, n, x.device)
-    enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
+    enc = encode(kernels, x, c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
     raw = torch.zeros(HEAD_ROWS, columns, dtype=acc, device=x.device)
     w = packed_weights(field, dtype)
     view = bridge.launch_arg
@@ -142,10 +142,16 @@ def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
     return raw[0, :n].to(x.dtype)
 
 
+def operand_dtype(x: torch.Tensor) -> torch.dtype:
+    """The kernels' operand type for points x: autocast's (bfloat16) where it is on, else x's."""
+    kind = x.device.type
+    return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else x.dtype
+
+
 def fused_sigma(field, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
-    """sigma(x) of ``field`` at points x (..., 3) float32, in bfloat16 in one kernel (no grad);
-    ``n_valid`` as in :func:`raw_density`."""
-    raw = raw_density(field, x.reshape(-1, 3), torch.bfloat16, *BLOCK, n_valid=n_valid)
+    """sigma(x) of ``field`` at points x (..., 3) in one kernel (no grad), operands in
+    :func:`operand_dtype`; ``n_valid`` as in :func:`raw_density`."""
+    raw = raw_density(field, x.reshape(-1, 3), operand_dtype(x), *BLOCK, n_valid=n_valid)
     return field.activate_density(raw).reshape(x.shape[:-1])
 
 
@@ -171,7 +177,7 @@ class _FusedMLP(torch.autograd.Function):
         n, acc, dev = x.shape[0], accumulator(dtype), x.device
         columns = padded_count(n, points)
         count = valid_count(None, n, dev)
-        enc = encode(kernels, x, 1.0 / c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
+        enc = encode(kernels, x, c.scene_scale, c.pos_freqs, shape.enc, columns, dtype, count)
         enc_dir = encode(kernels, d, 1.0, c.dir_freqs, shape.enc_dir, columns, dtype, count)
         w = packed_weights(field, dtype)
         raw = torch.empty(HEAD_ROWS, columns, dtype=acc, device=dev)
@@ -253,9 +259,10 @@ def _weight_grads(field, shape, enc, enc_dir, acts, feature, color, g_head, g_rg
     return grads
 
 
-def fused_forward(field, x: torch.Tensor, d: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
+def fused_forward(field, x: torch.Tensor, d: torch.Tensor, dtype: torch.dtype = None,
                   block=None):
     """(sigma (N,), rgb (N, 3)) of ``field`` at points x (N, 3) seen along d (N, 3), through the
-    fused kernels with operands in ``dtype``; differentiable in the field's parameters."""
-    return _FusedMLP.apply(field, dtype, tuple(block or BLOCK), x.detach(), d.detach(),
-                           *field.parameters())
+    fused kernels with operands in ``dtype`` (default :func:`operand_dtype`); differentiable in
+    the field's parameters."""
+    return _FusedMLP.apply(field, dtype or operand_dtype(x), tuple(block or BLOCK), x.detach(),
+                           d.detach(), *field.parameters())

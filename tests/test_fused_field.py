@@ -113,10 +113,14 @@ def test_field_sigma_dispatches_the_kernel_without_grad(activation):
     x = torch.rand(4, 25, 3) * 2 - 1
     centre_density(field, x)
     with torch.no_grad():
-        fused = field.sigma(x)
-    assert fused.shape == (4, 25)
-    raw = fused_field.raw_density(field, x.reshape(-1, 3), torch.bfloat16).reshape(4, 25)
-    assert torch.equal(fused, field.activate_density(raw))
+        fused = field.sigma(x)  # float32 operands, as x
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            fused_bf16 = field.sigma(x)  # bfloat16 operands, as autocast
+    assert fused.shape == fused_bf16.shape == (4, 25)
+    for dtype, got in ((torch.float32, fused), (torch.bfloat16, fused_bf16)):
+        raw = fused_field.raw_density(field, x.reshape(-1, 3), dtype).reshape(4, 25)
+        assert torch.equal(got, field.activate_density(raw))
+    assert not torch.equal(fused, fused_bf16)
     # with a gradient asked for, the torch layers run (the kernel has no backward)
     x.requires_grad_(True)
     sigma = field.sigma(x)
@@ -186,7 +190,8 @@ def test_bfloat16_training_pass_is_within_bfloat16_rounding():
     centre_density(field, x)
     exact = training_pass(field.double(), x.double(), d.double(), field._forward)
     field.float()
-    got = training_pass(field, x, d, lambda x, d: fused_field.fused_forward(field, x, d))
+    got = training_pass(field, x, d,
+                        lambda x, d: fused_field.fused_forward(field, x, d, torch.bfloat16))
 
     def autocast_forward(x, d):
         with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -205,13 +210,22 @@ def test_field_forward_dispatches_the_training_kernels():
     x, d = torch.rand(50, 3), directions(50, torch.float32)
     centre_density(field, x)
     field.fused_mlp = True
-    dispatched = training_pass(field, x, d, field)
-    direct = training_pass(field, x, d, lambda x, d: fused_field.fused_forward(field, x, d))
+
+    def under_autocast(x, d):
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return field(x, d)
+
+    dispatched = training_pass(field, x, d, under_autocast)
+    direct = training_pass(field, x, d,
+                           lambda x, d: fused_field.fused_forward(field, x, d, torch.bfloat16))
     assert all(torch.equal(a, b) for a, b in zip(dispatched, direct))
+    in_float32 = training_pass(field, x, d, field)  # without autocast: float32 operands
     field.fused_mlp = False
     plain = training_pass(field, x, d, field)
     torch_layers = training_pass(field, x, d, lambda x, d: field._forward(x, d))
     assert all(torch.equal(a, b) for a, b in zip(plain, torch_layers))
+    for a, b in zip(plain, in_float32):
+        assert torch.allclose(b, a, rtol=1e-4, atol=1e-5 * a.abs().max())
     assert not torch.equal(plain[1], dispatched[1])  # bf16 kernels: not the float32 layers
     # points that want a gradient (stage 2) keep torch's layers
     field.fused_mlp = True
@@ -230,7 +244,7 @@ def test_default_kernels_fit_a_blocks_shared_memory_on_a_gpu():
     launch from it, also when it builds for the CPU): the default field's kernels must fit."""
     field = RadianceField(FieldConfig())
     x, d = torch.rand(64, 3), directions(64, torch.float32)
-    sigma, rgb = fused_field.fused_forward(field, x, d)  # builds every kernel of the default shape
+    sigma, rgb = fused_field.fused_forward(field, x, d, torch.bfloat16)  # builds every kernel
     (sigma.sum() + rgb.sum()).backward()
     kernels = vars(fused_field.kernels_for(field, torch.bfloat16))
     needs = {}
