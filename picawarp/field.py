@@ -143,12 +143,12 @@ class RadianceField(nn.Module):
     # fused GEMM + ReLU layers with padded inputs: None = on CUDA under autocast (bf16 training
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
-    # no-grad density passes as one fused Warp kernel in bfloat16 (picawarp.fused_field):
-    # None = on CUDA under autocast. Off (False) until measured on a GPU: verified on the CPU only.
+    # no-grad density passes as one fused Warp kernel (picawarp.fused_field; operands in
+    # autocast's bf16, else the points' type): None = on CUDA under autocast. Off (False) until
+    # measured on a GPU: verified on the CPU only.
     density_kernel: bool | None = False
-    # training passes (sigma, rgb and their backward) as fused Warp kernels in bfloat16
-    # (picawarp.fused_field): None = on CUDA under autocast, where the points need no gradient.
-    # Off until measured on a GPU, as above.
+    # training passes (sigma, rgb and their backward) as fused Warp kernels, the same way; never
+    # where the points want a gradient (stage 2). Off until measured on a GPU, as above.
     fused_mlp: bool | None = False
 
     def __init__(self, config: FieldConfig | None = None):
@@ -215,8 +215,8 @@ class RadianceField(nn.Module):
         """Density at points x (..., 3): the position branch only, never the colour head.
 
         ``n_valid``: a device tensor holding how many rows of x (N, 3) are in use (a sample
-        buffer's count); the density kernel then skips the rest (their sigma is 0). The torch
-        layers evaluate every row."""
+        buffer's count); the density kernel then skips the rest (their sigma means nothing).
+        The torch layers evaluate every row."""
         if self._use_density_kernel(x):
             return fused_sigma(self, x, n_valid)
         shape, multiple, fused = x.shape[:-1], _rows_multiple(x), self._fused(x)

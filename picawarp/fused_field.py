@@ -125,7 +125,8 @@ def raw_density(field, x: torch.Tensor, dtype: torch.dtype = torch.bfloat16,
     threads taking ``points`` points each. Returns (N,), x's dtype.
 
     ``n_valid``: a device tensor holding how many of the points are in use (a sample buffer's
-    count): whole blocks past it are skipped, and their rows are 0."""
+    count): whole blocks past it are skipped (their rows are 0), and the rows past it in the
+    last block mean nothing."""
     shape, c = mlp_shape(field), field.config
     kernels = kernels_for(field, dtype, points)
     n, acc = x.shape[0], accumulator(dtype)
