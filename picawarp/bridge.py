@@ -112,6 +112,14 @@ def torch_stream(tensor: torch.Tensor):
 _WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}
 
 
+def _where(like: torch.Tensor) -> dict:
+    """Warp's device and stream for a launch on ``like``'s device: torch's current stream there."""
+    if like.device.type == "cuda":
+        stream = _warp_stream(like)
+        return {"device": stream.device, "stream": stream}
+    return {"device": "cpu"}
+
+
 def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
     """Launch ``kernel`` over ``dim`` threads on the device (and stream) of ``like``; a kernel
     declared for float32 and float64 (``kernels._generic``) runs in the float type of ``like``."""
@@ -120,20 +128,11 @@ def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
     overloads = getattr(kernel, "float_overloads", None)
     if overloads is not None:
         kernel = overloads[_WARP_FLOATS[like.dtype]]
-    if like.device.type == "cuda":
-        stream = _warp_stream(like)
-        wp.launch(kernel, dim=dim, inputs=inputs, device=stream.device, stream=stream)
-    else:
-        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")
+    wp.launch(kernel, dim=dim, inputs=inputs, **_where(like))
 
 
 def launch_tiled(kernel, blocks: int, block_dim: int, inputs, like: torch.Tensor) -> None:
     """Launch a tile kernel over ``blocks`` blocks of ``block_dim`` threads, as :func:`launch`."""
     if blocks == 0:
         return
-    if like.device.type == "cuda":
-        stream = _warp_stream(like)
-        wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs,
-                        device=stream.device, stream=stream)
-    else:
-        wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs, device="cpu")
+    wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs, **_where(like))

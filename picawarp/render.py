@@ -8,6 +8,7 @@ the occupied cells of an occupancy grid with early ray termination.
 
 from __future__ import annotations
 
+import functools
 import inspect
 from dataclasses import dataclass
 
@@ -53,11 +54,9 @@ class OccupancySampler:
 
     @property
     def takes_count(self) -> bool:
-        """Whether sigma_fn takes ``n_valid`` (the field's and its graphs' do; see field.sigma)."""
-        try:
-            return "n_valid" in inspect.signature(self.sigma_fn).parameters
-        except (TypeError, ValueError):
-            return False
+        """Whether sigma_fn takes ``n_valid`` (the field's and its graphs' do; see field.sigma).
+        Asked of a bound method's function: a cache of the method would keep its field alive."""
+        return _takes_count(getattr(self.sigma_fn, "__func__", self.sigma_fn))
 
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
@@ -75,6 +74,15 @@ class OccupancySampler:
         if budget is not None:
             self.last_counts = _complete_ray_counts(marched, samples)
         return samples
+
+
+@functools.lru_cache(maxsize=64)
+def _takes_count(function) -> bool:
+    """Read once per function: inspecting a signature every training step is host time."""
+    try:
+        return "n_valid" in inspect.signature(function).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tensor:
