@@ -28,6 +28,8 @@ from picawarp import bridge, config, render, scenes
 from picawarp.train import load_views, scene_box
 from picawarp.trainer import Trainer
 
+import field_paths  # beside this script
+
 
 class PhaseClock:
     def __init__(self, device):
@@ -130,12 +132,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
-    p.add_argument("--density-kernel", default="off", choices=["off", "on", "auto"],
-                   help="no-grad density passes as one Warp tile kernel (auto: on CUDA in bf16; "
-                        "off: the trainer's default)")
-    p.add_argument("--fused-mlp", default="off", choices=["off", "on", "auto"],
-                   help="training passes as Warp tile kernels (auto: on CUDA in bf16; off: the "
-                        "trainer's default)")
+    field_paths.add_options(p)  # --fused-layers, --density-kernel, --fused-mlp
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
     p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")
@@ -150,8 +147,7 @@ def main(argv=None):
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below
-    trainer.field.density_kernel = {"auto": None, "on": True, "off": False}[args.density_kernel]
-    trainer.field.fused_mlp = {"auto": None, "on": True, "off": False}[args.fused_mlp]
+    field_paths.apply(trainer.field, args)
     clock = PhaseClock(device)
     undo = instrument(trainer, clock)
     rows, t_window = [], time.perf_counter()

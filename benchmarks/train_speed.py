@@ -28,6 +28,8 @@ from picawarp import bridge, config, render, scenes, torch_reference
 from picawarp.train import load_views, scene_box
 from picawarp.trainer import Trainer, psnr_from_mse
 
+import field_paths  # beside this script
+
 
 class SeedTrainer(Trainer):
     """The trainer with the seed's pure-torch rendering in place of the Warp kernels."""
@@ -78,12 +80,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              adam_beta2=args.adam_beta2,
                              cuda_graphs=args.cuda_graphs, precision=precision, **extra)
     trainer = cls(cfg, train_views, box, device)
-    fused = {"auto": None, "on": True, "off": False}[args.fused_layers]
-    trainer.field.fused_layers = False if name == "torch" else fused  # the seed's plain layers
-    kernel = {"auto": None, "on": True, "off": False}[args.density_kernel]
-    trainer.field.density_kernel = False if name == "torch" else kernel
-    mlp = {"auto": None, "on": True, "off": False}[args.fused_mlp]
-    trainer.field.fused_mlp = False if name == "torch" else mlp
+    field_paths.apply(trainer.field, args, plain=name == "torch")  # the seed's plain layers
     if trainer.planner is not None:
         trainer.planner.early_stop_below = args.early_stop_below
     return trainer
@@ -185,15 +182,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")
-    p.add_argument("--fused-layers", default="auto", choices=["auto", "on", "off"],
-                   help="picawarp pipelines: GEMM + ReLU epilogue layers (auto: on CUDA in bf16; "
-                        "off: plain layers, as before 2026-12-14)")
-    p.add_argument("--density-kernel", default="off", choices=["off", "on", "auto"],
-                   help="picawarp's no-grad density passes as one Warp tile kernel (auto: on CUDA "
-                        "in bf16; off: the trainer's default, torch's layers)")
-    p.add_argument("--fused-mlp", default="off", choices=["off", "on", "auto"],
-                   help="picawarp's training passes as Warp tile kernels (auto: on CUDA in bf16; "
-                        "off: the trainer's default)")
+    field_paths.add_options(p)  # --fused-layers, --density-kernel, --fused-mlp
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")

@@ -1,0 +1,27 @@
+"""The field's computation paths as benchmark options, shared by the benchmark scripts:
+``--fused-layers``, ``--density-kernel`` and ``--fused-mlp`` (``auto``: the field decides, on
+CUDA under bf16 autocast; ``on``; ``off``), each the default of ``RadianceField`` unless given."""
+
+SWITCH = {"auto": None, "on": True, "off": False}
+
+# RadianceField attribute: (option, default, help)
+PATHS = {
+    "fused_layers": ("--fused-layers", "auto", "GEMM + ReLU epilogue layers (auto: on CUDA in "
+                     "bf16; off: plain layers, as before 2026-12-14)"),
+    "density_kernel": ("--density-kernel", "off", "no-grad density passes as one Warp tile "
+                       "kernel (auto: on CUDA in bf16; off: the trainer's default, torch's layers)"),
+    "fused_mlp": ("--fused-mlp", "off", "training passes as Warp tile kernels (auto: on CUDA in "
+                  "bf16; off: the trainer's default)"),
+}
+
+
+def add_options(parser) -> None:
+    for option, default, text in PATHS.values():
+        parser.add_argument(option, default=default, choices=list(SWITCH), help=text)
+
+
+def apply(field, args, plain: bool = False) -> None:
+    """Set the field's paths from the options (``plain``: torch's plain layers everywhere, the
+    seed's pipeline)."""
+    for attribute in PATHS:
+        setattr(field, attribute, False if plain else SWITCH[getattr(args, attribute)])
