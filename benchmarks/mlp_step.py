@@ -51,53 +51,42 @@ def make_variant(name: str) -> RadianceField:
 VARIANTS = ("plain", "fused", "kernel", "mlp")
 
 
-def check_variant(name, device) -> float:
+def same_weights(name, device):
+    """The plain field and the variant ``name``, with the same fresh weights, on ``device``."""
+    torch.manual_seed(0)
+    plain = make_variant("plain").to(device)
+    other = make_variant(name).to(device)
+    other.load_state_dict(plain.state_dict())
+    return plain, other
+
+
+def relative_difference(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / a.abs().max().clamp(min=1e-12))
+
+
+def check_training(name, device, precision: str = "fp32", n: int = 4096) -> float:
     """Largest difference of outputs and gradients (relative to the largest entry) from the
-    plain field with the same weights, in float32 on ``device``."""
-    torch.manual_seed(0)
-    plain = make_variant("plain").to(device)
-    other = make_variant(name).to(device)
-    other.load_state_dict(plain.state_dict())
-    x = torch.rand(4096, 3, device=device) * 2 - 1
-    d = F.normalize(torch.randn(4096, 3, device=device), dim=-1)
+    plain field with the same weights, at ``precision`` on ``device``."""
+    fields = same_weights(name, device)
+    x = torch.rand(n, 3, device=device) * 2 - 1
+    d = F.normalize(torch.randn(n, 3, device=device), dim=-1)
     outs = []
-    for f in (plain, other):
-        sigma, rgb = f(x, d)
-        (sigma.square().mean() + rgb.square().mean()).backward()
-        outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
-    return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
-
-
-def check_training_bf16(name, device) -> float:
-    """Largest difference (relative to the largest entry) of the variant's bf16 outputs and
-    parameter gradients from the plain field's in bf16, same weights."""
-    torch.manual_seed(0)
-    plain = make_variant("plain").to(device)
-    other = make_variant(name).to(device)
-    other.load_state_dict(plain.state_dict())
-    x = torch.rand(65536, 3, device=device) * 2 - 1
-    d = F.normalize(torch.randn(65536, 3, device=device), dim=-1)
-    outs = []
-    for f in (plain, other):
-        with compute_precision(device, "bf16"):
+    for f in fields:
+        with compute_precision(device, precision):
             sigma, rgb = f(x, d)
         (sigma.square().mean() + rgb.square().mean()).backward()
         outs.append([sigma.detach(), rgb.detach()] + [q.grad for q in f.parameters()])
-    return max(float((a - b).abs().max() / a.abs().max().clamp(min=1e-12)) for a, b in zip(*outs))
+    return max(relative_difference(a, b) for a, b in zip(*outs))
 
 
 @torch.no_grad()
 def check_density(name, device) -> float:
     """Largest difference (relative to the largest entry) of the variant's bf16 density pass
     from the plain field's, same weights."""
-    torch.manual_seed(0)
-    plain = make_variant("plain").to(device)
-    other = make_variant(name).to(device)
-    other.load_state_dict(plain.state_dict())
+    plain, other = same_weights(name, device)
     x = torch.rand(100_000, 3, device=device) * 2 - 1
     with compute_precision(device, "bf16"):
-        a, b = plain.sigma(x), other.sigma(x)
-    return float((a - b).abs().max() / a.abs().max().clamp(min=1e-12))
+        return relative_difference(plain.sigma(x), other.sigma(x))
 
 
 def time_step(fn, field, optimizer, x, d, device, precision, steps, warmup=5) -> float:
@@ -169,9 +158,9 @@ def main(argv=None):
     bridge.init_warp()
     errors, density_errors = {}, {}
     for name in args.variants:
-        errors[name] = check_variant(name, device)
+        errors[name] = check_training(name, device)
         density_errors[name] = check_density(name, device)
-        bf16_error = check_training_bf16(name, device)
+        bf16_error = check_training(name, device, "bf16", 65536)
         print(f"{name}: max relative difference from plain {errors[name]:.1e} (fp32), "
               f"{bf16_error:.1e} (bf16 training pass), density pass {density_errors[name]:.1e} (bf16)")
         if errors[name] > 1e-4 or density_errors[name] > 3e-2 or bf16_error > 5e-2:
