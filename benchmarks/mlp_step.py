@@ -158,15 +158,17 @@ def main(argv=None):
     bridge.init_warp()
     errors, density_errors, bf16_errors = {}, {}, {}
     for name in args.variants:
-        errors[name] = check_training(name, device)
+        # checked at the precisions timed (an fp32 check compiles the kernels' fp32 instances)
+        errors[name] = check_training(name, device) if "fp32" in args.precisions else None
         density_errors[name] = check_density(name, device)
-        bf16_errors[name] = check_training(name, device, "bf16", 65536)
-        print(f"{name}: max relative difference from plain {errors[name]:.1e} (fp32), "
-              f"{bf16_errors[name]:.1e} (bf16 training pass), "
+        bf16_errors[name] = (check_training(name, device, "bf16", 65536)
+                             if "bf16" in args.precisions else None)
+        print(f"{name}: max relative difference from plain {errors[name]} (fp32), "
+              f"{bf16_errors[name]} (bf16 training pass), "
               f"density pass {density_errors[name]:.1e} (bf16)", flush=True)
-        if errors[name] > 1e-4:  # fp32 must agree: a larger difference is a bug, not rounding
-            p.error(f"variant {name} differs from plain in fp32: not timed")
-        if density_errors[name] > 3e-2 or bf16_errors[name] > 5e-2:
+        if (errors[name] or 0) > 1e-4 or max(density_errors[name], bf16_errors[name] or 0) > 0.2:
+            p.error(f"variant {name} differs from plain beyond rounding: not timed")
+        if density_errors[name] > 3e-2 or (bf16_errors[name] or 0) > 5e-2:
             print(f"warning: {name}'s bf16 passes differ from plain's more than autocast's "
                   f"rounding would explain (3e-2 density, 5e-2 training); timed anyway", flush=True)
     rows = []

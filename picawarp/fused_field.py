@@ -29,8 +29,17 @@ from .kernels import mlp as mlp_kernels
 _WARP_DTYPES = {torch.float64: wp.float64, torch.float32: wp.float32, torch.bfloat16: wp.bfloat16}
 HEAD_ROWS = mlp_kernels.HEAD_ROWS
 
-# blocks of the kernels in training: (points, threads) a block (benchmarks/mlp_step.py sweeps them)
+# blocks of the kernels for 2-byte (bf16) operands: (points, threads) a block
+# (benchmarks/mlp_step.py sweeps them)
 BLOCK = (mlp_kernels.POINTS, mlp_kernels.THREADS)
+
+
+def block_for(dtype: torch.dtype) -> tuple:
+    """The block for operands of ``dtype``: BLOCK for bf16; half its points for 4- and 8-byte
+    operands, whose tiles are twice as large (at 64 points the float32 colour kernel needs
+    249 KB of shared memory on an H100, over the 227 KB a block may have)."""
+    points, threads = BLOCK
+    return (points, threads) if dtype.itemsize <= 2 else (max(points // 2, 16), threads)
 
 
 def accumulator(dtype: torch.dtype) -> torch.dtype:
@@ -152,7 +161,8 @@ def operand_dtype(x: torch.Tensor) -> torch.dtype:
 def fused_sigma(field, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
     """sigma(x) of ``field`` at points x (..., 3) in one kernel (no grad), operands in
     :func:`operand_dtype`; ``n_valid`` as in :func:`raw_density`."""
-    raw = raw_density(field, x.reshape(-1, 3), operand_dtype(x), *BLOCK, n_valid=n_valid)
+    raw = raw_density(field, x.reshape(-1, 3), operand_dtype(x),
+                       *block_for(operand_dtype(x)), n_valid=n_valid)
     return field.activate_density(raw).reshape(x.shape[:-1])
 
 
@@ -265,5 +275,6 @@ def fused_forward(field, x: torch.Tensor, d: torch.Tensor, dtype: torch.dtype = 
     """(sigma (N,), rgb (N, 3)) of ``field`` at points x (N, 3) seen along d (N, 3), through the
     fused kernels with operands in ``dtype`` (default :func:`operand_dtype`); differentiable in
     the field's parameters."""
-    return _FusedMLP.apply(field, dtype or operand_dtype(x), tuple(block or BLOCK), x.detach(),
+    dtype = dtype or operand_dtype(x)
+    return _FusedMLP.apply(field, dtype, tuple(block or block_for(dtype)), x.detach(),
                            d.detach(), *field.parameters())
