@@ -1,6 +1,6 @@
 """The field's computation paths as benchmark options, shared by the benchmark scripts:
-``--fused-layers``, ``--density-kernel`` and ``--fused-mlp`` (``auto``: the field decides, on
-CUDA under bf16 autocast; ``on``; ``off``), each the default of ``RadianceField`` unless given."""
+``--fused-layers`` (``auto``: the field decides, on CUDA under bf16 autocast; ``on``; ``off``),
+the default of ``RadianceField`` unless given."""
 
 SWITCH = {"auto": None, "on": True, "off": False}
 
@@ -8,10 +8,6 @@ SWITCH = {"auto": None, "on": True, "off": False}
 PATHS = {
     "fused_layers": ("--fused-layers", "auto", "GEMM + ReLU epilogue layers (auto: on CUDA in "
                      "bf16; off: plain layers, as before 2026-12-14)"),
-    "density_kernel": ("--density-kernel", "off", "no-grad density passes as one Warp tile "
-                       "kernel (auto: on CUDA in bf16; off: the trainer's default, torch's layers)"),
-    "fused_mlp": ("--fused-mlp", "off", "training passes as Warp tile kernels (auto: on CUDA in "
-                  "bf16; off: the trainer's default)"),
 }
 
 

@@ -13,14 +13,13 @@ function; each is checked against ``plain`` on the device before it is timed):
   8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
   GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
   pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
-- ``kernel``: ``fused``, and the density pass as one Warp tile kernel (``picawarp.fused_field``:
-  the activations stay in shared memory).
-- ``mlp``: ``kernel``, and the training pass too as Warp tile kernels (forward, and backward to
-  each layer's gradient; weight gradients as one batched GEMM).
 
 Measured on an H100 in bf16 (2026-12-14; an ``aligned`` variant, padding alone, was 4% faster
 at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.14 ms a graphed
-training step at 2^18 samples, 1.72 against 2.44 ms a density pass of 1.5 x 2^18.
+training step at 2^18 samples, 1.72 against 2.44 ms a density pass of 1.5 x 2^18. The MLP as
+Warp tile kernels (cuBLASDx, activations in shared memory; variants ``kernel`` and ``mlp`` up to
+commit 951131f) lost on the same card: 5.59-5.66 ms and 8.5-12.1 ms a training step, 3.4-3.6 ms
+a density pass (docs/benchmarks.md).
 
 Prints a table and writes JSON.
 """
@@ -35,20 +34,18 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from picawarp import bridge, fused_field
+from picawarp import bridge
 from picawarp.field import FieldConfig, RadianceField, compute_precision
 from picawarp.graphs import GraphedField
 
 
 def make_variant(name: str) -> RadianceField:
     field = RadianceField(FieldConfig())
-    field.fused_layers = name in ("fused", "kernel", "mlp")
-    field.density_kernel = name in ("kernel", "mlp")
-    field.fused_mlp = name == "mlp"
+    field.fused_layers = name == "fused"
     return field
 
 
-VARIANTS = ("plain", "fused", "kernel", "mlp")
+VARIANTS = ("plain", "fused")
 
 
 def same_weights(name, device):
@@ -147,8 +144,6 @@ def main(argv=None):
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument("--density-factor", type=float, default=1.5,
                    help="the density pass runs on this many times the batch (marched / kept samples)")
-    p.add_argument("--kernel-blocks", nargs="+", default=["64x128"],
-                   help="kernel variant: POINTSxTHREADS block shapes of the density kernel to time")
     p.add_argument("--steps", type=int, default=50)
     p.add_argument("--out", default="benchmarks/results/mlp_step.json")
     args = p.parse_args(argv)
@@ -177,20 +172,15 @@ def main(argv=None):
     for n in args.batches:
         for precision in args.precisions:
             for name in args.variants:
-                blocks = args.kernel_blocks if name in ("kernel", "mlp") else [None]
-                for block in blocks:  # the kernels' block shape: every pass is timed with it
-                    label = name if block is None else f"{name} {block}"
-                    if block is not None:
-                        fused_field.BLOCK = tuple(int(v) for v in block.split("x"))
-                    rows.append({"batch": n, "precision": precision, "variant": label,
-                                 **time_variant(name, n, precision, device, args),
-                                 "max_rel_diff_vs_plain": errors[name],
-                                 "bf16_max_rel_diff_vs_plain": bf16_errors[name],
-                                 "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
-                    r = rows[-1]
-                    print(f"{n:8d} {precision:>9s} {label:>14s} {r['eager_ms']:9.2f} "
-                          f"{r['graphed_ms']:10.2f} {r['eager_ms'] / r['graphed_ms']:7.2f}x "
-                          f"{r['density_ms']:10.2f}", flush=True)
+                rows.append({"batch": n, "precision": precision, "variant": name,
+                             **time_variant(name, n, precision, device, args),
+                             "max_rel_diff_vs_plain": errors[name],
+                             "bf16_max_rel_diff_vs_plain": bf16_errors[name],
+                             "density_max_rel_diff_vs_plain_bf16": density_errors[name]})
+                r = rows[-1]
+                print(f"{n:8d} {precision:>9s} {name:>14s} {r['eager_ms']:9.2f} "
+                      f"{r['graphed_ms']:10.2f} {r['eager_ms'] / r['graphed_ms']:7.2f}x "
+                      f"{r['density_ms']:10.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "results": rows}, indent=2))

@@ -69,11 +69,9 @@ def instrument(trainer: Trainer, clock: PhaseClock):
     grid.update = lambda *a, **k: clock.timed("grid update", update, *a, **k)
     grid.march = lambda *a, **k: clock.timed("march", march, *a, **k)
 
-    def early_stop_pass(x, n_valid=None):
+    def early_stop_pass(x):
         clock.count("early-stop steps", 1)
-        if n_valid is None:
-            return clock.timed("early-stop pass", sigma_fn, x)
-        return clock.timed("early-stop pass", sigma_fn, x, n_valid=n_valid)
+        return clock.timed("early-stop pass", sigma_fn, x)
 
     sampler.sigma_fn = early_stop_pass
 
@@ -132,7 +130,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
-    field_paths.add_options(p)  # --fused-layers, --density-kernel, --fused-mlp
+    field_paths.add_options(p)  # --fused-layers
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
     p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")

@@ -129,10 +129,3 @@ def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
     if overloads is not None:
         kernel = overloads[_WARP_FLOATS[like.dtype]]
     wp.launch(kernel, dim=dim, inputs=inputs, **_where(like))
-
-
-def launch_tiled(kernel, blocks: int, block_dim: int, inputs, like: torch.Tensor) -> None:
-    """Launch a tile kernel over ``blocks`` blocks of ``block_dim`` threads, as :func:`launch`."""
-    if blocks == 0:
-        return
-    wp.launch_tiled(kernel, dim=[blocks], block_dim=block_dim, inputs=inputs, **_where(like))

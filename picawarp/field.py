@@ -24,7 +24,6 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .fused_field import fused_forward, fused_sigma
 
 
 SIGMA_BIAS_INIT = 0.5
@@ -143,13 +142,6 @@ class RadianceField(nn.Module):
     # fused GEMM + ReLU layers with padded inputs: None = on CUDA under autocast (bf16 training
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
-    # no-grad density passes as one fused Warp kernel (picawarp.fused_field; operands in
-    # autocast's bf16, else the points' type): None = on CUDA under autocast. Off (False) until
-    # measured on a GPU: verified on the CPU only.
-    density_kernel: bool | None = False
-    # training passes (sigma, rgb and their backward) as fused Warp kernels, the same way; never
-    # where the points want a gradient (stage 2). Off until measured on a GPU, as above.
-    fused_mlp: bool | None = False
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
@@ -199,26 +191,8 @@ class RadianceField(nn.Module):
             return nn.functional.softplus(raw)
         return torch.relu(raw)
 
-    def _use_fused_mlp(self, x: torch.Tensor) -> bool:
-        if x.requires_grad:  # stage 2's derivatives of sigma: torch's layers
-            return False
-        if self.fused_mlp is not None:
-            return self.fused_mlp
-        return x.is_cuda and torch.is_autocast_enabled("cuda")
-
-    def _use_density_kernel(self, x: torch.Tensor) -> bool:
-        if self.density_kernel is not None:
-            return self.density_kernel and not torch.is_grad_enabled()
-        return x.is_cuda and torch.is_autocast_enabled("cuda") and not torch.is_grad_enabled()
-
-    def sigma(self, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
-        """Density at points x (..., 3): the position branch only, never the colour head.
-
-        ``n_valid``: a device tensor holding how many rows of x (N, 3) are in use (a sample
-        buffer's count); the density kernel then skips the rest (their sigma means nothing).
-        The torch layers evaluate every row."""
-        if self._use_density_kernel(x):
-            return fused_sigma(self, x, n_valid)
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        """Density at points x (..., 3): the position branch only, never the colour head."""
         shape, multiple, fused = x.shape[:-1], _rows_multiple(x), self._fused(x)
         if multiple > 1:
             n, x = shape.numel(), _pad_rows(x.reshape(-1, 3), multiple)
@@ -236,8 +210,6 @@ class RadianceField(nn.Module):
         return self._forward(x, d)
 
     def _forward(self, x: torch.Tensor, d: torch.Tensor):
-        if self._use_fused_mlp(x):
-            return fused_forward(self, x, d)
         fused = self._fused(x)
         h = self._position_branch(x, fused)
         feature = self.feature_head(h)

@@ -8,8 +8,8 @@ replayed as one launch:
 
 - ``graphs(x, d)``: the training forward and backward (``torch.cuda.make_graphed_callables``),
   one graph per batch size and precision;
-- ``graphs.sigma(x, n_valid=None)``: a no-grad density pass (early termination, grid updates),
-  one graph per batch size, precision and use of ``n_valid``, sharing one memory pool.
+- ``graphs.sigma(x)``: a no-grad density pass (early termination, grid updates), one graph per
+  batch size and precision, sharing one memory pool.
 
 The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
 Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
@@ -63,32 +63,29 @@ class GraphedField:
         return graphed(x.contiguous(), d.contiguous())
 
     @torch.no_grad()
-    def sigma(self, x: torch.Tensor, n_valid: torch.Tensor = None) -> torch.Tensor:
-        key = (*self._key(x), n_valid is not None)
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        key = self._key(x)
         entry = self._density.get(key)
         if entry is None:
             if len(self._density) >= self.max_graphs:
-                return self.field.sigma(x, n_valid)
-            entry = self._density[key] = self._capture_density(x, n_valid)
-        graph, static_x, static_n, static_sigma = entry
+                return self.field.sigma(x)
+            entry = self._density[key] = self._capture_density(x)
+        graph, static_x, static_sigma = entry
         static_x.copy_(x)
-        if n_valid is not None:
-            static_n.copy_(n_valid.reshape(1))
         graph.replay()
         return static_sigma.clone()  # the next replay overwrites the static output
 
-    def _capture_density(self, x: torch.Tensor, n_valid: torch.Tensor = None):
+    def _capture_density(self, x: torch.Tensor):
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
         static_x = x.detach().clone()
-        static_n = None if n_valid is None else n_valid.reshape(1).clone()
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):  # warm-up (cuBLAS handles, autotuning) off the capture
             for _ in range(self.warmup):
-                self.field.sigma(static_x, static_n)
+                self.field.sigma(static_x)
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, pool=self._pool):
-            static_sigma = self.field.sigma(static_x, static_n)
-        return graph, static_x, static_n, static_sigma
+            static_sigma = self.field.sigma(static_x)
+        return graph, static_x, static_sigma

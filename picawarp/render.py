@@ -8,8 +8,6 @@ the occupied cells of an occupancy grid with early ray termination.
 
 from __future__ import annotations
 
-import functools
-import inspect
 from dataclasses import dataclass
 
 import torch
@@ -52,12 +50,6 @@ class OccupancySampler:
     min_transmittance: float = 1e-4
     last_counts: torch.Tensor = None
 
-    @property
-    def takes_count(self) -> bool:
-        """Whether sigma_fn takes ``n_valid`` (the field's and its graphs' do; see field.sigma).
-        Asked of a bound method's function: a cache of the method would keep its field alive."""
-        return _takes_count(getattr(self.sigma_fn, "__func__", self.sigma_fn))
-
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
@@ -65,24 +57,12 @@ class OccupancySampler:
         samples = marched
         if early_stop:
             with torch.no_grad():
-                if self.takes_count:  # the density kernel skips the buffer's unused capacity
-                    sigma = self.sigma_fn(marched.positions, n_valid=marched.offsets[-1:])
-                else:
-                    sigma = self.sigma_fn(marched.positions)
+                sigma = self.sigma_fn(marched.positions)
             samples = ops.early_stop(marched, sigma, self.min_transmittance,
                                      capacity=None if budget is None else budget.kept)
         if budget is not None:
             self.last_counts = _complete_ray_counts(marched, samples)
         return samples
-
-
-@functools.lru_cache(maxsize=64)
-def _takes_count(function) -> bool:
-    """Read once per function: inspecting a signature every training step is host time."""
-    try:
-        return "n_valid" in inspect.signature(function).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tensor:

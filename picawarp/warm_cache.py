@@ -20,12 +20,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     names = [m.name for m in pkgutil.iter_modules(kernels.__path__) if not m.name.startswith("_")]
     for name in names:
-        module = importlib.import_module(f"{kernels.__name__}.{name}")
-        if hasattr(module, "default_kernels"):  # kernels made per shape: the default shape's
-            for kernel in module.default_kernels():
-                wp.load_module(kernel.module, device=device)
-        else:
-            wp.load_module(module, device=device)
+        wp.load_module(importlib.import_module(f"{kernels.__name__}.{name}"), device=device)
     print(f"warp kernels ready on {device}: {', '.join(names)} ({time.perf_counter() - t0:.1f} s)")
 
 

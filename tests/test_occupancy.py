@@ -287,28 +287,3 @@ def test_planner_buckets_give_few_distinct_buffer_sizes():
     assert [p._round(n) for n in (1, 8192, 8193, 300_000, 410_112)] == [8192, 8192, 16384, 327_680, 458_752]
     sizes = {p._round(n) for n in range(8192, 1 << 22, 997)}
     assert len(sizes) <= 4 * 10 and all(p._round(n) >= n for n in range(1, 1 << 20, 1009))
-
-
-def test_the_density_pass_is_told_how_many_marched_samples_are_in_use(rng):
-    """A sigma_fn that takes n_valid (the field's, its graphs') gets the marched buffer's count,
-    so the density kernel can skip the unused capacity; one that does not is called as before."""
-    from picawarp.render import OccupancySampler, SampleBudget
-
-    grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
-    grid.update(_ball_field, step=0, generator=rng)
-    o = torch.randn(100, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
-    d = torch.nn.functional.normalize(torch.randn(100, 3, generator=rng) * 0.4 - o, dim=-1)
-    rays = ops.Rays(o, d, torch.full((100,), 1.5), torch.full((100,), 4.5), torch.ones(100, dtype=torch.bool))
-    marched = grid.march(rays, seed=3)
-    budget = SampleBudget(marched=int(marched.count) + 500, kept=int(marched.count))
-    seen = []
-
-    def counting_sigma(x, n_valid=None):
-        seen.append((x.shape[0], n_valid))
-        return _ball_field(x)
-
-    plain = OccupancySampler(grid, _ball_field, 1e-3)(rays, 3, True, budget)
-    counted = OccupancySampler(grid, counting_sigma, 1e-3)(rays, 3, True, budget)
-    (rows, n_valid), = seen
-    assert rows == budget.marched and n_valid.tolist() == [int(marched.count)]
-    torch.testing.assert_close(counted.t, plain.t, rtol=0, atol=0)
