@@ -13,7 +13,6 @@ convergence (relative displacement <= 1e-3). Kernels are compiled before any tim
 
 from __future__ import annotations
 
-import argparse
 import json
 import platform
 import sys

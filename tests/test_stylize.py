@@ -1,7 +1,6 @@
 """The deformation stylization: identity at D = 0, ARAP and nearest rotation, a sphere gets cubic."""
 
 import numpy as np
-import pytest
 import torch
 
 from picawarp import geometry, metrics, stylize
