@@ -13,6 +13,9 @@ function; each is checked against ``plain`` on the device before it is timed):
   8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
   GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
   pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
+- ``compiled``, ``compiled-plain``: ``fused`` or ``plain`` with the field's ``forward`` and
+  ``sigma`` under ``torch.compile`` (Inductor fuses the encoding's and the layers' elementwise
+  work; its compilation happens in the checks, before any timing).
 
 Measured on an H100 in bf16 (2026-12-14; an ``aligned`` variant, padding alone, was 4% faster
 at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.14 ms a graphed
@@ -41,11 +44,14 @@ from picawarp.graphs import GraphedField
 
 def make_variant(name: str) -> RadianceField:
     field = RadianceField(FieldConfig())
-    field.fused_layers = name == "fused"
+    field.fused_layers = name in ("fused", "compiled")
+    if name.startswith("compiled"):
+        field.forward = torch.compile(field.forward)
+        field.sigma = torch.compile(field.sigma)
     return field
 
 
-VARIANTS = ("plain", "fused")
+VARIANTS = ("plain", "fused", "compiled", "compiled-plain")
 
 
 def same_weights(name, device):
