@@ -15,11 +15,8 @@ size it; the rays cut off are left out of the loss).
 
 Early ray termination keeps, per ray, the samples in front of the point where transmittance
 T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold (the rest contribute less than
-it), and of those only the ones of positive density: a sample with sigma_i = 0 has
-alpha_i = 1 - exp(-sigma_i delta_i) = 0, so it changes neither the colour nor any other
-sample's T, and through a ReLU density it gets no gradient (dropping it is exact).
-``early_stop_counts`` counts each ray's prefix and its kept samples, ``compact_kept`` packs
-them into a buffer of fixed capacity (as the index of each kept sample in the marched buffer).
+it): ``early_stop_counts`` counts that prefix of each ray, ``compact_prefix`` packs the prefixes
+into a buffer of fixed capacity (as the index of each kept sample in the marched buffer).
 """
 
 from typing import Any
@@ -102,26 +99,20 @@ def early_stop_counts(
     delta: wp.array(dtype=Any),
     offsets: wp.array(dtype=wp.int32),
     min_transmittance: float,
-    scanned: wp.array(dtype=wp.int32),  # out (R,)
     kept: wp.array(dtype=wp.int32),  # out (R,)
 ):
-    """scanned[r] = #{i of ray r : T_i >= min_transmittance}, T_i = exp(-sum_{j<i} sigma_j delta_j)
-    (T only falls along a ray, so these are its first scanned[r] samples);
-    kept[r] = #{i among them : sigma_i > 0}."""
+    """kept[r] = #{i of ray r : T_i >= min_transmittance}, T_i = exp(-sum_{j<i} sigma_j delta_j);
+    T only falls along a ray, so these are its first kept[r] samples."""
     r = wp.tid()
     optical_depth = sigma.dtype(0.0)
     limit = -wp.log(sigma.dtype(min_transmittance))  # T_i < thr  <=>  sum_{j<i} sigma_j delta_j > -ln thr
     n = int(0)
-    k = int(0)
     for i in range(offsets[r], offsets[r + 1]):
         if optical_depth > limit:
             break
         n += 1
-        if sigma[i] > sigma.dtype(0.0):
-            k += 1
         optical_depth += sigma[i] * delta[i]
-    scanned[r] = n
-    kept[r] = k
+    kept[r] = n
 
 
 overload_floats(
@@ -131,40 +122,21 @@ overload_floats(
         "delta": wp.array(dtype=T),
         "offsets": wp.array(dtype=wp.int32),
         "min_transmittance": float,
-        "scanned": wp.array(dtype=wp.int32),
         "kept": wp.array(dtype=wp.int32),
     },
 )
 
 
 @wp.kernel
-def compact_kept(
-    sigma: wp.array(dtype=Any),
+def compact_prefix(
     offsets: wp.array(dtype=wp.int32),  # (R + 1,) of the source buffer
-    scanned: wp.array(dtype=wp.int32),  # (R,) from early_stop_counts
-    new_offsets: wp.array(dtype=wp.int32),  # (R + 1,) prefix sum of the kept counts
+    kept: wp.array(dtype=wp.int32),  # (R,) each ray keeps its first kept[r] samples
+    new_offsets: wp.array(dtype=wp.int32),  # (R + 1,) prefix sum of kept
     capacity: int,
-    source: wp.array(dtype=wp.int32),  # out (capacity,): the source index of each kept sample
+    source: wp.array(dtype=wp.int32),  # out (capacity,): source[new_offsets[r] + k] = offsets[r] + k
 ):
-    """Ray r's kept samples, the ones of sigma_i > 0 among its first scanned[r], in order from
-    new_offsets[r] (those at or past ``capacity`` are not written)."""
     r = wp.tid()
-    j = new_offsets[r]
-    for i in range(offsets[r], offsets[r] + scanned[r]):
-        if sigma[i] > sigma.dtype(0.0):
-            if j < capacity:
-                source[j] = i
-            j += 1
-
-
-overload_floats(
-    compact_kept,
-    lambda T: {
-        "sigma": wp.array(dtype=T),
-        "offsets": wp.array(dtype=wp.int32),
-        "scanned": wp.array(dtype=wp.int32),
-        "new_offsets": wp.array(dtype=wp.int32),
-        "capacity": int,
-        "source": wp.array(dtype=wp.int32),
-    },
-)
+    for k in range(kept[r]):
+        j = new_offsets[r] + k
+        if j < capacity:
+            source[j] = offsets[r] + k

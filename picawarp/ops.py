@@ -153,9 +153,7 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
 def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float = 1e-4,
                capacity: int = None) -> Samples:
     """The samples of each ray in front of where its transmittance falls below
-    ``min_transmittance`` (``sigma``: the density at every sample), less those of zero density,
-    packed again. Dropping sigma_i = 0 is exact: alpha_i = 0 changes no colour and no other
-    sample's transmittance, and a ReLU density passes no gradient there.
+    ``min_transmittance`` (``sigma``: the density at every sample), packed again.
 
     ``capacity``: as in :func:`march_rays` (None: exactly the kept samples, one host sync).
     A ray is complete if all its marched samples were there or it stopped before they ran out,
@@ -163,22 +161,20 @@ def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float =
     """
     offsets = samples.offsets
     n_rays = offsets.shape[0] - 1
-    scanned = torch.empty(n_rays, dtype=torch.int32, device=sigma.device)
     kept = torch.empty(n_rays, dtype=torch.int32, device=sigma.device)
     bridge.launch(occupancy_kernels.early_stop_counts, n_rays,
                   [view(sigma), view(samples.delta.to(sigma.dtype)), view(offsets),
-                   float(min_transmittance), view(scanned), view(kept)], sigma)
+                   float(min_transmittance), view(kept)], sigma)
     new_offsets = offsets_from_counts(kept)
     capacity = int(new_offsets[-1]) if capacity is None else int(capacity)
     source = torch.zeros(capacity, dtype=torch.int32, device=sigma.device)
     if capacity and samples.t.shape[0]:
-        bridge.launch(occupancy_kernels.compact_kept, n_rays,
-                      [view(sigma), view(offsets), view(scanned), view(new_offsets), capacity,
-                       view(source)], sigma)
+        bridge.launch(occupancy_kernels.compact_prefix, n_rays,
+                      [view(offsets), view(kept), view(new_offsets), capacity, view(source)], sigma)
     if samples.t.shape[0] == 0:  # nothing marched: the padding gathers one zero sample
         samples = _padded(samples, 1)
     src = source.long()
-    stopped = scanned < offsets[1:] - offsets[:-1]  # stopped before its marched samples ran out
+    stopped = kept < offsets[1:] - offsets[:-1]  # stopped before its marched samples ran out
     marched_all = torch.ones_like(stopped) if samples.complete is None else samples.complete | stopped
     return Samples(samples.t[src], samples.delta[src], samples.positions[src],
                    samples.directions[src], new_offsets.clamp(max=capacity), samples.ray_ids[src],

@@ -84,35 +84,22 @@ def packed_samples(gen, counts, dtype=torch.float64):
     return ops.Samples(t, delta, positions, directions, offsets, ray_ids)
 
 
-def transmittance_prefix(samples, sigma, thr):
+def brute_force_early_stop(samples, sigma, thr):
     """Boolean mask: T_i = exp(-sum_{j<i} sigma_j delta_j) >= thr, ray by ray."""
-    prefix = torch.zeros(sigma.shape[0], dtype=torch.bool)
+    keep = torch.zeros(sigma.shape[0], dtype=torch.bool)
     for r in range(samples.offsets.shape[0] - 1):
         a, b = int(samples.offsets[r]), int(samples.offsets[r + 1])
         tau = sigma[a:b] * samples.delta[a:b]
-        prefix[a:b] = torch.exp(-(torch.cumsum(tau, 0) - tau)) >= thr
-    return prefix
+        keep[a:b] = torch.exp(-(torch.cumsum(tau, 0) - tau)) >= thr
+    return keep
 
 
-def brute_force_early_stop(samples, sigma, thr):
-    """Boolean mask of the kept samples: in the transmittance prefix, of positive density."""
-    return transmittance_prefix(samples, sigma, thr) & (sigma > 0)
-
-
-def relu_density(rng, n):
-    """sigma = relu(raw) for raw ~ U[-20, 40): a third of the samples have zero density."""
-    raw = torch.rand(n, generator=rng, dtype=torch.float64) * 60 - 20
-    return raw, torch.relu(raw)
-
-
-def test_early_stop_keeps_samples_of_density_until_transmittance_drops(rng):
+def test_early_stop_keeps_samples_until_transmittance_drops(rng):
     counts = [5, 0, 30, 12, 1, 40]
     s = packed_samples(rng, counts)
-    _, sigma = relu_density(rng, s.t.shape[0])
+    sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 40
     keep = brute_force_early_stop(s, sigma, 1e-3)
-    # a real test: some rays stop, some samples stay, and zero-density ones in front are dropped
-    assert not keep.all() and keep.any()
-    assert (transmittance_prefix(s, sigma, 1e-3) & (sigma == 0)).any()
+    assert not keep.all() and keep.any()  # a real test: some rays stop, some samples stay
     out = ops.early_stop(s, sigma, 1e-3)
     for name in ("t", "delta", "positions", "directions", "ray_ids"):
         assert torch.equal(getattr(out, name), getattr(s, name)[keep]), name
@@ -124,7 +111,7 @@ def test_early_stop_keeps_samples_of_density_until_transmittance_drops(rng):
 def test_early_stop_into_a_fixed_buffer_keeps_the_rays_that_fit(rng):
     counts = [5, 0, 30, 12, 1, 40]
     s = packed_samples(rng, counts)
-    _, sigma = relu_density(rng, s.t.shape[0])
+    sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 40
     exact = ops.early_stop(s, sigma, 1e-3)
     capacity = int(exact.offsets[3]) + 2  # rays 0..2 fit, ray 3 is cut, the rest are dropped
     out = ops.early_stop(s, sigma, 1e-3, capacity=capacity)
@@ -144,39 +131,6 @@ def test_early_stop_after_a_cut_march_completes_only_rays_that_stopped(rng):
         sigma = torch.full((40,), density, dtype=torch.float64)
         out = ops.early_stop(s, sigma, 1e-3)
         assert out.complete.tolist() == [True, expected]
-
-
-def test_dropping_zero_density_changes_no_colour_and_no_gradient(rng):
-    """Compositing the kept samples gives the colour, opacity and depth of compositing the whole
-    transmittance prefix, and the same gradients at the raw density (through the ReLU) and rgb."""
-    counts = [5, 0, 30, 12, 1, 40]
-    s = packed_samples(rng, counts)
-    raw, sigma = relu_density(rng, s.t.shape[0])
-    rgb = torch.rand(s.t.shape[0], 3, generator=rng, dtype=torch.float64)
-    background = torch.rand(3, generator=rng, dtype=torch.float64)
-    prefix = transmittance_prefix(s, sigma, 1e-3)
-    kept = ops.early_stop(s, sigma, 1e-3)
-    index = torch.arange(s.t.shape[0])
-    source = index[prefix & (sigma > 0)]  # packed ray by ray, so a mask keeps the order
-    assert torch.equal(kept.t, s.t[source])
-    full_counts = torch.bincount(s.ray_ids[prefix].long(), minlength=len(counts)).to(torch.int32)
-    weights = torch.rand(len(counts), 3, generator=rng, dtype=torch.float64)
-
-    def loss(idx, offsets):
-        raw_in, rgb_in = raw.clone().requires_grad_(), rgb.clone().requires_grad_()
-        out = ops.composite(torch.relu(raw_in[idx]), rgb_in[idx], s.t[idx], s.delta[idx], offsets,
-                            background)
-        value = (weights * out.color).sum() + out.opacity.sum() + out.depth.sum()
-        value.backward()
-        return out, raw_in.grad, rgb_in.grad
-
-    whole, raw_grad, rgb_grad = loss(index[prefix], ops.offsets_from_counts(full_counts))
-    part, raw_grad_kept, rgb_grad_kept = loss(source, kept.offsets)
-    for name in ("color", "opacity", "depth"):
-        torch.testing.assert_close(getattr(part, name), getattr(whole, name), rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(raw_grad_kept, raw_grad, rtol=1e-12, atol=1e-12)
-    torch.testing.assert_close(rgb_grad_kept, rgb_grad, rtol=1e-12, atol=1e-12)
-    assert raw_grad.abs().sum() > 0 and (prefix & (sigma == 0)).any()
 
 
 def test_marching_into_a_fixed_buffer_writes_its_prefix(rng):
