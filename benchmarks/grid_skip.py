@@ -15,14 +15,17 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from picawarp import bridge, pica
-from picawarp.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.trainer import field_from_state, load_checkpoint
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+
+from picawarp import bridge, pica  # noqa: E402
+from picawarp.occupancy import OccupancyConfig, OccupancyGrid  # noqa: E402
+from picawarp.trainer import field_from_state, load_checkpoint  # noqa: E402
 
 
 def occupancy_of(state: dict, box, device) -> OccupancyGrid:

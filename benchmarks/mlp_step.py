@@ -31,15 +31,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
-from picawarp import bridge
-from picawarp.field import FieldConfig, RadianceField, compute_precision
-from picawarp.graphs import GraphedField
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+
+from picawarp import bridge  # noqa: E402
+from picawarp.field import FieldConfig, RadianceField, compute_precision  # noqa: E402
+from picawarp.graphs import GraphedField  # noqa: E402
 
 
 def make_variant(name: str) -> RadianceField:

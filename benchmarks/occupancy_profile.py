@@ -19,14 +19,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
 import torch
 
-from picawarp import bridge, config, render, scenes
-from picawarp.train import load_views, scene_box
-from picawarp.trainer import Trainer
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+
+from picawarp import bridge, config, render, scenes  # noqa: E402
+from picawarp.train import load_views, scene_box  # noqa: E402
+from picawarp.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
 

@@ -24,9 +24,11 @@ from pathlib import Path
 
 import torch
 
-from picawarp import bridge, config, render, scenes, torch_reference
-from picawarp.train import load_views, scene_box
-from picawarp.trainer import Trainer, psnr_from_mse
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+
+from picawarp import bridge, config, render, scenes, torch_reference  # noqa: E402
+from picawarp.train import load_views, scene_box  # noqa: E402
+from picawarp.trainer import Trainer, psnr_from_mse  # noqa: E402
 
 import field_paths  # beside this script
 
