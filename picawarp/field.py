@@ -25,7 +25,6 @@ import torch
 from torch import nn
 
 
-
 SIGMA_BIAS_INIT = 0.5
 
 
