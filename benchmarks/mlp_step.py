@@ -162,7 +162,7 @@ def main(argv=None):
     bridge.init_warp()
     errors, density_errors, bf16_errors = {}, {}, {}
     for name in args.variants:
-        # checked at the precisions timed (an fp32 check compiles the kernels' fp32 instances)
+        # checked at the precisions timed (each check of a compiled variant compiles it again)
         errors[name] = check_training(name, device) if "fp32" in args.precisions else None
         density_errors[name] = check_density(name, device)
         bf16_errors[name] = (check_training(name, device, "bf16", 65536)

@@ -93,18 +93,19 @@ def device_time_us(event) -> float:
     return getattr(event, "device_time_total", None) or getattr(event, "cuda_time_total", 0.0)
 
 
-def trace(trainer: Trainer, steps: int, device, top: int = 25, trace_out: str = None) -> dict:
+def trace(trainer: Trainer, steps: int, clock: PhaseClock, top: int = 25, trace_out: str = None) -> dict:
     """``steps`` unsynced training steps under torch.profiler: wall ms a step, and the device's
     ms a step in each kernel (summed over launches), most expensive first."""
     from torch.profiler import ProfilerActivity, profile
 
-    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
-    torch.cuda.synchronize() if device.type == "cuda" else None
+    cuda = clock.device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    clock.sync()
     with profile(activities=activities) as prof:
         t0 = time.perf_counter()
         for _ in range(steps):
             trainer.train_step()
-        torch.cuda.synchronize() if device.type == "cuda" else None
+        clock.sync()
         wall = (time.perf_counter() - t0) / steps * 1e3
     kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
     kernels.sort(key=device_time_us, reverse=True)
@@ -177,7 +178,7 @@ def main(argv=None):
             clock.reset()
             t_window = time.perf_counter()
     undo()
-    traced = trace(trainer, args.trace_steps, device, trace_out=args.trace_out) if args.trace_steps else None
+    traced = trace(trainer, args.trace_steps, clock, trace_out=args.trace_out) if args.trace_steps else None
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

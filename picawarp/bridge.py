@@ -112,14 +112,6 @@ def torch_stream(tensor: torch.Tensor):
 _WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}
 
 
-def _where(like: torch.Tensor) -> dict:
-    """Warp's device and stream for a launch on ``like``'s device: torch's current stream there."""
-    if like.device.type == "cuda":
-        stream = _warp_stream(like)
-        return {"device": stream.device, "stream": stream}
-    return {"device": "cpu"}
-
-
 def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
     """Launch ``kernel`` over ``dim`` threads on the device (and stream) of ``like``; a kernel
     declared for float32 and float64 (``kernels._generic``) runs in the float type of ``like``."""
@@ -128,4 +120,8 @@ def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
     overloads = getattr(kernel, "float_overloads", None)
     if overloads is not None:
         kernel = overloads[_WARP_FLOATS[like.dtype]]
-    wp.launch(kernel, dim=dim, inputs=inputs, **_where(like))
+    if like.device.type == "cuda":
+        stream = _warp_stream(like)
+        wp.launch(kernel, dim=dim, inputs=inputs, device=stream.device, stream=stream)
+    else:
+        wp.launch(kernel, dim=dim, inputs=inputs, device="cpu")

@@ -182,10 +182,7 @@ class RadianceField(nn.Module):
         return h
 
     def _density(self, h: torch.Tensor) -> torch.Tensor:
-        return self.activate_density(self.sigma_head(h).squeeze(-1))
-
-    def activate_density(self, raw: torch.Tensor) -> torch.Tensor:
-        """sigma from the sigma head's output."""
+        raw = self.sigma_head(h).squeeze(-1)
         if self.config.density_activation == "softplus":
             return nn.functional.softplus(raw)
         return torch.relu(raw)

@@ -20,7 +20,8 @@ def main(argv=None):
     t0 = time.perf_counter()
     names = [m.name for m in pkgutil.iter_modules(kernels.__path__) if not m.name.startswith("_")]
     for name in names:
-        wp.load_module(importlib.import_module(f"{kernels.__name__}.{name}"), device=device)
+        module = importlib.import_module(f"{kernels.__name__}.{name}")
+        wp.load_module(module, device=device)
     print(f"warp kernels ready on {device}: {', '.join(names)} ({time.perf_counter() - t0:.1f} s)")
 
 
