@@ -58,11 +58,18 @@ class OccupancyGrid:
             return torch.arange(self.n_cells, device=self.device)
         n = self.n_cells // 4
         uniform = torch.randint(0, self.n_cells, (n,), device=self.device, generator=generator)
-        occupied = torch.nonzero(self.occupied, as_tuple=False).flatten()
-        if occupied.numel() == 0:
-            return uniform
-        pick = torch.randint(0, occupied.numel(), (n,), device=self.device, generator=generator)
-        return torch.cat([uniform, occupied[pick]])
+        return torch.cat([uniform, self._random_occupied(n, uniform, generator)])
+
+    def _random_occupied(self, n: int, fallback: torch.Tensor, generator=None) -> torch.Tensor:
+        """n occupied cells drawn uniformly with replacement (``fallback`` where none is),
+        without a host sync: the k-th occupied cell, k uniform in [0, #occupied), is the first
+        cell whose running count of occupied cells exceeds k."""
+        running = torch.cumsum(self.occupied, 0, dtype=torch.int64)
+        total = running[-1]
+        k = (torch.rand(n, device=self.device, generator=generator) * total).long()
+        k = torch.minimum(k, (total - 1).clamp(min=0))  # rand can round up to 1.0 in float32
+        picked = torch.searchsorted(running, k, right=True)
+        return torch.where(total > 0, picked, fallback)
 
     @torch.no_grad()
     def update(self, sigma_fn, step: int, generator=None) -> None:

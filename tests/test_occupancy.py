@@ -187,6 +187,25 @@ def test_after_warmup_a_quarter_random_and_a_quarter_occupied_cells_are_updated(
     assert torch.all(cells[grid.n_cells // 4:] < 10)
 
 
+def test_the_occupied_quarter_is_drawn_uniformly_from_the_occupied_cells(rng):
+    """Every occupied cell, scattered anywhere in the grid, is drawn about equally often; never
+    an empty one; with no occupied cell the draw falls back to the uniform quarter."""
+    grid = _grid(16)
+    grid.occupied[:] = 0
+    occupied = torch.randperm(grid.n_cells, generator=rng)[:37]
+    grid.occupied[occupied] = 1
+    n = 200_000
+    fallback = torch.zeros(n, dtype=torch.long)
+    picked = grid._random_occupied(n, fallback, rng)
+    assert set(picked.unique().tolist()) == set(occupied.tolist())
+    counts = torch.bincount(picked, minlength=grid.n_cells)[occupied].double()
+    expected = n / 37
+    chi2 = float(((counts - expected) ** 2 / expected).sum())
+    assert chi2 < 80, chi2  # 36 degrees of freedom: p < 1e-4 for a fair draw
+    grid.occupied[:] = 0
+    assert torch.equal(grid._random_occupied(n, fallback, rng), fallback)
+
+
 def _ball_field(x, d=None):
     """Density 30 inside a ball of radius 0.4, colour from the position (an analytic field)."""
     sigma = 30.0 * (x.norm(dim=-1) < 0.4).to(x.dtype)
