@@ -160,13 +160,20 @@ def main(argv=None):
         p.error("needs a CUDA device (CUDA graphs)")
     device = torch.device("cuda")
     bridge.init_warp()
-    errors, density_errors, bf16_errors = {}, {}, {}
+    errors, density_errors, bf16_errors, failed = {}, {}, {}, {}
     for name in args.variants:
         # checked at the precisions timed (each check of a compiled variant compiles it again)
-        errors[name] = check_training(name, device) if "fp32" in args.precisions else None
-        density_errors[name] = check_density(name, device)
-        bf16_errors[name] = (check_training(name, device, "bf16", 65536)
-                             if "bf16" in args.precisions else None)
+        try:
+            errors[name] = check_training(name, device) if "fp32" in args.precisions else None
+            density_errors[name] = check_density(name, device)
+            bf16_errors[name] = (check_training(name, device, "bf16", 65536)
+                                 if "bf16" in args.precisions else None)
+        except Exception as e:  # torch.compile without a working Triton or C compiler
+            if not name.startswith("compiled"):
+                raise
+            failed[name] = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            print(f"{name}: could not be built here, not timed ({failed[name]})", flush=True)
+            continue
         print(f"{name}: max relative difference from plain {errors[name]} (fp32), "
               f"{bf16_errors[name]} (bf16 training pass), "
               f"density pass {density_errors[name]:.1e} (bf16)", flush=True)
@@ -175,12 +182,13 @@ def main(argv=None):
         if density_errors[name] > 3e-2 or (bf16_errors[name] or 0) > 5e-2:
             print(f"warning: {name}'s bf16 passes differ from plain's more than autocast's "
                   f"rounding would explain (3e-2 density, 5e-2 training); timed anyway", flush=True)
+    variants = [name for name in args.variants if name not in failed]
     rows = []
     print(f"{'batch':>8s} {'precision':>9s} {'variant':>14s} {'eager ms':>9s} {'graphed ms':>10s} "
           f"{'speedup':>8s} {'density ms':>10s}")
     for n in args.batches:
         for precision in args.precisions:
-            for name in args.variants:
+            for name in variants:
                 rows.append({"batch": n, "precision": precision, "variant": name,
                              **time_variant(name, n, precision, device, args),
                              "max_rel_diff_vs_plain": errors[name],
@@ -192,7 +200,8 @@ def main(argv=None):
                       f"{r['density_ms']:10.2f}", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "results": rows}, indent=2))
+    out.write_text(json.dumps({"device": torch.cuda.get_device_name(device), "torch": torch.__version__,
+                               "results": rows, "not_built": failed}, indent=2))
     print(f"wrote {out}")
 
 

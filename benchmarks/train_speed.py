@@ -79,7 +79,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              device=device.type, max_seconds=budget,
                              march_steps=args.march_steps, occ_res=args.occ_res,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
-                             adam_beta2=args.adam_beta2,
+                             adam_beta2=args.adam_beta2, early_stop=args.early_stop,
                              cuda_graphs=args.cuda_graphs, precision=precision, **extra)
     trainer = cls(cfg, train_views, box, device)
     field_paths.apply(trainer.field, args, plain=name == "torch")  # the seed's plain layers
@@ -181,6 +181,8 @@ def main(argv=None):
     p.add_argument("--adam-beta2", type=float, default=config.TrainConfig.adam_beta2)
     p.add_argument("--cuda-graphs", type=int, default=1, choices=[0, 1],
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
+    p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
+                   help="occupancy: transmittance below which a ray stops")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")
