@@ -139,7 +139,11 @@ def time_to_psnr(name, trainer, args, device, test_views, budget):
         p = mean_test_psnr(trainer, test_views, args.eval_views)
         curve.append([round(trained, 2), trainer.step, round(p, 3)])
         reached = trained if p >= args.psnr else None
-    return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None}
+    end = next((c for c in curve if c[0] == round(reached, 2)), curve[-1]) if reached else None
+    return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None,
+            "steps_to_psnr": end[1] if end else None,
+            # the run's own pace (host-timed, synced before each evaluation), not time_steps'
+            "ms_per_step_in_run": 1e3 * trained / max(trainer.step, 1)}
 
 
 def write_results(args, device, device_name, rows) -> None:
@@ -224,7 +228,8 @@ def main(argv=None):
     base = next((r for r in rows if r["pipeline"].startswith("torch")), rows[0])
     print(f"\n{'pipeline':16s} {'ms/step':>9s} {'rays/s':>11s} {'samples/s':>12s} "
           f"{'vs ' + base['pipeline']:>11s}"
-          + (f" {'s to ' + str(args.psnr) + ' dB':>12s}" if args.psnr else ""))
+          + (f" {'s to ' + str(args.psnr) + ' dB':>12s} {'steps':>8s} {'ms/step in run':>8s}"
+             if args.psnr else ""))
     for r in rows:
         r["speedup_vs_torch"] = base["ms_per_step"] / r["ms_per_step"]  # vs the first if no torch
         line = (f"{r['pipeline']:16s} {r['ms_per_step']:9.1f} {r['rays_per_s']:11,.0f} "
@@ -232,6 +237,7 @@ def main(argv=None):
         if args.psnr:
             s = r["seconds_to_psnr"]
             line += f" {('%.1f' % s) if s is not None else 'not reached':>12s}"
+            line += f" {r['steps_to_psnr'] or '':>8} {r['ms_per_step_in_run']:8.2f}"
         print(line)
     write_results(args, device, name, rows)
 
