@@ -223,6 +223,9 @@ def main(argv=None):
             budget = budget_of(args, i)
             trainer = make_trainer(pipe, args, device, train_views, box, budget)
             row.update(budget_s=budget, **time_to_psnr(pipe, trainer, args, device, test_views, budget))
+            graphs = trainer.training_field
+            if hasattr(graphs, "captured"):  # CUDA graphs captured in the run (each costs a few steps)
+                row["cuda_graphs_captured"] = graphs.captured()
         rows.append(row)
         write_results(args, device, name, rows)  # after each pipeline: a cut-off run keeps its part
     base = next((r for r in rows if r["pipeline"].startswith("torch")), rows[0])

@@ -62,6 +62,10 @@ class GraphedField:
             self._training[key] = graphed
         return graphed(x.contiguous(), d.contiguous())
 
+    def captured(self) -> dict:
+        """How many graphs have been captured so far, of each kind."""
+        return {"training": len(self._training), "density": len(self._density)}
+
     @torch.no_grad()
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         key = self._key(x)

@@ -44,4 +44,4 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision):
                 p.add_(0.01 * torch.randn_like(p))
         with compute_precision(device, precision):
             torch.testing.assert_close(graphed.sigma(x), field.sigma(x), **tol)
-    assert len(graphed._training) == 1 and len(graphed._density) == 1
+    assert graphed.captured() == {"training": 1, "density": 1}  # one shape: one graph of each
