@@ -1,0 +1,110 @@
+"""Steps to a test PSNR in a chosen training regime, on any device: how much a change to the
+sampler or the schedule costs or saves in *steps*, apart from what a step costs.
+
+    python benchmarks/steps_to_psnr.py --data DATA                     # the GPU's regime, on the CPU
+    python benchmarks/steps_to_psnr.py --data DATA --march-steps 256
+
+The defaults are the trainer's CUDA defaults (2^18 samples a batch, a 128^3 grid, lr 6e-3, bf16)
+with the schedule of a 15 s budget at the GPU's ~9.5 ms a step (``--iters 1580``), so a CPU run
+counts the steps a GPU run would take: on the bunny at 400x400 it reached 30 dB after about 480
+steps where an H100 took 410 and 476 (seeds 0 and 1; docs/benchmarks.md). A CPU step in this
+regime takes 1.5-4 s, so a run to 30 dB takes about half an hour.
+
+Every ``--every`` steps it renders a fixed random set of ``--pixels`` test pixels (drawn once from
+5 test views) and reports their PSNR, the rays of the batch and the planner's buffers. Stops at
+``--psnr`` or ``--max-steps``. Prints a table and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+
+from picawarp import bridge, config, ops, render  # noqa: E402
+from picawarp.train import load_views, scene_box  # noqa: E402
+from picawarp.trainer import Trainer, psnr_from_mse  # noqa: E402
+
+
+def test_pixels(test, box, n_pixels: int, seed: int = 123, n_views: int = 5):
+    """``n_pixels`` random pixels of ``n_views`` evenly spaced test views: their rays and colours."""
+    g = torch.Generator().manual_seed(seed)
+    views = torch.arange(0, len(test), max(1, len(test) // n_views))[:n_views]
+    h, w = test.height, test.width
+    flat = torch.randint(0, len(views) * h * w, (n_pixels,), generator=g).to(test.images.device)
+    cam = views.to(flat.device)[flat // (h * w)]
+    row, col = (flat % (h * w)) // w, flat % w
+    pixels = torch.stack([col.float(), row.float()], -1) + 0.5
+    rays = ops.camera_rays(test.c2w, test.intrinsics, cam.to(torch.int32), pixels, box)
+    return rays, test.images[cam, row, col]
+
+
+@torch.no_grad()
+def pixel_psnr(trainer: Trainer, rays: ops.Rays, target: torch.Tensor, chunk: int = 4096) -> float:
+    colors = []
+    for s in range(0, len(rays), chunk):
+        part = ops.Rays(*(getattr(rays, f)[s:s + chunk] for f in ("origins", "dirs", "near", "far", "hit")))
+        colors.append(render.render_rays(trainer.field, part, trainer.render_sampler,
+                                         trainer.background, jitter=False).color)
+    return psnr_from_mse(((torch.cat(colors) - target) ** 2).mean().item())
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--data", required=True, help="a NeRF-synthetic folder (e.g. make_dataset at 400x400)")
+    p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    p.add_argument("--batch-samples", type=int, default=1 << 18)
+    p.add_argument("--occ-res", type=int, default=128)
+    p.add_argument("--lr", type=float, default=6e-3)
+    p.add_argument("--iters", type=int, default=1580, help="schedule length in steps")
+    p.add_argument("--march-steps", type=int, default=0, help="0: the trainer's default")
+    p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop)
+    p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
+    p.add_argument("--psnr", type=float, default=30.0)
+    p.add_argument("--max-steps", type=int, default=700)
+    p.add_argument("--every", type=int, default=50)
+    p.add_argument("--pixels", type=int, default=16384)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="benchmarks/results/steps_to_psnr.json")
+    args = p.parse_args(argv)
+    bridge.init_warp()
+    device = torch.device(args.device)
+    cfg = config.TrainConfig(sampler="occupancy", batch_samples=args.batch_samples,
+                             occ_res=args.occ_res, lr=args.lr, iters=args.iters,
+                             march_steps=args.march_steps, early_stop=args.early_stop,
+                             precision=args.precision, device=device.type, seed=args.seed)
+    train, split = load_views(Path(args.data), "train", cfg, device)
+    test, _ = load_views(Path(args.data), "test", cfg, device)
+    trainer = Trainer(cfg, train, scene_box(cfg, split), device)
+    rays, target = test_pixels(test, trainer.box, args.pixels)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    rows, reached, t0 = [], None, time.perf_counter()
+    print(f"{'step':>6s} {'PSNR':>7s} {'rays':>7s} {'marched buffer':>14s} {'early stop':>10s} {'s':>7s}")
+    while trainer.step < args.max_steps and reached is None:
+        trainer.train_step()
+        if trainer.step % args.every == 0:
+            planner = trainer.planner
+            row = {"step": trainer.step, "psnr": round(pixel_psnr(trainer, rays, target), 3),
+                   "rays": planner.n_rays, "marched_buffer": planner.marched,
+                   "early_stop": planner.early_stop, "seconds": round(time.perf_counter() - t0, 1)}
+            rows.append(row)
+            print(f"{row['step']:6d} {row['psnr']:7.2f} {row['rays']:7d} {row['marched_buffer']:14d} "
+                  f"{str(row['early_stop']):>10s} {row['seconds']:7.1f}", flush=True)
+            if row["psnr"] >= args.psnr:
+                reached = trainer.step
+            out.write_text(json.dumps({"config": vars(args), "steps_to_psnr": reached,
+                                       "curve": rows}, indent=1))
+    print(f"{args.psnr} dB after {reached} steps" if reached else f"{args.psnr} dB not reached")
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
