@@ -8,7 +8,7 @@ The defaults are the trainer's CUDA defaults (2^18 samples a batch, a 128^3 grid
 with the schedule of a 15 s budget at the GPU's ~9.5 ms a step (``--iters 1580``), so a CPU run
 counts the steps a GPU run would take: on the bunny at 400x400 it reached 30 dB after about 480
 steps where an H100 took 410 and 476 (seeds 0 and 1; docs/benchmarks.md). A CPU step in this
-regime takes 1.5-4 s, so a run to 30 dB takes about half an hour.
+regime takes 2-4 s, so a run to 30 dB takes about half an hour.
 
 Every ``--every`` steps it renders a fixed random set of ``--pixels`` test pixels (drawn once from
 5 test views) and reports their PSNR, the rays of the batch and the planner's buffers. Stops at
