@@ -7,7 +7,7 @@ sampler or the schedule costs or saves in *steps*, apart from what a step costs.
 The defaults are the trainer's CUDA defaults (2^18 samples a batch, a 128^3 grid, lr 6e-3, bf16)
 with the schedule of a 15 s budget at the GPU's ~9.5 ms a step (``--iters 1580``), so a CPU run
 counts the steps a GPU run would take: on the bunny at 400x400 it reached 30 dB after about 480
-steps where an H100 took 410 and 476 (seeds 0 and 1; docs/benchmarks.md). A CPU step in this
+steps where an H100 took 400 and 469 (seeds 0 and 1, 2026-12-15; docs/benchmarks.md). A CPU step in this
 regime takes 2-4 s, so a run to 30 dB takes about half an hour.
 
 Every ``--every`` steps it renders a fixed random set of ``--pixels`` test pixels (drawn once from
@@ -32,8 +32,9 @@ from picawarp.train import load_views, scene_box  # noqa: E402
 from picawarp.trainer import Trainer, psnr_from_mse  # noqa: E402
 
 
-def test_pixels(test, box, n_pixels: int, seed: int = 123, n_views: int = 5):
-    """``n_pixels`` random pixels of ``n_views`` evenly spaced test views: their rays and colours."""
+def test_pixels(test, n_pixels: int, seed: int = 123, n_views: int = 5):
+    """``n_pixels`` random pixels of ``n_views`` evenly spaced test views: their cameras, pixel
+    centres and colours."""
     g = torch.Generator().manual_seed(seed)
     views = torch.arange(0, len(test), max(1, len(test) // n_views))[:n_views]
     h, w = test.height, test.width
@@ -41,16 +42,17 @@ def test_pixels(test, box, n_pixels: int, seed: int = 123, n_views: int = 5):
     cam = views.to(flat.device)[flat // (h * w)]
     row, col = (flat % (h * w)) // w, flat % w
     pixels = torch.stack([col.float(), row.float()], -1) + 0.5
-    rays = ops.camera_rays(test.c2w, test.intrinsics, cam.to(torch.int32), pixels, box)
-    return rays, test.images[cam, row, col]
+    return cam.to(torch.int32), pixels, test.images[cam, row, col]
 
 
 @torch.no_grad()
-def pixel_psnr(trainer: Trainer, rays: ops.Rays, target: torch.Tensor, chunk: int = 4096) -> float:
+def pixel_psnr(trainer: Trainer, test, cam, pixels, target, chunk: int = 4096) -> float:
+    """PSNR of the field at those pixels, rendered ``chunk`` rays at a time as render_image does."""
     colors = []
-    for s in range(0, len(rays), chunk):
-        part = ops.Rays(*(getattr(rays, f)[s:s + chunk] for f in ("origins", "dirs", "near", "far", "hit")))
-        colors.append(render.render_rays(trainer.field, part, trainer.render_sampler,
+    for s in range(0, pixels.shape[0], chunk):
+        rays = ops.camera_rays(test.c2w, test.intrinsics, cam[s:s + chunk], pixels[s:s + chunk],
+                               trainer.box)
+        colors.append(render.render_rays(trainer.field, rays, trainer.render_sampler,
                                          trainer.background, jitter=False).color)
     return psnr_from_mse(((torch.cat(colors) - target) ** 2).mean().item())
 
@@ -83,7 +85,7 @@ def main(argv=None):
     train, split = load_views(Path(args.data), "train", cfg, device)
     test, _ = load_views(Path(args.data), "test", cfg, device)
     trainer = Trainer(cfg, train, scene_box(cfg, split), device)
-    rays, target = test_pixels(test, trainer.box, args.pixels)
+    cam, pixels, target = test_pixels(test, args.pixels)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows, reached, t0 = [], None, time.perf_counter()
@@ -92,7 +94,7 @@ def main(argv=None):
         trainer.train_step()
         if trainer.step % args.every == 0:
             planner = trainer.planner
-            row = {"step": trainer.step, "psnr": round(pixel_psnr(trainer, rays, target), 3),
+            row = {"step": trainer.step, "psnr": round(pixel_psnr(trainer, test, cam, pixels, target), 3),
                    "rays": planner.n_rays, "marched_buffer": planner.marched,
                    "early_stop": planner.early_stop, "seconds": round(time.perf_counter() - t0, 1)}
             rows.append(row)

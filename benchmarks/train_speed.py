@@ -139,9 +139,8 @@ def time_to_psnr(name, trainer, args, device, test_views, budget):
         p = mean_test_psnr(trainer, test_views, args.eval_views)
         curve.append([round(trained, 2), trainer.step, round(p, 3)])
         reached = trained if p >= args.psnr else None
-    end = next((c for c in curve if c[0] == round(reached, 2)), curve[-1]) if reached else None
     return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None,
-            "steps_to_psnr": end[1] if end else None,
+            "steps_to_psnr": trainer.step if reached is not None else None,  # the run ends there
             # the run's own pace (host-timed, synced before each evaluation), not time_steps'
             "ms_per_step_in_run": 1e3 * trained / max(trainer.step, 1)}
 
