@@ -1,5 +1,7 @@
-"""``--fused-layers`` as a benchmark option, shared by the benchmark scripts: ``auto`` (the
-field's default: on CUDA under bf16 autocast), ``on`` or ``off``."""
+"""The field's code paths as benchmark options, shared by the benchmark scripts:
+``--fused-layers`` ``auto`` (the field's default: on CUDA under bf16 autocast), ``on`` or ``off``;
+``--compile`` (the trainer's ``--compile``: CUDA graphs of torch.compile's build of the passes),
+which the scripts pass on to their ``TrainConfig``."""
 
 SWITCH = {"auto": None, "on": True, "off": False}
 
@@ -8,6 +10,9 @@ def add_options(parser) -> None:
     parser.add_argument("--fused-layers", default="auto", choices=list(SWITCH),
                         help="GEMM + ReLU epilogue layers (auto: on CUDA in bf16; off: plain "
                              "layers, as before 2026-12-14)")
+    parser.add_argument("--compile", type=int, default=0, choices=[0, 1],
+                        help="CUDA: capture torch.compile's build of the MLP passes (compiled in "
+                             "the first run of the process: the warm-up of time_steps)")
 
 
 def apply(field, args, plain: bool = False) -> None:

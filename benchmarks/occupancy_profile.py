@@ -134,7 +134,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
-    field_paths.add_options(p)  # --fused-layers
+    field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
     p.add_argument("--trace-out", help="also write the profiler's Chrome trace here")
@@ -145,7 +145,8 @@ def main(argv=None):
     root = Path(args.data) if args.data else Path.home() / ".cache" / "picawarp" / "datasets" / f"builtin{args.res}_100"
     if not args.data and not (root / "transforms_train.json").exists():
         scenes.builtin_dataset(root, res=args.res, n_train=100, overwrite=True)
-    cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0)
+    cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0,
+                             compile=bool(args.compile))
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below

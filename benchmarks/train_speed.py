@@ -80,7 +80,8 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              march_steps=args.march_steps, occ_res=args.occ_res,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              adam_beta2=args.adam_beta2, early_stop=args.early_stop,
-                             cuda_graphs=args.cuda_graphs, precision=precision, **extra)
+                             cuda_graphs=args.cuda_graphs, compile=bool(args.compile), precision=precision,
+                             **extra)
     trainer = cls(cfg, train_views, box, device)
     field_paths.apply(trainer.field, args, plain=name == "torch")  # the seed's plain layers
     if trainer.planner is not None:
@@ -189,7 +190,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")
-    field_paths.add_options(p)  # --fused-layers
+    field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--eval-every", type=float, default=15.0)
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")

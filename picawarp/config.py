@@ -70,8 +70,11 @@ class TrainConfig:
     batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "
                                    "to keep it (0: 8192 on CPU, 262144 on CUDA)",
                                 type=cli.nonnegative_int)
-    early_stop: float = option(1e-4, "occupancy sampler: a ray stops once its transmittance is "
-                                     "below this (0: never)", type=cli.unit_float)
+    early_stop: float = option(None, "occupancy sampler: a ray stops once its transmittance is "
+                                     "below this (0: never; default: 1e-2 on CUDA, where it "
+                                     "reached 30 dB in 10%% fewer steps than 1e-4 and no later, "
+                                     "1e-4 on CPU, where the longer marched buffers cost more "
+                                     "than the steps saved)", type=cli.unit_float)
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
                                      "comes first), and the learning-rate schedule follows the budget",
@@ -83,6 +86,11 @@ class TrainConfig:
     cuda_graphs: bool = option(True, "on CUDA, replay the MLP's training forward/backward and its "
                                      "density passes as CUDA graphs (fixed batch shapes; removes "
                                      "the kernel-launch overhead that bounds a step)", type=_bool)
+    compile: bool = option(False, "on CUDA with --cuda-graphs, capture torch.compile's build "
+                                  "of the MLP passes (needs Triton): a 1.3x faster training pass "
+                                  "(H100, 2^18 samples: 3.4 against 4.4 ms) for a one-off 8-19 s "
+                                  "of compiling in the first step, so it pays in runs of minutes",
+                           type=_bool)
     lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 for occupancy batches of "
                             "2^17 samples or more, as on CUDA by default; else 2e-3)",
                        type=cli.nonnegative_float)

@@ -89,7 +89,8 @@ def _pad_rows(t: torch.Tensor, multiple: int) -> torch.Tensor:
 
 class _LinearReLU(torch.autograd.Function):
     """y = relu(x W^T + b) in one GEMM (ReLU epilogue). Backward, with g' = g [y > 0]:
-    dx = g' W, dW = g'^T x, db = sum over rows of g'."""
+    dx = g' W, dW = g'^T x, db = 1^T g' (the column sum as a GEMV: on an H100 torch's bf16
+    sum kernel took 146 us over 2^18 x 128, 1.3 of a training step's 8.7 ms of device time)."""
 
     @staticmethod
     def forward(ctx, x, w, b):
@@ -101,7 +102,7 @@ class _LinearReLU(torch.autograd.Function):
     def backward(ctx, g):
         x, w, y = ctx.saved_tensors
         g = torch.ops.aten.threshold_backward(g, y, 0)
-        return g @ w, g.t() @ x, g.sum(0)
+        return g @ w, g.t() @ x, g.new_ones(g.shape[0]) @ g
 
 
 def pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:

@@ -13,9 +13,17 @@ replayed as one launch:
 
 The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
 Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
+
+``compile=True`` (the trainer's ``--compile``) captures the passes as ``torch.compile`` builds
+them: Inductor fuses the encoding's and the layers' elementwise work (H100, 2^18 samples: a
+training pass of 3.4 ms against 4.4, a density pass of 1.5 x 2^18 in 1.2 ms against 1.7). They
+are compiled on first use, 8 s with Inductor's cache warm and 19 s cold; the density pass with
+dynamic batch sizes, so that one build serves every buffer size.
 """
 
 from __future__ import annotations
+
+import warnings
 
 import torch
 from torch import nn
@@ -38,9 +46,12 @@ class GraphedField:
     each distinct batch shape captured as a CUDA graph on first use (``max_graphs`` per kind;
     beyond that, shapes run eagerly)."""
 
-    def __init__(self, field: nn.Module, max_graphs: int = 16, warmup: int = 3):
+    def __init__(self, field: nn.Module, max_graphs: int = 16, warmup: int = 3,
+                 compile: bool = False):
         self.field = field
         self.max_graphs, self.warmup = max_graphs, warmup
+        self.compile = compile
+        self._compiled_sigma = None
         self._training = {}  # (n, autocast dtype or None) -> graphed callable
         self._density = {}  # same key -> (graph, static x, static sigma)
         self._pool = None
@@ -56,9 +67,15 @@ class GraphedField:
         if graphed is None:
             if len(self._training) >= self.max_graphs or not torch.is_grad_enabled():
                 return self.field(x, d)
-            graphed = torch.cuda.make_graphed_callables(
-                _TrainingPass(self.field), (x.detach().clone(), d.detach().clone()),
-                num_warmup_iters=self.warmup)
+            module = _TrainingPass(self.field)
+            with warnings.catch_warnings():
+                # raised once, by torch's own warm-up backward on its side stream (H100, torch
+                # 2.11: no training step after the capture raises it)
+                warnings.filterwarnings("ignore", message="The AccumulateGrad node's stream")
+                graphed = torch.cuda.make_graphed_callables(
+                    torch.compile(module) if self.compile else module,
+                    (x.detach().clone(), d.detach().clone()),
+                    num_warmup_iters=self.warmup)
             self._training[key] = graphed
         return graphed(x.contiguous(), d.contiguous())
 
@@ -79,17 +96,25 @@ class GraphedField:
         graph.replay()
         return static_sigma.clone()  # the next replay overwrites the static output
 
+    def _sigma_fn(self):
+        if not self.compile:
+            return self.field.sigma
+        if self._compiled_sigma is None:
+            self._compiled_sigma = torch.compile(self.field.sigma, dynamic=True)
+        return self._compiled_sigma
+
     def _capture_density(self, x: torch.Tensor):
         if self._pool is None:
             self._pool = torch.cuda.graph_pool_handle()
+        sigma = self._sigma_fn()
         static_x = x.detach().clone()
         side = torch.cuda.Stream()
         side.wait_stream(torch.cuda.current_stream())
         with torch.cuda.stream(side):  # warm-up (cuBLAS handles, autotuning) off the capture
             for _ in range(self.warmup):
-                self.field.sigma(static_x)
+                sigma(static_x)
         torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
         with torch.cuda.graph(graph, pool=self._pool):
-            static_sigma = self.field.sigma(static_x)
+            static_sigma = sigma(static_x)
         return graph, static_x, static_sigma

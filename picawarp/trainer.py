@@ -4,6 +4,7 @@ training images, the Warp renderer, Adam with a decaying learning rate, atomic c
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -77,6 +78,17 @@ def march_steps(cfg: TrainConfig, image_size: int) -> int:
     return cfg.march_steps or min(max(image_size, 128), 1024)
 
 
+def min_transmittance(cfg: TrainConfig, device: torch.device) -> float:
+    """--early-stop, or (None) 1e-2 on CUDA and 1e-4 on the CPU. A batch holds a fixed number of
+    kept samples, so stopping rays sooner puts more rays in it. On an H100 (bunny 400x400, 2^18
+    samples) 1e-2 reached 30 dB in 352-456 steps against 400-521, never later; on the 2-core CPU
+    (8192 samples) its marched buffers grew more than the steps shrank (29.10 dB against 29.65
+    at 40 s of the default run)."""
+    if cfg.early_stop is not None:
+        return cfg.early_stop
+    return 1e-2 if device.type == "cuda" else 1e-4
+
+
 def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:
     """The occupancy grid of the occupancy sampler; its marching step is diagonal / march steps."""
     res = cfg.occ_res or (128 if device.type == "cuda" else 48)
@@ -147,14 +159,18 @@ class Trainer:
         self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
         # what a training step evaluates: the field, or its passes replayed as CUDA graphs
-        self.training_field = (GraphedField(self.field) if cfg.cuda_graphs and device.type == "cuda"
-                               else self.field)
+        graphs = cfg.cuda_graphs and device.type == "cuda"
+        if graphs and cfg.compile and importlib.util.find_spec("triton") is None:
+            raise cli.UserError("--compile needs Triton (torch.compile's GPU code generator), "
+                                "which is not installed here")
+        self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field
         self.grid = self.planner = None
         if cfg.sampler == "occupancy":
             image_size = max(train.height, train.width)
             self.grid = make_grid(cfg, box, device, image_size)
-            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, cfg.early_stop)
-            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, cfg.early_stop)
+            stop = min_transmittance(cfg, device)
+            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
+            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
             self.planner = make_planner(cfg, device, image_size)
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)

@@ -8,15 +8,25 @@ from picawarp.field import FieldConfig, RadianceField, compute_precision
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 
 
+def _has_triton() -> bool:
+    try:
+        import triton  # noqa: F401  (torch.compile's GPU code generator)
+    except ImportError:
+        return False
+    return True
+
+
 @cuda
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
-def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision):
+@pytest.mark.parametrize("precision, compile", [("fp32", False), ("bf16", False), ("bf16", True)])
+def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, compile):
     from picawarp.graphs import GraphedField
 
+    if compile and not _has_triton():
+        pytest.skip("torch.compile needs Triton on CUDA")
     torch.manual_seed(0)
     device = torch.device("cuda")
     field = RadianceField(FieldConfig(width=64, depth=4)).to(device)
-    graphed = GraphedField(field)
+    graphed = GraphedField(field, compile=compile)
     for step in range(3):  # fresh inputs each time: the graph must read them, not its capture's
         x = torch.rand(4096, 3, device=device) * 2 - 1
         d = torch.nn.functional.normalize(torch.randn(4096, 3, device=device), dim=-1)

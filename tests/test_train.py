@@ -144,3 +144,15 @@ def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path):
     m = json.loads((out / "metrics.json").read_text())
     assert 4.0 <= m["train_seconds"] < 8.0
     assert 10 < m["iterations"] < m["config"]["iters"]
+
+
+def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
+    from picawarp.config import TrainConfig
+    from picawarp.trainer import min_transmittance
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert min_transmittance(TrainConfig(), cpu) == 1e-4
+    assert min_transmittance(TrainConfig(), cuda) == 1e-2
+    assert min_transmittance(TrainConfig(early_stop=0.0), cuda) == 0.0  # 0: never, not the default
+    assert min_transmittance(TrainConfig(early_stop=3e-3), cpu) == 3e-3
+    assert train.build_parser().parse_args([]).early_stop is None  # the CLI leaves it to the device
