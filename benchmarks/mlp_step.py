@@ -22,7 +22,10 @@ at 2^18 and 4% slower at 2^16, and was dropped): fused 5.51 ms against plain 6.1
 training step at 2^18 samples, 1.72 against 2.44 ms a density pass of 1.5 x 2^18. The MLP as
 Warp tile kernels (cuBLASDx, activations in shared memory; variants ``kernel`` and ``mlp`` up to
 commit 951131f) lost on the same card: 5.59-5.66 ms and 8.5-12.1 ms a training step, 3.4-3.6 ms
-a density pass (docs/benchmarks.md).
+a density pass (docs/benchmarks.md). On 2026-12-15 (H100, 2^18 samples, bf16): compiled 3.36 ms
+a training step and 1.22 ms a density pass, compiled-plain 4.08 / 1.80 ms, fused 5.54 / 1.71 ms;
+then fused with its bias gradient as a GEMV, 4.43 ms (the trainer's ``--compile`` uses the
+compiled variant).
 
 Prints a table and writes JSON.
 """
