@@ -34,13 +34,21 @@ class OccupancyGrid:
     def __init__(self, box, config: OccupancyConfig, step_size: float, device):
         self.config = c = config
         self.device = torch.device(device)
-        self.lo = torch.tensor(box[0], dtype=torch.float32, device=self.device)
-        self.hi = torch.tensor(box[1], dtype=torch.float32, device=self.device)
+        # the box twice: as Python floats for kernel arguments (reading a CUDA tensor's values
+        # would make the host wait for the device), and on the device for tensor arithmetic
+        self.bounds = tuple(tuple(float(v) for v in corner) for corner in box[:2])
+        self.lo = torch.tensor(self.bounds[0], dtype=torch.float32, device=self.device)
+        self.hi = torch.tensor(self.bounds[1], dtype=torch.float32, device=self.device)
         self.res = (c.resolution,) * 3
         self.n_cells = c.resolution**3
         self.step_size = float(step_size)
         self.occupancy = torch.zeros(self.n_cells, device=self.device)
         self.occupied = torch.ones(self.n_cells, dtype=torch.uint8, device=self.device)  # all, until learnt
+
+    @property
+    def cell_extent(self) -> tuple:
+        """The cell's size along each axis, as Python floats (no device read)."""
+        return tuple((h - l) / r for l, h, r in zip(*self.bounds, self.res))
 
     @property
     def cell_size(self) -> torch.Tensor:
@@ -95,7 +103,7 @@ class OccupancyGrid:
 
     def march(self, rays: ops.Rays, seed: int = 0, jitter: bool = True,
               capacity: int = None) -> ops.Samples:
-        return ops.march_rays(rays, self.occupied, self.lo, self.hi, self.res, self.step_size,
+        return ops.march_rays(rays, self.occupied, *self.bounds, self.res, self.step_size,
                               seed=seed, jitter=jitter, capacity=capacity)
 
     def state_dict(self) -> dict:

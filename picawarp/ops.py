@@ -115,7 +115,8 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
                jitter: bool = True, capacity: int = None) -> Samples:
     """Fixed-step samples of every ray inside the occupied cells of a grid (kernels/occupancy.py).
 
-    ``occupied``: (res_x * res_y * res_z,) uint8, x-major; ``lo``/``hi``: the grid's box.
+    ``occupied``: (res_x * res_y * res_z,) uint8, x-major; ``lo``/``hi``: the grid's box, as
+    host numbers (the values of a CUDA tensor would be read back: a host sync).
     ``capacity``: the size of the packed buffer; samples past it are dropped and their rays marked
     incomplete. None: exactly the samples there are (one host sync reads their number).
     """

@@ -203,7 +203,7 @@ def occupancy_margin(config: CubenessConfig, occupancy) -> float:
     stencil's reach h, plus one occupancy cell (density that grew since the grid's last update,
     and cells the grid's one jittered sample per update missed)."""
     reach = config.step_h if config.mode == "fd" else 0.0
-    return reach + float(occupancy.cell_size.max())
+    return reach + max(occupancy.cell_extent)
 
 
 def _occupied_counts(occupancy) -> torch.Tensor:
@@ -222,10 +222,10 @@ def cells_near_occupied(config: CubenessConfig, occupancy, start: int, n: int,
     occupied. Cells elsewhere, outside the grid's box included, are empty space."""
     counts = _occupied_counts(occupancy) if counts is None else counts
     near = torch.empty(n, dtype=torch.uint8, device=counts.device)
-    inv_cell = (1.0 / occupancy.cell_size).tolist()
+    inv_cell = [1.0 / c for c in occupancy.cell_extent]
     bridge.launch(grid_kernels.near_occupied, n,
                   [int(start), int(config.grid), float(config.width), occupancy_margin(config, occupancy),
-                   view(counts), wp.vec3(*occupancy.lo.tolist()), wp.vec3(*inv_cell), view(near)], near)
+                   view(counts), wp.vec3(*occupancy.bounds[0]), wp.vec3(*inv_cell), view(near)], near)
     return near
 
 

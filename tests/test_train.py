@@ -156,3 +156,37 @@ def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
     assert min_transmittance(TrainConfig(early_stop=0.0), cuda) == 0.0  # 0: never, not the default
     assert min_transmittance(TrainConfig(early_stop=3e-3), cpu) == 3e-3
     assert train.build_parser().parse_args([]).early_stop is None  # the CLI leaves it to the device
+
+
+def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset):
+    """A training step never waits for the device: no tensor's value is read by the host (on
+    CUDA each read drains the queue) and no shape depends on data, grid updates included. The
+    planner's adaptation (``tolist``, every 16 steps, by design) is not an aten op and not seen."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from picawarp import config
+    from picawarp.trainer import Trainer
+
+    cpu = torch.device("cpu")
+    cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096)
+    views, split = train.load_views(tiny_dataset, "train", cfg, cpu)
+    trainer = Trainer(cfg, views, train.scene_box(cfg, split), cpu)
+    # CUDA runs a fused Adam; torch's CPU Adam reads its step counts back (not what CUDA runs)
+    trainer.optimizer = torch.optim.Adam(trainer.field.parameters(), lr=1e-3, fused=True)
+    for _ in range(20):
+        trainer.train_step()
+    reads = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
+             torch.ops.aten.masked_select.default, torch.ops.aten.unique_consecutive.default,
+             torch.ops.aten._unique2.default}
+    seen = []
+
+    class Reads(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func in reads:
+                seen.append(str(func))
+            return func(*args, **(kwargs or {}))
+
+    with Reads():
+        for _ in range(20):  # steps 20-39: a grid update at step 32
+            trainer.train_step()
+    assert trainer.step == 40 and seen == []
