@@ -71,8 +71,18 @@ class ArgumentParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Each option's default after its help, except a default of None: there the help itself
+    says what happens without the option ("default: the built-in scene")."""
+
+    def _get_help_string(self, action):
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
+
+
 def formatter(prog):
-    return argparse.ArgumentDefaultsHelpFormatter(prog, max_help_position=36, width=100)
+    return DefaultsFormatter(prog, max_help_position=36, width=100)
 
 
 # ---- safe writes ---------------------------------------------------------------------------

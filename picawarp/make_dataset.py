@@ -25,7 +25,7 @@ examples:
 """
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+class _Formatter(cli.DefaultsFormatter, argparse.RawDescriptionHelpFormatter):
     """cli.formatter's defaults and widths, with the epilog's lines and examples kept as written."""
 
 
