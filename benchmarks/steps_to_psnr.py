@@ -67,7 +67,7 @@ def main(argv=None):
     p.add_argument("--lr", type=float, default=6e-3)
     p.add_argument("--iters", type=int, default=1580, help="schedule length in steps")
     p.add_argument("--march-steps", type=int, default=0, help="0: the trainer's default")
-    p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop)
+    p.add_argument("--early-stop", type=float, default=1e-2, help="the trainer's CUDA default")
     p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
     p.add_argument("--psnr", type=float, default=30.0)
     p.add_argument("--max-steps", type=int, default=700)
