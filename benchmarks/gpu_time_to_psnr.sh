@@ -1,25 +1,38 @@
 #!/usr/bin/env bash
-# Time to 30 dB on one GPU (issue 6): picawarp occupancy against the seed's pure-torch stratified
-# pipeline, on a make_dataset render of MESH (or "builtin") at 400x400 with 100 training views.
+# Time to 30 dB on one GPU (issue 6), the protocol of docs/benchmarks.md since 2026-12-14: a
+# make_dataset render of MESH at 400x400 with 100 training views, 5 test views evaluated every
+# 0.25 s of training (the seed's pipeline every 1 s), evaluation not counted.
 #
-#   benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR [OCCUPANCY_BUDGET_S] [TORCH_BUDGET_S] [EVAL_EVERY_S] [SEED]
+#   benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR [SEEDS] [OPTIONS...]
 #
-# Both pipelines run with the trainer's CUDA defaults (occupancy: 2^18 samples a batch, lr 6e-3,
-# CUDA graphs; seed torch: 1024 rays x 64 samples, lr 2e-3). Each learning-rate schedule
-# follows its budget. Writes OUT_DIR/time_to_30db_NAME.json (curves, seconds to 30 dB, card).
-set -euo pipefail
+# For each seed (default "0 1"), each in its own process: picawarp occupancy with the trainer's
+# defaults (15 s budget), the same with --compile 1 (compiled in train_speed's warm-up, outside
+# the timed run), and the seed's pure-torch pipeline (1024 rays x 64 stratified samples, 40 s
+# budget). OPTIONS go to the occupancy runs (e.g. --early-stop 1e-4). Writes OUT_DIR/NAME_SEED.json
+# and .txt for each run and packs them all into OUT_DIR.tgz (a GPU machine may hand back only a
+# few files). Runs before 2026-12-15 used this script's earlier form (commit d267668), whose
+# arguments were MESH OUT_DIR [OCCUPANCY_BUDGET_S] [TORCH_BUDGET_S] [EVAL_EVERY_S] [SEED].
+set -uo pipefail
 mesh=$1
 out=$2
-occ_budget=${3:-30}
-torch_budget=${4:-120}
-eval_every=${5:-1}
-seed=${6:-0}
+seeds=${3:-0 1}
+shift $(( $# < 3 ? $# : 3 ))
 name=$(basename "$mesh" | cut -d. -f1)
 data=${TMPDIR:-/tmp}/picawarp_${name}_400
 if [ ! -f "$data/transforms_train.json" ]; then
-    python3 -m picawarp.make_dataset "$mesh" "$data" --res 400 --views 100 --quiet --overwrite
+    python3 -m picawarp.make_dataset "$mesh" "$data" --res 400 --views 100 --quiet --overwrite || exit 1
 fi
 mkdir -p "$out"
-python3 benchmarks/train_speed.py --device cuda --data "$data" --pipelines occupancy torch \
-    --rays 1024 --samples 64 --psnr 30 --budget "$occ_budget" "$torch_budget" \
-    --eval-every "$eval_every" --eval-views 5 --steps 30 --warmup 100 --seed "$seed" --out "$out/time_to_30db_${name}_seed$seed.json"
+speed="python3 benchmarks/train_speed.py --device cuda --data $data --psnr 30 --eval-views 5 --steps 10"
+run() {  # NAME SEED ARGS...: one run, its JSON and printed output kept, the pack refreshed
+    local run_name=$1_$2 seed=$2
+    shift 2
+    $speed --seed "$seed" --out "$out/$run_name.json" "$@" > "$out/$run_name.txt" 2>&1
+    echo "$run_name: $(grep -E '^(occupancy|torch) ' "$out/$run_name.txt" | tail -1)"
+    tar -czf "$out.tgz" -C "$(dirname "$out")" "$(basename "$out")"
+}
+for seed in $seeds; do
+    run occupancy "$seed" --pipelines occupancy --budget 15 --eval-every 0.25 "$@"
+    run occupancy_compiled "$seed" --pipelines occupancy --budget 15 --eval-every 0.25 --compile 1 "$@"
+    run seed_torch "$seed" --pipelines torch --rays 1024 --samples 64 --budget 40 --eval-every 1
+done
