@@ -23,10 +23,16 @@ dynamic batch sizes, so that one build serves every buffer size.
 
 from __future__ import annotations
 
+import importlib.util
 import warnings
 
 import torch
 from torch import nn
+
+
+def compile_available() -> bool:
+    """Whether ``compile=True`` can work here: torch.compile builds CUDA code with Triton."""
+    return importlib.util.find_spec("triton") is not None
 
 
 class _TrainingPass(nn.Module):

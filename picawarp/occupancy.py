@@ -41,6 +41,8 @@ class OccupancyGrid:
         self.hi = torch.tensor(self.bounds[1], dtype=torch.float32, device=self.device)
         self.res = (c.resolution,) * 3
         self.n_cells = c.resolution**3
+        # built once: a tensor made from host numbers is a host-to-device copy each time
+        self.cell_size = torch.tensor(self.cell_extent, dtype=torch.float32, device=self.device)
         self.step_size = float(step_size)
         self.occupancy = torch.zeros(self.n_cells, device=self.device)
         self.occupied = torch.ones(self.n_cells, dtype=torch.uint8, device=self.device)  # all, until learnt
@@ -49,10 +51,6 @@ class OccupancyGrid:
     def cell_extent(self) -> tuple:
         """The cell's size along each axis, as Python floats (no device read)."""
         return tuple((h - l) / r for l, h, r in zip(*self.bounds, self.res))
-
-    @property
-    def cell_size(self) -> torch.Tensor:
-        return (self.hi - self.lo) / torch.tensor(self.res, device=self.device, dtype=torch.float32)
 
     def cell_points(self, cells: torch.Tensor, generator=None) -> torch.Tensor:
         """One point drawn uniformly inside each of ``cells`` (flat indices)."""

@@ -4,7 +4,6 @@ training images, the Warp renderer, Adam with a decaying learning rate, atomic c
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +15,7 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField, compute_precision, resolve_precision
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
-from .graphs import GraphedField
+from .graphs import GraphedField, compile_available
 from .guided import GuidedConfig, run_guided_stage2
 from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
 from .render import BatchPlanner, OccupancySampler, StratifiedSampler, render_image, render_rays
@@ -160,7 +159,7 @@ class Trainer:
         self.rays_seen = 0
         # what a training step evaluates: the field, or its passes replayed as CUDA graphs
         graphs = cfg.cuda_graphs and device.type == "cuda"
-        if graphs and cfg.compile and importlib.util.find_spec("triton") is None:
+        if graphs and cfg.compile and not compile_available():
             raise cli.UserError("--compile needs Triton (torch.compile's GPU code generator), "
                                 "which is not installed here")
         self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field

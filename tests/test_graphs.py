@@ -8,20 +8,12 @@ from picawarp.field import FieldConfig, RadianceField, compute_precision
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 
 
-def _has_triton() -> bool:
-    try:
-        import triton  # noqa: F401  (torch.compile's GPU code generator)
-    except ImportError:
-        return False
-    return True
-
-
 @cuda
 @pytest.mark.parametrize("precision, compile", [("fp32", False), ("bf16", False), ("bf16", True)])
 def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, compile):
-    from picawarp.graphs import GraphedField
+    from picawarp.graphs import GraphedField, compile_available
 
-    if compile and not _has_triton():
+    if compile and not compile_available():
         pytest.skip("torch.compile needs Triton on CUDA")
     torch.manual_seed(0)
     device = torch.device("cuda")
