@@ -111,6 +111,12 @@ def pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:
     return nn.functional.pad(t, (0, extra)) if extra else t
 
 
+def _layer_dtype(x: torch.Tensor) -> torch.dtype:
+    """The dtype the layers compute in: autocast's where it is on, else x's."""
+    kind = x.device.type
+    return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else x.dtype
+
+
 def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
     """relu(layer(h)); h may have zero columns past the layer's inputs (its weight is padded to
     match). ``fused``: as one GEMM with a ReLU epilogue, at autocast's dtype if autocast is on."""
@@ -119,19 +125,48 @@ def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
         w = nn.functional.pad(w, (0, h.shape[-1] - w.shape[1]))
     if not fused:
         return torch.relu(nn.functional.linear(h, w, layer.bias))
-    kind = h.device.type
-    dtype = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else h.dtype
-    with torch.autocast(kind, enabled=False):
+    dtype = _layer_dtype(h)
+    with torch.autocast(h.device.type, enabled=False):
         return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
+
+
+def _angles(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """2^k pi p for k < n_freqs, frequency-major: (..., n_freqs * 3)."""
+    freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi
+    return (p[..., None, :] * freqs[:, None]).flatten(-2)
 
 
 def positional_encoding(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
     """gamma(p) of NeRF: p itself, then sin and cos of 2^k pi p for k < n_freqs."""
     if n_freqs == 0:
         return p
-    freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi
-    angles = (p[..., None, :] * freqs[:, None]).flatten(-2)  # (..., n_freqs * 3)
+    angles = _angles(p, n_freqs)
     return torch.cat([p, torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+def write_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int) -> None:
+    """gamma(p) (N, 3) written in place into ``out`` (N, encoded_size(n_freqs)), a view of any
+    dtype: sin and cos go straight to their columns, rounded once to out's dtype. No autograd
+    (``out=``), so for inputs that need no gradient: the sampled points and directions of a
+    training step. It replaces a float32 concatenation of narrow columns, then a pad, then a
+    cast (H100, 2^18 samples: torch's cat kernels took 1.2 of a step's 8.7 ms of device time)."""
+    out[:, :3] = p
+    if n_freqs:
+        k = 3 * n_freqs
+        angles = _angles(p, n_freqs)
+        torch.sin(angles, out=out[:, 3:3 + k])
+        torch.cos(angles, out=out[:, 3 + k:3 + 2 * k])
+
+
+def padded_encoding(p: torch.Tensor, n_freqs: int, dtype: torch.dtype,
+                    lead: int = 0) -> torch.Tensor:
+    """[0 (lead columns, left for the caller), gamma(p), 0] at ``dtype``, the row a multiple of
+    8 columns wide (the fused layers' 16-byte rows); see :func:`write_encoding`."""
+    cols = lead + encoded_size(n_freqs)
+    out = p.new_empty(p.shape[0], cols + (-cols % 8), dtype=dtype)
+    write_encoding(out[:, lead:cols], p, n_freqs)
+    out[:, cols:].zero_()
+    return out
 
 
 def encoded_size(n_freqs: int) -> int:
@@ -171,9 +206,13 @@ class RadianceField(nn.Module):
         return x.is_cuda and torch.is_autocast_enabled("cuda")
 
     def _position_branch(self, x: torch.Tensor, fused: bool) -> torch.Tensor:
-        enc = positional_encoding(x / self.config.scene_scale, self.config.pos_freqs)
-        if fused:
-            enc = pad_columns(enc)  # [gamma(x), 0]: the skip's [h, gamma(x), 0] is padded too
+        p, n_freqs = x / self.config.scene_scale, self.config.pos_freqs
+        if fused and not x.requires_grad:  # [gamma(x), 0] at the layers' dtype, written once
+            enc = padded_encoding(p, n_freqs, _layer_dtype(x))
+        elif fused:  # [gamma(x), 0]: the skip's [h, gamma(x), 0] is padded too
+            enc = pad_columns(positional_encoding(p, n_freqs))
+        else:
+            enc = positional_encoding(p, n_freqs)
         h = enc
         for i, layer in enumerate(self.position_layers):
             if i == self.skip_at and i > 0:
@@ -210,8 +249,11 @@ class RadianceField(nn.Module):
         fused = self._fused(x)
         h = self._position_branch(x, fused)
         feature = self.feature_head(h)
-        enc_d = positional_encoding(d, self.config.dir_freqs)
-        z = torch.cat([feature, enc_d.to(feature.dtype)], -1)
-        rgb = torch.sigmoid(self.rgb_head(linear_relu(self.color_layer,
-                                                      pad_columns(z) if fused else z, fused)))
+        if fused and not d.requires_grad:  # [feature, gamma(d), 0], gamma(d) written in place
+            z = padded_encoding(d, self.config.dir_freqs, feature.dtype, lead=feature.shape[-1])
+            z[:, :feature.shape[-1]] = feature  # differentiable: the gradient reaches feature
+        else:
+            z = torch.cat([feature, positional_encoding(d, self.config.dir_freqs).to(feature.dtype)], -1)
+            z = pad_columns(z) if fused else z
+        rgb = torch.sigmoid(self.rgb_head(linear_relu(self.color_layer, z, fused)))
         return self._density(h).to(x.dtype), rgb.to(x.dtype)  # float32 out, even under autocast

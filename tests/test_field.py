@@ -2,7 +2,8 @@ import math
 
 import torch
 
-from picawarp.field import FieldConfig, RadianceField, encoded_size, positional_encoding
+from picawarp.field import (FieldConfig, RadianceField, encoded_size, padded_encoding,
+                            positional_encoding)
 
 
 def test_positional_encoding_matches_nerf_formula(rng):
@@ -81,6 +82,20 @@ def test_fused_gemm_relu_layer_gradcheck(rng):
     assert torch.autograd.gradcheck(_LinearReLU.apply, (x, w, b))
 
 
+def test_padded_encoding_is_gamma_rounded_once_to_its_dtype(rng):
+    """The encoding written in place equals the concatenated one, cast to the layers' dtype,
+    bit for bit, with zero lead and pad columns."""
+    p = torch.rand(257, 3, generator=rng) * 4 - 2
+    for n_freqs, lead in ((10, 0), (4, 128), (0, 5)):
+        ref = positional_encoding(p, n_freqs)
+        for dtype in (torch.float32, torch.bfloat16):
+            out = padded_encoding(p, n_freqs, dtype, lead=lead)
+            cols = lead + ref.shape[1]
+            assert out.dtype == dtype and out.shape[1] % 8 == 0 and out.shape[1] - cols < 8
+            assert torch.equal(out[:, lead:cols], ref.to(dtype))
+            assert not out[:, cols:].any()  # the lead columns are the caller's to fill
+
+
 def test_fused_padded_layers_are_the_same_field(rng):
     """fused_layers (CUDA's bf16 path: padded inputs, GEMM + ReLU epilogue) changes no output and
     no gradient, in float64 on fresh random weights."""
@@ -91,16 +106,22 @@ def test_fused_padded_layers_are_the_same_field(rng):
     x = torch.rand(300, 3, generator=rng, dtype=torch.float64) * 2 - 1
     d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng, dtype=torch.float64), dim=-1)
     results = []
-    for fused in (False, True):
+    # plain; fused on sampled points (the encodings written in place); fused on points that
+    # need a gradient (concatenated, then padded)
+    for fused, input_grad in ((False, True), (True, False), (True, True)):
         f.fused_layers = fused
         f.zero_grad()
-        sigma, rgb = f(x, d)
+        xi, di = x.clone().requires_grad_(input_grad), d.clone().requires_grad_(input_grad)
+        sigma, rgb = f(xi, di)
         (sigma.square().mean() + (rgb * torch.linspace(0, 1, 3, dtype=rgb.dtype)).sum(-1).mean()).backward()
+        input_grads = [xi.grad, di.grad] if input_grad else []
         results.append([sigma.detach(), rgb.detach(), f.sigma(x).detach()]
-                       + [p.grad.clone() for p in f.parameters()])
+                       + [p.grad.clone() for p in f.parameters()] + input_grads)
     assert results[0][0].gt(0).float().mean() > 0.2  # a density that is not all clipped
-    for a, b in zip(*results):
-        torch.testing.assert_close(b, a, rtol=1e-12, atol=1e-12)
+    assert len(results[0]) == len(results[2])
+    for plain, *fused in zip(*results):
+        for b in fused:
+            torch.testing.assert_close(b, plain, rtol=1e-12, atol=1e-12)
     f.fused_layers = None  # the default: plain on the CPU, even under autocast
     assert not f._fused(x)
     with torch.autocast("cpu", dtype=torch.bfloat16):
