@@ -63,6 +63,8 @@ class TrainConfig:
                                         "with early ray termination", choices=["stratified", "occupancy"])
     occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 48 on CPU)",
                           type=cli.nonnegative_int)
+    occ_update_every: int = option(0, "occupancy grid: steps between its updates from the field's "
+                                      "density (0: 16, instant-ngp's)", type=cli.nonnegative_int)
     march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
                                  "diagonal (step = diagonal / this; 0: the image size, "
                                  "within 128..1024, so that a step is about a pixel's footprint)",

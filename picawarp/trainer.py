@@ -88,13 +88,23 @@ def min_transmittance(cfg: TrainConfig, device: torch.device) -> float:
     return 1e-2 if device.type == "cuda" else 1e-4
 
 
+def grid_update_every(cfg: TrainConfig) -> int:
+    """--occ-update-every, or (0) instant-ngp's 16 steps. Also best on the 2-core CPU, whose
+    batches are 32x smaller (fp32, built-in scene: 24.7 dB after 40 s of training, against 22.5
+    every 8 steps, whose updates cost more than the fresher grid gains, and 23.1 every 32 and
+    22.4 every 64, whose staler grid lets the field learn slower)."""
+    return cfg.occ_update_every or 16
+
+
 def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:
     """The occupancy grid of the occupancy sampler; its marching step is diagonal / march steps."""
     res = cfg.occ_res or (128 if device.type == "cuda" else 48)
     diagonal = math.dist(box[0], box[1])
     step = diagonal / march_steps(cfg, image_size)
     chunk = 1 << 18 if device.type == "cuda" else 1 << 16  # points per density pass of an update
-    return OccupancyGrid(box, OccupancyConfig(resolution=res, eval_chunk=chunk), step, device)
+    grid_config = OccupancyConfig(resolution=res, eval_chunk=chunk,
+                                  update_every=grid_update_every(cfg))
+    return OccupancyGrid(box, grid_config, step, device)
 
 
 def batch_samples(cfg: TrainConfig, device: torch.device) -> int:

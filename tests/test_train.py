@@ -190,3 +190,14 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset):
         for _ in range(20):  # steps 20-39: a grid update at step 32
             trainer.train_step()
     assert trainer.step == 40 and seen == []
+
+
+def test_grid_update_interval_is_instant_ngps_unless_given():
+    from picawarp.config import TrainConfig
+    from picawarp.trainer import make_grid
+
+    box = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    cpu = torch.device("cpu")
+    assert make_grid(TrainConfig(), box, cpu, 64).config.update_every == 16
+    assert make_grid(TrainConfig(occ_update_every=5), box, cpu, 64).config.update_every == 5
+    assert train.build_parser().parse_args(["--occ-update-every", "7"]).occ_update_every == 7
