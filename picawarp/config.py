@@ -93,8 +93,8 @@ class TrainConfig:
                                   "(H100, 2^18 samples: 3.4 against 4.4 ms) for a one-off 8-19 s "
                                   "of compiling in the first step, so it pays in runs of minutes",
                            type=_bool)
-    lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 for occupancy batches of "
-                            "2^17 samples or more, as on CUDA by default; else 2e-3)",
+    lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
+                            "sampler, 2e-3 with stratified samples)",
                        type=cli.nonnegative_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=cli.positive_float)

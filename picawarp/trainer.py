@@ -113,13 +113,14 @@ def batch_samples(cfg: TrainConfig, device: torch.device) -> int:
     return cfg.batch_samples or (1 << 18 if device.type == "cuda" else 8192)
 
 
-def base_learning_rate(cfg: TrainConfig, device: torch.device) -> float:
-    """--lr, or (0) 6e-3 for occupancy batches of 2^17 samples or more, else 2e-3 (measured on
-    an H200 at 2^18: 30 dB after 6 s at 6e-3, 6-8.5 s at 4e-3, 8 s at 2e-3)."""
+def base_learning_rate(cfg: TrainConfig) -> float:
+    """--lr, or (0) 6e-3 for the occupancy sampler and 2e-3 for stratified batches. Measured for
+    the occupancy sampler: on an H200 at 2^18 samples, 30 dB after 6 s at 6e-3, 6-8.5 s at 4e-3,
+    8 s at 2e-3; on the 2-core CPU at 8192 (fp32, built-in scene), 29.7 dB after 750-790
+    steps at 6e-3, 750 at 8e-3, 920 at 4e-3, 1000 at 3e-3 and 1100 at 2e-3."""
     if cfg.lr:
         return cfg.lr
-    big = cfg.sampler == "occupancy" and batch_samples(cfg, device) >= 1 << 17
-    return 6e-3 if big else 2e-3
+    return 6e-3 if cfg.sampler == "occupancy" else 2e-3
 
 
 def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
@@ -153,7 +154,7 @@ class Trainer:
         self.field = make_field(cfg, box).to(device)
         self.precision = resolve_precision(cfg.precision, device)  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
-        self.base_lr = base_learning_rate(cfg, device)  # of stage 1
+        self.base_lr = base_learning_rate(cfg)  # of stage 1
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
                                           betas=(0.9, cfg.adam_beta2),
                                           fused=device.type == "cuda")  # one kernel for all weights
