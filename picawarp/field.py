@@ -145,10 +145,10 @@ def positional_encoding(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
 
 
 def write_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int) -> None:
-    """gamma(p) (N, 3) written in place into ``out`` (N, encoded_size(n_freqs)), a view of any
-    dtype: sin and cos go straight to their columns, rounded once to out's dtype. No autograd
-    (``out=``), so for inputs that need no gradient: the sampled points and directions of a
-    training step. It replaces a float32 concatenation of narrow columns, then a pad, then a
+    """gamma(p) of points p (N, 3) written in place into ``out`` (N, encoded_size(n_freqs)), a
+    view of any dtype: sin and cos go straight to their columns, rounded once to out's dtype.
+    No autograd (``out=``), so for inputs that need no gradient: the sampled points and
+    directions of a training step. It replaces a float32 concatenation of narrow columns, then a pad, then a
     cast (H100, 2^18 samples: torch's cat kernels took 1.2 of a step's 8.7 ms of device time)."""
     out[:, :3] = p
     if n_freqs:
@@ -160,8 +160,8 @@ def write_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int) -> None:
 
 def padded_encoding(p: torch.Tensor, n_freqs: int, dtype: torch.dtype,
                     lead: int = 0) -> torch.Tensor:
-    """[0 (lead columns, left for the caller), gamma(p), 0] at ``dtype``, the row a multiple of
-    8 columns wide (the fused layers' 16-byte rows); see :func:`write_encoding`."""
+    """[lead columns (not initialized: the caller fills them), gamma(p), 0] at ``dtype``, the
+    row a multiple of 8 columns wide (the fused layers' 16-byte rows); see :func:`write_encoding`."""
     cols = lead + encoded_size(n_freqs)
     out = p.new_empty(p.shape[0], cols + (-cols % 8), dtype=dtype)
     write_encoding(out[:, lead:cols], p, n_freqs)

@@ -93,7 +93,7 @@ def grid_update_every(cfg: TrainConfig) -> int:
     batches are 32x smaller (fp32, built-in scene: 24.7 dB after 40 s of training, against 22.5
     every 8 steps, whose updates cost more than the fresher grid gains, and 23.1 every 32 and
     22.4 every 64, whose staler grid lets the field learn slower)."""
-    return cfg.occ_update_every or 16
+    return cfg.occ_update_every or OccupancyConfig.update_every
 
 
 def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:

@@ -84,7 +84,7 @@ def test_fused_gemm_relu_layer_gradcheck(rng):
 
 def test_padded_encoding_is_gamma_rounded_once_to_its_dtype(rng):
     """The encoding written in place equals the concatenated one, cast to the layers' dtype,
-    bit for bit, with zero lead and pad columns."""
+    bit for bit, with zero pad columns (the lead columns are left for the caller)."""
     p = torch.rand(257, 3, generator=rng) * 4 - 2
     for n_freqs, lead in ((10, 0), (4, 128), (0, 5)):
         ref = positional_encoding(p, n_freqs)
@@ -93,7 +93,7 @@ def test_padded_encoding_is_gamma_rounded_once_to_its_dtype(rng):
             cols = lead + ref.shape[1]
             assert out.dtype == dtype and out.shape[1] % 8 == 0 and out.shape[1] - cols < 8
             assert torch.equal(out[:, lead:cols], ref.to(dtype))
-            assert not out[:, cols:].any()  # the lead columns are the caller's to fill
+            assert not out[:, cols:].any()
 
 
 def test_fused_padded_layers_are_the_same_field(rng):
