@@ -3,9 +3,9 @@
 Run it before parallel tests: each pytest worker would otherwise compile everything itself.
 """
 
+import argparse
 import importlib
 import pkgutil
-import sys
 import time
 
 import warp as wp
@@ -14,9 +14,17 @@ from . import bridge, kernels
 
 
 def main(argv=None):
-    argv = sys.argv[1:] if argv is None else argv
-    device = argv[0] if argv else "cpu"
+    parser = argparse.ArgumentParser(
+        prog="python -m picawarp.warm_cache",
+        description="Compile every Warp kernel module once, on the CPU or a device, so that "
+                    "parallel test workers find them cached.")
+    parser.add_argument("device", nargs="?", default="cpu", help="a Warp device: cpu, cuda, cuda:1, ...")
+    device = parser.parse_args(argv).device
     bridge.init_warp()
+    try:
+        wp.get_device(device)
+    except (ValueError, RuntimeError):
+        parser.error(f"no Warp device {device!r} here (have: {', '.join(str(d) for d in wp.get_devices())})")
     t0 = time.perf_counter()
     names = [m.name for m in pkgutil.iter_modules(kernels.__path__) if not m.name.startswith("_")]
     for name in names:

@@ -76,6 +76,15 @@ def test_bad_options_give_one_line_errors(bad, message, tmp_path):
     assert r.stderr.strip().splitlines()[-1].startswith(("error:", "python -m picawarp.train: error"))
 
 
+def test_warm_cache_names_an_unknown_device(capsys):
+    from picawarp import warm_cache
+    with pytest.raises(SystemExit) as exit_info:
+        warm_cache.main(["cuda:7"])
+    assert exit_info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "no Warp device 'cuda:7' here (have: cpu" in last
+
+
 def test_missing_transforms_is_a_one_line_error(tmp_path):
     (tmp_path / "data").mkdir()
     r = run_cli("--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"))
