@@ -78,7 +78,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
     cfg = config.TrainConfig(rays=args.rays, samples=args.samples, iters=args.iters, seed=args.seed,
                              device=device.type, max_seconds=budget,
                              march_steps=args.march_steps, occ_res=args.occ_res,
-                             occ_update_every=args.occ_update_every,
+                             occ_update_every=args.occ_update_every, occ_warmup=args.occ_warmup,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              adam_beta2=args.adam_beta2, early_stop=args.early_stop,
                              cuda_graphs=args.cuda_graphs, compile=bool(args.compile), precision=precision,
@@ -172,6 +172,8 @@ def main(argv=None):
     p.add_argument("--occ-res", type=int, default=0, help="occupancy grid resolution (0: the trainer's default)")
     p.add_argument("--occ-update-every", type=int, default=0,
                    help="steps between occupancy grid updates (0: the trainer's default)")
+    p.add_argument("--occ-warmup", type=int, default=None,
+                   help="first steps whose grid updates evaluate every cell (default: the trainer's)")
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--warmup", type=int, default=5)
     p.add_argument("--iters", type=int, default=100_000, help="schedule length (and step cap)")

@@ -65,6 +65,10 @@ class TrainConfig:
                           type=cli.nonnegative_int)
     occ_update_every: int = option(0, "occupancy grid: steps between its updates from the field's "
                                       "density (0: 16, instant-ngp's)", type=cli.nonnegative_int)
+    occ_warmup: int = option(None, "occupancy grid: first steps in which its updates evaluate every "
+                                   "cell, not a quarter of them plus the occupied ones (default: "
+                                   "256, instant-ngp's; on the 2-core CPU 64 or 0 took 7%% more "
+                                   "steps to 30 dB, and steps 20%% slower)", type=cli.nonnegative_int)
     march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
                                  "diagonal (step = diagonal / this; 0: the image size, "
                                  "within 128..1024, so that a step is about a pixel's footprint)",

@@ -102,7 +102,8 @@ def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> O
     diagonal = math.dist(box[0], box[1])
     step = diagonal / march_steps(cfg, image_size)
     chunk = 1 << 18 if device.type == "cuda" else 1 << 16  # points per density pass of an update
-    grid_config = OccupancyConfig(resolution=res, eval_chunk=chunk,
+    warmup = OccupancyConfig.warmup_steps if cfg.occ_warmup is None else cfg.occ_warmup
+    grid_config = OccupancyConfig(resolution=res, eval_chunk=chunk, warmup_steps=warmup,
                                   update_every=grid_update_every(cfg))
     return OccupancyGrid(box, grid_config, step, device)
 

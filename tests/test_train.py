@@ -210,3 +210,5 @@ def test_grid_update_interval_is_instant_ngps_unless_given():
     assert make_grid(TrainConfig(), box, cpu, 64).config.update_every == 16
     assert make_grid(TrainConfig(occ_update_every=5), box, cpu, 64).config.update_every == 5
     assert train.build_parser().parse_args(["--occ-update-every", "7"]).occ_update_every == 7
+    assert make_grid(TrainConfig(), box, cpu, 64).config.warmup_steps == 256
+    assert make_grid(TrainConfig(occ_warmup=0), box, cpu, 64).config.warmup_steps == 0
