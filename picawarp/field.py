@@ -148,8 +148,9 @@ def write_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int) -> None:
     """gamma(p) of points p (N, 3) written in place into ``out`` (N, encoded_size(n_freqs)), a
     view of any dtype: sin and cos go straight to their columns, rounded once to out's dtype.
     No autograd (``out=``), so for inputs that need no gradient: the sampled points and
-    directions of a training step. It replaces a float32 concatenation of narrow columns, then a pad, then a
-    cast (H100, 2^18 samples: torch's cat kernels took 1.2 of a step's 8.7 ms of device time)."""
+    directions of a training step. It replaces a float32 concatenation of narrow columns, then a
+    pad, then a cast (H100, 2^18 samples: torch's cat kernels took 1.2 of a step's 8.7 ms of
+    device time)."""
     out[:, :3] = p
     if n_freqs:
         k = 3 * n_freqs

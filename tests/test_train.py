@@ -201,7 +201,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset):
     assert trainer.step == 40 and seen == []
 
 
-def test_grid_update_interval_is_instant_ngps_unless_given():
+def test_grid_update_interval_and_warmup_are_instant_ngps_unless_given():
     from picawarp.config import TrainConfig
     from picawarp.trainer import make_grid
 
@@ -212,3 +212,4 @@ def test_grid_update_interval_is_instant_ngps_unless_given():
     assert train.build_parser().parse_args(["--occ-update-every", "7"]).occ_update_every == 7
     assert make_grid(TrainConfig(), box, cpu, 64).config.warmup_steps == 256
     assert make_grid(TrainConfig(occ_warmup=0), box, cpu, 64).config.warmup_steps == 0
+    assert train.build_parser().parse_args(["--occ-warmup", "64"]).occ_warmup == 64
