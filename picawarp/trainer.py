@@ -158,7 +158,7 @@ class Trainer:
         self.base_lr = base_learning_rate(cfg)  # of stage 1
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
                                           betas=(0.9, cfg.adam_beta2),
-                                          fused=device.type == "cuda")  # one kernel for all weights
+                                          fused=True)  # one kernel for all weights (CPU too)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
         self.step = 0
         self.stage = 1
