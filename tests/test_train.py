@@ -180,8 +180,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset):
     cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096)
     views, split = train.load_views(tiny_dataset, "train", cfg, cpu)
     trainer = Trainer(cfg, views, train.scene_box(cfg, split), cpu)
-    # CUDA runs a fused Adam; torch's CPU Adam reads its step counts back (not what CUDA runs)
-    trainer.optimizer = torch.optim.Adam(trainer.field.parameters(), lr=1e-3, fused=True)
+    assert trainer.optimizer.defaults["fused"]  # torch's single-tensor Adam reads its steps back
     for _ in range(20):
         trainer.train_step()
     reads = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
