@@ -144,12 +144,12 @@ def check_level_set(lattice: torch.Tensor, threshold: float) -> None:
         raise UserError(f"the density is not finite on the {res}^3 lattice")
     if hi <= threshold:
         raise UserError(f"the level set sigma = {threshold:.4g} is empty: the density is below it "
-                        f"everywhere on the {res}^3 lattice (max {hi:.4g}); lower --threshold, "
-                        f"or train longer")
+                        f"everywhere on the {res}^3 lattice (max {hi:.4g}): train the field "
+                        f"longer, or extract it at a lower threshold (picawarp.extract --threshold)")
     if lo > threshold:
         raise UserError(f"the level set sigma = {threshold:.4g} is empty: the density is above it "
-                        f"everywhere in the box (min {lo:.4g} on the {res}^3 lattice); raise "
-                        f"--threshold")
+                        f"everywhere in the box (min {lo:.4g} on the {res}^3 lattice); extract it "
+                        f"at a higher threshold (picawarp.extract --threshold)")
 
 
 # ---- marching cubes ------------------------------------------------------------------------
