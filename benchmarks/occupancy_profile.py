@@ -79,10 +79,8 @@ def instrument(trainer: Trainer, clock: PhaseClock):
     sampler.sigma_fn = early_stop_pass
 
     def counted(counts):
-        rays, marched, kept = counts.tolist()
-        clock.count("rays", rays)
-        clock.count("marched", marched)
-        clock.count("kept", kept)
+        for name, value in zip(render.COUNTS, counts.tolist()):
+            clock.count(name, value)
         record(counts)
 
     trainer.planner.record = counted
@@ -134,6 +132,9 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
+    p.add_argument("--early-stop-prefix", type=float, default=config.TrainConfig.early_stop_prefix,
+                   help="the density pass sees each ray's first this many x (samples a ray keeps) "
+                        "marched samples (0: all of them)")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
@@ -146,7 +147,7 @@ def main(argv=None):
     if not args.data and not (root / "transforms_train.json").exists():
         scenes.builtin_dataset(root, res=args.res, n_train=100, overwrite=True)
     cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0,
-                             compile=bool(args.compile))
+                             compile=bool(args.compile), early_stop_prefix=args.early_stop_prefix)
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below
@@ -156,7 +157,8 @@ def main(argv=None):
     rows, t_window = [], time.perf_counter()
     names = ("grid update", "march", "early-stop pass")
     print(f"{'steps':>11s} {'ms/step':>8s} " + " ".join(f"{n:>15s}" for n in names)
-          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'occupied':>8s}"
+          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'probed/ray':>10s}"
+          + f" {'occupied':>8s}"
           + f" {'early-stop steps':>16s}")
     for step in range(1, args.steps + 1):
         trainer.train_step()
@@ -168,13 +170,14 @@ def main(argv=None):
             row = {"steps": [step - args.every + 1, step], "ms_per_step": total,
                    **{f"{n} ms": v for n, v in phase.items()}, "rest ms": total - sum(phase.values()),
                    "rays_per_step": trainer.n_rays, "complete_rays": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
-                   "kept_per_ray": clock.counts["kept"] / rays, "occupied": trainer.grid.occupied_fraction(),
+                   "kept_per_ray": clock.counts["kept"] / rays,
+                   "probed_per_ray": clock.counts["probed"] / rays, "occupied": trainer.grid.occupied_fraction(),
                    "early_stop_steps": clock.counts.get("early-stop steps", 0)}
             rows.append(row)
             print(f"{step - args.every + 1:5d}-{step:<5d} {total:8.1f} "
                   + " ".join(f"{phase[n]:15.1f}" for n in names)
                   + f" {row['rest ms']:7.1f} {row['rays_per_step']:6.0f} {row['marched_per_ray']:11.1f}"
-                  f" {row['kept_per_ray']:8.1f} {row['occupied']:8.1%}"
+                  f" {row['kept_per_ray']:8.1f} {row['probed_per_ray']:10.1f} {row['occupied']:8.1%}"
                   f" {row['early_stop_steps']:16d}", flush=True)
             clock.reset()
             t_window = time.perf_counter()

@@ -81,6 +81,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              occ_update_every=args.occ_update_every, occ_warmup=args.occ_warmup,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              adam_beta2=args.adam_beta2, early_stop=args.early_stop,
+                             early_stop_prefix=args.early_stop_prefix,
                              cuda_graphs=args.cuda_graphs, compile=bool(args.compile), precision=precision,
                              **extra)
     trainer = cls(cfg, train_views, box, device)
@@ -192,6 +193,9 @@ def main(argv=None):
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
     p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
                    help="occupancy: transmittance below which a ray stops")
+    p.add_argument("--early-stop-prefix", type=float, default=config.TrainConfig.early_stop_prefix,
+                   help="occupancy: the density pass of early termination sees each ray's first "
+                        "this many x (samples a ray keeps) marched samples (0: all of them)")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")

@@ -17,6 +17,9 @@ Early ray termination keeps, per ray, the samples in front of the point where tr
 T_i = exp(-sum_{j<i} sigma_j delta_j) falls below a threshold (the rest contribute less than
 it): ``early_stop_counts`` counts that prefix of each ray, ``compact_prefix`` packs the prefixes
 into a buffer of fixed capacity (as the index of each kept sample in the marched buffer).
+The density may be known for only the first samples of each ray (a cheaper no-grad pass): a
+ray whose T falls below the threshold within them keeps what is in front of that point; one
+whose T does not keeps all its samples, so no sample with T_i >= threshold is ever dropped.
 """
 
 from typing import Any
@@ -95,23 +98,28 @@ def march(
 
 @wp.kernel
 def early_stop_counts(
-    sigma: wp.array(dtype=Any),
-    delta: wp.array(dtype=Any),
-    offsets: wp.array(dtype=wp.int32),
+    sigma: wp.array(dtype=Any),  # (E,) density at the evaluated samples
+    delta: wp.array(dtype=Any),  # (E,) their intervals
+    evaluated: wp.array(dtype=wp.int32),  # (R + 1,) ray r's evaluated samples: the first of its own
+    offsets: wp.array(dtype=wp.int32),  # (R + 1,) all of ray r's samples
     min_transmittance: float,
     kept: wp.array(dtype=wp.int32),  # out (R,)
 ):
-    """kept[r] = #{i of ray r : T_i >= min_transmittance}, T_i = exp(-sum_{j<i} sigma_j delta_j);
-    T only falls along a ray, so these are its first kept[r] samples."""
+    """kept[r] = #{i of ray r : T_i >= min_transmittance}, T_i = exp(-sum_{j<i} sigma_j delta_j),
+    where T falls below the threshold within the evaluated samples; else all of ray r's samples
+    (those past the evaluated ones are not known to be hidden). T only falls along a ray, so the
+    kept samples are its first kept[r]."""
     r = wp.tid()
     optical_depth = sigma.dtype(0.0)
     limit = -wp.log(sigma.dtype(min_transmittance))  # T_i < thr  <=>  sum_{j<i} sigma_j delta_j > -ln thr
     n = int(0)
-    for i in range(offsets[r], offsets[r + 1]):
+    for i in range(evaluated[r], evaluated[r + 1]):
         if optical_depth > limit:
             break
         n += 1
         optical_depth += sigma[i] * delta[i]
+    if optical_depth <= limit:  # not stopped within the evaluated samples: keep them all
+        n = offsets[r + 1] - offsets[r]
     kept[r] = n
 
 
@@ -120,6 +128,7 @@ overload_floats(
     lambda T: {
         "sigma": wp.array(dtype=T),
         "delta": wp.array(dtype=T),
+        "evaluated": wp.array(dtype=wp.int32),
         "offsets": wp.array(dtype=wp.int32),
         "min_transmittance": float,
         "kept": wp.array(dtype=wp.int32),

@@ -81,6 +81,12 @@ class TrainConfig:
                                      "reached 30 dB in 10%% fewer steps than 1e-4 and no later, "
                                      "1e-4 on CPU, where the longer marched buffers cost more "
                                      "than the steps saved)", type=cli.unit_float)
+    early_stop_prefix: float = option(2.0, "occupancy sampler: early termination's no-grad "
+                                           "density pass sees each ray's first F x (samples a "
+                                           "ray that meets anything keeps) marched samples, at "
+                                           "least 16; a ray that does not stop within them "
+                                           "keeps all its samples (0: the pass sees every "
+                                           "marched sample)", type=cli.nonnegative_float)
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
                                      "comes first), and the learning-rate schedule follows the budget",

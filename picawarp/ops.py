@@ -151,35 +151,53 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
                    complete=offsets[1:] <= capacity)
 
 
-def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float = 1e-4,
-               capacity: int = None) -> Samples:
-    """The samples of each ray in front of where its transmittance falls below
-    ``min_transmittance`` (``sigma``: the density at every sample), packed again.
+def pack_prefixes(samples: Samples, counts: torch.Tensor, capacity: int = None) -> Samples:
+    """The first ``counts[r]`` samples of each ray r of ``samples``, packed again.
 
-    ``capacity``: as in :func:`march_rays` (None: exactly the kept samples, one host sync).
-    A ray is complete if all its marched samples were there or it stopped before they ran out,
-    and its kept samples fit.
+    ``capacity``: as in :func:`march_rays` (None: exactly those samples, one host sync); a ray is
+    complete if its prefix fits.
     """
+    offsets = samples.offsets
+    n_rays = offsets.shape[0] - 1
+    new_offsets = offsets_from_counts(counts)
+    capacity = int(new_offsets[-1]) if capacity is None else int(capacity)
+    source = torch.zeros(capacity, dtype=torch.int32, device=offsets.device)
+    if capacity and samples.t.shape[0]:
+        bridge.launch(occupancy_kernels.compact_prefix, n_rays,
+                      [view(offsets), view(counts), view(new_offsets), capacity, view(source)],
+                      samples.t)
+    if samples.t.shape[0] == 0:  # nothing to take: the padding gathers one zero sample
+        samples = _padded(samples, 1)
+    src = source.long()
+    return Samples(samples.t[src], samples.delta[src], samples.positions[src],
+                   samples.directions[src], new_offsets.clamp(max=capacity), samples.ray_ids[src],
+                   complete=new_offsets[1:] <= capacity)
+
+
+def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float = 1e-4,
+               capacity: int = None, evaluated: Samples = None) -> Samples:
+    """The samples of each ray in front of where its transmittance falls below
+    ``min_transmittance``, packed again.
+
+    ``sigma``: the density at the samples of ``evaluated``, which holds the first samples of
+    each ray of ``samples`` (:func:`pack_prefixes`; None: ``samples`` itself, all of them). A
+    ray whose transmittance stays above the threshold over its evaluated samples keeps all its
+    samples. ``capacity``: as in :func:`march_rays` (None: exactly the kept samples, one host
+    sync). A ray is complete if all its marched samples were there or it stopped before they ran
+    out, and its kept samples fit.
+    """
+    evaluated = samples if evaluated is None else evaluated
     offsets = samples.offsets
     n_rays = offsets.shape[0] - 1
     kept = torch.empty(n_rays, dtype=torch.int32, device=sigma.device)
     bridge.launch(occupancy_kernels.early_stop_counts, n_rays,
-                  [view(sigma), view(samples.delta.to(sigma.dtype)), view(offsets),
-                   float(min_transmittance), view(kept)], sigma)
-    new_offsets = offsets_from_counts(kept)
-    capacity = int(new_offsets[-1]) if capacity is None else int(capacity)
-    source = torch.zeros(capacity, dtype=torch.int32, device=sigma.device)
-    if capacity and samples.t.shape[0]:
-        bridge.launch(occupancy_kernels.compact_prefix, n_rays,
-                      [view(offsets), view(kept), view(new_offsets), capacity, view(source)], sigma)
-    if samples.t.shape[0] == 0:  # nothing marched: the padding gathers one zero sample
-        samples = _padded(samples, 1)
-    src = source.long()
+                  [view(sigma), view(evaluated.delta.to(sigma.dtype)), view(evaluated.offsets),
+                   view(offsets), float(min_transmittance), view(kept)], sigma)
+    out = pack_prefixes(samples, kept, capacity)
     stopped = kept < offsets[1:] - offsets[:-1]  # stopped before its marched samples ran out
     marched_all = torch.ones_like(stopped) if samples.complete is None else samples.complete | stopped
-    return Samples(samples.t[src], samples.delta[src], samples.positions[src],
-                   samples.directions[src], new_offsets.clamp(max=capacity), samples.ray_ids[src],
-                   complete=marched_all & (new_offsets[1:] <= capacity))
+    out.complete = marched_all & out.complete
+    return out
 
 
 def _padded(samples: Samples, n: int) -> Samples:

@@ -8,6 +8,7 @@ the occupied cells of an occupancy grid with early ray termination.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -19,9 +20,11 @@ from . import ops
 class SampleBudget:
     """Fixed buffer sizes of a training step, so that it needs no host sync to size them."""
 
-    marched: int  # samples marched (all of them get the no-grad density pass)
+    marched: int  # samples marched
     kept: int  # samples kept after early termination (the field's training batch)
     early_stop: bool = True  # run early termination (else the marched samples are the batch)
+    prefix: int = None  # the no-grad density pass sees each ray's first this many (None: all)
+    probed: int = None  # ... in a buffer of this size (with prefix)
 
 
 @dataclass
@@ -40,9 +43,11 @@ class OccupancySampler:
     only the samples in front of where transmittance drops below ``min_transmittance``.
 
     With a :class:`SampleBudget` the buffers have its sizes (rays that do not fit are marked
-    incomplete) and ``last_counts`` holds, as a device tensor, (complete rays, their marched
-    samples, their kept samples) of the last call, from which the budget is adapted. A budget
-    with ``early_stop=False`` skips the density pass: the marched samples are the batch.
+    incomplete) and ``last_counts`` holds, as a device tensor, the :data:`COUNTS` of the last
+    call, from which the budget is adapted. A budget with ``early_stop=False`` skips the density
+    pass: the marched samples are the batch. One with a ``prefix`` runs the density pass on each
+    ray's first ``prefix`` marched samples only: a ray that does not stop within them keeps all
+    its samples (more work for the training pass, never a sample that should have stayed).
     """
 
     grid: "object"  # picawarp.occupancy.OccupancyGrid
@@ -54,22 +59,32 @@ class OccupancySampler:
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
-        samples = marched
+        samples, probed = marched, None  # probed: the density pass's samples
         if early_stop:
+            probed = marched
+            if budget is not None and budget.prefix:
+                first = marched.offsets.diff().clamp(max=budget.prefix)
+                probed = ops.pack_prefixes(marched, first, capacity=budget.probed)
             with torch.no_grad():
-                sigma = self.sigma_fn(marched.positions)
-            samples = ops.early_stop(marched, sigma, self.min_transmittance,
+                sigma = self.sigma_fn(probed.positions)
+            samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=probed,
                                      capacity=None if budget is None else budget.kept)
         if budget is not None:
-            self.last_counts = _complete_ray_counts(marched, samples)
+            self.last_counts = _complete_ray_counts(marched, samples, probed)
         return samples
 
 
-def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tensor:
-    """(complete rays, their marched samples, their kept samples), float, on the device."""
+COUNTS = ("rays", "rays with samples", "marched", "kept", "probed")  # of a batch's complete rays
+
+
+def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples, probed: ops.Samples = None) -> torch.Tensor:
+    """The :data:`COUNTS` of the complete rays: how many, how many marched any sample, and their
+    marched, kept and density-pass (``probed``; None: no pass) samples; float, on the device."""
     ok = kept.complete
-    return torch.stack([ok.sum(), (marched.offsets.diff() * ok).sum(),
-                        (kept.offsets.diff() * ok).sum()]).float()
+    n = marched.offsets.diff()
+    seen = (probed.offsets.diff() * ok).sum() if probed is not None else torch.zeros_like(ok.sum())
+    return torch.stack([ok.sum(), ((n > 0) & ok).sum(), (n * ok).sum(),
+                        (kept.offsets.diff() * ok).sum(), seen]).float()
 
 
 # Early termination costs a no-grad density pass over every marched sample, about a quarter of
@@ -81,6 +96,15 @@ def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples) -> torch.Tenso
 # quarter of the step.
 EARLY_STOP_PAYS_BELOW = 0.7  # kept / marched under which the density pass is worth its cost
 EARLY_STOP_PROBE_EVERY = 4  # while it is off: adaptations before one window measures it again
+DENSITY_PASS_COST = 0.25  # of the density pass on a sample, relative to training on it
+# The density pass need not see every marched sample: most rays stop within their first few
+# (on the bunny at 400x400, 128^3 grid, 1e-2, a trained field: 15.7 kept a ray that meets the
+# object, of 19.7 marched a ray and up to 400). Seeing each ray's first F x (samples such a ray
+# keeps) only, a ray that does not stop within them keeps all it marched: with F = 2 the density
+# pass saw 7.7 samples a ray instead of 19.7 and the batch held 4.6 instead of 4.3, 30% less
+# work in all (F = 1.5: 27%, F = 3: 24%).
+EARLY_STOP_PREFIX = 2.0
+MIN_PREFIX = 16
 
 
 class BatchPlanner:
@@ -95,20 +119,26 @@ class BatchPlanner:
     one of b sizes per power of two, so that few sizes recur).
 
     It also decides whether the next window of steps runs early termination: only while that
-    keeps under ``early_stop_below`` of the marched samples (measured in the last window that ran
-    it; while it is off, one window in ``probe_every`` runs it to measure again).
+    keeps under ``early_stop_below`` of the marched samples, counting the density pass's
+    samples at :data:`DENSITY_PASS_COST` beyond those of a pass over every marched one (measured
+    in the last window that ran it; while it is off, one window in ``probe_every`` runs it to
+    measure again). With ``prefix_factor`` F > 0 the density pass sees each ray's first
+    F x (kept samples per ray that marched any), at least :data:`MIN_PREFIX`: the budget's
+    ``prefix`` (None in the first window, which measures with all of them).
     """
 
     def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
                  every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16,
                  buckets_per_octave: int = 0, early_stop_below: float = EARLY_STOP_PAYS_BELOW,
-                 probe_every: int = EARLY_STOP_PROBE_EVERY):
+                 probe_every: int = EARLY_STOP_PROBE_EVERY, prefix_factor: float = EARLY_STOP_PREFIX):
         self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
         self.buckets = int(buckets_per_octave)
         self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
         self.early_stop_below, self.probe_every = early_stop_below, int(probe_every)
+        self.prefix_factor = float(prefix_factor)
         self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
+        self.prefix = self.probed = None  # the density pass sees all marched samples
         self.early_stop = True  # of the current window (the first one measures it)
         self.windows_without = 0  # adaptations since early termination last ran
         self.totals = None
@@ -121,10 +151,11 @@ class BatchPlanner:
         return max(self.multiple, -(-int(n) // step) * step)
 
     def budget(self) -> SampleBudget:
-        return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop)
+        return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop,
+                            prefix=self.prefix, probed=self.probed)
 
     def record(self, counts: torch.Tensor) -> None:
-        """Add one batch's (complete rays, marched, kept) and adapt when it is time."""
+        """Add one batch's :data:`COUNTS` and adapt when it is time."""
         self.totals = counts if self.totals is None else self.totals + counts
         self.recorded += 1
         n = self.recorded
@@ -132,25 +163,41 @@ class BatchPlanner:
             self.adapt()
 
     def adapt(self) -> None:
-        rays, marched, kept = self.totals.tolist()
+        rays, hit_rays, marched, kept, probed = self.totals.tolist()
         self.totals = None
         if rays == 0:  # no ray fitted: fewer of them
             self.n_rays = max(64, self.n_rays // 2)
             return
-        self._choose_early_stop(kept / max(marched, 1.0))
+        measured = self.early_stop  # the window that ended ran early termination
+        self._choose_early_stop(kept / max(marched, 1.0), probed / max(marched, 1.0))
         # the batch holds the kept samples, or with early termination off the marched ones
         batch_per_ray = max((kept if self.early_stop else marched) / rays, 1e-3)
         self.n_rays = int(min(max(self.fill * self.target / batch_per_ray, 64), self.max_rays))
         per_ray = min(self.slack * marched / rays, self.max_per_ray)
         self.marched = self._round(self.n_rays * per_ray)
+        if measured and self.prefix_factor > 0:
+            self._choose_prefix(kept / max(hit_rays, 1.0), probed / rays)
 
-    def _choose_early_stop(self, kept_fraction: float) -> None:
+    def _choose_early_stop(self, kept_fraction: float, probed_fraction: float) -> None:
         if self.early_stop:  # measured in the window that just ended
-            self.early_stop = kept_fraction < self.early_stop_below
+            extra = DENSITY_PASS_COST * (probed_fraction - 1.0)  # < 0: a cheaper density pass
+            self.early_stop = kept_fraction + extra < self.early_stop_below
             self.windows_without = 0
         else:
             self.windows_without += 1
             self.early_stop = self.windows_without >= self.probe_every
+
+    def _choose_prefix(self, kept_per_hit_ray: float, probed_per_ray: float) -> None:
+        """The density pass's samples a ray, and its buffer (``probed_per_ray`` was measured with
+        the current prefix: a longer one may see up to proportionally more)."""
+        prefix = max(MIN_PREFIX, self.prefix_factor * kept_per_hit_ray)
+        prefix = -(-int(math.ceil(prefix)) // 8) * 8
+        if prefix >= self.max_per_ray:
+            self.prefix = self.probed = None
+            return
+        growth = max(1.0, prefix / (self.prefix or self.max_per_ray))
+        self.prefix = prefix
+        self.probed = min(self.marched, self._round(self.slack * self.n_rays * probed_per_ray * growth))
 
 
 @dataclass

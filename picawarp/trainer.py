@@ -127,11 +127,12 @@ def base_learning_rate(cfg: TrainConfig) -> float:
 def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
     """Rays and sample buffers of the occupancy sampler for :func:`batch_samples` kept samples;
     a ray marches at most --march-steps + 1 samples."""
-    target = batch_samples(cfg, device)
+    target, max_per_ray = batch_samples(cfg, device), march_steps(cfg, image_size) + 1
     if device.type == "cuda":  # few distinct buffer sizes: each is a CUDA graph to capture
-        return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=8192,
-                            buckets_per_octave=4)
-    return BatchPlanner(target, march_steps(cfg, image_size) + 1, cfg.rays, multiple=1024)
+        return BatchPlanner(target, max_per_ray, cfg.rays, multiple=8192, buckets_per_octave=4,
+                            prefix_factor=cfg.early_stop_prefix)
+    return BatchPlanner(target, max_per_ray, cfg.rays, multiple=1024,
+                        prefix_factor=cfg.early_stop_prefix)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:

@@ -133,6 +133,63 @@ def test_early_stop_after_a_cut_march_completes_only_rays_that_stopped(rng):
         assert out.complete.tolist() == [True, expected]
 
 
+def brute_force_kept_from_prefixes(samples, sigma, thr, first):
+    """Kept samples a ray when sigma is known on its first ``first[r]`` samples only: the exact
+    count if T falls below thr within them (or they are all it has), else all of its samples."""
+    kept = []
+    limit = -torch.log(torch.tensor(thr, dtype=torch.float64))
+    for r in range(samples.offsets.shape[0] - 1):
+        a, b = int(samples.offsets[r]), int(samples.offsets[r + 1])
+        k = min(int(first[r]), b - a)
+        tau = (sigma[a:b] * samples.delta[a:b]).double()
+        depth_before = torch.cumsum(tau, 0) - tau  # optical depth in front of each sample
+        exact = int((depth_before <= limit).sum())
+        stops_within = k == b - a or float(tau[:k].sum()) > limit
+        kept.append(exact if stops_within else b - a)
+    return torch.tensor(kept, dtype=torch.int32)
+
+
+@pytest.mark.parametrize("prefix", [1, 4, 9])
+def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, prefix):
+    """The density pass may see only each ray's first samples (pack_prefixes): a ray that stops
+    within them keeps exactly what full early termination keeps, one that does not keeps all."""
+    counts = [5, 0, 30, 12, 1, 40, 9, 25]
+    s = packed_samples(rng, counts)
+    sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 60
+    sigma[s.ray_ids == 2] = 0.0  # a ray that never stops
+    sigma[s.ray_ids == 3] = 1000.0  # one that stops after its first sample
+    ray5 = (s.ray_ids == 5).nonzero().flatten()
+    sigma[ray5[:20]], sigma[ray5[20:]] = 0.0, 1000.0  # one that stops after its 21st of 40
+    first = torch.tensor(counts, dtype=torch.int32).clamp(max=prefix)
+    probe = ops.pack_prefixes(s, first)
+    for name in ("t", "delta", "positions", "ray_ids"):  # each ray's first samples, packed
+        keep = torch.cat([torch.arange(int(s.offsets[r]), int(s.offsets[r]) + int(first[r]))
+                          for r in range(len(counts))])
+        assert torch.equal(getattr(probe, name), getattr(s, name)[keep]), name
+    out = ops.early_stop(s, sigma[keep], 1e-3, evaluated=probe)
+    expected = brute_force_kept_from_prefixes(s, sigma, 1e-3, first)
+    assert torch.equal(out.offsets.diff(), expected)
+    exact = ops.early_stop(s, sigma, 1e-3).offsets.diff()
+    assert torch.all(expected >= exact) and torch.any(expected > exact) and torch.any(expected < torch.tensor(counts))
+    n = int(out.count)  # the kept samples are each ray's first: the marched ones, in order
+    assert torch.equal(out.t[:n], ops.pack_prefixes(s, expected).t)
+    assert out.complete.all()
+
+
+def test_a_probe_buffer_too_small_only_keeps_more(rng):
+    """Rays cut off the density pass's buffer are not known to stop: they keep every sample."""
+    counts = [10, 10, 10, 10]
+    s = packed_samples(rng, counts)
+    s.delta[:] = 0.1
+    first = torch.full((4,), 4, dtype=torch.int32)
+    probe = ops.pack_prefixes(s, first, capacity=10)  # rays 0, 1 fit, ray 2 half, ray 3 not
+    assert probe.complete.tolist() == [True, True, False, False] and probe.t.shape[0] == 10
+    sigma = torch.full((10,), 500.0, dtype=torch.float64)  # every ray stops after its first sample
+    out = ops.early_stop(s, sigma, 1e-3, evaluated=probe)
+    assert out.offsets.diff().tolist() == [1, 1, 1, 10]  # ray 2 saw 2 samples: enough to stop
+    assert out.complete.all()
+
+
 def test_marching_into_a_fixed_buffer_writes_its_prefix(rng):
     rays = random_rays(rng, 40)
     occupied = (torch.rand(RES[0] * RES[1] * RES[2], generator=rng) < 0.5).to(torch.uint8)
@@ -230,8 +287,9 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     ok = cut.complete
     assert 0.3 < ok.float().mean() < 0.95  # some rays fit, some did not
     torch.testing.assert_close(cut.color[ok], exact.color[ok], rtol=0, atol=0)
-    rays_ok, marched, kept = sampler.last_counts.tolist()
-    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched
+    rays_ok, hit, marched, kept, probed = sampler.last_counts.tolist()
+    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and probed == marched
+    assert 0 < hit < rays_ok  # some rays miss the ball's cells
     assert marched > kept > 0
 
 
@@ -251,10 +309,44 @@ def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
     assert not calls and out.complete.all()
     torch.testing.assert_close(out.t[:int(out.count)], marched.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, marched.offsets, rtol=0, atol=0)
-    rays_ok, n_marched, n_kept = sampler.last_counts.tolist()
-    assert rays_ok == 200 and n_marched == n_kept == int(marched.count)
+    rays_ok, _, n_marched, n_kept, n_probed = sampler.last_counts.tolist()
+    assert rays_ok == 200 and n_marched == n_kept == int(marched.count) and n_probed == 0
     with_stop = sampler(rays, 3, True, SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count)))
     assert len(calls) == 1 and int(with_stop.count) < int(marched.count)  # the ball stops rays
+
+
+def counts(rays, marched, kept, probed=None, hit=None):
+    """A batch's COUNTS (render.py): by default every ray marched samples, all of them probed."""
+    return torch.tensor([rays, rays if hit is None else hit, marched, kept,
+                         marched if probed is None else probed], dtype=torch.float32)
+
+
+def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rng):
+    """A budget's prefix: the density pass sees far fewer samples, and what is kept differs
+    only behind the point where T fell below the threshold (a remainder under it)."""
+    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+
+    grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
+    grid.update(_ball_field, step=0, generator=rng)
+    seen = []
+    sampler = OccupancySampler(grid, lambda x: seen.append(x.shape[0]) or _ball_field(x), 1e-3)
+    o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.4 - o, dim=-1)
+    rays = ops.Rays(o, d, torch.full((300,), 1.5), torch.full((300,), 4.5), torch.ones(300, dtype=torch.bool))
+    bg = torch.ones(3)
+    marched = int(grid.march(rays, seed=5).count)
+    roomy = SampleBudget(marched=marched + 1000, kept=marched + 1000)
+    exact = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
+    _, _, _, kept_exact, probed_exact = sampler.last_counts.tolist()
+    roomy.prefix, roomy.probed = 16, marched
+    cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
+    _, _, _, kept, probed = sampler.last_counts.tolist()
+    assert exact.complete.all() and cut.complete.all()
+    assert probed_exact == marched and probed < 0.8 * marched  # a cheaper pass
+    assert seen == [marched + 1000, marched]  # the buffers it ran on, padding included
+    assert kept_exact <= kept < marched  # rays that did not stop within 16 samples keep more
+    torch.testing.assert_close(cut.color, exact.color, rtol=0, atol=1e-3)
+    assert 0.2 < exact.opacity.gt(0.5).float().mean() < 0.9
 
 
 def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
@@ -265,7 +357,7 @@ def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
     seen = []
     for kept in (40, 10, 10, 10, 20, 30):  # of 40 marched a ray
         seen.append(p.budget().early_stop)
-        p.record(torch.tensor([100.0, 100 * 40.0, 100.0 * kept]))
+        p.record(counts(100.0, 100 * 40.0, 100.0 * kept))
         if len(seen) == 5:
             assert p.n_rays == int(0.94 * 10_000 / 20)  # early termination on: 20 kept a ray
     # on, keeps all -> off for 3 windows (what they keep says nothing) -> a probe keeps half ->
@@ -275,27 +367,63 @@ def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
     assert p.n_rays == int(0.94 * 10_000 / 40)  # a batch of marched samples now: 40 a ray
 
 
+def test_the_planner_lets_the_density_pass_see_twice_the_samples_a_hit_ray_keeps():
+    from picawarp.render import MIN_PREFIX, BatchPlanner
+
+    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
+                     early_stop_below=0.7, prefix_factor=2.0)
+    assert p.budget().prefix is None and p.budget().probed is None  # first: all marched samples
+    p.record(counts(100.0, 100 * 40.0, 100 * 5.0, hit=50.0))  # 10 kept a ray that hit anything
+    budget = p.budget()
+    assert budget.prefix == 24  # 2 x 10, rounded up to a multiple of 8
+    n_rays = int(0.94 * 10_000 / 5)
+    assert p.n_rays == n_rays and budget.probed == min(budget.marched, 1000 * -(-int(1.15 * n_rays * 40) // 1000))
+    # measured with that prefix: 12 probed a ray; a shorter prefix sizes its buffer as measured
+    p.record(counts(100.0, 100 * 40.0, 100 * 3.0, probed=100 * 12.0, hit=100.0))
+    assert p.budget().prefix == MIN_PREFIX  # 2 x 3 = 6, but never under 16
+    assert p.budget().probed == 1000 * -(-int(1.15 * p.n_rays * 12) // 1000)
+    # a longer one: the buffer grows with it (here 24 -> 56, x 56 / 16)
+    p.record(counts(100.0, 100 * 40.0, 100 * 27.0, probed=100 * 10.0, hit=100.0))
+    assert p.budget().prefix == 56
+    assert p.budget().probed == min(p.budget().marched, 1000 * -(-int(1.15 * p.n_rays * 10 * 56 / 16) // 1000))
+    # and past what a ray can march: the density pass sees every sample again
+    p.record(counts(100.0, 100 * 80.0, 100 * 55.0, probed=100 * 30.0, hit=100.0))
+    assert p.budget().prefix is None and p.budget().probed is None
+
+
+def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
+    """kept / marched 0.8 is too much for a pass over every marched sample (0.7), not for one
+    over 30% of them: 0.8 + 0.25 x (0.3 - 1) = 0.625."""
+    from picawarp.render import BatchPlanner
+
+    for probed, expected in ((40.0, False), (12.0, True)):
+        p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
+                         early_stop_below=0.7)
+        p.record(counts(100.0, 100 * 40.0, 100 * 32.0, probed=100 * probed))
+        assert p.budget().early_stop is expected
+
+
 def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
     from picawarp.render import BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=16,
                      early_stop_below=2.0)  # early termination always on (see the next test)
     assert p.budget().marched == 21_000 and p.budget().kept == 10_000  # every ray fits at first
-    p.record(torch.tensor([100.0, 100 * 40.0, 100 * 10.0]))  # step 1: adapts at once
+    p.record(counts(100.0, 100 * 40.0, 100 * 10.0))  # step 1: adapts at once
     assert p.n_rays == int(0.94 * 10_000 / 10) and p.budget().marched == 1000 * -(-int(940 * 1.15 * 40) // 1000)
     for _ in range(3):  # steps 2..4 adapt (powers of two), then only every 16th
-        p.record(torch.tensor([100.0, 100 * 20.0, 100 * 5.0]))
+        p.record(counts(100.0, 100 * 20.0, 100 * 5.0))
     assert p.n_rays == 1880
     for _ in range(3):  # steps 5..7: not yet
-        p.record(torch.tensor([100.0, 100 * 100.0, 100 * 100.0]))
+        p.record(counts(100.0, 100 * 100.0, 100 * 100.0))
     assert p.n_rays == 1880
-    p.record(torch.tensor([100.0, 100 * 100.0, 100 * 20.0]))  # step 8: the mean of steps 5..8
+    p.record(counts(100.0, 100 * 100.0, 100 * 20.0))  # step 8: the mean of steps 5..8
     assert p.n_rays == int(0.94 * 10_000 / 80) and p.budget().marched == 12_000  # 117 rays x 101, the most a ray marches
     for _ in range(8):  # steps 9..16 adapt at 16; after it, only every 16th (32, 48, ...)
-        p.record(torch.tensor([100.0, 100 * 50.0, 100 * 50.0]))
+        p.record(counts(100.0, 100 * 50.0, 100 * 50.0))
     assert p.n_rays == 188
     for _ in range(15):
-        p.record(torch.tensor([100.0, 100 * 10.0, 100 * 10.0]))
+        p.record(counts(100.0, 100 * 10.0, 100 * 10.0))
     assert p.n_rays == 188
 
 
