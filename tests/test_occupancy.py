@@ -158,6 +158,7 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     sigma = torch.rand(s.t.shape[0], generator=rng, dtype=torch.float64) * 60
     sigma[s.ray_ids == 2] = 0.0  # a ray that never stops
     sigma[s.ray_ids == 3] = 1000.0  # one that stops after its first sample
+    s.delta[(s.ray_ids == 3) | (s.ray_ids == 5)] = 0.05
     ray5 = (s.ray_ids == 5).nonzero().flatten()
     sigma[ray5[:20]], sigma[ray5[20:]] = 0.0, 1000.0  # one that stops after its 21st of 40
     first = torch.tensor(counts, dtype=torch.int32).clamp(max=prefix)
