@@ -134,7 +134,8 @@ def main(argv=None):
                         "samples (above 1: always)")
     p.add_argument("--early-stop-prefix", type=float, default=config.TrainConfig.early_stop_prefix,
                    help="the density pass sees each ray's first this many x (samples a ray keeps) "
-                        "marched samples (0: all of them)")
+                        "marched samples (0: all of them; default: the trainer's, 2 on CUDA "
+                        "and 0 on the CPU)")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")

@@ -68,6 +68,9 @@ def main(argv=None):
     p.add_argument("--iters", type=int, default=1580, help="schedule length in steps")
     p.add_argument("--march-steps", type=int, default=0, help="0: the trainer's default")
     p.add_argument("--early-stop", type=float, default=1e-2, help="the trainer's CUDA default")
+    p.add_argument("--early-stop-prefix", type=float, default=render.EARLY_STOP_PREFIX,
+                   help="the density pass sees each ray's first this many x (samples a ray keeps) "
+                        "marched samples (0: all of them; default: the trainer's CUDA default)")
     p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
     p.add_argument("--psnr", type=float, default=30.0)
     p.add_argument("--max-steps", type=int, default=700)
@@ -81,7 +84,7 @@ def main(argv=None):
     cfg = config.TrainConfig(sampler="occupancy", batch_samples=args.batch_samples,
                              occ_res=args.occ_res, lr=args.lr, iters=args.iters,
                              march_steps=args.march_steps, early_stop=args.early_stop,
-                             precision=args.precision, device=device.type, seed=args.seed)
+                             early_stop_prefix=args.early_stop_prefix, precision=args.precision, device=device.type, seed=args.seed)
     train, split = load_views(Path(args.data), "train", cfg, device)
     test, _ = load_views(Path(args.data), "test", cfg, device)
     trainer = Trainer(cfg, train, scene_box(cfg, split), device)
@@ -89,16 +92,19 @@ def main(argv=None):
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     rows, reached, t0 = [], None, time.perf_counter()
-    print(f"{'step':>6s} {'PSNR':>7s} {'rays':>7s} {'marched buffer':>14s} {'early stop':>10s} {'s':>7s}")
+    print(f"{'step':>6s} {'PSNR':>7s} {'rays':>7s} {'marched buffer':>14s} {'density buffer':>14s} "
+          f"{'prefix':>6s} {'early stop':>10s} {'s':>7s}")
     while trainer.step < args.max_steps and reached is None:
         trainer.train_step()
         if trainer.step % args.every == 0:
             planner = trainer.planner
             row = {"step": trainer.step, "psnr": round(pixel_psnr(trainer, test, cam, pixels, target), 3),
                    "rays": planner.n_rays, "marched_buffer": planner.marched,
+                   "density_pass_buffer": planner.probed or planner.marched, "prefix": planner.prefix,
                    "early_stop": planner.early_stop, "seconds": round(time.perf_counter() - t0, 1)}
             rows.append(row)
             print(f"{row['step']:6d} {row['psnr']:7.2f} {row['rays']:7d} {row['marched_buffer']:14d} "
+                  f"{row['density_pass_buffer']:14d} {str(row['prefix']):>6s} "
                   f"{str(row['early_stop']):>10s} {row['seconds']:7.1f}", flush=True)
             if row["psnr"] >= args.psnr:
                 reached = trainer.step

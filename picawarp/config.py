@@ -81,12 +81,13 @@ class TrainConfig:
                                      "reached 30 dB in 10%% fewer steps than 1e-4 and no later, "
                                      "1e-4 on CPU, where the longer marched buffers cost more "
                                      "than the steps saved)", type=cli.unit_float)
-    early_stop_prefix: float = option(2.0, "occupancy sampler: early termination's no-grad "
-                                           "density pass sees each ray's first F x (samples a "
-                                           "ray that meets anything keeps) marched samples, at "
-                                           "least 16; a ray that does not stop within them "
-                                           "keeps all its samples (0: the pass sees every "
-                                           "marched sample)", type=cli.nonnegative_float)
+    early_stop_prefix: float = option(None, "occupancy sampler: early termination's no-grad "
+                                            "density pass sees each ray's first F x (samples a "
+                                            "ray that meets anything keeps) marched samples, at "
+                                            "least 16; a ray that does not stop within them "
+                                            "keeps all its samples (0: the pass sees every "
+                                            "marched sample; default: 2 on CUDA, 0 on CPU)",
+                                      type=cli.nonnegative_float, metavar="F")
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
                                      "comes first), and the learning-rate schedule follows the budget",
@@ -100,8 +101,9 @@ class TrainConfig:
                                      "the kernel-launch overhead that bounds a step)", type=_bool)
     compile: bool = option(False, "on CUDA with --cuda-graphs, capture torch.compile's build "
                                   "of the MLP passes (needs Triton): a 1.3x faster training pass "
-                                  "(H100, 2^18 samples: 3.4 against 4.4 ms) for a one-off 8-19 s "
-                                  "of compiling in the first step, so it pays in runs of minutes",
+                                  "(H100, 2^18 samples: 3.4 against 4.4 ms; H200: 3.08 against "
+                                  "3.29 ms, and no faster step) for a one-off 8-19 s of "
+                                  "compiling in the first step, so it can pay in runs of minutes",
                            type=_bool)
     lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
                             "sampler, 2e-3 with stratified samples)",

@@ -88,6 +88,19 @@ def min_transmittance(cfg: TrainConfig, device: torch.device) -> float:
     return 1e-2 if device.type == "cuda" else 1e-4
 
 
+def early_stop_prefix(cfg: TrainConfig, device: torch.device) -> float:
+    """--early-stop-prefix, or (None) 2 on CUDA and 0 on the CPU. On an H200 the density pass of
+    early termination was a quarter of a step (2.0 of 8.2 ms profiled, over 2.4 marched samples
+    for each kept one), and on a trained bunny field at the GPU's settings a prefix of 2x the
+    kept samples cut the work on samples by 30% (benchmarks/early_stop_prefix.py; not yet timed
+    on a GPU). On the 2-core CPU early termination seldom runs and drops little: the default run
+    reached 30 dB in 849 steps without a prefix and 907 with it (140 and 160 s, within this
+    machine's spread)."""
+    if cfg.early_stop_prefix is not None:
+        return cfg.early_stop_prefix
+    return 2.0 if device.type == "cuda" else 0.0
+
+
 def grid_update_every(cfg: TrainConfig) -> int:
     """--occ-update-every, or (0) instant-ngp's 16 steps. Also best on the 2-core CPU, whose
     batches are 32x smaller (fp32, built-in scene: 24.7 dB after 40 s of training, against 22.5
@@ -130,9 +143,9 @@ def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> Bat
     target, max_per_ray = batch_samples(cfg, device), march_steps(cfg, image_size) + 1
     if device.type == "cuda":  # few distinct buffer sizes: each is a CUDA graph to capture
         return BatchPlanner(target, max_per_ray, cfg.rays, multiple=8192, buckets_per_octave=4,
-                            prefix_factor=cfg.early_stop_prefix)
+                            prefix_factor=early_stop_prefix(cfg, device))
     return BatchPlanner(target, max_per_ray, cfg.rays, multiple=1024,
-                        prefix_factor=cfg.early_stop_prefix)
+                        prefix_factor=early_stop_prefix(cfg, device))
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:

@@ -167,6 +167,18 @@ def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
     assert train.build_parser().parse_args([]).early_stop is None  # the CLI leaves it to the device
 
 
+def test_the_density_pass_prefix_defaults_by_device():
+    from picawarp.config import TrainConfig
+    from picawarp.trainer import early_stop_prefix, make_planner
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert early_stop_prefix(TrainConfig(), cpu) == 0.0 and early_stop_prefix(TrainConfig(), cuda) == 2.0
+    assert early_stop_prefix(TrainConfig(early_stop_prefix=0.0), cuda) == 0.0
+    assert make_planner(TrainConfig(early_stop_prefix=3.0), cpu, 64).prefix_factor == 3.0
+    assert train.build_parser().parse_args(["--early-stop-prefix", "1.5"]).early_stop_prefix == 1.5
+    assert train.build_parser().parse_args([]).early_stop_prefix is None
+
+
 def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset):
     """A training step never waits for the device: no tensor's value is read by the host (on
     CUDA each read drains the queue) and no shape depends on data, grid updates included. The
