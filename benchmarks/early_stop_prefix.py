@@ -49,11 +49,11 @@ def box_rays(split, box, n: int, generator) -> ops.Rays:
 def kept_within(samples: ops.Samples, sigma: torch.Tensor, thr: float, k: int) -> torch.Tensor:
     """Kept samples a ray, and the density pass's, when that pass sees each ray's first k."""
     first = samples.offsets.diff().clamp(max=k)
-    probe = ops.pack_prefixes(samples, first)
+    evaluated = ops.pack_prefixes(samples, first)
     starts = samples.offsets[:-1].long().repeat_interleave(first.long())
-    within = torch.arange(starts.shape[0]) - probe.offsets[:-1].long().repeat_interleave(first.long())
+    within = torch.arange(starts.shape[0]) - evaluated.offsets[:-1].long().repeat_interleave(first.long())
     seen = sigma[starts + within]  # the density at each ray's first k samples
-    return ops.early_stop(samples, seen, thr, evaluated=probe).offsets.diff(), first
+    return ops.early_stop(samples, seen, thr, evaluated=evaluated).offsets.diff(), first
 
 
 def main(argv=None) -> int:

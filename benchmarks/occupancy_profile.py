@@ -158,7 +158,7 @@ def main(argv=None):
     rows, t_window = [], time.perf_counter()
     names = ("grid update", "march", "early-stop pass")
     print(f"{'steps':>11s} {'ms/step':>8s} " + " ".join(f"{n:>15s}" for n in names)
-          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'probed/ray':>10s}"
+          + f" {'rest':>7s} {'rays':>6s} {'marched/ray':>11s} {'kept/ray':>8s} {'density/ray':>11s}"
           + f" {'occupied':>8s}"
           + f" {'early-stop steps':>16s}")
     for step in range(1, args.steps + 1):
@@ -172,13 +172,13 @@ def main(argv=None):
                    **{f"{n} ms": v for n, v in phase.items()}, "rest ms": total - sum(phase.values()),
                    "rays_per_step": trainer.n_rays, "complete_rays": rays / args.every, "marched_per_ray": clock.counts["marched"] / rays,
                    "kept_per_ray": clock.counts["kept"] / rays,
-                   "probed_per_ray": clock.counts["probed"] / rays, "occupied": trainer.grid.occupied_fraction(),
+                   "density_pass_per_ray": clock.counts["density pass"] / rays, "occupied": trainer.grid.occupied_fraction(),
                    "early_stop_steps": clock.counts.get("early-stop steps", 0)}
             rows.append(row)
             print(f"{step - args.every + 1:5d}-{step:<5d} {total:8.1f} "
                   + " ".join(f"{phase[n]:15.1f}" for n in names)
                   + f" {row['rest ms']:7.1f} {row['rays_per_step']:6.0f} {row['marched_per_ray']:11.1f}"
-                  f" {row['kept_per_ray']:8.1f} {row['probed_per_ray']:10.1f} {row['occupied']:8.1%}"
+                  f" {row['kept_per_ray']:8.1f} {row['density_pass_per_ray']:11.1f} {row['occupied']:8.1%}"
                   f" {row['early_stop_steps']:16d}", flush=True)
             clock.reset()
             t_window = time.perf_counter()

@@ -100,7 +100,7 @@ def main(argv=None):
             planner = trainer.planner
             row = {"step": trainer.step, "psnr": round(pixel_psnr(trainer, test, cam, pixels, target), 3),
                    "rays": planner.n_rays, "marched_buffer": planner.marched,
-                   "density_pass_buffer": planner.probed or planner.marched, "prefix": planner.prefix,
+                   "density_pass_buffer": planner.density_buffer or planner.marched, "prefix": planner.prefix,
                    "early_stop": planner.early_stop, "seconds": round(time.perf_counter() - t0, 1)}
             rows.append(row)
             print(f"{row['step']:6d} {row['psnr']:7.2f} {row['rays']:7d} {row['marched_buffer']:14d} "

@@ -24,7 +24,7 @@ class SampleBudget:
     kept: int  # samples kept after early termination (the field's training batch)
     early_stop: bool = True  # run early termination (else the marched samples are the batch)
     prefix: int = None  # the no-grad density pass sees each ray's first this many (None: all)
-    probed: int = None  # ... in a buffer of this size (with prefix)
+    density_buffer: int = None  # ... in a buffer of this size (with prefix)
 
 
 @dataclass
@@ -59,30 +59,31 @@ class OccupancySampler:
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
-        samples, probed = marched, None  # probed: the density pass's samples
+        samples, evaluated = marched, None  # evaluated: the density pass's samples
         if early_stop:
-            probed = marched
+            evaluated = marched
             if budget is not None and budget.prefix:
                 first = marched.offsets.diff().clamp(max=budget.prefix)
-                probed = ops.pack_prefixes(marched, first, capacity=budget.probed)
+                evaluated = ops.pack_prefixes(marched, first, capacity=budget.density_buffer)
             with torch.no_grad():
-                sigma = self.sigma_fn(probed.positions)
-            samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=probed,
+                sigma = self.sigma_fn(evaluated.positions)
+            samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=evaluated,
                                      capacity=None if budget is None else budget.kept)
         if budget is not None:
-            self.last_counts = _complete_ray_counts(marched, samples, probed)
+            self.last_counts = _complete_ray_counts(marched, samples, evaluated)
         return samples
 
 
-COUNTS = ("rays", "rays with samples", "marched", "kept", "probed")  # of a batch's complete rays
+COUNTS = ("rays", "rays with samples", "marched", "kept", "density pass")  # of a batch's complete rays
 
 
-def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples, probed: ops.Samples = None) -> torch.Tensor:
+def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples,
+                         evaluated: ops.Samples = None) -> torch.Tensor:
     """The :data:`COUNTS` of the complete rays: how many, how many marched any sample, and their
-    marched, kept and density-pass (``probed``; None: no pass) samples; float, on the device."""
+    marched, kept and density-pass (``evaluated``; None: no pass) samples; float, on the device."""
     ok = kept.complete
     n = marched.offsets.diff()
-    seen = (probed.offsets.diff() * ok).sum() if probed is not None else torch.zeros_like(ok.sum())
+    seen = (evaluated.offsets.diff() * ok).sum() if evaluated is not None else torch.zeros_like(ok.sum())
     return torch.stack([ok.sum(), ((n > 0) & ok).sum(), (n * ok).sum(),
                         (kept.offsets.diff() * ok).sum(), seen]).float()
 
@@ -97,12 +98,12 @@ def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples, probed: ops.Sa
 EARLY_STOP_PAYS_BELOW = 0.7  # kept / marched under which the density pass is worth its cost
 EARLY_STOP_PROBE_EVERY = 4  # while it is off: adaptations before one window measures it again
 DENSITY_PASS_COST = 0.25  # of the density pass on a sample, relative to training on it
-# The density pass need not see every marched sample: most rays stop within their first few
-# (on the bunny at 400x400, 128^3 grid, 1e-2, a trained field: 15.7 kept a ray that meets the
-# object, of 19.7 marched a ray and up to 400). Seeing each ray's first F x (samples such a ray
-# keeps) only, a ray that does not stop within them keeps all it marched: with F = 2 the density
-# pass saw 7.7 samples a ray instead of 19.7 and the batch held 4.6 instead of 4.3, 30% less
-# work in all (F = 1.5: 27%, F = 3: 24%).
+# The density pass need not see every marched sample: most rays stop within their first few.
+# Seeing each ray's first F x (samples a ray that marched any keeps) only, a ray that does not
+# stop within them keeps all it marched. benchmarks/early_stop_prefix.py, a trained bunny
+# field, rays through its 400x400 views, 128^3 grid, 400 steps, 1e-2: 15.6 kept a ray that
+# marched any, of 23.9 marched a ray; with F = 2 (K = 32) the density pass saw 9.1 samples a
+# ray and the batch held 5.3 instead of 4.9: 30% less work on samples (K = 24: 27%, 48: 25%).
 EARLY_STOP_PREFIX = 2.0
 MIN_PREFIX = 16
 
@@ -138,7 +139,7 @@ class BatchPlanner:
         self.prefix_factor = float(prefix_factor)
         self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
-        self.prefix = self.probed = None  # the density pass sees all marched samples
+        self.prefix = self.density_buffer = None  # the density pass sees all marched samples
         self.early_stop = True  # of the current window (the first one measures it)
         self.windows_without = 0  # adaptations since early termination last ran
         self.totals = None
@@ -152,7 +153,7 @@ class BatchPlanner:
 
     def budget(self) -> SampleBudget:
         return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop,
-                            prefix=self.prefix, probed=self.probed)
+                            prefix=self.prefix, density_buffer=self.density_buffer)
 
     def record(self, counts: torch.Tensor) -> None:
         """Add one batch's :data:`COUNTS` and adapt when it is time."""
@@ -163,41 +164,42 @@ class BatchPlanner:
             self.adapt()
 
     def adapt(self) -> None:
-        rays, hit_rays, marched, kept, probed = self.totals.tolist()
+        rays, hit_rays, marched, kept, evaluated = self.totals.tolist()
         self.totals = None
         if rays == 0:  # no ray fitted: fewer of them
             self.n_rays = max(64, self.n_rays // 2)
             return
         measured = self.early_stop  # the window that ended ran early termination
-        self._choose_early_stop(kept / max(marched, 1.0), probed / max(marched, 1.0))
+        self._choose_early_stop(kept / max(marched, 1.0), evaluated / max(marched, 1.0))
         # the batch holds the kept samples, or with early termination off the marched ones
         batch_per_ray = max((kept if self.early_stop else marched) / rays, 1e-3)
         self.n_rays = int(min(max(self.fill * self.target / batch_per_ray, 64), self.max_rays))
         per_ray = min(self.slack * marched / rays, self.max_per_ray)
         self.marched = self._round(self.n_rays * per_ray)
         if measured and self.prefix_factor > 0:
-            self._choose_prefix(kept / max(hit_rays, 1.0), probed / rays)
+            self._choose_prefix(kept / max(hit_rays, 1.0), evaluated / rays)
 
-    def _choose_early_stop(self, kept_fraction: float, probed_fraction: float) -> None:
+    def _choose_early_stop(self, kept_fraction: float, evaluated_fraction: float) -> None:
         if self.early_stop:  # measured in the window that just ended
-            extra = DENSITY_PASS_COST * (probed_fraction - 1.0)  # < 0: a cheaper density pass
+            extra = DENSITY_PASS_COST * (evaluated_fraction - 1.0)  # < 0: a cheaper density pass
             self.early_stop = kept_fraction + extra < self.early_stop_below
             self.windows_without = 0
         else:
             self.windows_without += 1
             self.early_stop = self.windows_without >= self.probe_every
 
-    def _choose_prefix(self, kept_per_hit_ray: float, probed_per_ray: float) -> None:
-        """The density pass's samples a ray, and its buffer (``probed_per_ray`` was measured with
+    def _choose_prefix(self, kept_per_hit_ray: float, evaluated_per_ray: float) -> None:
+        """The density pass's samples a ray, and its buffer (``evaluated_per_ray`` was measured with
         the current prefix: a longer one may see up to proportionally more)."""
         prefix = max(MIN_PREFIX, self.prefix_factor * kept_per_hit_ray)
         prefix = -(-int(math.ceil(prefix)) // 8) * 8
         if prefix >= self.max_per_ray:
-            self.prefix = self.probed = None
+            self.prefix = self.density_buffer = None
             return
         growth = max(1.0, prefix / (self.prefix or self.max_per_ray))
         self.prefix = prefix
-        self.probed = min(self.marched, self._round(self.slack * self.n_rays * probed_per_ray * growth))
+        self.density_buffer = min(self.marched,
+                                  self._round(self.slack * self.n_rays * evaluated_per_ray * growth))
 
 
 @dataclass

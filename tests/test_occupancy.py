@@ -162,12 +162,12 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     ray5 = (s.ray_ids == 5).nonzero().flatten()
     sigma[ray5[:20]], sigma[ray5[20:]] = 0.0, 1000.0  # one that stops after its 21st of 40
     first = torch.tensor(counts, dtype=torch.int32).clamp(max=prefix)
-    probe = ops.pack_prefixes(s, first)
+    evaluated = ops.pack_prefixes(s, first)
     for name in ("t", "delta", "positions", "ray_ids"):  # each ray's first samples, packed
         keep = torch.cat([torch.arange(int(s.offsets[r]), int(s.offsets[r]) + int(first[r]))
                           for r in range(len(counts))])
-        assert torch.equal(getattr(probe, name), getattr(s, name)[keep]), name
-    out = ops.early_stop(s, sigma[keep], 1e-3, evaluated=probe)
+        assert torch.equal(getattr(evaluated, name), getattr(s, name)[keep]), name
+    out = ops.early_stop(s, sigma[keep], 1e-3, evaluated=evaluated)
     expected = brute_force_kept_from_prefixes(s, sigma, 1e-3, first)
     assert torch.equal(out.offsets.diff(), expected)
     exact = ops.early_stop(s, sigma, 1e-3).offsets.diff()
@@ -177,16 +177,16 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     assert out.complete.all()
 
 
-def test_a_probe_buffer_too_small_only_keeps_more(rng):
+def test_a_density_pass_buffer_too_small_only_keeps_more(rng):
     """Rays cut off the density pass's buffer are not known to stop: they keep every sample."""
     counts = [10, 10, 10, 10]
     s = packed_samples(rng, counts)
     s.delta[:] = 0.1
     first = torch.full((4,), 4, dtype=torch.int32)
-    probe = ops.pack_prefixes(s, first, capacity=10)  # rays 0, 1 fit, ray 2 half, ray 3 not
-    assert probe.complete.tolist() == [True, True, False, False] and probe.t.shape[0] == 10
+    evaluated = ops.pack_prefixes(s, first, capacity=10)  # rays 0, 1 fit, ray 2 half, ray 3 not
+    assert evaluated.complete.tolist() == [True, True, False, False] and evaluated.t.shape[0] == 10
     sigma = torch.full((10,), 500.0, dtype=torch.float64)  # every ray stops after its first sample
-    out = ops.early_stop(s, sigma, 1e-3, evaluated=probe)
+    out = ops.early_stop(s, sigma, 1e-3, evaluated=evaluated)
     assert out.offsets.diff().tolist() == [1, 1, 1, 10]  # ray 2 saw 2 samples: enough to stop
     assert out.complete.all()
 
@@ -288,8 +288,8 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     ok = cut.complete
     assert 0.3 < ok.float().mean() < 0.95  # some rays fit, some did not
     torch.testing.assert_close(cut.color[ok], exact.color[ok], rtol=0, atol=0)
-    rays_ok, hit, marched, kept, probed = sampler.last_counts.tolist()
-    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and probed == marched
+    rays_ok, hit, marched, kept, evaluated = sampler.last_counts.tolist()
+    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and evaluated == marched
     assert 0 < hit < rays_ok  # some rays miss the ball's cells
     assert marched > kept > 0
 
@@ -310,16 +310,16 @@ def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
     assert not calls and out.complete.all()
     torch.testing.assert_close(out.t[:int(out.count)], marched.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, marched.offsets, rtol=0, atol=0)
-    rays_ok, _, n_marched, n_kept, n_probed = sampler.last_counts.tolist()
-    assert rays_ok == 200 and n_marched == n_kept == int(marched.count) and n_probed == 0
+    rays_ok, _, n_marched, n_kept, n_evaluated = sampler.last_counts.tolist()
+    assert rays_ok == 200 and n_marched == n_kept == int(marched.count) and n_evaluated == 0
     with_stop = sampler(rays, 3, True, SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count)))
     assert len(calls) == 1 and int(with_stop.count) < int(marched.count)  # the ball stops rays
 
 
-def counts(rays, marched, kept, probed=None, hit=None):
-    """A batch's COUNTS (render.py): by default every ray marched samples, all of them probed."""
+def counts(rays, marched, kept, evaluated=None, hit=None):
+    """A batch's COUNTS (render.py): by default every ray marched samples, all of them in the density pass."""
     return torch.tensor([rays, rays if hit is None else hit, marched, kept,
-                         marched if probed is None else probed], dtype=torch.float32)
+                         marched if evaluated is None else evaluated], dtype=torch.float32)
 
 
 def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rng):
@@ -338,12 +338,12 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
     marched = int(grid.march(rays, seed=5).count)
     roomy = SampleBudget(marched=marched + 1000, kept=marched + 1000)
     exact = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept_exact, probed_exact = sampler.last_counts.tolist()
-    roomy.prefix, roomy.probed = 16, marched
+    _, _, _, kept_exact, evaluated_exact = sampler.last_counts.tolist()
+    roomy.prefix, roomy.density_buffer = 16, marched
     cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept, probed = sampler.last_counts.tolist()
+    _, _, _, kept, evaluated = sampler.last_counts.tolist()
     assert exact.complete.all() and cut.complete.all()
-    assert probed_exact == marched and probed < 0.8 * marched  # a cheaper pass
+    assert evaluated_exact == marched and evaluated < 0.8 * marched  # a cheaper pass
     assert seen == [marched + 1000, marched]  # the buffers it ran on, padding included
     assert kept_exact <= kept < marched  # rays that did not stop within 16 samples keep more
     torch.testing.assert_close(cut.color, exact.color, rtol=0, atol=1e-3)
@@ -373,23 +373,23 @@ def test_the_planner_lets_the_density_pass_see_twice_the_samples_a_hit_ray_keeps
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      early_stop_below=0.7, prefix_factor=2.0)
-    assert p.budget().prefix is None and p.budget().probed is None  # first: all marched samples
+    assert p.budget().prefix is None and p.budget().density_buffer is None  # first: all marched samples
     p.record(counts(100.0, 100 * 40.0, 100 * 5.0, hit=50.0))  # 10 kept a ray that hit anything
     budget = p.budget()
     assert budget.prefix == 24  # 2 x 10, rounded up to a multiple of 8
     n_rays = int(0.94 * 10_000 / 5)
-    assert p.n_rays == n_rays and budget.probed == min(budget.marched, 1000 * -(-int(1.15 * n_rays * 40) // 1000))
-    # measured with that prefix: 12 probed a ray; a shorter prefix sizes its buffer as measured
-    p.record(counts(100.0, 100 * 40.0, 100 * 3.0, probed=100 * 12.0, hit=100.0))
+    assert p.n_rays == n_rays and budget.density_buffer == min(budget.marched, 1000 * -(-int(1.15 * n_rays * 40) // 1000))
+    # measured with that prefix: 12 in the density pass a ray; a shorter prefix sizes its buffer as measured
+    p.record(counts(100.0, 100 * 40.0, 100 * 3.0, evaluated=100 * 12.0, hit=100.0))
     assert p.budget().prefix == MIN_PREFIX  # 2 x 3 = 6, but never under 16
-    assert p.budget().probed == 1000 * -(-int(1.15 * p.n_rays * 12) // 1000)
+    assert p.budget().density_buffer == 1000 * -(-int(1.15 * p.n_rays * 12) // 1000)
     # a longer one: the buffer grows with it (here 24 -> 56, x 56 / 16)
-    p.record(counts(100.0, 100 * 40.0, 100 * 27.0, probed=100 * 10.0, hit=100.0))
+    p.record(counts(100.0, 100 * 40.0, 100 * 27.0, evaluated=100 * 10.0, hit=100.0))
     assert p.budget().prefix == 56
-    assert p.budget().probed == min(p.budget().marched, 1000 * -(-int(1.15 * p.n_rays * 10 * 56 / 16) // 1000))
+    assert p.budget().density_buffer == min(p.budget().marched, 1000 * -(-int(1.15 * p.n_rays * 10 * 56 / 16) // 1000))
     # and past what a ray can march: the density pass sees every sample again
-    p.record(counts(100.0, 100 * 80.0, 100 * 55.0, probed=100 * 30.0, hit=100.0))
-    assert p.budget().prefix is None and p.budget().probed is None
+    p.record(counts(100.0, 100 * 80.0, 100 * 55.0, evaluated=100 * 30.0, hit=100.0))
+    assert p.budget().prefix is None and p.budget().density_buffer is None
 
 
 def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
@@ -397,10 +397,10 @@ def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
     over 30% of them: 0.8 + 0.25 x (0.3 - 1) = 0.625."""
     from picawarp.render import BatchPlanner
 
-    for probed, expected in ((40.0, False), (12.0, True)):
+    for evaluated, expected in ((40.0, False), (12.0, True)):
         p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                          early_stop_below=0.7)
-        p.record(counts(100.0, 100 * 40.0, 100 * 32.0, probed=100 * probed))
+        p.record(counts(100.0, 100 * 40.0, 100 * 32.0, evaluated=100 * evaluated))
         assert p.budget().early_stop is expected
 
 
