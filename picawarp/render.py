@@ -74,18 +74,24 @@ class OccupancySampler:
         return samples
 
 
-COUNTS = ("rays", "rays with samples", "marched", "kept", "density pass")  # of a batch's complete rays
+COUNTS = ("rays", "rays with samples", "marched", "kept", "density pass",  # of a batch's
+          "cut short")  # complete rays; the last: rays that kept all, not stopping within the prefix
 
 
 def _complete_ray_counts(marched: ops.Samples, kept: ops.Samples,
                          evaluated: ops.Samples = None) -> torch.Tensor:
-    """The :data:`COUNTS` of the complete rays: how many, how many marched any sample, and their
-    marched, kept and density-pass (``evaluated``; None: no pass) samples; float, on the device."""
+    """The :data:`COUNTS` of the complete rays: how many, how many marched any sample, their
+    marched, kept and density-pass (``evaluated``; None: no pass) samples, and how many of them
+    the pass saw only in part and that did not stop within it (so kept all); float, on the device."""
     ok = kept.complete
-    n = marched.offsets.diff()
-    seen = (evaluated.offsets.diff() * ok).sum() if evaluated is not None else torch.zeros_like(ok.sum())
-    return torch.stack([ok.sum(), ((n > 0) & ok).sum(), (n * ok).sum(),
-                        (kept.offsets.diff() * ok).sum(), seen]).float()
+    n, k = marched.offsets.diff(), kept.offsets.diff()
+    if evaluated is None:
+        seen = cut = torch.zeros_like(ok.sum())
+    else:
+        e = evaluated.offsets.diff()
+        seen, cut = (e * ok).sum(), ((k == n) & (e < n) & ok).sum()
+    return torch.stack([ok.sum(), ((n > 0) & ok).sum(), (n * ok).sum(), (k * ok).sum(), seen,
+                        cut]).float()
 
 
 # Early termination costs a no-grad density pass over every marched sample, about a quarter of
@@ -106,6 +112,9 @@ DENSITY_PASS_COST = 0.25  # of the density pass on a sample, relative to trainin
 # ray and the batch held 5.3 instead of 4.9: 30% less work on samples (K = 24: 27%, 48: 25%).
 EARLY_STOP_PREFIX = 2.0
 MIN_PREFIX = 16
+# A ray that does not stop within the prefix costs all of its marched samples in the batch; if
+# more than this share of the rays that marched any did so, the next prefix is twice as long.
+MAX_CUT_SHORT = 0.05
 
 
 class BatchPlanner:
@@ -124,8 +133,9 @@ class BatchPlanner:
     samples at :data:`DENSITY_PASS_COST` beyond those of a pass over every marched one (measured
     in the last window that ran it; while it is off, one window in ``probe_every`` runs it to
     measure again). With ``prefix_factor`` F > 0 the density pass sees each ray's first
-    F x (kept samples per ray that marched any), at least :data:`MIN_PREFIX`: the budget's
-    ``prefix`` (None in the first window, which measures with all of them).
+    F x (kept samples per ray that marched any), at least :data:`MIN_PREFIX`, and twice the
+    last prefix while more than :data:`MAX_CUT_SHORT` of those rays did not stop within it: the
+    budget's ``prefix`` (None in the first window, which measures with all of them).
     """
 
     def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
@@ -164,7 +174,7 @@ class BatchPlanner:
             self.adapt()
 
     def adapt(self) -> None:
-        rays, hit_rays, marched, kept, evaluated = self.totals.tolist()
+        rays, hit_rays, marched, kept, evaluated, cut_short = self.totals.tolist()
         self.totals = None
         if rays == 0:  # no ray fitted: fewer of them
             self.n_rays = max(64, self.n_rays // 2)
@@ -177,7 +187,8 @@ class BatchPlanner:
         per_ray = min(self.slack * marched / rays, self.max_per_ray)
         self.marched = self._round(self.n_rays * per_ray)
         if measured and self.prefix_factor > 0:
-            self._choose_prefix(kept / max(hit_rays, 1.0), evaluated / rays)
+            self._choose_prefix(kept / max(hit_rays, 1.0), evaluated / rays,
+                                cut_short / max(hit_rays, 1.0))
 
     def _choose_early_stop(self, kept_fraction: float, evaluated_fraction: float) -> None:
         if self.early_stop:  # measured in the window that just ended
@@ -188,10 +199,13 @@ class BatchPlanner:
             self.windows_without += 1
             self.early_stop = self.windows_without >= self.probe_every
 
-    def _choose_prefix(self, kept_per_hit_ray: float, evaluated_per_ray: float) -> None:
+    def _choose_prefix(self, kept_per_hit_ray: float, evaluated_per_ray: float,
+                       cut_short: float) -> None:
         """The density pass's samples a ray, and its buffer (``evaluated_per_ray`` was measured with
         the current prefix: a longer one may see up to proportionally more)."""
         prefix = max(MIN_PREFIX, self.prefix_factor * kept_per_hit_ray)
+        if self.prefix and cut_short > MAX_CUT_SHORT:
+            prefix = max(prefix, 2 * self.prefix)
         prefix = -(-int(math.ceil(prefix)) // 8) * 8
         if prefix >= self.max_per_ray:
             self.prefix = self.density_buffer = None

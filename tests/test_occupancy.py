@@ -288,8 +288,8 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     ok = cut.complete
     assert 0.3 < ok.float().mean() < 0.95  # some rays fit, some did not
     torch.testing.assert_close(cut.color[ok], exact.color[ok], rtol=0, atol=0)
-    rays_ok, hit, marched, kept, evaluated = sampler.last_counts.tolist()
-    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and evaluated == marched
+    rays_ok, hit, marched, kept, evaluated, cut_short = sampler.last_counts.tolist()
+    assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and evaluated == marched and cut_short == 0
     assert 0 < hit < rays_ok  # some rays miss the ball's cells
     assert marched > kept > 0
 
@@ -310,16 +310,16 @@ def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
     assert not calls and out.complete.all()
     torch.testing.assert_close(out.t[:int(out.count)], marched.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, marched.offsets, rtol=0, atol=0)
-    rays_ok, _, n_marched, n_kept, n_evaluated = sampler.last_counts.tolist()
+    rays_ok, _, n_marched, n_kept, n_evaluated, _ = sampler.last_counts.tolist()
     assert rays_ok == 200 and n_marched == n_kept == int(marched.count) and n_evaluated == 0
     with_stop = sampler(rays, 3, True, SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count)))
     assert len(calls) == 1 and int(with_stop.count) < int(marched.count)  # the ball stops rays
 
 
-def counts(rays, marched, kept, evaluated=None, hit=None):
+def counts(rays, marched, kept, evaluated=None, hit=None, cut=0.0):
     """A batch's COUNTS (render.py): by default every ray marched samples, all of them in the density pass."""
     return torch.tensor([rays, rays if hit is None else hit, marched, kept,
-                         marched if evaluated is None else evaluated], dtype=torch.float32)
+                         marched if evaluated is None else evaluated, cut], dtype=torch.float32)
 
 
 def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rng):
@@ -338,14 +338,15 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
     marched = int(grid.march(rays, seed=5).count)
     roomy = SampleBudget(marched=marched + 1000, kept=marched + 1000)
     exact = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept_exact, evaluated_exact = sampler.last_counts.tolist()
+    _, _, _, kept_exact, evaluated_exact, short_exact = sampler.last_counts.tolist()
     roomy.prefix, roomy.density_buffer = 16, marched
     cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept, evaluated = sampler.last_counts.tolist()
+    _, _, _, kept, evaluated, cut_short = sampler.last_counts.tolist()
     assert exact.complete.all() and cut.complete.all()
     assert evaluated_exact == marched and evaluated < 0.8 * marched  # a cheaper pass
     assert seen == [marched + 1000, marched]  # the buffers it ran on, padding included
     assert kept_exact <= kept < marched  # rays that did not stop within 16 samples keep more
+    assert short_exact == 0 and (kept == kept_exact or cut_short > 0)  # those rays are counted
     torch.testing.assert_close(cut.color, exact.color, rtol=0, atol=1e-3)
     assert 0.2 < exact.opacity.gt(0.5).float().mean() < 0.9
 
@@ -390,6 +391,22 @@ def test_the_planner_lets_the_density_pass_see_twice_the_samples_a_hit_ray_keeps
     # and past what a ray can march: the density pass sees every sample again
     p.record(counts(100.0, 100 * 80.0, 100 * 55.0, evaluated=100 * 30.0, hit=100.0))
     assert p.budget().prefix is None and p.budget().density_buffer is None
+
+
+def test_the_prefix_doubles_while_too_many_rays_do_not_stop_within_it():
+    from picawarp.render import MAX_CUT_SHORT, BatchPlanner
+
+    p = BatchPlanner(target=10_000, max_per_ray=401, n_rays=200, multiple=1000, every=1,
+                     early_stop_below=2.0, prefix_factor=2.0)
+    p.record(counts(100.0, 100 * 40.0, 100 * 10.0))  # 10 kept a ray -> K = 24
+    assert p.budget().prefix == 24
+    few, many = (MAX_CUT_SHORT * 0.5 * 100, MAX_CUT_SHORT * 2 * 100)
+    p.record(counts(100.0, 100 * 40.0, 100 * 10.0, evaluated=100 * 20.0, cut=few))
+    assert p.budget().prefix == 24  # a few cut short: the kept samples decide
+    p.record(counts(100.0, 100 * 40.0, 100 * 10.0, evaluated=100 * 20.0, cut=many))
+    assert p.budget().prefix == 48  # too many: twice as long
+    p.record(counts(100.0, 100 * 40.0, 100 * 10.0, evaluated=100 * 30.0, cut=many))
+    assert p.budget().prefix == 96
 
 
 def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
