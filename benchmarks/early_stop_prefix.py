@@ -86,8 +86,7 @@ def main(argv=None) -> int:
     exact = ops.early_stop(marched, sigma, args.early_stop).offsets.diff()
     hit = int((n_marched > 0).sum())
     work_exact = float(exact.sum()) + render.DENSITY_PASS_COST * float(n_marched.sum())
-    rule = max(render.MIN_PREFIX, args.prefix_factor * float(exact.sum()) / max(hit, 1))
-    rule = -(-math.ceil(rule) // 8) * 8
+    rule = render.density_prefix(args.prefix_factor * float(exact.sum()) / max(hit, 1))
     n = args.rays
     print(f"{n} rays meeting the box, {hit} marched a sample; a ray: {float(n_marched.sum()) / n:.2f} "
           f"marched, {float(exact.sum()) / n:.2f} kept ({float(exact.sum()) / max(hit, 1):.2f} a ray "

@@ -117,6 +117,12 @@ MIN_PREFIX = 16
 MAX_CUT_SHORT = 0.05
 
 
+def density_prefix(samples_a_ray: float) -> int:
+    """The prefix K for a density pass meant to see ``samples_a_ray`` samples of each ray: at
+    least :data:`MIN_PREFIX`, rounded up to a multiple of 8."""
+    return -(-max(MIN_PREFIX, math.ceil(samples_a_ray)) // 8) * 8
+
+
 class BatchPlanner:
     """Rays per batch and the sample buffers of the occupancy sampler, adapted so that a batch
     keeps about ``target`` samples (nerfacc's rule) while the buffers keep fixed sizes between
@@ -203,10 +209,10 @@ class BatchPlanner:
                        cut_short: float) -> None:
         """The density pass's samples a ray, and its buffer (``evaluated_per_ray`` was measured with
         the current prefix: a longer one may see up to proportionally more)."""
-        prefix = max(MIN_PREFIX, self.prefix_factor * kept_per_hit_ray)
+        wanted = self.prefix_factor * kept_per_hit_ray
         if self.prefix and cut_short > MAX_CUT_SHORT:
-            prefix = max(prefix, 2 * self.prefix)
-        prefix = -(-int(math.ceil(prefix)) // 8) * 8
+            wanted = max(wanted, 2 * self.prefix)
+        prefix = density_prefix(wanted)
         if prefix >= self.max_per_ray:
             self.prefix = self.density_buffer = None
             return
