@@ -84,7 +84,8 @@ def main(argv=None):
     cfg = config.TrainConfig(sampler="occupancy", batch_samples=args.batch_samples,
                              occ_res=args.occ_res, lr=args.lr, iters=args.iters,
                              march_steps=args.march_steps, early_stop=args.early_stop,
-                             early_stop_prefix=args.early_stop_prefix, precision=args.precision, device=device.type, seed=args.seed)
+                             early_stop_prefix=args.early_stop_prefix, precision=args.precision,
+                             device=device.type, seed=args.seed)
     train, split = load_views(Path(args.data), "train", cfg, device)
     test, _ = load_views(Path(args.data), "test", cfg, device)
     trainer = Trainer(cfg, train, scene_box(cfg, split), device)

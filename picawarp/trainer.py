@@ -140,12 +140,10 @@ def base_learning_rate(cfg: TrainConfig) -> float:
 def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
     """Rays and sample buffers of the occupancy sampler for :func:`batch_samples` kept samples;
     a ray marches at most --march-steps + 1 samples."""
-    target, max_per_ray = batch_samples(cfg, device), march_steps(cfg, image_size) + 1
-    if device.type == "cuda":  # few distinct buffer sizes: each is a CUDA graph to capture
-        return BatchPlanner(target, max_per_ray, cfg.rays, multiple=8192, buckets_per_octave=4,
-                            prefix_factor=early_stop_prefix(cfg, device))
-    return BatchPlanner(target, max_per_ray, cfg.rays, multiple=1024,
-                        prefix_factor=early_stop_prefix(cfg, device))
+    buffers = (dict(multiple=8192, buckets_per_octave=4) if device.type == "cuda"  # few distinct
+               else dict(multiple=1024))  # buffer sizes on CUDA: each is a CUDA graph to capture
+    return BatchPlanner(batch_samples(cfg, device), march_steps(cfg, image_size) + 1, cfg.rays,
+                        prefix_factor=early_stop_prefix(cfg, device), **buffers)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
