@@ -173,7 +173,9 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     exact = ops.early_stop(s, sigma, 1e-3).offsets.diff()
     assert torch.all(expected >= exact) and torch.any(expected > exact) and torch.any(expected < torch.tensor(counts))
     n = int(out.count)  # the kept samples are each ray's first: the marched ones, in order
-    assert torch.equal(out.t[:n], ops.pack_prefixes(s, expected).t)
+    firsts = torch.cat([torch.arange(int(s.offsets[r]), int(s.offsets[r]) + int(expected[r]))
+                        for r in range(len(counts))])
+    assert torch.equal(out.t[:n], s.t[firsts]) and torch.equal(out.ray_ids[:n], s.ray_ids[firsts])
     assert out.complete.all()
 
 
