@@ -236,6 +236,7 @@ def main(argv=None):
             graphs = trainer.training_field
             if hasattr(graphs, "captured"):  # CUDA graphs captured in the run (each costs a few steps)
                 row["cuda_graphs_captured"] = graphs.captured()
+                row["cuda_graph_capture_s"] = round(graphs.capture_seconds, 3)
         rows.append(row)
         write_results(args, device, name, rows)  # after each pipeline: a cut-off run keeps its part
     base = next((r for r in rows if r["pipeline"].startswith("torch")), rows[0])

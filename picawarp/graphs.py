@@ -24,7 +24,9 @@ dynamic batch sizes, so that one build serves every buffer size.
 from __future__ import annotations
 
 import importlib.util
+import time
 import warnings
+from contextlib import contextmanager
 
 import torch
 from torch import nn
@@ -61,6 +63,15 @@ class GraphedField:
         self._training = {}  # (n, autocast dtype or None) -> graphed callable
         self._density = {}  # same key -> (graph, static x, static sigma)
         self._pool = None
+        self.capture_seconds = 0.0  # host time spent capturing (warm-ups included), all kinds
+
+    @contextmanager
+    def _timed_capture(self):
+        torch.cuda.synchronize()  # captures sync anyway: the wait for queued work is not counted
+        start = time.perf_counter()
+        yield
+        torch.cuda.synchronize()
+        self.capture_seconds += time.perf_counter() - start
 
     @staticmethod
     def _key(x: torch.Tensor):
@@ -74,7 +85,7 @@ class GraphedField:
             if len(self._training) >= self.max_graphs or not torch.is_grad_enabled():
                 return self.field(x, d)
             module = _TrainingPass(self.field)
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), self._timed_capture():
                 # raised once, by torch's own warm-up backward on its side stream (H100, torch
                 # 2.11: no training step after the capture raises it)
                 warnings.filterwarnings("ignore", message="The AccumulateGrad node's stream")
@@ -96,7 +107,8 @@ class GraphedField:
         if entry is None:
             if len(self._density) >= self.max_graphs:
                 return self.field.sigma(x)
-            entry = self._density[key] = self._capture_density(x)
+            with self._timed_capture():
+                entry = self._density[key] = self._capture_density(x)
         graph, static_x, static_sigma = entry
         static_x.copy_(x)
         graph.replay()
