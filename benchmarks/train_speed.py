@@ -112,13 +112,14 @@ def mean_test_psnr(trainer, views, n):
 
 
 def time_to_psnr(name, trainer, args, device, test_views, budget):
-    """Train for the budget; evaluate every eval_every seconds of training (not counting eval).
+    """Train for the budget; evaluate every eval_every seconds of training (not counting eval),
+    the first time after eval_after seconds (to time a slow pipeline finely where it matters).
 
     The device is synced only before an evaluation (a sync per step would stall the GPU's
     queue, which a training run does not do); the steps in between are timed on the host, and
     the sync's wait is counted with them.
     """
-    curve, reached, trained, next_eval = [], None, 0.0, args.eval_every
+    curve, reached, trained, next_eval = [], None, 0.0, args.eval_after + args.eval_every
     while trained < budget and trainer.step < args.iters:
         t0 = time.perf_counter()
         while trainer.step < args.iters:
@@ -202,6 +203,9 @@ def main(argv=None):
                         "the marched samples (above 1: always, as before 2026-12-14)")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--eval-every", type=float, default=15.0)
+    p.add_argument("--eval-after", type=float, default=0.0,
+                   help="--psnr: seconds of training before the first evaluation (evaluations "
+                        "are not timed, but a slow pipeline's take long)")
     p.add_argument("--eval-views", type=int, default=5)
     p.add_argument("--threads", type=int, default=0, help="torch threads on the CPU (0: torch's default)")
     p.add_argument("--out", default="benchmarks/results/train_speed.json")
