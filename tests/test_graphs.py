@@ -47,3 +47,4 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, co
         with compute_precision(device, precision):
             torch.testing.assert_close(graphed.sigma(x), field.sigma(x), **tol)
     assert graphed.captured() == {"training": 1, "density": 1}  # one shape: one graph of each
+    assert 0 < graphed.capture_seconds < 60  # the captures were timed
