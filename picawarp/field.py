@@ -102,7 +102,8 @@ class _LinearReLU(torch.autograd.Function):
     def backward(ctx, g):
         x, w, y = ctx.saved_tensors
         g = torch.ops.aten.threshold_backward(g, y, 0)
-        return g @ w, g.t() @ x, g.new_ones(g.shape[0]) @ g
+        dx = g @ w if ctx.needs_input_grad[0] else None  # not for the encoded sample points
+        return dx, g.t() @ x, g.new_ones(g.shape[0]) @ g
 
 
 def pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:

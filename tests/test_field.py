@@ -80,6 +80,8 @@ def test_fused_gemm_relu_layer_gradcheck(rng):
     assert 0 < (y > 0).sum() < y.numel()  # both sides of the ReLU are tested
     torch.testing.assert_close(y, torch.relu(x @ w.t() + b), rtol=0, atol=1e-14)
     assert torch.autograd.gradcheck(_LinearReLU.apply, (x, w, b))
+    # inputs without a gradient (the encoded sample points): no dx, the same dW and db
+    assert torch.autograd.gradcheck(_LinearReLU.apply, (x.detach(), w, b))
 
 
 def test_padded_encoding_is_gamma_rounded_once_to_its_dtype(rng):
