@@ -1,38 +1,72 @@
 #!/usr/bin/env bash
-# Time to 30 dB on one GPU (issue 6), the protocol of docs/benchmarks.md since 2026-12-14: a
-# make_dataset render of MESH at 400x400 with 100 training views, 5 test views evaluated every
-# 0.25 s of training (the seed's pipeline every 1 s), evaluation not counted.
+# Time to 30 dB on one GPU (issue 6), the protocol of docs/benchmarks.md: a make_dataset render
+# of MESH at 400x400 with 100 training views, 5 test views, evaluation not counted.
 #
-#   benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR [SEEDS] [OPTIONS...]
+#   [OPTS_<name>="..."] benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR JOB...
 #
-# For each seed (default "0 1"), each in its own process: picawarp occupancy with the trainer's
-# defaults (15 s budget), the same with --compile 1 (compiled in train_speed's warm-up, outside
-# the timed run), and the seed's pure-torch pipeline (1024 rays x 64 stratified samples, 40 s
-# budget). OPTIONS go to the occupancy runs (e.g. --early-stop 1e-4). Writes OUT_DIR/NAME_SEED.json
-# and .txt for each run and packs them all into OUT_DIR.tgz (a GPU machine may hand back only a
-# few files). Runs before 2026-12-15 used this script's earlier form (commit d267668), whose
-# arguments were MESH OUT_DIR [OCCUPANCY_BUDGET_S] [TORCH_BUDGET_S] [EVAL_EVERY_S] [SEED].
+# Each JOB runs in its own process, in the order given:
+#   occ_S       picawarp occupancy, the trainer's defaults, seed S (budget 15 s; evaluated every
+#               0.1 s from 1.2 s of training on)
+#   <name>_S    the same with the options in the environment variable OPTS_<name>, e.g.
+#               OPTS_p0="--early-stop-prefix 0" ... p0_0 p0_1
+#   torch_S     the seed's pure-torch pipeline (1024 rays x 64 stratified samples, fp32,
+#               budget 40 s; evaluated every 0.25 s from 12 s on: train_speed flags a run that
+#               is already past the PSNR at its first evaluation)
+#   profile     benchmarks/occupancy_profile.py, 400 steps (phases, and a kernel trace)
+#   mlp         benchmarks/mlp_step.py, the fused and compiled MLP passes at 2^18 samples, bf16
+#   tests       the CUDA tests
+# Each job writes OUT_DIR/JOB.txt (its output) and, for the training runs, OUT_DIR/JOB.json;
+# OUT_DIR/calls.txt gets a line a job, and OUT_DIR.tgz is repacked after each job (a GPU
+# machine hands back only a few files, and a call cut off by its time limit keeps what is done).
+# Runs before 2026-12-18 used earlier forms of this script: MESH OUT_DIR [SEEDS] [OPTIONS...]
+# at commit 33daf27, and MESH OUT_DIR [OCCUPANCY_BUDGET_S] [TORCH_BUDGET_S] [EVAL_EVERY_S]
+# [SEED] at commit d267668.
 set -uo pipefail
+if [ $# -lt 3 ]; then
+    echo "usage: [OPTS_<name>=...] $0 MESH OUT_DIR JOB... (see the comment at the top)" >&2
+    exit 2
+fi
 mesh=$1
 out=$2
-seeds=${3:-0 1}
-shift $(( $# < 3 ? $# : 3 ))
+shift 2
 name=$(basename "$mesh" | cut -d. -f1)
 data=${TMPDIR:-/tmp}/picawarp_${name}_400
-if [ ! -f "$data/transforms_train.json" ]; then
-    python3 -m picawarp.make_dataset "$mesh" "$data" --res 400 --views 100 --quiet --overwrite || exit 1
-fi
 mkdir -p "$out"
 speed="python3 benchmarks/train_speed.py --device cuda --data $data --psnr 30 --eval-views 5 --steps 10"
-run() {  # NAME SEED ARGS...: one run, its JSON and printed output kept, the pack refreshed
-    local run_name=$1_$2 seed=$2
+occupancy="--pipelines occupancy --budget 15 --eval-every 0.1 --eval-after 1.2"
+seed_torch="--pipelines torch --rays 1024 --samples 64 --budget 40 --eval-every 0.25 --eval-after 12"
+
+job() {  # NAME LIMIT_S COMMAND...: its output kept, a line in calls.txt, the pack refreshed
+    local job_name=$1 limit=$2 start=$SECONDS
     shift 2
-    $speed --seed "$seed" --out "$out/$run_name.json" "$@" > "$out/$run_name.txt" 2>&1
-    echo "$run_name: $(grep -E '^(occupancy|torch) ' "$out/$run_name.txt" | tail -1)"
+    timeout "$limit" "$@" > "$out/$job_name.txt" 2>&1
+    local rc=$?
+    echo "$job_name rc=$rc $((SECONDS - start)) s: $(grep -E '^(occupancy|torch) |passed|failed' "$out/$job_name.txt" | tail -1)" | tee -a "$out/calls.txt"
     tar -czf "$out.tgz" -C "$(dirname "$out")" "$(basename "$out")"
 }
-for seed in $seeds; do
-    run occupancy "$seed" --pipelines occupancy --budget 15 --eval-every 0.25 "$@"
-    run occupancy_compiled "$seed" --pipelines occupancy --budget 15 --eval-every 0.25 --compile 1 "$@"
-    run seed_torch "$seed" --pipelines torch --rays 1024 --samples 64 --budget 40 --eval-every 1
+
+if [ ! -f "$out/env.txt" ]; then
+    { nvidia-smi --query-gpu=name,driver_version --format=csv
+      python3 -c "import torch, warp; print('torch', torch.__version__, 'warp', warp.__version__)"; } > "$out/env.txt" 2>&1
+fi
+cat "$out/env.txt"
+if [ ! -f "$data/transforms_train.json" ]; then
+    job dataset 300 python3 -m picawarp.make_dataset "$mesh" "$data" --res 400 --views 100 --quiet --overwrite
+fi
+for j in "$@"; do
+    seed=${j##*_}
+    case $j in
+        profile) job profile 200 python3 benchmarks/occupancy_profile.py --device cuda --data "$data" \
+                     --steps 400 --every 100 --trace-steps 20 --out "$out/profile.json" ;;
+        mlp) job mlp 200 python3 benchmarks/mlp_step.py --batches 262144 --precisions bf16 \
+                 --variants fused compiled --steps 40 --out "$out/mlp.json" ;;
+        tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py \
+                   tests/test_field.py tests/test_cubify.py -k "cuda or graphed or field" ;;
+        occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;
+        torch_[0-9]*) job "$j" 200 $speed $seed_torch --seed "$seed" --out "$out/$j.json" ;;
+        *_*) var=OPTS_${j%_*}
+             if [ -z "${!var+set}" ]; then echo "$j: $var is not set" | tee -a "$out/calls.txt"; continue; fi
+             job "$j" 150 $speed $occupancy --seed "$seed" ${!var} --out "$out/$j.json" ;;
+        *) echo "$j: unknown job" | tee -a "$out/calls.txt" ;;
+    esac
 done
