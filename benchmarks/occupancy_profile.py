@@ -132,10 +132,7 @@ def main(argv=None):
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
-    p.add_argument("--early-stop-prefix", type=float, default=config.TrainConfig.early_stop_prefix,
-                   help="the density pass sees each ray's first this many x (samples a ray keeps) "
-                        "marched samples (0: all of them; default: the trainer's, 2 on CUDA "
-                        "and 0 on the CPU)")
+    config.add_option(p, "early_stop_prefix")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")

@@ -68,9 +68,9 @@ def main(argv=None):
     p.add_argument("--iters", type=int, default=1580, help="schedule length in steps")
     p.add_argument("--march-steps", type=int, default=0, help="0: the trainer's default")
     p.add_argument("--early-stop", type=float, default=1e-2, help="the trainer's CUDA default")
-    p.add_argument("--early-stop-prefix", type=float, default=render.EARLY_STOP_PREFIX,
-                   help="the density pass sees each ray's first this many x (samples a ray keeps) "
-                        "marched samples (0: all of them; default: the trainer's CUDA default)")
+    config.add_option(p, "early_stop_prefix", default=render.EARLY_STOP_PREFIX,
+                      help="the trainer's --early-stop-prefix F, by default its CUDA value (on any "
+                           "device, as this benchmark runs the GPU's regime)")
     p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
     p.add_argument("--psnr", type=float, default=30.0)
     p.add_argument("--max-steps", type=int, default=700)

@@ -199,10 +199,7 @@ def main(argv=None):
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
     p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
                    help="occupancy: transmittance below which a ray stops")
-    p.add_argument("--early-stop-prefix", type=float, default=config.TrainConfig.early_stop_prefix,
-                   help="occupancy: the density pass of early termination sees each ray's first "
-                        "this many x (samples a ray keeps) marched samples (0: all of them; default: the "
-                        "trainer's, 2 on CUDA and 0 on the CPU)")
+    config.add_option(p, "early_stop_prefix")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")

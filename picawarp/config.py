@@ -188,20 +188,30 @@ class TrainConfig:
 def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
     """Add one ``--name`` option per config field, its default, type and help from metadata."""
     for f in dataclasses.fields(cls):
-        m = f.metadata
-        flags = m.get("flag") or "--" + f.name.replace("_", "-")
-        flags = (flags,) if isinstance(flags, str) else flags
-        kw = dict(dest=f.name, default=f.default, help=m["help"])
-        if m.get("choices"):
-            kw["choices"] = m["choices"]
-        if m.get("type"):
-            kw["type"] = m["type"]
-        if m.get("nargs"):
-            kw["nargs"] = m["nargs"]
-            kw["metavar"] = "V"
-        if m.get("metavar"):
-            kw["metavar"] = m["metavar"]
-        parser.add_argument(*flags, **kw)
+        _add_field(parser, f)
+
+
+def add_option(parser: argparse.ArgumentParser, name: str, cls=TrainConfig, **overrides) -> None:
+    """Add the option of one config field (as :func:`add_arguments` does), e.g. to a benchmark;
+    ``overrides`` replace argparse keywords such as ``default`` and ``help``."""
+    _add_field(parser, next(f for f in dataclasses.fields(cls) if f.name == name), **overrides)
+
+
+def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **overrides) -> None:
+    m = f.metadata
+    flags = m.get("flag") or "--" + f.name.replace("_", "-")
+    flags = (flags,) if isinstance(flags, str) else flags
+    kw = dict(dest=f.name, default=f.default, help=m["help"])
+    if m.get("choices"):
+        kw["choices"] = m["choices"]
+    if m.get("type"):
+        kw["type"] = m["type"]
+    if m.get("nargs"):
+        kw["nargs"] = m["nargs"]
+        kw["metavar"] = "V"
+    if m.get("metavar"):
+        kw["metavar"] = m["metavar"]
+    parser.add_argument(*flags, **{**kw, **overrides})
 
 
 def from_namespace(ns: argparse.Namespace, cls=TrainConfig):
