@@ -143,12 +143,12 @@ def time_to_psnr(name, trainer, args, device, test_views, budget):
         p = mean_test_psnr(trainer, test_views, args.eval_views)
         curve.append([round(trained, 2), trainer.step, round(p, 3)])
         reached = trained if p >= args.psnr else None
-    first_too_late = reached is not None and len(curve) == 1 and args.eval_after > 0
-    if first_too_late:
+    passed_before_first = reached is not None and len(curve) == 1 and args.eval_after > 0
+    if passed_before_first:
         print(f"  {name}: {args.psnr} dB was passed before the first evaluation: "
               f"{reached:.2f} s is an upper bound (lower --eval-after)", flush=True)
     return {"curve": curve, "seconds_to_psnr": reached, "final_psnr": curve[-1][2] if curve else None,
-            "passed_before_first_evaluation": first_too_late,
+            "passed_before_first_evaluation": passed_before_first,
             "steps_to_psnr": trainer.step if reached is not None else None,  # the run ends there
             # the run's own pace (host-timed, synced before each evaluation), not time_steps'
             "ms_per_step_in_run": 1e3 * trained / max(trainer.step, 1)}
