@@ -163,9 +163,9 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     sigma[ray5[:20]], sigma[ray5[20:]] = 0.0, 1000.0  # one that stops after its 21st of 40
     first = torch.tensor(counts, dtype=torch.int32).clamp(max=prefix)
     evaluated = ops.pack_prefixes(s, first)
-    for name in ("t", "delta", "positions", "ray_ids"):  # each ray's first samples, packed
-        keep = torch.cat([torch.arange(int(s.offsets[r]), int(s.offsets[r]) + int(first[r]))
-                          for r in range(len(counts))])
+    keep = torch.cat([torch.arange(int(s.offsets[r]), int(s.offsets[r]) + int(first[r]))
+                      for r in range(len(counts))])  # each ray's first samples, by hand
+    for name in ("t", "delta", "positions", "ray_ids"):
         assert torch.equal(getattr(evaluated, name), getattr(s, name)[keep]), name
     out = ops.early_stop(s, sigma[keep], 1e-3, evaluated=evaluated)
     expected = brute_force_kept_from_prefixes(s, sigma, 1e-3, first)
