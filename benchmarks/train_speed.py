@@ -86,6 +86,8 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              **extra)
     trainer = cls(cfg, train_views, box, device)
     field_paths.apply(trainer.field, args, plain=name == "torch")  # the seed's plain layers
+    if hasattr(trainer.training_field, "density"):  # CUDA graphs: of the density passes too?
+        trainer.training_field.density = bool(args.density_graphs)
     if trainer.planner is not None:
         trainer.planner.early_stop_below = args.early_stop_below
     return trainer
@@ -197,6 +199,9 @@ def main(argv=None):
     p.add_argument("--adam-beta2", type=float, default=config.TrainConfig.adam_beta2)
     p.add_argument("--cuda-graphs", type=int, default=1, choices=[0, 1],
                    help="picawarp pipelines on CUDA: replay the MLP passes as CUDA graphs")
+    p.add_argument("--density-graphs", type=int, default=1, choices=[0, 1],
+                   help="with --cuda-graphs 1: the density passes (early termination, grid "
+                        "updates) as graphs too, or eagerly (0)")
     p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
                    help="occupancy: transmittance below which a ray stops")
     config.add_option(p, "early_stop_prefix")

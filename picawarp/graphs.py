@@ -9,7 +9,9 @@ replayed as one launch:
 - ``graphs(x, d)``: the training forward and backward (``torch.cuda.make_graphed_callables``),
   one graph per batch size and precision;
 - ``graphs.sigma(x)``: a no-grad density pass (early termination, grid updates), one graph per
-  batch size and precision, sharing one memory pool.
+  batch size and precision, sharing one memory pool (``density=False``: run eagerly). They are
+  captured without ``torch.cuda.graph``'s ``empty_cache``: emptying the allocator's cache at
+  each of a run's 5-9 captures would make the next steps allocate from the driver again.
 
 The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
 Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
@@ -52,17 +54,18 @@ class _TrainingPass(nn.Module):
 class GraphedField:
     """Callable like the field (``(x, d) -> (sigma, rgb)`` and ``.sigma(x)``) on CUDA tensors,
     each distinct batch shape captured as a CUDA graph on first use (``max_graphs`` per kind;
-    beyond that, shapes run eagerly)."""
+    beyond that, shapes run eagerly; ``density=False``: density passes always run eagerly)."""
 
     def __init__(self, field: nn.Module, max_graphs: int = 16, warmup: int = 3,
-                 compile: bool = False):
+                 compile: bool = False, density: bool = True):
         self.field = field
         self.max_graphs, self.warmup = max_graphs, warmup
+        self.density = density
         self.compile = compile
         self._compiled_sigma = None
         self._training = {}  # (n, autocast dtype or None) -> graphed callable
         self._density = {}  # same key -> (graph, static x, static sigma)
-        self._pool = None
+        self._pool = self._stream = None  # the density graphs' memory pool and capture stream
         self.capture_seconds = 0.0  # host time spent capturing (warm-ups included), all kinds
 
     @contextmanager
@@ -105,7 +108,7 @@ class GraphedField:
         key = self._key(x)
         entry = self._density.get(key)
         if entry is None:
-            if len(self._density) >= self.max_graphs:
+            if not self.density or len(self._density) >= self.max_graphs:
                 return self.field.sigma(x)
             with self._timed_capture():
                 entry = self._density[key] = self._capture_density(x)
@@ -123,16 +126,19 @@ class GraphedField:
 
     def _capture_density(self, x: torch.Tensor):
         if self._pool is None:
-            self._pool = torch.cuda.graph_pool_handle()
+            self._pool, self._stream = torch.cuda.graph_pool_handle(), torch.cuda.Stream()
         sigma = self._sigma_fn()
         static_x = x.detach().clone()
-        side = torch.cuda.Stream()
+        side = self._stream  # one stream for every capture that shares the pool
         side.wait_stream(torch.cuda.current_stream())
-        with torch.cuda.stream(side):  # warm-up (cuBLAS handles, autotuning) off the capture
-            for _ in range(self.warmup):
-                sigma(static_x)
-        torch.cuda.current_stream().wait_stream(side)
         graph = torch.cuda.CUDAGraph()
-        with torch.cuda.graph(graph, pool=self._pool):
-            static_sigma = sigma(static_x)
+        with torch.cuda.stream(side):
+            for _ in range(self.warmup):  # warm-up (cuBLAS handles, autotuning) off the capture
+                sigma(static_x)
+            graph.capture_begin(self._pool)  # torch.cuda.graph, less its sync and empty_cache
+            try:
+                static_sigma = sigma(static_x)
+            finally:
+                graph.capture_end()
+        torch.cuda.current_stream().wait_stream(side)
         return graph, static_x, static_sigma

@@ -48,3 +48,20 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, co
             torch.testing.assert_close(graphed.sigma(x), field.sigma(x), **tol)
     assert graphed.captured() == {"training": 1, "density": 1}  # one shape: one graph of each
     assert 0 < graphed.capture_seconds < 60  # the captures were timed
+
+
+@cuda
+def test_density_passes_without_graphs_run_eagerly_and_match():
+    from picawarp.graphs import GraphedField
+
+    torch.manual_seed(1)
+    device = torch.device("cuda")
+    field = RadianceField(FieldConfig(width=64, depth=4)).to(device)
+    eager, graphed = GraphedField(field, density=False), GraphedField(field)
+    for n in (4096, 8192, 4096):  # a second shape, and the first one again (a replay)
+        x = torch.rand(n, 3, device=device) * 2 - 1
+        expected = field.sigma(x)
+        torch.testing.assert_close(eager.sigma(x), expected, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(graphed.sigma(x), expected, rtol=1e-4, atol=1e-5)
+    assert eager.captured() == {"training": 0, "density": 0} and eager.capture_seconds == 0
+    assert graphed.captured() == {"training": 0, "density": 2}
