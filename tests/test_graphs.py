@@ -51,7 +51,7 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, co
 
 
 @cuda
-def test_density_passes_without_graphs_run_eagerly_and_match():
+def test_graphed_density_passes_match_eager_with_and_without_graphs():
     from picawarp.graphs import GraphedField
 
     torch.manual_seed(1)
