@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from . import ops
 
 SIGMA_BIAS_INIT = 0.5
 
@@ -161,11 +162,15 @@ def write_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int) -> None:
 
 
 def padded_encoding(p: torch.Tensor, n_freqs: int, dtype: torch.dtype,
-                    lead: int = 0) -> torch.Tensor:
+                    lead: int = 0, warp: bool = False) -> torch.Tensor:
     """[lead columns (not initialized: the caller fills them), gamma(p), 0] at ``dtype``, the
-    row a multiple of 8 columns wide (the fused layers' 16-byte rows); see :func:`write_encoding`."""
+    row a multiple of 8 columns wide (the fused layers' 16-byte rows); see :func:`write_encoding`.
+    ``warp``: in one Warp launch (``ops.write_positional_encoding``) instead of torch's five."""
     cols = lead + encoded_size(n_freqs)
     out = p.new_empty(p.shape[0], cols + (-cols % 8), dtype=dtype)
+    if warp:
+        ops.write_positional_encoding(out, p, n_freqs, first=lead)
+        return out
     write_encoding(out[:, lead:cols], p, n_freqs)
     out[:, cols:].zero_()
     return out
@@ -179,6 +184,8 @@ class RadianceField(nn.Module):
     # fused GEMM + ReLU layers with padded inputs: None = on CUDA under autocast (bf16 training
     # and density passes; the float32 derivatives of stage 2 keep the plain layers)
     fused_layers: bool | None = None
+    # the fused layers' input rows written by one Warp kernel (True) or by torch (False)
+    warp_encoding: bool = False
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
@@ -210,7 +217,7 @@ class RadianceField(nn.Module):
     def _position_branch(self, x: torch.Tensor, fused: bool) -> torch.Tensor:
         p, n_freqs = x / self.config.scene_scale, self.config.pos_freqs
         if fused and not x.requires_grad:  # [gamma(x), 0] at the layers' dtype, written once
-            enc = padded_encoding(p, n_freqs, _layer_dtype(x))
+            enc = padded_encoding(p, n_freqs, _layer_dtype(x), warp=self.warp_encoding)
         elif fused:  # [gamma(x), 0]: the skip's [h, gamma(x), 0] is padded too
             enc = pad_columns(positional_encoding(p, n_freqs))
         else:
@@ -252,7 +259,8 @@ class RadianceField(nn.Module):
         h = self._position_branch(x, fused)
         feature = self.feature_head(h)
         if fused and not d.requires_grad:  # [feature, gamma(d), 0], gamma(d) written in place
-            z = padded_encoding(d, self.config.dir_freqs, feature.dtype, lead=feature.shape[-1])
+            z = padded_encoding(d, self.config.dir_freqs, feature.dtype, lead=feature.shape[-1],
+                                warp=self.warp_encoding)
             z[:, :feature.shape[-1]] = feature  # differentiable: the gradient reaches feature
         else:
             z = torch.cat([feature, positional_encoding(d, self.config.dir_freqs).to(feature.dtype)], -1)

@@ -1,4 +1,5 @@
-"""The rendering kernels as torch functions: camera rays, stratified samples, compositing.
+"""The rendering kernels as torch functions: camera rays, stratified samples, compositing, and
+the MLP's input encoding.
 
 Each takes and returns torch tensors on one device (CPU or CUDA), in float32 or float64.
 Compositing is a ``torch.autograd.Function`` whose backward is the explicit Warp kernel of
@@ -14,6 +15,7 @@ import warp as wp
 
 from . import bridge
 from .kernels import composite as composite_kernels
+from .kernels import encoding as encoding_kernels
 from .kernels import occupancy as occupancy_kernels
 from .kernels import rays as ray_kernels
 from .kernels import sampling as sampling_kernels
@@ -272,3 +274,18 @@ def composite(sigma, rgb, t, delta, offsets, background) -> Composited:
     """
     color, opacity, depth, weights = _Composite.apply(sigma, rgb, t, delta, offsets, background)
     return Composited(color, opacity, depth, weights)
+
+
+_ENCODING_TYPES = {torch.float32: wp.float32, torch.bfloat16: wp.bfloat16}
+
+
+def write_positional_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int, first: int = 0) -> None:
+    """gamma(p) of points p (N, 3) into columns ``first`` on of ``out`` (N, C), float32 or
+    bfloat16, zeros past gamma(p) (kernels/encoding.py), in place, in one launch; no autograd."""
+    if out.dtype not in _ENCODING_TYPES or not out.is_contiguous():
+        raise TypeError("the encoding is written into a contiguous float32 or bfloat16 tensor")
+    if out.shape[1] < first + 3 * (1 + 2 * n_freqs):
+        raise ValueError(f"{out.shape[1]} columns can't hold gamma(p) from column {first}")
+    kernel = encoding_kernels.encode_positions.out_overloads[_ENCODING_TYPES[out.dtype]]
+    bridge.launch(kernel, (out.shape[0], out.shape[1] - first),
+                  [view(p.float()), int(n_freqs), int(first), view(out)], out)

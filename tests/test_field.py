@@ -98,6 +98,30 @@ def test_padded_encoding_is_gamma_rounded_once_to_its_dtype(rng):
             assert not out[:, cols:].any()
 
 
+def test_warp_encoding_is_gamma_of_float32_angles_rounded_once(rng):
+    """ops.write_positional_encoding (one Warp launch) against float64 sin/cos of the float32
+    angles torch forms, (2^k pi) p: within float32 rounding, and within half a bfloat16 step
+    in bfloat16; the pad columns are zero and the lead columns untouched."""
+    from picawarp.ops import write_positional_encoding
+
+    p = torch.rand(301, 3, generator=rng) * 4 - 2
+    for n_freqs, lead in ((10, 0), (4, 128), (0, 5)):
+        freqs = (2.0 ** torch.arange(n_freqs, dtype=torch.float32)) * math.pi
+        angles = (p[:, None, :] * freqs[:, None]).flatten(1).double()  # float32 products
+        ref = torch.cat([p.double(), angles.sin(), angles.cos()], 1)
+        cols = lead + ref.shape[1]
+        for dtype, rtol in ((torch.float32, 0.0), (torch.bfloat16, 2.0**-8)):  # half a step
+            out = torch.full((p.shape[0], cols + 3), 7.0, dtype=dtype)
+            write_positional_encoding(out, p, n_freqs, first=lead)
+            torch.testing.assert_close(out[:, lead:cols].double(), ref, rtol=rtol, atol=1e-6)
+            assert not out[:, cols:].any() and bool((out[:, :lead] == 7).all())
+    # and the field's padded rows are the same either way, up to float32 rounding
+    for n_freqs, lead in ((10, 0), (4, 128)):
+        a = padded_encoding(p, n_freqs, torch.float32, lead=lead)
+        b = padded_encoding(p, n_freqs, torch.float32, lead=lead, warp=True)
+        torch.testing.assert_close(b[:, lead:], a[:, lead:], rtol=0, atol=1e-6)
+
+
 def test_fused_padded_layers_are_the_same_field(rng):
     """fused_layers (CUDA's bf16 path: padded inputs, GEMM + ReLU epilogue) changes no output and
     no gradient, in float64 on fresh random weights."""

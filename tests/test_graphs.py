@@ -9,8 +9,11 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"
 
 
 @cuda
-@pytest.mark.parametrize("precision, compile", [("fp32", False), ("bf16", False), ("bf16", True)])
-def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, compile):
+@pytest.mark.parametrize("precision, compile, warp_encoding",
+                         [("fp32", False, False), ("bf16", False, False), ("bf16", True, False),
+                          ("bf16", False, True)])
+def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, compile,
+                                                                   warp_encoding):
     from picawarp.graphs import GraphedField, compile_available
 
     if compile and not compile_available():
@@ -18,6 +21,7 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, co
     torch.manual_seed(0)
     device = torch.device("cuda")
     field = RadianceField(FieldConfig(width=64, depth=4)).to(device)
+    field.warp_encoding = warp_encoding  # Warp launches inside the captures (bf16: fused rows)
     graphed = GraphedField(field, compile=compile)
     for step in range(3):  # fresh inputs each time: the graph must read them, not its capture's
         x = torch.rand(4096, 3, device=device) * 2 - 1
