@@ -86,8 +86,8 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              **extra)
     trainer = cls(cfg, train_views, box, device)
     field_paths.apply(trainer.field, args, plain=name == "torch")  # the seed's plain layers
-    if hasattr(trainer.training_field, "density"):  # CUDA graphs: of the density passes too?
-        trainer.training_field.density = bool(args.density_graphs)
+    if hasattr(trainer.training_field, "density_graphs"):  # CUDA graphs: of the density passes too?
+        trainer.training_field.density_graphs = bool(args.density_graphs)
     if trainer.planner is not None:
         trainer.planner.early_stop_below = args.early_stop_below
     return trainer

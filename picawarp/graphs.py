@@ -9,9 +9,10 @@ replayed as one launch:
 - ``graphs(x, d)``: the training forward and backward (``torch.cuda.make_graphed_callables``),
   one graph per batch size and precision;
 - ``graphs.sigma(x)``: a no-grad density pass (early termination, grid updates), one graph per
-  batch size and precision, sharing one memory pool (``density=False``: run eagerly). They are
-  captured without ``torch.cuda.graph``'s ``empty_cache``: emptying the allocator's cache at
-  each of a run's 5-9 captures would make the next steps allocate from the driver again.
+  batch size and precision, sharing one memory pool (``density_graphs=False``: run eagerly).
+  They are captured without ``torch.cuda.graph``'s ``empty_cache``: emptying the allocator's
+  cache at each of a run's 5-9 captures would make the next steps allocate from the driver
+  again.
 
 The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
 Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
@@ -54,13 +55,14 @@ class _TrainingPass(nn.Module):
 class GraphedField:
     """Callable like the field (``(x, d) -> (sigma, rgb)`` and ``.sigma(x)``) on CUDA tensors,
     each distinct batch shape captured as a CUDA graph on first use (``max_graphs`` per kind;
-    beyond that, shapes run eagerly; ``density=False``: density passes always run eagerly)."""
+    beyond that, shapes run eagerly; ``density_graphs=False``: density passes always run
+    eagerly)."""
 
     def __init__(self, field: nn.Module, max_graphs: int = 16, warmup: int = 3,
-                 compile: bool = False, density: bool = True):
+                 compile: bool = False, density_graphs: bool = True):
         self.field = field
         self.max_graphs, self.warmup = max_graphs, warmup
-        self.density = density
+        self.density_graphs = density_graphs
         self.compile = compile
         self._compiled_sigma = None
         self._training = {}  # (n, autocast dtype or None) -> graphed callable
@@ -108,7 +110,7 @@ class GraphedField:
         key = self._key(x)
         entry = self._density.get(key)
         if entry is None:
-            if not self.density or len(self._density) >= self.max_graphs:
+            if not self.density_graphs or len(self._density) >= self.max_graphs:
                 return self.field.sigma(x)
             with self._timed_capture():
                 entry = self._density[key] = self._capture_density(x)

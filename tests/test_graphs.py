@@ -61,7 +61,7 @@ def test_graphed_density_passes_match_eager_with_and_without_graphs():
     torch.manual_seed(1)
     device = torch.device("cuda")
     field = RadianceField(FieldConfig(width=64, depth=4)).to(device)
-    eager, graphed = GraphedField(field, density=False), GraphedField(field)
+    eager, graphed = GraphedField(field, density_graphs=False), GraphedField(field)
     for n in (4096, 8192, 4096):  # a second shape, and the first one again (a replay)
         x = torch.rand(n, 3, device=device) * 2 - 1
         expected = field.sigma(x)
