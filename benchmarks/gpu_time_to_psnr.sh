@@ -8,7 +8,9 @@
 #   occ_S       picawarp occupancy, the trainer's defaults, seed S (budget 15 s; evaluated every
 #               0.1 s from 1.2 s of training on)
 #   <name>_S    the same with the options in the environment variable OPTS_<name>, e.g.
-#               OPTS_p0="--early-stop-prefix 0" ... p0_0 p0_1
+#               OPTS_p0="--early-stop-prefix 0" ... p0_0 p0_1 (later options win, so
+#               OPTS_b4="--budget 4" shortens the budget and the schedule that follows it)
+#   torch<name>_S  the seed's pipeline with OPTS_torch<name>, e.g. OPTS_torch20="--budget 20"
 #   torch_S     the seed's pure-torch pipeline (1024 rays x 64 stratified samples, fp32,
 #               budget 40 s; evaluated every 0.25 s from 12 s on: train_speed flags a run that
 #               is already past the PSNR at its first evaluation)
@@ -67,7 +69,8 @@ for j in "$@"; do
         torch_[0-9]*) job "$j" 200 $speed $seed_torch --seed "$seed" --out "$out/$j.json" ;;
         *_*) var=OPTS_${j%_*}
              if [ -z "${!var+set}" ]; then echo "$j: $var is not set" | tee -a "$out/calls.txt"; continue; fi
-             job "$j" 150 $speed $occupancy --seed "$seed" ${!var} --out "$out/$j.json" ;;
+             case $j in torch*) base=$seed_torch limit=200 ;; *) base=$occupancy limit=150 ;; esac
+             job "$j" $limit $speed $base --seed "$seed" ${!var} --out "$out/$j.json" ;;
         *) echo "$j: unknown job" | tee -a "$out/calls.txt" ;;
     esac
 done
