@@ -19,6 +19,11 @@ PI = wp.constant(wp.float32(3.141592653589793))
 OUT_TYPES = (wp.float32, wp.bfloat16)
 
 
+def encoded_size(n_freqs: int) -> int:
+    """Columns of gamma(p) for L = n_freqs: 3 (1 + 2 L)."""
+    return 3 * (1 + 2 * n_freqs)
+
+
 @wp.kernel
 def encode_positions(
     p: wp.array2d(dtype=wp.float32),  # (N, 3)

@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from . import ops
+from .kernels.encoding import encoded_size
 
 SIGMA_BIAS_INIT = 0.5
 
@@ -174,10 +175,6 @@ def padded_encoding(p: torch.Tensor, n_freqs: int, dtype: torch.dtype,
     write_encoding(out[:, lead:cols], p, n_freqs)
     out[:, cols:].zero_()
     return out
-
-
-def encoded_size(n_freqs: int) -> int:
-    return 3 * (1 + 2 * n_freqs)
 
 
 class RadianceField(nn.Module):

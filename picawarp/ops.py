@@ -284,7 +284,7 @@ def write_positional_encoding(out: torch.Tensor, p: torch.Tensor, n_freqs: int, 
     bfloat16, zeros past gamma(p) (kernels/encoding.py), in place, in one launch; no autograd."""
     if out.dtype not in _ENCODING_TYPES or not out.is_contiguous():
         raise TypeError("the encoding is written into a contiguous float32 or bfloat16 tensor")
-    if out.shape[1] < first + 3 * (1 + 2 * n_freqs):
+    if out.shape[1] < first + encoding_kernels.encoded_size(n_freqs):
         raise ValueError(f"{out.shape[1]} columns can't hold gamma(p) from column {first}")
     kernel = encoding_kernels.encode_positions.out_overloads[_ENCODING_TYPES[out.dtype]]
     bridge.launch(kernel, (out.shape[0], out.shape[1] - first),
