@@ -127,7 +127,9 @@ def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
     if h.shape[-1] != w.shape[1]:
         w = nn.functional.pad(w, (0, h.shape[-1] - w.shape[1]))
     if not fused:
-        return torch.relu(nn.functional.linear(h, w, layer.bias))
+        # in place: linear's backward needs its inputs, not its output, and on the CPU a fresh
+        # activation buffer a layer costs its page faults (renders 12-22% faster; docs/benchmarks.md)
+        return torch.relu_(nn.functional.linear(h, w, layer.bias))
     dtype = _layer_dtype(h)
     with torch.autocast(h.device.type, enabled=False):
         return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
