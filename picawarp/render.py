@@ -60,18 +60,54 @@ class OccupancySampler:
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
         samples, evaluated = marched, None  # evaluated: the density pass's samples
+        if early_stop and budget is None:
+            return early_stop_in_two_rounds(marched, self.sigma_fn, self.min_transmittance)
         if early_stop:
             evaluated = marched
-            if budget is not None and budget.prefix:
+            if budget.prefix:
                 first = marched.offsets.diff().clamp(max=budget.prefix)
                 evaluated = ops.pack_prefixes(marched, first, capacity=budget.density_buffer)
             with torch.no_grad():
                 sigma = self.sigma_fn(evaluated.positions)
             samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=evaluated,
-                                     capacity=None if budget is None else budget.kept)
+                                     capacity=budget.kept)
         if budget is not None:
             self.last_counts = _complete_ray_counts(marched, samples, evaluated)
         return samples
+
+
+# Renders (no budget) run the density pass in two rounds: each ray's first FIRST_ROUND marched
+# samples, then the rest of the rays that did not stop within them. A trained bunny 100x100 run,
+# CPU: 3.9 instead of 6.9 samples a ray in the pass (docs/benchmarks.md).
+FIRST_ROUND = 16
+
+
+@torch.no_grad()
+def early_stop_in_two_rounds(marched: ops.Samples, sigma_fn, min_transmittance: float,
+                             first_round: int = FIRST_ROUND) -> ops.Samples:
+    """``ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)``, the same
+    samples, with sigma evaluated only where it decides them: on each ray's first
+    ``first_round`` samples, then on the other samples of the rays whose transmittance is still
+    above ``min_transmittance`` after those (a ray that stopped never reads its later ones).
+    ``marched`` holds exactly its samples (marched without a capacity); host syncs size the
+    buffers, so this is for renders, not for the fixed-budget training step."""
+    counts = marched.offsets.diff()
+    n = marched.t.shape[0]
+    if n == 0 or int(counts.max()) <= first_round:
+        return ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)
+    ray = marched.ray_ids.long()
+    in_first = torch.arange(n, device=ray.device) - marched.offsets[ray] < first_round
+    first = ops.pack_prefixes(marched, counts.clamp(max=first_round))  # those, in the same order
+    first_sigma = sigma_fn(first.positions)
+    after_first = ops.early_stop(marched, first_sigma, min_transmittance, evaluated=first)
+    sigma = first_sigma.new_zeros(n)
+    sigma[in_first] = first_sigma
+    # still going: kept all its samples, of which the first round saw only some
+    going_on = (after_first.offsets.diff() == counts) & (counts > first_round)
+    rest = ~in_first & going_on[ray]
+    if bool(rest.any()):
+        sigma[rest] = sigma_fn(marched.positions[rest])
+    return ops.early_stop(marched, sigma, min_transmittance)
 
 
 COUNTS = ("rays", "rays with samples", "marched", "kept", "density pass",  # of a batch's
