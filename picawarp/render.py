@@ -61,7 +61,7 @@ class OccupancySampler:
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
         samples, evaluated = marched, None  # evaluated: the density pass's samples
         if early_stop and budget is None:
-            return early_stop_in_two_rounds(marched, self.sigma_fn, self.min_transmittance)
+            return early_stop_in_rounds(marched, self.sigma_fn, self.min_transmittance)
         if early_stop:
             evaluated = marched
             if budget.prefix:
@@ -76,37 +76,48 @@ class OccupancySampler:
         return samples
 
 
-# Renders (no budget) run the density pass in two rounds: each ray's first FIRST_ROUND marched
-# samples, then the rest of the rays that did not stop within them. A trained bunny 100x100 run,
-# CPU: 3.9 instead of 6.9 samples a ray in the pass (docs/benchmarks.md).
+# Renders (no budget) run the density pass in rounds: each ray's first FIRST_ROUND marched
+# samples, then, for the rays still going, as many again (the window doubles each round). The
+# 10-minute bunny100 run's 400x400 test views on the CPU: 10.0 s a view against 21.9 s with one
+# pass over every marched sample (docs/benchmarks.md, "Renders' density pass in rounds").
 FIRST_ROUND = 16
 
 
 @torch.no_grad()
-def early_stop_in_two_rounds(marched: ops.Samples, sigma_fn, min_transmittance: float,
-                             first_round: int = FIRST_ROUND) -> ops.Samples:
+def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: float,
+                         first_round: int = FIRST_ROUND) -> ops.Samples:
     """``ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)``, the same
     samples, with sigma evaluated only where it decides them: on each ray's first
-    ``first_round`` samples, then on the other samples of the rays whose transmittance is still
-    above ``min_transmittance`` after those (a ray that stopped never reads its later ones).
-    ``marched`` holds exactly its samples (marched without a capacity); host syncs size the
-    buffers, so this is for renders, not for the fixed-budget training step."""
+    ``first_round`` samples, then on its next ones (the first 2, 4, ... x ``first_round`` in
+    all) while its transmittance is still above ``min_transmittance``. A ray reads at most twice
+    the samples in front of its stop (or all it marched). ``marched`` holds exactly its samples
+    (marched without a capacity); host syncs size the buffers, so this is for renders, not for
+    the fixed-budget training step."""
     counts = marched.offsets.diff()
     n = marched.t.shape[0]
     if n == 0 or int(counts.max()) <= first_round:
         return ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)
     ray = marched.ray_ids.long()
-    in_first = torch.arange(n, device=ray.device) - marched.offsets[ray] < first_round
-    first = ops.pack_prefixes(marched, counts.clamp(max=first_round))  # those, in the same order
-    first_sigma = sigma_fn(first.positions)
-    after_first = ops.early_stop(marched, first_sigma, min_transmittance, evaluated=first)
-    sigma = first_sigma.new_zeros(n)
-    sigma[in_first] = first_sigma
-    # still going: kept all its samples, of which the first round saw only some
-    going_on = (after_first.offsets.diff() == counts) & (counts > first_round)
-    rest = ~in_first & going_on[ray]
-    if bool(rest.any()):
-        sigma[rest] = sigma_fn(marched.positions[rest])
+    rank = torch.arange(n, device=ray.device) - marched.offsets[ray]  # of the sample in its ray
+    sigma = torch.zeros(n, dtype=torch.float32, device=ray.device)
+    going_on = torch.ones_like(counts, dtype=torch.bool)
+    seen, window = 0, first_round
+    while True:
+        read = (rank >= seen) & (rank < seen + window) & going_on[ray]
+        if bool(read.any()):
+            values = sigma_fn(marched.positions[read])
+            sigma = sigma.to(values.dtype)
+            sigma[read] = values
+        seen += window
+        window = seen
+        if seen >= int(counts.max()):
+            break
+        prefix = ops.pack_prefixes(marched, counts.clamp(max=seen))  # each ray's first `seen`
+        kept = ops.early_stop(marched, sigma[rank < seen], min_transmittance, evaluated=prefix)
+        # still going: kept all its samples, of which these rounds saw only some
+        going_on &= (kept.offsets.diff() == counts) & (counts > seen)
+        if not bool(going_on.any()):
+            break
     return ops.early_stop(marched, sigma, min_transmittance)
 
 

@@ -180,42 +180,49 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
 
 
 @pytest.mark.parametrize("first_round", [1, 4, 9])
-def test_early_stop_in_two_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, first_round):
-    """The renders' density pass: the first samples of every ray, then the rest of the rays still
-    going. It keeps exactly what one pass over all samples keeps, and reads each sample at most
-    once and only those before a ray's stop (or of a ray whose first round did not stop it)."""
-    from picawarp.render import early_stop_in_two_rounds
+def test_early_stop_in_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, first_round):
+    """The renders' density pass: the first samples of every ray, then the next ones (the window
+    doubling) of the rays still going. It keeps exactly what one pass over all samples keeps,
+    and reads each sample at most once and only in the windows a ray reached before stopping."""
+    from picawarp.render import early_stop_in_rounds
 
-    counts = [5, 0, 30, 12, 1, 40, 9, 25, 16]
+    counts = [5, 0, 30, 12, 1, 40, 9, 25, 16, 70]
     s = packed_samples(rng, counts)
     n = s.t.shape[0]
     s.positions[:, 0] = torch.arange(n, dtype=s.positions.dtype)  # sigma_fn reads the index
     table = torch.rand(n, generator=rng, dtype=torch.float64) * 60
     table[s.ray_ids == 2] = 0.0  # never stops
     table[s.ray_ids == 3] = 1000.0  # stops after its first sample
-    s.delta[(s.ray_ids == 3) | (s.ray_ids == 5)] = 0.05
-    ray5 = (s.ray_ids == 5).nonzero().flatten()
-    table[ray5[:20]], table[ray5[20:]] = 0.0, 1000.0  # stops after its 21st of 40
+    s.delta[(s.ray_ids == 3) | (s.ray_ids == 5) | (s.ray_ids == 9)] = 0.05
+    for r, stop in ((5, 20), (9, 45)):  # stop after their 21st of 40 and 46th of 70 samples
+        ids = (s.ray_ids == r).nonzero().flatten()
+        table[ids[:stop]], table[ids[stop:]] = 0.0, 1000.0
     read = []
 
     def sigma_fn(x):
         read.append(x[:, 0].long())
         return table[x[:, 0].long()]
 
-    out = early_stop_in_two_rounds(s, sigma_fn, 1e-3, first_round=first_round)
+    out = early_stop_in_rounds(s, sigma_fn, 1e-3, first_round=first_round)
     exact = ops.early_stop(s, table, 1e-3)
     for name in ("offsets", "t", "delta", "ray_ids"):
         assert torch.equal(getattr(out, name), getattr(exact, name)), name
     read = torch.cat(read)
     assert read.unique().numel() == read.numel()  # no sample twice
-    first = torch.tensor(counts, dtype=torch.int32).clamp(max=first_round)
-    after_first = brute_force_kept_from_prefixes(s, table, 1e-3, first)
-    going_on = (after_first == torch.tensor(counts)) & (torch.tensor(counts) > first_round)
-    expected = int(first.sum()) + sum(c - first_round for c, g in zip(counts, going_on) if g)
-    assert read.numel() == expected < n
-    assert torch.equal(read.sort().values, torch.cat(
-        [torch.arange(int(s.offsets[r]), int(s.offsets[r]) + (counts[r] if going_on[r] else int(first[r])))
-         for r in range(len(counts))]))
+    expected = []  # by hand: the windows [0, K), [K, 2K), [2K, 4K), ... a ray reaches
+    for r, c in enumerate(counts):
+        seen, window, start = 0, first_round, int(s.offsets[r])
+        while True:
+            expected.append(torch.arange(start + seen, start + min(seen + window, c)))
+            seen += window
+            window = seen
+            prefix = torch.zeros(len(counts), dtype=torch.int32) + seen
+            stopped = int(brute_force_kept_from_prefixes(s, table, 1e-3, prefix)[r]) < c
+            if seen >= c or stopped:
+                break
+    expected = torch.cat(expected)
+    assert torch.equal(read.sort().values, expected.sort().values)
+    assert read.numel() < n
 
 
 def test_a_density_pass_buffer_too_small_only_keeps_more(rng):
