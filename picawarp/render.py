@@ -89,8 +89,8 @@ def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: floa
     """``ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)``, the same
     samples, with sigma evaluated only where it decides them: on each ray's first
     ``first_round`` samples, then on its next ones (the first 2, 4, ... x ``first_round`` in
-    all) while its transmittance is still above ``min_transmittance``. A ray reads at most twice
-    the samples in front of its stop (or all it marched). ``marched`` holds exactly its samples
+    all) while its transmittance is still above ``min_transmittance``. A ray reads its first
+    round, or at most twice the samples in front of its stop, and never more than it marched. ``marched`` holds exactly its samples
     (marched without a capacity); host syncs size the buffers, so this is for renders, not for
     the fixed-budget training step."""
     counts = marched.offsets.diff()
