@@ -90,27 +90,26 @@ def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: floa
     samples, with sigma evaluated only where it decides them: on each ray's first
     ``first_round`` samples, then on its next ones (the first 2, 4, ... x ``first_round`` in
     all) while its transmittance is still above ``min_transmittance``. A ray reads its first
-    round, or at most twice the samples in front of its stop, and never more than it marched. ``marched`` holds exactly its samples
-    (marched without a capacity); host syncs size the buffers, so this is for renders, not for
-    the fixed-budget training step."""
+    round, or at most twice the samples in front of its stop, and never more than it marched.
+    ``marched`` holds exactly its samples (marched without a capacity); host syncs size the
+    buffers, so this is for renders, not for the fixed-budget training step."""
     counts = marched.offsets.diff()
     n = marched.t.shape[0]
-    if n == 0 or int(counts.max()) <= first_round:
+    longest = int(counts.max()) if n else 0
+    if longest <= first_round:
         return ops.early_stop(marched, sigma_fn(marched.positions), min_transmittance)
     ray = marched.ray_ids.long()
     rank = torch.arange(n, device=ray.device) - marched.offsets[ray]  # of the sample in its ray
-    sigma = torch.zeros(n, dtype=torch.float32, device=ray.device)
+    sigma = marched.t.new_zeros(n)  # the field's dtype: that of the points it is given
     going_on = torch.ones_like(counts, dtype=torch.bool)
     seen, window = 0, first_round
     while True:
         read = (rank >= seen) & (rank < seen + window) & going_on[ray]
         if bool(read.any()):
-            values = sigma_fn(marched.positions[read])
-            sigma = sigma.to(values.dtype)
-            sigma[read] = values
+            sigma[read] = sigma_fn(marched.positions[read])
         seen += window
         window = seen
-        if seen >= int(counts.max()):
+        if seen >= longest:
             break
         prefix = ops.pack_prefixes(marched, counts.clamp(max=seen))  # each ray's first `seen`
         kept = ops.early_stop(marched, sigma[rank < seen], min_transmittance, evaluated=prefix)
