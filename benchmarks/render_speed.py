@@ -26,11 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's 
 from picawarp import bridge, cli, config  # noqa: E402
 from picawarp.train import CHECKPOINT, dataset_root, load_views, scene_box  # noqa: E402
 from picawarp.trainer import Trainer, load_checkpoint, psnr_from_mse  # noqa: E402
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
+from train_speed import sync  # noqa: E402 (beside this script)
 
 
 def load_trainer(run: Path, data: str | None, device: torch.device):
