@@ -135,6 +135,15 @@ def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
         return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
 
 
+def skip_linear_relu(layer: nn.Linear, h: torch.Tensor, enc: torch.Tensor) -> torch.Tensor:
+    """relu(layer([h, enc])) without forming [h, enc]: relu(b + h W_h^T + enc W_e^T), the
+    layer's weight split by columns (plain layers)."""
+    width = h.shape[-1]
+    w = layer.weight
+    out = torch.addmm(layer.bias, h, w[:, :width].t())
+    return torch.relu_(out.addmm_(enc.to(out.dtype), w[:, width:].t().to(out.dtype)))
+
+
 def _angles(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
     """2^k pi p for k < n_freqs, frequency-major: (..., n_freqs * 3)."""
     freqs = (2.0 ** torch.arange(n_freqs, device=p.device, dtype=p.dtype)) * math.pi
@@ -223,6 +232,9 @@ class RadianceField(nn.Module):
             enc = positional_encoding(p, n_freqs)
         h = enc
         for i, layer in enumerate(self.position_layers):
+            if i == self.skip_at and i > 0 and not fused:
+                h = skip_linear_relu(layer, h, enc)
+                continue
             if i == self.skip_at and i > 0:
                 # under autocast h is bfloat16: cast gamma(x) once, or cat promotes to float32
                 h = torch.cat([h, enc.to(h.dtype)], dim=-1)
