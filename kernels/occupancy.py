@@ -98,9 +98,10 @@ def march(
 
 @wp.kernel
 def early_stop_counts(
-    sigma: wp.array(dtype=Any),  # (E,) density at the evaluated samples
-    delta: wp.array(dtype=Any),  # (E,) their intervals
-    evaluated: wp.array(dtype=wp.int32),  # (R + 1,) ray r's evaluated samples: the first of its own
+    sigma: wp.array(dtype=Any),  # density at the evaluated samples
+    delta: wp.array(dtype=Any),  # their intervals
+    first: wp.array(dtype=wp.int32),  # (R,) ray r's evaluated samples, the first of its own:
+    end: wp.array(dtype=wp.int32),  # (R,) sigma[first[r]:end[r]]
     offsets: wp.array(dtype=wp.int32),  # (R + 1,) all of ray r's samples
     min_transmittance: float,
     kept: wp.array(dtype=wp.int32),  # out (R,)
@@ -113,7 +114,7 @@ def early_stop_counts(
     optical_depth = sigma.dtype(0.0)
     limit = -wp.log(sigma.dtype(min_transmittance))  # T_i < thr  <=>  sum_{j<i} sigma_j delta_j > -ln thr
     n = int(0)
-    for i in range(evaluated[r], evaluated[r + 1]):
+    for i in range(first[r], end[r]):
         if optical_depth > limit:
             break
         n += 1
@@ -128,7 +129,8 @@ overload_floats(
     lambda T: {
         "sigma": wp.array(dtype=T),
         "delta": wp.array(dtype=T),
-        "evaluated": wp.array(dtype=wp.int32),
+        "first": wp.array(dtype=wp.int32),
+        "end": wp.array(dtype=wp.int32),
         "offsets": wp.array(dtype=wp.int32),
         "min_transmittance": float,
         "kept": wp.array(dtype=wp.int32),

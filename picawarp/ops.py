@@ -176,6 +176,19 @@ def pack_prefixes(samples: Samples, counts: torch.Tensor, capacity: int = None) 
                    complete=new_offsets[1:] <= capacity)
 
 
+def early_stop_counts(sigma: torch.Tensor, delta: torch.Tensor, first: torch.Tensor,
+                      end: torch.Tensor, offsets: torch.Tensor,
+                      min_transmittance: float = 1e-4) -> torch.Tensor:
+    """How many samples each ray keeps (int32 (R,)): those in front of where its transmittance
+    falls below ``min_transmittance`` within its evaluated samples ``sigma[first[r]:end[r]]``
+    (intervals ``delta`` alike), else all ``offsets[r + 1] - offsets[r]`` of its samples."""
+    kept = torch.empty(offsets.shape[0] - 1, dtype=torch.int32, device=sigma.device)
+    bridge.launch(occupancy_kernels.early_stop_counts, kept.shape[0],
+                  [view(sigma), view(delta.to(sigma.dtype)), view(first), view(end),
+                   view(offsets), float(min_transmittance), view(kept)], sigma)
+    return kept
+
+
 def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float = 1e-4,
                capacity: int = None, evaluated: Samples = None) -> Samples:
     """The samples of each ray in front of where its transmittance falls below
@@ -190,11 +203,8 @@ def early_stop(samples: Samples, sigma: torch.Tensor, min_transmittance: float =
     """
     evaluated = samples if evaluated is None else evaluated
     offsets = samples.offsets
-    n_rays = offsets.shape[0] - 1
-    kept = torch.empty(n_rays, dtype=torch.int32, device=sigma.device)
-    bridge.launch(occupancy_kernels.early_stop_counts, n_rays,
-                  [view(sigma), view(evaluated.delta.to(sigma.dtype)), view(evaluated.offsets),
-                   view(offsets), float(min_transmittance), view(kept)], sigma)
+    kept = early_stop_counts(sigma, evaluated.delta, evaluated.offsets[:-1], evaluated.offsets[1:],
+                             offsets, min_transmittance)
     out = pack_prefixes(samples, kept, capacity)
     stopped = kept < offsets[1:] - offsets[:-1]  # stopped before its marched samples ran out
     marched_all = torch.ones_like(stopped) if samples.complete is None else samples.complete | stopped

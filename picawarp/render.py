@@ -111,10 +111,11 @@ def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: floa
         window = seen
         if seen >= longest:
             break
-        prefix = ops.pack_prefixes(marched, counts.clamp(max=seen))  # each ray's first `seen`
-        kept = ops.early_stop(marched, sigma[rank < seen], min_transmittance, evaluated=prefix)
+        first = marched.offsets[:-1]  # each ray's first `seen` samples, in place
+        kept = ops.early_stop_counts(sigma, marched.delta, first, first + counts.clamp(max=seen),
+                                     marched.offsets, min_transmittance)
         # still going: kept all its samples, of which these rounds saw only some
-        going_on &= (kept.offsets.diff() == counts) & (counts > seen)
+        going_on &= (kept == counts) & (counts > seen)
         if not bool(going_on.any()):
             break
     return ops.early_stop(marched, sigma, min_transmittance)
