@@ -63,7 +63,7 @@ for j in "$@"; do
                      --steps 400 --every 100 --trace-steps 20 --out "$out/profile.json" ;;
         mlp) job mlp 200 python3 benchmarks/mlp_step.py --batches 262144 --precisions bf16 \
                  --variants fused fused-warp --steps 40 --out "$out/mlp.json" ;;
-        tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py \
+        tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py tests/test_occupancy.py \
                    tests/test_field.py tests/test_cubify.py -k "cuda or graphed or field" ;;
         occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;
         torch_[0-9]*) job "$j" 200 $speed $seed_torch --seed "$seed" --out "$out/$j.json" ;;

@@ -1,15 +1,27 @@
 """Occupancy grid and marching against brute-force torch references."""
 
+import dataclasses
+
 import pytest
 import torch
 import warp as wp
 
-from picawarp import ops
+from picawarp import bridge, ops
 from picawarp.occupancy import OccupancyConfig, OccupancyGrid
+
+needs_cuda = pytest.mark.skipif(not bridge.cuda_available(), reason="no CUDA device")
+DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
 
 LO = torch.tensor([-1.0, -0.5, -0.75])
 HI = torch.tensor([1.0, 0.5, 0.75])
 RES = (8, 5, 6)
+
+
+def on(device, packed):
+    """Rays or Samples with every tensor moved to ``device``."""
+    return dataclasses.replace(packed, **{f.name: getattr(packed, f.name).to(device)
+                                          for f in dataclasses.fields(packed)
+                                          if isinstance(getattr(packed, f.name), torch.Tensor)})
 
 
 def random_rays(gen, n):
@@ -51,15 +63,18 @@ def brute_force_march(rays, occupied, dt, u):
     return torch.tensor(out_t), torch.tensor(out_r, dtype=torch.int32)
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("jitter", [False, True])
-def test_marching_emits_exactly_the_brute_force_samples(rng, jitter):
+def test_marching_emits_exactly_the_brute_force_samples(rng, jitter, device):
     rays = random_rays(rng, 60)
     occupied = (torch.rand(RES[0] * RES[1] * RES[2], generator=rng) < 0.4).to(torch.uint8)
     dt = 0.037
-    s = ops.march_rays(rays, occupied, LO.tolist(), HI.tolist(), RES, dt, seed=7, jitter=jitter)
+    s = ops.march_rays(on(device, rays), occupied.to(device), LO.tolist(), HI.tolist(), RES, dt,
+                       seed=7, jitter=jitter)
+    s = on("cpu", s)
     if jitter:  # the offsets come from the RNG (not under test); the marching must use them
-        u_wp = wp.zeros(len(rays), dtype=float, device="cpu")
-        wp.launch(_ray_offsets, dim=len(rays), inputs=[7, u_wp], device="cpu")
+        u_wp = wp.zeros(len(rays), dtype=float, device=device)
+        wp.launch(_ray_offsets, dim=len(rays), inputs=[7, u_wp], device=device)
         u = torch.from_numpy(u_wp.numpy())
         assert torch.all((u >= 0) & (u < 1)) and u.std() > 0.1
     else:
@@ -179,8 +194,9 @@ def test_early_stop_from_each_rays_first_samples_never_drops_a_visible_one(rng, 
     assert out.complete.all()
 
 
+@pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("first_round", [1, 4, 9])
-def test_early_stop_in_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, first_round):
+def test_early_stop_in_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, first_round, device):
     """The renders' density pass: the first samples of every ray, then the next ones (the window
     doubling) of the rays still going. It keeps exactly what one pass over all samples keeps,
     and reads each sample at most once and only in the windows a ray reached before stopping."""
@@ -198,12 +214,13 @@ def test_early_stop_in_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, firs
         ids = (s.ray_ids == r).nonzero().flatten()
         table[ids[:stop]], table[ids[stop:]] = 0.0, 1000.0
     read = []
+    table_there = table.to(device)
 
     def sigma_fn(x):
-        read.append(x[:, 0].long())
-        return table[x[:, 0].long()]
+        read.append(x[:, 0].long().cpu())
+        return table_there[x[:, 0].long()]
 
-    out = early_stop_in_rounds(s, sigma_fn, 1e-3, first_round=first_round)
+    out = on("cpu", early_stop_in_rounds(on(device, s), sigma_fn, 1e-3, first_round=first_round))
     exact = ops.early_stop(s, table, 1e-3)
     for name in ("offsets", "t", "delta", "ray_ids"):
         assert torch.equal(getattr(out, name), getattr(exact, name)), name
