@@ -135,13 +135,13 @@ def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
         return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
 
 
-def skip_linear_relu(layer: nn.Linear, h: torch.Tensor, enc: torch.Tensor) -> torch.Tensor:
-    """relu(layer([h, enc])) without forming [h, enc]: relu(b + h W_h^T + enc W_e^T), the
-    layer's weight split by columns (plain layers)."""
-    width = h.shape[-1]
+def concat_linear_relu(layer: nn.Linear, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """relu(layer([a, b])) without forming [a, b]: relu(bias + a W_a^T + b W_b^T), the layer's
+    weight split by columns (plain layers: the skip and the colour layer; CPU renders at
+    400x400 9-10% faster than with the concatenation, docs/benchmarks.md)."""
     w = layer.weight
-    out = torch.addmm(layer.bias, h, w[:, :width].t())
-    return torch.relu_(out.addmm_(enc.to(out.dtype), w[:, width:].t().to(out.dtype)))
+    out = torch.addmm(layer.bias, a, w[:, :a.shape[-1]].t())
+    return torch.relu_(out.addmm_(b.to(out.dtype), w[:, a.shape[-1]:].t().to(out.dtype)))
 
 
 def _angles(p: torch.Tensor, n_freqs: int) -> torch.Tensor:
@@ -233,7 +233,7 @@ class RadianceField(nn.Module):
         h = enc
         for i, layer in enumerate(self.position_layers):
             if i == self.skip_at and i > 0 and not fused:
-                h = skip_linear_relu(layer, h, enc)
+                h = concat_linear_relu(layer, h, enc)
                 continue
             if i == self.skip_at and i > 0:
                 # under autocast h is bfloat16: cast gamma(x) once, or cat promotes to float32
@@ -269,12 +269,20 @@ class RadianceField(nn.Module):
         fused = self._fused(x)
         h = self._position_branch(x, fused)
         feature = self.feature_head(h)
-        if fused and not d.requires_grad:  # [feature, gamma(d), 0], gamma(d) written in place
+        if fused:
+            color = linear_relu(self.color_layer, self._padded_color_input(feature, d), fused)
+        else:
+            color = concat_linear_relu(self.color_layer, feature,
+                                       positional_encoding(d, self.config.dir_freqs))
+        rgb = torch.sigmoid(self.rgb_head(color))
+        return self._density(h).to(x.dtype), rgb.to(x.dtype)  # float32 out, even under autocast
+
+    def _padded_color_input(self, feature: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        """[feature, gamma(d), 0] at the fused layers' dtype, 16-byte rows."""
+        if not d.requires_grad:  # gamma(d) written in place
             z = padded_encoding(d, self.config.dir_freqs, feature.dtype, lead=feature.shape[-1],
                                 warp=self.warp_encoding)
             z[:, :feature.shape[-1]] = feature  # differentiable: the gradient reaches feature
-        else:
-            z = torch.cat([feature, positional_encoding(d, self.config.dir_freqs).to(feature.dtype)], -1)
-            z = pad_columns(z) if fused else z
-        rgb = torch.sigmoid(self.rgb_head(linear_relu(self.color_layer, z, fused)))
-        return self._density(h).to(x.dtype), rgb.to(x.dtype)  # float32 out, even under autocast
+            return z
+        gamma_d = positional_encoding(d, self.config.dir_freqs).to(feature.dtype)
+        return pad_columns(torch.cat([feature, gamma_d], -1))
