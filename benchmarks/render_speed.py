@@ -23,9 +23,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, cli, config  # noqa: E402
+from picawarp import bridge, cli, config, metrics  # noqa: E402
 from picawarp.train import CHECKPOINT, dataset_root, load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer, load_checkpoint, psnr_from_mse  # noqa: E402
+from picawarp.trainer import Trainer, load_checkpoint  # noqa: E402
 from train_speed import sync  # noqa: E402 (beside this script)
 
 
@@ -59,7 +59,7 @@ def time_view(trainer: Trainer, views, i: int, repeats: int, device: torch.devic
     rays, samples = views.height * views.width, int(out.n_samples)
     return {"view": i, "seconds": s, "rays_per_s": rays / s, "samples_per_s": samples / s,
             "samples_per_ray": samples / rays,
-            "psnr": psnr_from_mse(((out.color - views.images[i]) ** 2).mean().item())}
+            "psnr": metrics.psnr(out.color, views.images[i])}
 
 
 @cli.main_wrapper

@@ -27,9 +27,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, ops, render  # noqa: E402
+from picawarp import bridge, config, metrics, ops, render  # noqa: E402
 from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer, psnr_from_mse  # noqa: E402
+from picawarp.trainer import Trainer  # noqa: E402
 
 
 def test_pixels(test, n_pixels: int, seed: int = 123, n_views: int = 5):
@@ -54,7 +54,7 @@ def pixel_psnr(trainer: Trainer, test, cam, pixels, target, chunk: int = 4096) -
                                trainer.box)
         colors.append(render.render_rays(trainer.field, rays, trainer.render_sampler,
                                          trainer.background, jitter=False).color)
-    return psnr_from_mse(((torch.cat(colors) - target) ** 2).mean().item())
+    return metrics.psnr(torch.cat(colors), target)
 
 
 def main(argv=None):

@@ -26,9 +26,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, render, scenes, torch_reference  # noqa: E402
+from picawarp import bridge, config, metrics, render, scenes, torch_reference  # noqa: E402
 from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer, psnr_from_mse  # noqa: E402
+from picawarp.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
 
@@ -109,8 +109,7 @@ def time_steps(trainer, args, device):
 
 def mean_test_psnr(trainer, views, n):
     idx = range(0, len(views), max(1, len(views) // n))
-    return sum(psnr_from_mse(((trainer.render(views, i).color - views.images[i]) ** 2).mean().item())
-               for i in idx) / len(idx)
+    return sum(metrics.psnr(trainer.render(views, i).color, views.images[i]) for i in idx) / len(idx)
 
 
 def time_to_psnr(name, trainer, args, device, test_views, budget):
