@@ -232,10 +232,11 @@ class RadianceField(nn.Module):
             enc = positional_encoding(p, n_freqs)
         h = enc
         for i, layer in enumerate(self.position_layers):
-            if i == self.skip_at and i > 0 and not fused:
+            skip = i == self.skip_at and i > 0
+            if skip and not fused:
                 h = concat_linear_relu(layer, h, enc)
                 continue
-            if i == self.skip_at and i > 0:
+            if skip:
                 # under autocast h is bfloat16: cast gamma(x) once, or cat promotes to float32
                 h = torch.cat([h, enc.to(h.dtype)], dim=-1)
             h = linear_relu(layer, h, fused)

@@ -102,6 +102,7 @@ def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: floa
     rank = torch.arange(n, device=ray.device) - marched.offsets[ray]  # of the sample in its ray
     sigma = marched.t.new_zeros(n)  # the field's dtype: that of the points it is given
     going_on = torch.ones_like(counts, dtype=torch.bool)
+    first = marched.offsets[:-1]  # each ray's first sample; the rounds have seen `seen` from it
     seen, window = 0, first_round
     while True:
         read = (rank >= seen) & (rank < seen + window) & going_on[ray]
@@ -111,7 +112,6 @@ def early_stop_in_rounds(marched: ops.Samples, sigma_fn, min_transmittance: floa
         window = seen
         if seen >= longest:
             break
-        first = marched.offsets[:-1]  # each ray's first `seen` samples, in place
         kept = ops.early_stop_counts(sigma, marched.delta, first, first + counts.clamp(max=seen),
                                      marched.offsets, min_transmittance)
         # still going: kept all its samples, of which these rounds saw only some
