@@ -16,7 +16,7 @@
 #               is already past the PSNR at its first evaluation)
 #   profile     benchmarks/occupancy_profile.py, 400 steps (phases, and a kernel trace)
 #   mlp         benchmarks/mlp_step.py, the fused MLP passes at 2^18 samples, bf16, with torch's
-#               encoding and with the Warp kernel's
+#               encoding and with the Warp kernel's, and with the skip's concatenation
 #   tests       the CUDA tests
 # Each job writes OUT_DIR/JOB.txt (its output) and, for the training runs, OUT_DIR/JOB.json;
 # OUT_DIR/calls.txt gets a line a job, and OUT_DIR.tgz is repacked after each job (a GPU
@@ -62,7 +62,7 @@ for j in "$@"; do
         profile) job profile 200 python3 benchmarks/occupancy_profile.py --device cuda --data "$data" \
                      --steps 400 --every 100 --trace-steps 20 --out "$out/profile.json" ;;
         mlp) job mlp 200 python3 benchmarks/mlp_step.py --batches 262144 --precisions bf16 \
-                 --variants fused fused-warp --steps 40 --out "$out/mlp.json" ;;
+                 --variants fused fused-cat fused-warp --steps 40 --out "$out/mlp.json" ;;
         tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py tests/test_occupancy.py \
                    tests/test_field.py tests/test_cubify.py -k "cuda or graphed or field" ;;
         occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;

@@ -13,6 +13,9 @@ function; each is checked against ``plain`` on the device before it is timed):
   8 columns (16-byte aligned bf16 rows), and each hidden layer relu(x W^T + b) as one cuBLASLt
   GEMM with a ReLU epilogue (``torch._addmm_activation``) with a hand-written backward: one
   pass less over each layer's activations. The field's default on CUDA under bf16 autocast.
+- ``fused-cat``: ``fused`` with NeRF's skip input [h, gamma(x), 0] concatenated, as before
+  2026-12-18 (``RadianceField.skip_in_place = False``), instead of the layer before the skip
+  writing h into rows that already hold gamma(x).
 - ``fused-warp``: ``fused`` with its padded input rows written by one Warp kernel
   (``RadianceField.warp_encoding``, kernels/encoding.py) instead of torch's sin, cos, copy and
   fill kernels.
@@ -53,15 +56,16 @@ from picawarp.graphs import GraphedField  # noqa: E402
 
 def make_variant(name: str) -> RadianceField:
     field = RadianceField(FieldConfig())
-    field.fused_layers = name in ("fused", "fused-warp", "compiled")
+    field.fused_layers = name in ("fused", "fused-cat", "fused-warp", "compiled")
     field.warp_encoding = name == "fused-warp"
+    field.skip_in_place = name != "fused-cat"
     if name.startswith("compiled"):
         field.forward = torch.compile(field.forward)
         field.sigma = torch.compile(field.sigma)
     return field
 
 
-VARIANTS = ("plain", "fused", "fused-warp", "compiled", "compiled-plain")
+VARIANTS = ("plain", "fused", "fused-cat", "fused-warp", "compiled", "compiled-plain")
 
 
 def same_weights(name, device):

@@ -97,15 +97,48 @@ class _LinearReLU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, w, b):
         y = torch._addmm_activation(b, x, w.t())  # relu(b + x w^T), cuBLASLt's fused epilogue
-        ctx.save_for_backward(x, w, y)
+        ctx.save_for_backward(w, y)
+        # x unversioned: it may be the gamma(x) columns of the skip's input rows, whose other
+        # columns a later layer fills in place (_LinearReLUInto); those columns are never
+        # written again, and x is an input (no reference cycle)
+        ctx.x = x
         return y
 
     @staticmethod
     def backward(ctx, g):
-        x, w, y = ctx.saved_tensors
-        g = torch.ops.aten.threshold_backward(g, y, 0)
-        dx = g @ w if ctx.needs_input_grad[0] else None  # not for the encoded sample points
-        return dx, g.t() @ x, g.new_ones(g.shape[0]) @ g
+        w, y = ctx.saved_tensors
+        return _linear_relu_backward(ctx, g, ctx.x, w, y)
+
+
+def _linear_relu_backward(ctx, g, x, w, y):
+    """(dx, dW, db) of y = relu(x W^T + b) for the output's gradient g."""
+    g = torch.ops.aten.threshold_backward(g, y, 0)
+    dx = g @ w if ctx.needs_input_grad[0] else None  # not for the encoded sample points
+    return dx, g.t() @ x, g.new_ones(g.shape[0]) @ g
+
+
+class _LinearReLUInto(torch.autograd.Function):
+    """rows[:, :n] = relu(x W^T + b) written in place into the first n columns of ``rows``
+    (N, C), which is returned: the layer before NeRF's skip writes h straight into the skip's
+    input rows [h, gamma(x), 0], whose gamma(x) columns were written once for the first layer,
+    instead of a concatenation copying both (2^18 samples: the skip's cat took 0.24 of an H200
+    step's 6.1 ms of device time). Backward: that of :class:`_LinearReLU` on the first n
+    columns of the rows' gradient; the rows' other columns (gamma of points that need no
+    gradient) get none."""
+
+    @staticmethod
+    def forward(ctx, x, w, b, rows):
+        torch._addmm_activation(b, x, w.t(), out=rows[:, :w.shape[0]])
+        ctx.mark_dirty(rows)
+        ctx.save_for_backward(w, rows)
+        ctx.x = x  # unversioned, as in _LinearReLU
+        return rows
+
+    @staticmethod
+    def backward(ctx, g_rows):
+        w, rows = ctx.saved_tensors
+        n = w.shape[0]
+        return *_linear_relu_backward(ctx, g_rows[:, :n], ctx.x, w, rows[:, :n]), None
 
 
 def pad_columns(t: torch.Tensor, multiple: int = 8) -> torch.Tensor:
@@ -120,9 +153,11 @@ def _layer_dtype(x: torch.Tensor) -> torch.dtype:
     return torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else x.dtype
 
 
-def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
+def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool,
+                into: torch.Tensor = None) -> torch.Tensor:
     """relu(layer(h)); h may have zero columns past the layer's inputs (its weight is padded to
-    match). ``fused``: as one GEMM with a ReLU epilogue, at autocast's dtype if autocast is on."""
+    match). ``fused``: as one GEMM with a ReLU epilogue, at autocast's dtype if autocast is on;
+    with ``into`` (fused only), written into into's first columns, and ``into`` returned."""
     w = layer.weight
     if h.shape[-1] != w.shape[1]:
         w = nn.functional.pad(w, (0, h.shape[-1] - w.shape[1]))
@@ -132,7 +167,8 @@ def linear_relu(layer: nn.Linear, h: torch.Tensor, fused: bool) -> torch.Tensor:
         return torch.relu_(nn.functional.linear(h, w, layer.bias))
     dtype = _layer_dtype(h)
     with torch.autocast(h.device.type, enabled=False):
-        return _LinearReLU.apply(h.to(dtype), w.to(dtype), layer.bias.to(dtype))
+        h, w, b = h.to(dtype), w.to(dtype), layer.bias.to(dtype)
+        return _LinearReLU.apply(h, w, b) if into is None else _LinearReLUInto.apply(h, w, b, into)
 
 
 def concat_linear_relu(layer: nn.Linear, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -194,6 +230,9 @@ class RadianceField(nn.Module):
     fused_layers: bool | None = None
     # the fused layers' input rows written by one Warp kernel (True) or by torch (False)
     warp_encoding: bool = False
+    # fused, on points that need no gradient: the layer before the skip writes h into the skip's
+    # input rows (True) or the skip concatenates [h, gamma(x)] (False; benchmarks' A/B)
+    skip_in_place: bool = True
 
     def __init__(self, config: FieldConfig | None = None):
         super().__init__()
@@ -224,7 +263,15 @@ class RadianceField(nn.Module):
 
     def _position_branch(self, x: torch.Tensor, fused: bool) -> torch.Tensor:
         p, n_freqs = x / self.config.scene_scale, self.config.pos_freqs
-        if fused and not x.requires_grad:  # [gamma(x), 0] at the layers' dtype, written once
+        skip_rows = None  # the skip layer's input rows [h, gamma(x), 0], filled in place
+        if fused and not x.requires_grad and self.skip_in_place:
+            # [slot for h, gamma(x), 0] at the layers' dtype, gamma(x) written once: the first
+            # layer reads its columns, the layer before the skip writes h into the slot
+            lead = self.config.width if self.skip_at > 0 else 0
+            skip_rows = padded_encoding(p, n_freqs, _layer_dtype(x), lead=lead,
+                                        warp=self.warp_encoding)
+            enc = skip_rows[:, lead:]
+        elif fused and not x.requires_grad:  # [gamma(x), 0] at the layers' dtype, written once
             enc = padded_encoding(p, n_freqs, _layer_dtype(x), warp=self.warp_encoding)
         elif fused:  # [gamma(x), 0]: the skip's [h, gamma(x), 0] is padded too
             enc = pad_columns(positional_encoding(p, n_freqs))
@@ -233,13 +280,15 @@ class RadianceField(nn.Module):
         h = enc
         for i, layer in enumerate(self.position_layers):
             skip = i == self.skip_at and i > 0
-            if skip and not fused:
+            if skip_rows is not None and i == self.skip_at - 1:
+                h = linear_relu(layer, h, fused, into=skip_rows)
+            elif skip and not fused:
                 h = concat_linear_relu(layer, h, enc)
-                continue
-            if skip:
+            elif skip and skip_rows is None:
                 # under autocast h is bfloat16: cast gamma(x) once, or cat promotes to float32
-                h = torch.cat([h, enc.to(h.dtype)], dim=-1)
-            h = linear_relu(layer, h, fused)
+                h = linear_relu(layer, torch.cat([h, enc.to(h.dtype)], dim=-1), fused)
+            else:
+                h = linear_relu(layer, h, fused)
         return h
 
     def _density(self, h: torch.Tensor) -> torch.Tensor:

@@ -1,5 +1,6 @@
 import math
 
+import pytest
 import torch
 
 from picawarp.field import (FieldConfig, RadianceField, encoded_size, padded_encoding,
@@ -122,20 +123,25 @@ def test_warp_encoding_is_gamma_of_float32_angles_rounded_once(rng):
         torch.testing.assert_close(b[:, lead:], a[:, lead:], rtol=0, atol=1e-6)
 
 
-def test_fused_padded_layers_are_the_same_field(rng):
-    """fused_layers (CUDA's bf16 path: padded inputs, GEMM + ReLU epilogue) changes no output and
-    no gradient, in float64 on fresh random weights."""
-    f = RadianceField(FieldConfig()).double()
+@pytest.mark.parametrize("depth", [8, 2, 1])
+def test_fused_padded_layers_are_the_same_field(rng, depth):
+    """fused_layers (CUDA's bf16 path: padded inputs, GEMM + ReLU epilogue, the layer before the
+    skip writing into the skip's input rows) changes no output and no gradient, in float64 on
+    fresh random weights; depth 2: the first layer writes into the rows it reads gamma(x) from,
+    depth 1: no skip."""
+    f = RadianceField(FieldConfig(depth=depth)).double()
     with torch.no_grad():
         for p in f.parameters():
             p.add_(0.05 * torch.randn(p.shape, generator=rng, dtype=p.dtype))
     x = torch.rand(300, 3, generator=rng, dtype=torch.float64) * 2 - 1
     d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng, dtype=torch.float64), dim=-1)
     results = []
-    # plain; fused on sampled points (the encodings written in place); fused on points that
-    # need a gradient (concatenated, then padded)
-    for fused, input_grad in ((False, True), (True, False), (True, True)):
-        f.fused_layers = fused
+    # plain; fused on sampled points (the encodings written in place), with the skip's rows
+    # filled in place or concatenated; fused on points that need a gradient (concatenated, then
+    # padded)
+    for fused, input_grad, in_place in ((False, True, True), (True, False, True),
+                                        (True, False, False), (True, True, True)):
+        f.fused_layers, f.skip_in_place = fused, in_place
         f.zero_grad()
         xi, di = x.clone().requires_grad_(input_grad), d.clone().requires_grad_(input_grad)
         sigma, rgb = f(xi, di)
@@ -144,9 +150,9 @@ def test_fused_padded_layers_are_the_same_field(rng):
         results.append([sigma.detach(), rgb.detach(), f.sigma(x).detach()]
                        + [p.grad.clone() for p in f.parameters()] + input_grads)
     assert results[0][0].gt(0).float().mean() > 0.2  # a density that is not all clipped
-    assert len(results[0]) == len(results[2])
-    for plain, *fused in zip(*results):
-        for b in fused:
+    assert len(results[0]) == len(results[3]) == len(results[1]) + 2
+    for fused in results[1:]:  # the input gradients too, where the points need them
+        for b, plain in zip(fused, results[0], strict=False):
             torch.testing.assert_close(b, plain, rtol=1e-12, atol=1e-12)
     f.fused_layers = None  # the default: plain on the CPU, even under autocast
     assert not f._fused(x)
