@@ -2,6 +2,8 @@
 ``--fused-layers`` ``auto`` (the field's default: on CUDA under bf16 autocast), ``on`` or ``off``;
 ``--warp-encoding`` ``off`` (the default) or ``on``: the fused layers' input rows written by
 one Warp kernel (``kernels/encoding.py``) instead of torch's sin, cos, copy and fill;
+``--skip-in-place`` ``on`` (the default) or ``off``: the fused layers' skip input filled in
+place by the layer before it, or concatenated (as before 2026-12-18);
 ``--compile`` (the trainer's ``--compile``: CUDA graphs of torch.compile's build of the passes),
 which the scripts pass on to their ``TrainConfig``."""
 
@@ -14,6 +16,9 @@ def add_options(parser) -> None:
                              "layers, as before 2026-12-14)")
     parser.add_argument("--warp-encoding", default="off", choices=["off", "on"],
                         help="the fused layers' encoded inputs (CUDA, bf16) by one Warp kernel")
+    parser.add_argument("--skip-in-place", default="on", choices=["off", "on"],
+                        help="the fused layers' skip input [h, gamma(x), 0]: h written into "
+                             "rows holding gamma(x) (on), or concatenated (off)")
     parser.add_argument("--compile", type=int, default=0, choices=[0, 1],
                         help="CUDA: capture torch.compile's build of the MLP passes (compiled in "
                              "the first run of the process: the warm-up of time_steps)")
@@ -24,3 +29,4 @@ def apply(field, args, plain: bool = False) -> None:
     pipeline)."""
     field.fused_layers = False if plain else SWITCH[args.fused_layers]
     field.warp_encoding = not plain and args.warp_encoding == "on"
+    field.skip_in_place = args.skip_in_place == "on"
