@@ -205,7 +205,7 @@ def surface_step(trainer: Trainer, weight: float) -> None:
     for group in trainer.optimizer.param_groups:
         group["lr"] = trainer.learning_rate()
     trainer.optimizer.zero_grad(set_to_none=True)
-    rays, target, _ = trainer._batch()
+    rays, target = trainer._batch()
     out = render_rays(trainer.field, rays, trainer.sampler, trainer.background, seed=trainer.step)
     loss = torch.mean((out.color - target) ** 2)
     keep = out.opacity.detach() > 0.5

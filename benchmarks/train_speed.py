@@ -37,7 +37,7 @@ class SeedTrainer(Trainer):
     """The trainer with the seed's pure-torch rendering in place of the Warp kernels."""
 
     def photometric_loss(self):
-        rays, target, _ = self._batch()  # the seed draws pixels uniformly (the default)
+        rays, target = self._batch()
         o, d, near, far = rays.origins, rays.dirs, rays.near, rays.far  # same rays as picawarp
         color, _, _ = torch_reference.render_rays(self.field, o, d, near, far, self.cfg.samples,
                                                   self.background, generator=self.generator)
@@ -82,7 +82,6 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              adam_beta2=args.adam_beta2, early_stop=args.early_stop,
                              early_stop_prefix=args.early_stop_prefix,
-                             pixel_sampling="uniform" if name == "torch" else args.pixel_sampling,
                              cuda_graphs=args.cuda_graphs, compile=bool(args.compile), precision=precision,
                              **extra)
     trainer = cls(cfg, train_views, box, device)
@@ -205,8 +204,6 @@ def main(argv=None):
     p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
                    help="occupancy: transmittance below which a ray stops")
     config.add_option(p, "early_stop_prefix")
-    config.add_option(p, "pixel_sampling", help="picawarp pipelines: which training pixels a "
-                      "batch draws (the seed's pipeline always draws them uniformly)")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")

@@ -56,11 +56,6 @@ class TrainConfig:
                         flag=("--iters", "--stage1-iters"))
     rays: int = option(512, "rays per batch, drawn from all training images (occupancy sampler: "
                             "of the first batch; then --batch-samples sets it)", type=cli.positive_int)
-    pixel_sampling: str = option("uniform", "which training pixels a batch draws: uniform, or "
-                                            "error (by importance from a running error map of "
-                                            "64x64 tiles an image, reweighted so that the loss "
-                                            "stays the mean over all pixels)",
-                                 choices=["uniform", "error"])
     samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",
                           type=cli.positive_int)
     sampler: str = option("occupancy", "stratified: samples in bins on every ray; occupancy: fixed "

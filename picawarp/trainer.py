@@ -15,7 +15,6 @@ from .config import TrainConfig
 from .field import FieldConfig, RadianceField, compute_precision, resolve_precision
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
-from .pixels import make_pixel_sampler
 from .graphs import GraphedField, compile_available
 from .guided import GuidedConfig, run_guided_stage2
 from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
@@ -199,8 +198,6 @@ class Trainer:
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
-        self.pixels = make_pixel_sampler(cfg.pixel_sampling, self.hit_pixels, train.height,
-                                         train.width)
 
     # ---- batches ------------------------------------------------------------------------
     def _pixels_that_see_the_box(self) -> torch.Tensor:
@@ -239,31 +236,27 @@ class Trainer:
         return self.cfg.rays if self.planner is None else self.planner.n_rays
 
     def _batch(self):
-        """The batch's rays, their target colours and their weights (None: all 1)."""
-        flat, weight = self.pixels.draw(self.n_rays, self.generator)
+        pick = torch.randint(0, self.hit_pixels.shape[0], (self.n_rays,), device=self.device,
+                             generator=self.generator)
+        flat = self.hit_pixels[pick]
         target = self.train.images.reshape(-1, 3)[flat]
-        return self._rays(flat), target, weight
+        return self._rays(flat), target
 
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
-        """Mean squared error of a batch's colours (over the rays that had all their samples;
-        weighted by the pixel sampler's importance weights where it has them)."""
-        rays, target, weight = self._batch()
+        """Mean squared error of a batch's colours (over the rays that had all their samples)."""
+        rays, target = self._batch()
         budget = None if self.planner is None else self.planner.budget()
         out = render_rays(self.training_field, rays, self.sampler, self.background,
                           seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
         error = ((out.color - target) ** 2).mean(-1)
-        self.pixels.record(error.detach(), out.complete)
-        if out.complete is not None:
-            self.planner.record(self.sampler.last_counts)
-        if out.complete is None and weight is None:  # stratified: every ray has all its samples
+        if out.complete is None:  # stratified: every ray has all its samples
             return error.mean()
-        ok = torch.ones_like(error) if out.complete is None else out.complete.to(error.dtype)
-        if weight is not None:
-            ok = ok * weight
-        return (error * ok).sum() / ok.sum().clamp(min=1e-12)
+        self.planner.record(self.sampler.last_counts)
+        ok = out.complete.to(error.dtype)
+        return (error * ok).sum() / ok.sum().clamp(min=1.0)
 
     def progress(self) -> float:
         """How far the current stage is, 0 -> 1: stage 1 by steps, or by the --max-seconds budget

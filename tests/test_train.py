@@ -179,10 +179,8 @@ def test_the_density_pass_prefix_defaults_by_device():
     assert train.build_parser().parse_args([]).early_stop_prefix is None
 
 
-@pytest.mark.parametrize("prefix, pixel_sampling", [(None, "uniform"), (2.0, "uniform"),
-                                                    (None, "error")])
-def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix,
-                                                                pixel_sampling):
+@pytest.mark.parametrize("prefix", [None, 2.0])
+def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix):
     """A training step never waits for the device: no tensor's value is read by the host (on
     CUDA each read drains the queue) and no shape depends on data, grid updates included. The
     planner's adaptation (``tolist``, every 16 steps, by design) is not an aten op and not seen.
@@ -195,7 +193,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
 
     cpu = torch.device("cpu")
     cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096,
-                             early_stop_prefix=prefix, pixel_sampling=pixel_sampling)
+                             early_stop_prefix=prefix)
     views, split = train.load_views(tiny_dataset, "train", cfg, cpu)
     trainer = Trainer(cfg, views, train.scene_box(cfg, split), cpu)
     assert trainer.optimizer.defaults["fused"]  # torch's single-tensor Adam reads its steps back
@@ -220,9 +218,6 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
         for _ in range(20):  # steps 20-39: a grid update at step 32
             trainer.train_step()
     assert trainer.step == 40 and seen == []
-    if pixel_sampling == "error":  # the map learnt: tiles seen, their errors below the start
-        assert trainer.pixels.seen.float().mean() > 0.1
-        assert trainer.pixels.error[trainer.pixels.seen].max() < 1.0
 
 
 def test_grid_update_interval_and_warmup_are_instant_ngps_unless_given():
