@@ -133,6 +133,7 @@ def main(argv=None):
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
     config.add_option(p, "early_stop_prefix")
+    config.add_option(p, "early_stop_from")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
@@ -145,7 +146,8 @@ def main(argv=None):
     if not args.data and not (root / "transforms_train.json").exists():
         scenes.builtin_dataset(root, res=args.res, n_train=100, overwrite=True)
     cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0,
-                             compile=bool(args.compile), early_stop_prefix=args.early_stop_prefix)
+                             compile=bool(args.compile), early_stop_prefix=args.early_stop_prefix,
+                             early_stop_from=args.early_stop_from)
     train_views, split = load_views(root, "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below

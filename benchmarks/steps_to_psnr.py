@@ -71,6 +71,7 @@ def main(argv=None):
     config.add_option(p, "early_stop_prefix", default=render.EARLY_STOP_PREFIX,
                       help="the trainer's --early-stop-prefix F, by default its CUDA value (on any "
                            "device, as this benchmark runs the GPU's regime)")
+    config.add_option(p, "early_stop_from")
     p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
     p.add_argument("--psnr", type=float, default=30.0)
     p.add_argument("--max-steps", type=int, default=700)
@@ -85,6 +86,7 @@ def main(argv=None):
                              occ_res=args.occ_res, lr=args.lr, iters=args.iters,
                              march_steps=args.march_steps, early_stop=args.early_stop,
                              early_stop_prefix=args.early_stop_prefix, precision=args.precision,
+                             early_stop_from=args.early_stop_from,
                              device=device.type, seed=args.seed)
     train, split = load_views(Path(args.data), "train", cfg, device)
     test, _ = load_views(Path(args.data), "test", cfg, device)

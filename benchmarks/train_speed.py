@@ -81,7 +81,7 @@ def make_trainer(spec, args, device, train_views, box, budget=0.0):
                              occ_update_every=args.occ_update_every, occ_warmup=args.occ_warmup,
                              batch_samples=args.batch_samples, lr=args.lr, warmup=args.lr_warmup,
                              adam_beta2=args.adam_beta2, early_stop=args.early_stop,
-                             early_stop_prefix=args.early_stop_prefix,
+                             early_stop_prefix=args.early_stop_prefix, early_stop_from=args.early_stop_from,
                              cuda_graphs=args.cuda_graphs, compile=bool(args.compile), precision=precision,
                              **extra)
     trainer = cls(cfg, train_views, box, device)
@@ -204,6 +204,7 @@ def main(argv=None):
     p.add_argument("--early-stop", type=float, default=config.TrainConfig.early_stop,
                    help="occupancy: transmittance below which a ray stops")
     config.add_option(p, "early_stop_prefix")
+    config.add_option(p, "early_stop_from")
     p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")

@@ -20,6 +20,17 @@ into a buffer of fixed capacity (as the index of each kept sample in the marched
 The density may be known for only the first samples of each ray (a cheaper no-grad pass): a
 ray whose T falls below the threshold within them keeps what is in front of that point; one
 whose T does not keeps all its samples, so no sample with T_i >= threshold is ever dropped.
+
+Early termination can also come from the grid alone, with no density pass: ``march`` with
+``grid_stop`` accumulates each cell's opacity estimate ``opacity[c]`` (a running max of
+sigma dt over the cell, picawarp/occupancy.py) along the ray, and stops ``margin`` samples
+after the grid's transmittance falls below the threshold:
+
+    T^grid_k = exp(-sum_{j<k} opacity[cell_j])   over the emitted samples j < k;
+    sample k is emitted iff T^grid_m >= threshold for some m >= k - margin
+
+(the margin covers a surface anywhere inside the first cell that the grid calls opaque, as a
+cell's value is the max over it).
 """
 
 from typing import Any
@@ -69,6 +80,10 @@ def march(
     jitter: int,
     emit: int,  # 0: count each ray's samples into counts; 1: write them from offsets[r] on
     capacity: int,  # when emitting: samples at packed index >= capacity are not written
+    grid_stop: int,  # 1: early termination from the grid's opacity (see the module's doc)
+    opacity: wp.array(dtype=float),  # (cells,) with grid_stop: sigma dt estimated per cell
+    stop_depth: float,  # with grid_stop: -ln(threshold)
+    margin: int,  # with grid_stop: samples kept past the grid's stop
     counts: wp.array(dtype=wp.int32),  # out (R,) when counting
     offsets: wp.array(dtype=wp.int32),  # (R + 1,), the counts' prefix sum, when emitting
     t_out: wp.array(dtype=float),  # out (S,) when emitting
@@ -82,15 +97,23 @@ def march(
     i = int(0)
     if emit != 0:
         i = offsets[r]
+    optical_depth = float(0.0)  # sum of the grid's opacity over the samples emitted so far
+    past_stop = int(0)  # samples emitted after the grid's transmittance fell below the threshold
     while t < far[r]:
         c = cell_index(o + t * d, lo, inv_cell, res)
         if c >= 0:
             if occupied[c] != wp.uint8(0):
+                if optical_depth > stop_depth:  # T^grid < threshold (never without grid_stop)
+                    if past_stop >= margin:
+                        break
+                    past_stop += 1
                 if emit != 0 and i < capacity:
                     t_out[i] = t
                     delta_out[i] = dt
                     ray_ids[i] = r
                 i += 1
+                if grid_stop != 0:
+                    optical_depth += opacity[c]
         t += dt
     if emit == 0:
         counts[r] = i

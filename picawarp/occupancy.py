@@ -13,6 +13,7 @@ through it would be (nearly) transparent. Marching then samples occupied cells o
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -99,10 +100,21 @@ class OccupancyGrid:
         self.update(sigma_fn, step, generator)
         return True
 
+    @property
+    def stop_margin(self) -> int:
+        """Marching steps across a cell's diagonal: how many samples a ray keeps past where the
+        grid's transmittance falls below the threshold, so that a surface anywhere in the first
+        cell the grid calls opaque (its value is the max over the cell) is kept."""
+        return math.ceil(math.sqrt(sum(e * e for e in self.cell_extent)) / self.step_size)
+
     def march(self, rays: ops.Rays, seed: int = 0, jitter: bool = True,
-              capacity: int = None) -> ops.Samples:
+              capacity: int = None, min_transmittance: float = 0.0) -> ops.Samples:
+        """Samples in the occupied cells; with ``min_transmittance`` > 0, each ray stops
+        :attr:`stop_margin` samples after its transmittance by the grid's own estimate
+        (``occupancy``, sigma dt a cell) falls below it: early termination with no density pass."""
         return ops.march_rays(rays, self.occupied, *self.bounds, self.res, self.step_size,
-                              seed=seed, jitter=jitter, capacity=capacity)
+                              seed=seed, jitter=jitter, capacity=capacity, opacity=self.occupancy,
+                              min_transmittance=min_transmittance, margin=self.stop_margin)
 
     def state_dict(self) -> dict:
         return {"occupancy": self.occupancy.cpu(), "occupied": self.occupied.cpu()}

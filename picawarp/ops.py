@@ -8,6 +8,7 @@ Compositing is a ``torch.autograd.Function`` whose backward is the explicit Warp
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -114,13 +115,17 @@ def stratified_samples(rays: Rays, n_samples: int, seed: int = 0, jitter: bool =
 
 
 def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 0,
-               jitter: bool = True, capacity: int = None) -> Samples:
+               jitter: bool = True, capacity: int = None, opacity: torch.Tensor = None,
+               min_transmittance: float = 0.0, margin: int = 0) -> Samples:
     """Fixed-step samples of every ray inside the occupied cells of a grid (kernels/occupancy.py).
 
     ``occupied``: (res_x * res_y * res_z,) uint8, x-major; ``lo``/``hi``: the grid's box, as
     host numbers (the values of a CUDA tensor would be read back: a host sync).
     ``capacity``: the size of the packed buffer; samples past it are dropped and their rays marked
     incomplete. None: exactly the samples there are (one host sync reads their number).
+    ``opacity`` (float32, like ``occupied``) with ``min_transmittance`` > 0: each ray stops
+    ``margin`` samples after its transmittance by the grid's opacity falls below
+    ``min_transmittance`` (early termination with no density pass).
     """
     like = rays.origins
     if like.dtype != torch.float32:
@@ -131,22 +136,25 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
     inv_cell = wp.vec3(*[1.0 / c for c in cell])
     res_v = wp.vec3i(*[int(r) for r in res])
     occ = view(occupied.to(torch.uint8))
+    kw = dict(device=like.device)
+    none_f, none_i = torch.empty(0, dtype=like.dtype, **kw), torch.empty(0, dtype=torch.int32, **kw)
+    grid_stop = opacity is not None and min_transmittance > 0
+    stop = [1, view(opacity.to(torch.float32)), -math.log(min_transmittance), int(margin)] if grid_stop \
+        else [0, view(none_f), 3.0e38, 0]  # (grid_stop, opacity, stop_depth, margin)
     common = [view(rays.origins, wp.vec3), view(rays.dirs, wp.vec3), view(rays.near),
               view(rays.far), occ, lo_v, inv_cell, res_v, float(step_size),
               int(seed) & 0x7FFFFFFF, int(bool(jitter))]
-    kw = dict(device=like.device)
     counts = torch.empty(n, dtype=torch.int32, **kw)
-    none_f, none_i = torch.empty(0, dtype=like.dtype, **kw), torch.empty(0, dtype=torch.int32, **kw)
-    bridge.launch(occupancy_kernels.march, n, common + [0, 0, view(counts), view(none_i), view(none_f),
-                                                       view(none_f), view(none_i)], like)
+    bridge.launch(occupancy_kernels.march, n, common + [0, 0] + stop + [view(counts), view(none_i), view(none_f),
+                                                                      view(none_f), view(none_i)], like)
     offsets = offsets_from_counts(counts)
     capacity = int(offsets[-1]) if capacity is None else int(capacity)
     t = torch.zeros(capacity, dtype=like.dtype, **kw)
     delta = torch.zeros(capacity, dtype=like.dtype, **kw)
     ray_ids = torch.zeros(capacity, dtype=torch.int32, **kw)
     if capacity:
-        bridge.launch(occupancy_kernels.march, n, common + [1, capacity, view(counts), view(offsets),
-                                                           view(t), view(delta), view(ray_ids)], like)
+        bridge.launch(occupancy_kernels.march, n, common + [1, capacity] + stop + [view(counts), view(offsets),
+                                                                              view(t), view(delta), view(ray_ids)], like)
     rid = ray_ids.long()
     positions = rays.origins[rid] + t[:, None] * rays.dirs[rid]
     return Samples(t, delta, positions, rays.dirs[rid], offsets.clamp(max=capacity), ray_ids,

@@ -48,17 +48,24 @@ class OccupancySampler:
     pass: the marched samples are the batch. One with a ``prefix`` runs the density pass on each
     ray's first ``prefix`` marched samples only: a ray that does not stop within them keeps all
     its samples (more work for the training pass, never a sample that should have stayed).
+
+    With ``stop_from_grid``, a step with a budget stops its rays by the grid's own opacity
+    while marching (:meth:`OccupancyGrid.march`): no density pass, and the marched samples are
+    the batch. Renders (no budget) still stop by the field's density.
     """
 
     grid: "object"  # picawarp.occupancy.OccupancyGrid
     sigma_fn: "object"  # points (N, 3) -> sigma (N,)
     min_transmittance: float = 1e-4
     last_counts: torch.Tensor = None
+    stop_from_grid: bool = False
 
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
-        early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop)
+        grid_stop = self.stop_from_grid and budget is not None and self.min_transmittance > 0
+        early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop) and not grid_stop
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
-        marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity)
+        marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity,
+                                  min_transmittance=self.min_transmittance if grid_stop else 0.0)
         samples, evaluated = marched, None  # evaluated: the density pass's samples
         if early_stop and budget is None:
             return early_stop_in_rounds(marched, self.sigma_fn, self.min_transmittance)
@@ -185,7 +192,8 @@ class BatchPlanner:
     keeps under ``early_stop_below`` of the marched samples, counting the density pass's
     samples at :data:`DENSITY_PASS_COST` beyond those of a pass over every marched one (measured
     in the last window that ran it; while it is off, one window in ``probe_every`` runs it to
-    measure again). With ``prefix_factor`` F > 0 the density pass sees each ray's first
+    measure again; never with ``density_pass=False``, where the sampler stops rays by the
+    grid as it marches). With ``prefix_factor`` F > 0 the density pass sees each ray's first
     F x (kept samples per ray that marched any), at least :data:`MIN_PREFIX`, and twice the
     last prefix while more than :data:`MAX_CUT_SHORT` of those rays did not stop within it: the
     budget's ``prefix`` (None in the first window, which measures with all of them).
@@ -194,7 +202,8 @@ class BatchPlanner:
     def __init__(self, target: int, max_per_ray: int, n_rays: int, multiple: int = 1024,
                  every: int = 16, fill: float = 0.94, slack: float = 1.15, max_rays: int = 1 << 16,
                  buckets_per_octave: int = 0, early_stop_below: float = EARLY_STOP_PAYS_BELOW,
-                 probe_every: int = EARLY_STOP_PROBE_EVERY, prefix_factor: float = EARLY_STOP_PREFIX):
+                 probe_every: int = EARLY_STOP_PROBE_EVERY, prefix_factor: float = EARLY_STOP_PREFIX,
+                 density_pass: bool = True):
         self.target, self.max_per_ray, self.multiple = int(target), int(max_per_ray), int(multiple)
         self.buckets = int(buckets_per_octave)
         self.every, self.fill, self.slack, self.max_rays = every, fill, slack, max_rays
@@ -203,7 +212,8 @@ class BatchPlanner:
         self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
         self.prefix = self.density_buffer = None  # the density pass sees all marched samples
-        self.early_stop = True  # of the current window (the first one measures it)
+        self.density_pass = bool(density_pass)  # False: rays stop by the grid, never a pass
+        self.early_stop = self.density_pass  # of the current window (the first one measures it)
         self.windows_without = 0  # adaptations since early termination last ran
         self.totals = None
         self.recorded = 0
@@ -244,6 +254,8 @@ class BatchPlanner:
                                 cut_short / max(hit_rays, 1.0))
 
     def _choose_early_stop(self, kept_fraction: float, evaluated_fraction: float) -> None:
+        if not self.density_pass:
+            return
         if self.early_stop:  # measured in the window that just ended
             extra = DENSITY_PASS_COST * (evaluated_fraction - 1.0)  # < 0: a cheaper density pass
             self.early_stop = kept_fraction + extra < self.early_stop_below

@@ -143,7 +143,8 @@ def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> Bat
     buffers = (dict(multiple=8192, buckets_per_octave=4) if device.type == "cuda"  # few distinct
                else dict(multiple=1024))  # buffer sizes on CUDA: each is a CUDA graph to capture
     return BatchPlanner(batch_samples(cfg, device), march_steps(cfg, image_size) + 1, cfg.rays,
-                        prefix_factor=early_stop_prefix(cfg, device), **buffers)
+                        prefix_factor=early_stop_prefix(cfg, device),
+                        density_pass=cfg.early_stop_from == "field", **buffers)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
@@ -192,7 +193,8 @@ class Trainer:
             image_size = max(train.height, train.width)
             self.grid = make_grid(cfg, box, device, image_size)
             stop = min_transmittance(cfg, device)
-            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
+            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop,
+                                            stop_from_grid=cfg.early_stop_from == "grid")
             self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
             self.planner = make_planner(cfg, device, image_size)
         else:

@@ -1,6 +1,7 @@
 """Occupancy grid and marching against brute-force torch references."""
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -43,12 +44,12 @@ def _ray_offsets(seed: int, u: wp.array(dtype=float)):
     u[r] = wp.randf(wp.rand_init(seed, r))
 
 
-def brute_force_march(rays, occupied, dt, u):
+def brute_force_march(rays, occupied, dt, u, with_cells=False):
     """Every step t_k = near + (u + k) dt (accumulated in float32 as a marcher would) whose
-    point lies in an occupied cell; x-major cell index."""
+    point lies in an occupied cell; x-major cell index (and, ``with_cells``, each one's cell)."""
     cell = (HI - LO) / torch.tensor(RES, dtype=torch.float32)
     inv = 1.0 / cell
-    out_t, out_r = [], []
+    out_t, out_r, out_c = [], [], []
     for r in range(len(rays)):
         t = torch.tensor(rays.near[r].item() + u[r] * dt, dtype=torch.float32)
         while t < rays.far[r]:
@@ -59,8 +60,10 @@ def brute_force_march(rays, occupied, dt, u):
                 if i < RES[0] and j < RES[1] and k < RES[2] and occupied[(i * RES[1] + j) * RES[2] + k]:
                     out_t.append(t.item())
                     out_r.append(r)
+                    out_c.append((i * RES[1] + j) * RES[2] + k)
             t = t + torch.tensor(dt, dtype=torch.float32)
-    return torch.tensor(out_t), torch.tensor(out_r, dtype=torch.int32)
+    t, r = torch.tensor(out_t), torch.tensor(out_r, dtype=torch.int32)
+    return (t, r, torch.tensor(out_c)) if with_cells else (t, r)
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -87,6 +90,43 @@ def test_marching_emits_exactly_the_brute_force_samples(rng, jitter, device):
     counts = torch.bincount(r_ref.long(), minlength=len(rays))
     assert torch.equal(s.offsets[1:] - s.offsets[:-1], counts.to(torch.int32))
     torch.testing.assert_close(s.positions, rays.origins[r_ref.long()] + s.t[:, None] * rays.dirs[r_ref.long()])
+
+
+def brute_force_grid_stop(ray_ids, cells, opacity, thr, margin):
+    """Mask of the marched samples a grid stop keeps: ray by ray, the first K whose optical depth
+    in front, sum_{j<k} opacity[cell_j] (float64), is at most -ln thr, and ``margin`` more."""
+    keep = torch.zeros(ray_ids.shape[0], dtype=torch.bool)
+    for r in ray_ids.unique():
+        idx = (ray_ids == r).nonzero().flatten()
+        tau = opacity.double()[cells[idx]]
+        in_front = torch.cumsum(tau, 0) - tau
+        k = int((in_front <= -math.log(thr)).sum())
+        keep[idx[:k + margin]] = True
+    return keep
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("margin", [0, 3])
+def test_marching_with_a_grid_stop_keeps_exactly_the_brute_force_prefix(rng, margin, device):
+    """Early termination by the grid's own opacity while marching: each ray's samples up to where
+    sum opacity passes -ln(threshold), and ``margin`` more; the other rays are untouched."""
+    rays = random_rays(rng, 80)
+    occupied = (torch.rand(RES[0] * RES[1] * RES[2], generator=rng) < 0.6).to(torch.uint8)
+    opacity = torch.rand(occupied.shape[0], generator=rng) ** 4 * 1.5  # many thin cells, some opaque
+    dt, thr = 0.031, 0.05
+    t_all, r_all, c_all = brute_force_march(rays, occupied, dt, [0.5] * len(rays), with_cells=True)
+    keep = brute_force_grid_stop(r_all, c_all, opacity, thr, margin)
+    s = on("cpu", ops.march_rays(on(device, rays), occupied.to(device), LO.tolist(), HI.tolist(), RES,
+                                 dt, jitter=False, opacity=opacity.to(device),
+                                 min_transmittance=thr, margin=margin))
+    assert 0.2 * keep.numel() < int((~keep).sum()) < 0.8 * keep.numel()  # a real test: many cut
+    assert torch.equal(s.ray_ids, r_all[keep])
+    torch.testing.assert_close(s.t, t_all[keep], atol=2e-5, rtol=0)
+    counts = torch.bincount(r_all[keep].long(), minlength=len(rays))
+    assert torch.equal(s.offsets.diff(), counts.to(torch.int32))
+    plain = ops.march_rays(rays, occupied, LO.tolist(), HI.tolist(), RES, dt, jitter=False,
+                           opacity=opacity, min_transmittance=0.0, margin=margin)  # no stop
+    assert torch.equal(plain.ray_ids, r_all)
 
 
 def packed_samples(gen, counts, dtype=torch.float64):
@@ -414,6 +454,55 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
     assert short_exact == 0 and (kept == kept_exact or cut_short > 0)  # those rays are counted
     torch.testing.assert_close(cut.color, exact.color, rtol=0, atol=1e-3)
     assert 0.2 < exact.opacity.gt(0.5).float().mean() < 0.9
+
+
+def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
+    """stop_from_grid: a budgeted step never calls the field for early termination and keeps
+    what marching with the grid's stop gives; the ball's opaque cells stop rays with a colour
+    within the threshold of the field's own stop. A render (no budget) still stops by the field."""
+    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+
+    grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=16), 0.02, "cpu")
+    grid.update(_ball_field, step=0, generator=rng)
+    calls = []
+    field_stop = OccupancySampler(grid, _ball_field, 1e-3)
+    grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3,
+                                 stop_from_grid=True)
+    o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.4 - o, dim=-1)
+    rays = ops.Rays(o, d, torch.full((300,), 1.5), torch.full((300,), 4.5), torch.ones(300, dtype=torch.bool))
+    bg = torch.ones(3)
+    marched = grid.march(rays, seed=5)
+    stopped = grid.march(rays, seed=5, min_transmittance=1e-3)
+    assert grid.stop_margin == 11  # a cell's diagonal, 0.2165, over steps of 0.02
+    assert int(stopped.count) < 0.8 * int(marched.count)  # the ball's cells stop rays
+    budget = SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count) + 100)
+    out = grid_stop(rays, 5, True, budget)
+    assert not calls and out.complete.all()
+    n = int(out.count)
+    torch.testing.assert_close(out.t[:n], stopped.t, rtol=0, atol=0)
+    torch.testing.assert_close(out.offsets, stopped.offsets, rtol=0, atol=0)
+    rays_ok, _, n_marched, n_kept, n_evaluated, _ = grid_stop.last_counts.tolist()
+    assert rays_ok == 300 and n_marched == n_kept == n and n_evaluated == 0
+    by_grid = render_rays(_ball_field, rays, grid_stop, bg, seed=5, budget=budget)
+    by_field = render_rays(_ball_field, rays, field_stop, bg, seed=5, budget=budget)
+    assert by_grid.complete.all() and by_field.complete.all()
+    torch.testing.assert_close(by_grid.color, by_field.color, rtol=0, atol=2e-3)
+    render = render_rays(_ball_field, rays, grid_stop, bg, seed=5)  # no budget: the field stops it
+    assert len(calls) > 0
+    torch.testing.assert_close(render.color, render_rays(_ball_field, rays, field_stop, bg, seed=5).color,
+                               rtol=0, atol=0)
+
+
+def test_a_planner_without_a_density_pass_never_runs_one():
+    from picawarp.render import BatchPlanner
+
+    p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
+                     probe_every=1, density_pass=False)
+    for kept in (40, 10, 10, 10):  # of 40 marched a ray: early termination would pay
+        assert p.budget().early_stop is False and p.budget().prefix is None
+        p.record(counts(100.0, 100.0 * kept, 100.0 * kept, evaluated=0.0))
+    assert p.n_rays == int(0.94 * 10_000 / 10)  # the marched samples (stopped by the grid) are the batch
 
 
 def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():

@@ -179,13 +179,13 @@ def test_the_density_pass_prefix_defaults_by_device():
     assert train.build_parser().parse_args([]).early_stop_prefix is None
 
 
-@pytest.mark.parametrize("prefix", [None, 2.0])
-def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix):
+@pytest.mark.parametrize("prefix, stop_from", [(None, "field"), (2.0, "field"), (None, "grid")])
+def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix, stop_from):
     """A training step never waits for the device: no tensor's value is read by the host (on
     CUDA each read drains the queue) and no shape depends on data, grid updates included. The
     planner's adaptation (``tolist``, every 16 steps, by design) is not an aten op and not seen.
     With a prefix (CUDA's default), early termination on in every step: its density pass over
-    each ray's first samples reads nothing back either."""
+    each ray's first samples reads nothing back either; nor does marching with the grid's stop."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from picawarp import config
@@ -193,7 +193,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
 
     cpu = torch.device("cpu")
     cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096,
-                             early_stop_prefix=prefix)
+                             early_stop_prefix=prefix, early_stop_from=stop_from)
     views, split = train.load_views(tiny_dataset, "train", cfg, cpu)
     trainer = Trainer(cfg, views, train.scene_box(cfg, split), cpu)
     assert trainer.optimizer.defaults["fused"]  # torch's single-tensor Adam reads its steps back
@@ -203,6 +203,9 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
         trainer.train_step()
     if prefix:
         assert trainer.planner.prefix is not None and trainer.planner.early_stop
+    if stop_from == "grid":
+        assert trainer.sampler.stop_from_grid and not trainer.render_sampler.stop_from_grid
+        assert not trainer.planner.density_pass and not trainer.planner.early_stop
     reads = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
              torch.ops.aten.masked_select.default, torch.ops.aten.unique_consecutive.default,
              torch.ops.aten._unique2.default}
