@@ -9,7 +9,8 @@
 #               0.1 s from 1.2 s of training on)
 #   <name>_S    the same with the options in the environment variable OPTS_<name>, e.g.
 #               OPTS_p0="--early-stop-prefix 0" ... p0_0 p0_1 (later options win, so
-#               OPTS_b4="--budget 4" shortens the budget and the schedule that follows it)
+#               OPTS_b4="--budget 4" shortens the budget and the schedule that follows it;
+#               OPTS_gs="--early-stop-from grid" ... gs_0 stops rays by the grid, no density pass)
 #   torch<name>_S  the seed's pipeline with OPTS_torch<name>, e.g. OPTS_torch20="--budget 20"
 #   torch_S     the seed's pure-torch pipeline (1024 rays x 64 stratified samples, fp32,
 #               budget 40 s; evaluated every 0.25 s from 12 s on: train_speed flags a run that

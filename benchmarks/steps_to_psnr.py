@@ -71,7 +71,8 @@ def main(argv=None):
     config.add_option(p, "early_stop_prefix", default=render.EARLY_STOP_PREFIX,
                       help="the trainer's --early-stop-prefix F, by default its CUDA value (on any "
                            "device, as this benchmark runs the GPU's regime)")
-    config.add_option(p, "early_stop_from")
+    config.add_option(p, "early_stop_from", default="field",
+                      help="the trainer's --early-stop-from, by default its CUDA value (field)")
     p.add_argument("--precision", default="bf16", choices=["auto", "fp32", "bf16"])
     p.add_argument("--psnr", type=float, default=30.0)
     p.add_argument("--max-steps", type=int, default=700)

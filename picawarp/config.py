@@ -88,13 +88,15 @@ class TrainConfig:
                                             "keeps all its samples (0: the pass sees every "
                                             "marched sample; default: 2 on CUDA, 0 on CPU)",
                                       type=cli.nonnegative_float, metavar="F")
-    early_stop_from: str = option("field", "occupancy sampler, training steps: where early "
-                                           "termination's density comes from: a no-grad pass "
-                                           "of the field over the marched samples (field), or "
-                                           "the occupancy grid's own per-cell estimate as rays "
-                                           "march (grid: no pass; each ray keeps a cell "
-                                           "diagonal's samples past the grid's stop). Renders "
-                                           "always stop by the field", choices=["field", "grid"])
+    early_stop_from: str = option(None, "occupancy sampler, training steps: where early "
+                                         "termination's density comes from: a no-grad pass of "
+                                         "the field over the marched samples (field), or the "
+                                         "occupancy grid's own per-cell estimate as rays march "
+                                         "(grid: no pass; each ray keeps a cell diagonal's "
+                                         "samples past the grid's stop). Default: grid on the "
+                                         "CPU (30 dB 14-29%% sooner), field on CUDA (grid not "
+                                         "yet timed there). Renders always stop by the field",
+                                  choices=["field", "grid"])
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
                                      "comes first), and the learning-rate schedule follows the budget",

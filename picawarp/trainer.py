@@ -101,6 +101,17 @@ def early_stop_prefix(cfg: TrainConfig, device: torch.device) -> float:
     return 2.0 if device.type == "cuda" else 0.0
 
 
+def early_stop_from(cfg: TrainConfig, device: torch.device) -> str:
+    """--early-stop-from, or (None) the grid on the CPU and the field on CUDA. On the 2-core
+    CPU's default run the grid's stop reached 30 dB at 120 and 120 s (812, 785 steps) against
+    140 and 170 s (859, 890) with the field's density pass. In the GPU's regime, counted on the
+    CPU (steps_to_psnr.py, bunny 400x400, fp32, seed 0), it took 450 steps to 30 dB against 425,
+    with no density pass (on an H200 a quarter of a step); not yet timed on a GPU."""
+    if cfg.early_stop_from is not None:
+        return cfg.early_stop_from
+    return "field" if device.type == "cuda" else "grid"
+
+
 def grid_update_every(cfg: TrainConfig) -> int:
     """--occ-update-every, or (0) instant-ngp's 16 steps. Also best on the 2-core CPU, whose
     batches are 32x smaller (fp32, built-in scene: 24.7 dB after 40 s of training, against 22.5
@@ -144,7 +155,7 @@ def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> Bat
                else dict(multiple=1024))  # buffer sizes on CUDA: each is a CUDA graph to capture
     return BatchPlanner(batch_samples(cfg, device), march_steps(cfg, image_size) + 1, cfg.rays,
                         prefix_factor=early_stop_prefix(cfg, device),
-                        density_pass=cfg.early_stop_from == "field", **buffers)
+                        density_pass=early_stop_from(cfg, device) == "field", **buffers)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
@@ -194,7 +205,7 @@ class Trainer:
             self.grid = make_grid(cfg, box, device, image_size)
             stop = min_transmittance(cfg, device)
             self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop,
-                                            stop_from_grid=cfg.early_stop_from == "grid")
+                                            stop_from_grid=early_stop_from(cfg, device) == "grid")
             self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
             self.planner = make_planner(cfg, device, image_size)
         else:

@@ -179,6 +179,19 @@ def test_the_density_pass_prefix_defaults_by_device():
     assert train.build_parser().parse_args([]).early_stop_prefix is None
 
 
+def test_early_termination_comes_from_the_grid_on_the_cpu_and_the_field_on_cuda():
+    from picawarp.config import TrainConfig
+    from picawarp.trainer import early_stop_from, make_planner
+
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert early_stop_from(TrainConfig(), cpu) == "grid" and early_stop_from(TrainConfig(), cuda) == "field"
+    assert early_stop_from(TrainConfig(early_stop_from="field"), cpu) == "field"
+    assert not make_planner(TrainConfig(), cpu, 64).density_pass
+    assert make_planner(TrainConfig(early_stop_from="field"), cpu, 64).density_pass
+    assert train.build_parser().parse_args(["--early-stop-from", "grid"]).early_stop_from == "grid"
+    assert train.build_parser().parse_args([]).early_stop_from is None
+
+
 @pytest.mark.parametrize("prefix, stop_from", [(None, "field"), (2.0, "field"), (None, "grid")])
 def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix, stop_from):
     """A training step never waits for the device: no tensor's value is read by the host (on
