@@ -25,6 +25,7 @@ class SampleBudget:
     early_stop: bool = True  # run early termination (else the marched samples are the batch)
     prefix: int = None  # the no-grad density pass sees each ray's first this many (None: all)
     density_buffer: int = None  # ... in a buffer of this size (with prefix)
+    grid_stop: bool = False  # stop rays by the grid's opacity as they march (no density pass)
 
 
 @dataclass
@@ -49,19 +50,18 @@ class OccupancySampler:
     ray's first ``prefix`` marched samples only: a ray that does not stop within them keeps all
     its samples (more work for the training pass, never a sample that should have stayed).
 
-    With ``stop_from_grid``, a step with a budget stops its rays by the grid's own opacity
-    while marching (:meth:`OccupancyGrid.march`): no density pass, and the marched samples are
-    the batch. Renders (no budget) still stop by the field's density.
+    A budget with ``grid_stop`` stops its rays by the grid's own opacity while marching
+    (:meth:`OccupancyGrid.march`): no density pass, and the marched samples are the batch.
+    Renders (no budget) always stop by the field's density.
     """
 
     grid: "object"  # picawarp.occupancy.OccupancyGrid
     sigma_fn: "object"  # points (N, 3) -> sigma (N,)
     min_transmittance: float = 1e-4
     last_counts: torch.Tensor = None
-    stop_from_grid: bool = False
 
     def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
-        grid_stop = self.stop_from_grid and budget is not None and self.min_transmittance > 0
+        grid_stop = budget is not None and budget.grid_stop and self.min_transmittance > 0
         early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop) and not grid_stop
         capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
         marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity,
@@ -226,7 +226,8 @@ class BatchPlanner:
 
     def budget(self) -> SampleBudget:
         return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop,
-                            prefix=self.prefix, density_buffer=self.density_buffer)
+                            prefix=self.prefix, density_buffer=self.density_buffer,
+                            grid_stop=not self.density_pass)
 
     def record(self, counts: torch.Tensor) -> None:
         """Add one batch's :data:`COUNTS` and adapt when it is time."""

@@ -204,8 +204,7 @@ class Trainer:
             image_size = max(train.height, train.width)
             self.grid = make_grid(cfg, box, device, image_size)
             stop = min_transmittance(cfg, device)
-            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop,
-                                            stop_from_grid=early_stop_from(cfg, device) == "grid")
+            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
             self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
             self.planner = make_planner(cfg, device, image_size)
         else:

@@ -457,7 +457,7 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
 
 
 def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
-    """stop_from_grid: a budgeted step never calls the field for early termination and keeps
+    """A budget's grid_stop: a step never calls the field for early termination and keeps
     what marching with the grid's stop gives; the ball's opaque cells stop rays with a colour
     within the threshold of the field's own stop. A render (no budget) still stops by the field."""
     from picawarp.render import OccupancySampler, SampleBudget, render_rays
@@ -466,8 +466,7 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     grid.update(_ball_field, step=0, generator=rng)
     calls = []
     field_stop = OccupancySampler(grid, _ball_field, 1e-3)
-    grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3,
-                                 stop_from_grid=True)
+    grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3)
     o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
     d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.4 - o, dim=-1)
     rays = ops.Rays(o, d, torch.full((300,), 1.5), torch.full((300,), 4.5), torch.ones(300, dtype=torch.bool))
@@ -477,14 +476,15 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     assert grid.stop_margin == 11  # a cell's diagonal, 0.2165, over steps of 0.02
     assert int(stopped.count) < 0.8 * int(marched.count)  # the ball's cells stop rays
     budget = SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count) + 100)
-    out = grid_stop(rays, 5, True, budget)
+    by_grid_budget = dataclasses.replace(budget, grid_stop=True)
+    out = grid_stop(rays, 5, True, by_grid_budget)
     assert not calls and out.complete.all()
     n = int(out.count)
     torch.testing.assert_close(out.t[:n], stopped.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, stopped.offsets, rtol=0, atol=0)
     rays_ok, _, n_marched, n_kept, n_evaluated, _ = grid_stop.last_counts.tolist()
     assert rays_ok == 300 and n_marched == n_kept == n and n_evaluated == 0
-    by_grid = render_rays(_ball_field, rays, grid_stop, bg, seed=5, budget=budget)
+    by_grid = render_rays(_ball_field, rays, grid_stop, bg, seed=5, budget=by_grid_budget)
     by_field = render_rays(_ball_field, rays, field_stop, bg, seed=5, budget=budget)
     assert by_grid.complete.all() and by_field.complete.all()
     torch.testing.assert_close(by_grid.color, by_field.color, rtol=0, atol=2e-3)
@@ -500,7 +500,7 @@ def test_a_planner_without_a_density_pass_never_runs_one():
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      probe_every=1, density_pass=False)
     for kept in (40, 10, 10, 10):  # of 40 marched a ray: early termination would pay
-        assert p.budget().early_stop is False and p.budget().prefix is None
+        assert p.budget().early_stop is False and p.budget().prefix is None and p.budget().grid_stop
         p.record(counts(100.0, 100.0 * kept, 100.0 * kept, evaluated=0.0))
     assert p.n_rays == int(0.94 * 10_000 / 10)  # the marched samples (stopped by the grid) are the batch
 

@@ -217,8 +217,8 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
     if prefix:
         assert trainer.planner.prefix is not None and trainer.planner.early_stop
     if stop_from == "grid":
-        assert trainer.sampler.stop_from_grid and not trainer.render_sampler.stop_from_grid
-        assert not trainer.planner.density_pass and not trainer.planner.early_stop
+        assert trainer.planner.budget().grid_stop and not trainer.planner.early_stop
+        assert not trainer.planner.density_pass
     reads = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
              torch.ops.aten.masked_select.default, torch.ops.aten.unique_consecutive.default,
              torch.ops.aten._unique2.default}
