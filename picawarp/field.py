@@ -27,7 +27,19 @@ from torch import nn
 from . import ops
 from .kernels.encoding import encoded_size
 
-SIGMA_BIAS_INIT = 0.5
+# Opacity of a ray across the whole scene box (its diagonal) when training starts: the field
+# begins nearly transparent, whatever the box. A start much denser than the scene (a box of
+# mostly empty space seen on a plain background) makes every ray's first gradient say "less
+# density" at once, and Adam's equal-sized steps on all weights then drive the raw density far
+# below zero within a few steps, where neither ReLU nor softplus passes a gradient back: the
+# empty field, for good.
+INITIAL_BOX_OPACITY = 0.2
+
+
+def initial_density(box_diagonal: float, opacity: float = INITIAL_BOX_OPACITY) -> float:
+    """sigma_0 = -ln(1 - opacity) / diagonal: the density at which a ray across the whole box
+    (length ``box_diagonal``) is ``opacity`` opaque."""
+    return -math.log1p(-opacity) / box_diagonal
 
 
 @dataclass
@@ -38,6 +50,7 @@ class FieldConfig:
     dir_freqs: int = 4  # encoding frequencies of d
     density_activation: str = "relu"  # relu (NeRF) or softplus (smooth gradients)
     scene_scale: float = 1.0  # x is divided by this before the encoding (maps the box into ~[-1, 1])
+    initial_sigma: float = 0.5  # the density everywhere at initialization (:func:`initial_density`)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -249,9 +262,12 @@ class RadianceField(nn.Module):
             layers.append(nn.Linear(fan_in, c.width))
         self.position_layers = nn.ModuleList(layers)
         self.sigma_head = nn.Linear(c.width, 1)
-        # Start with a small positive density everywhere: with torch's default init the raw
-        # density is negative at every point, and a ReLU there never gets a gradient.
-        nn.init.constant_(self.sigma_head.bias, SIGMA_BIAS_INIT)
+        # Start with a small positive density everywhere (c.initial_sigma, the activation's
+        # inverse of it as the bias): with torch's default init the raw density is negative at
+        # every point, and a ReLU there never gets a gradient.
+        sigma0 = c.initial_sigma
+        bias = sigma0 if c.density_activation == "relu" else math.log(math.expm1(sigma0))
+        nn.init.constant_(self.sigma_head.bias, bias)
         self.feature_head = nn.Linear(c.width, c.width)
         self.color_layer = nn.Linear(c.width + dir_dim, c.width // 2)
         self.rgb_head = nn.Linear(c.width // 2, 3)

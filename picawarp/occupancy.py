@@ -7,6 +7,9 @@ the cells and a random quarter of the occupied ones, each at a point jittered in
     occ_c <- max(decay * occ_c, sigma(x_c) dt)        (decay = 0.95, dt the marching step)
     occupied_c = occ_c > min(mean(occ), threshold)    (threshold = 0.01)
 
+and every cell where no cell would be occupied (an empty grid gives the field no samples to
+learn from).
+
 ``sigma dt`` is the opacity a marching step would see, so a cell is skipped only where a step
 through it would be (nearly) transparent. Marching then samples occupied cells only.
 """
@@ -89,7 +92,10 @@ class OccupancyGrid:
         old = self.occupancy[cells] * self.config.decay
         self.occupancy[cells] = torch.maximum(old, opacity)  # duplicates: any of them wins
         threshold = torch.clamp(self.occupancy.mean(), max=self.config.threshold)
-        self.occupied = (self.occupancy > threshold).to(torch.uint8)
+        occupied = self.occupancy > threshold
+        # never an empty grid: rays through it would get no samples and the field no gradient,
+        # so it could never learn anything back; with no density anywhere, march everywhere
+        self.occupied = (occupied | ~occupied.any()).to(torch.uint8)
 
     def occupied_fraction(self) -> float:
         return self.occupied.float().mean().item()

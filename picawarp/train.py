@@ -18,8 +18,8 @@ import torch
 from tqdm import tqdm
 
 from . import bridge, cli, config, data, scenes, visualize
-from .trainer import (NonFiniteLoss, Trainer, Views, background_color, load_checkpoint,
-                      psnr_from_mse, resolve_device)
+from .trainer import (EmptyField, NonFiniteLoss, Trainer, Views, background_color,
+                      load_checkpoint, psnr_from_mse, resolve_device)
 
 CHECKPOINT = "checkpoint.pt"
 STAGE1_CHECKPOINT = "stage1.pt"  # the field at the end of stage 1, kept by a two-stage run
@@ -56,7 +56,8 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
 def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, data.Split]:
     s = data.load_split(root, split, background=background_color(cfg.background).tolist(),
                         downscale=cfg.downscale)
-    return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W), s
+    return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W,
+                 s.alpha.to(device)), s
 
 
 def scene_box(cfg: config.TrainConfig, split: data.Split):
@@ -146,7 +147,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
                                                 checkpoint=str(Path(cfg.init).resolve()))}
         trainer.begin_stage2()
     if trainer.stage == 1:
-        optimize(trainer, run)
+        trainer = optimize_stage1(trainer, run, train_views, box, device)
         trainer.save(run / CHECKPOINT)
         if cfg.stage2_iters > 0:
             end_stage(trainer, "stage1", test_views, cfg)
@@ -186,6 +187,36 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
 
         report.write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True)
     return metrics
+
+
+MAX_RESTARTS = 2  # fresh starts of stage 1 after it settled into the empty field
+
+
+def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device) -> Trainer:
+    """Stage 1 to its end. Should the field become empty (every ray the background, no gradient
+    left to bring density back), stage 1 starts again from a fresh initialization at half the
+    learning rate, at most :data:`MAX_RESTARTS` times; the configuration the run records is the
+    one that trained it, and ``stages.restarts`` says why it changed."""
+    restarts = []
+    while True:
+        try:
+            optimize(trainer, run)
+            return trainer
+        except EmptyField as e:
+            cfg = trainer.cfg
+            if len(restarts) == MAX_RESTARTS:
+                print(f"error: {e}, after {MAX_RESTARTS} fresh starts at lower learning rates; "
+                      "the scene box may be far larger than the object (set --box around it) or "
+                      "the background wrong (--background)", file=sys.stderr)
+                raise SystemExit(1) from None
+            lr = trainer.base_lr / 2
+            restarts.append({"step": trainer.step, "reason": str(e), "new_lr": lr})
+            print(f"warning: {e}; starting stage 1 again with --lr {lr:g} "
+                  f"({len(restarts)} of {MAX_RESTARTS})", file=sys.stderr)
+            cfg.lr, cfg.lr_final = lr, min(cfg.lr_final, lr)
+            cfg.seed += 1  # a fresh initialization too
+            trainer = Trainer(cfg, train_views, box, device)
+            trainer.stage_metrics["restarts"] = list(restarts)
 
 
 def deform_stage(trainer: Trainer, run: Path) -> None:
@@ -249,6 +280,8 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
             trainer.train_seconds += dt
             if not torch.isfinite(losses).all():
                 raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
+            if trainer.stage == 1:
+                trainer.check_not_empty()
             bar.update(round(trainer.train_seconds) - bar.n if by_time else len(losses))
             postfix = dict(step=trainer.step) if by_time else {}
             postfix.update(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",

@@ -12,7 +12,8 @@ import torch
 
 from . import bridge, cli, ops
 from .config import TrainConfig
-from .field import FieldConfig, RadianceField, compute_precision, resolve_precision
+from .field import (FieldConfig, RadianceField, compute_precision, initial_density,
+                    resolve_precision)
 from .occupancy import OccupancyConfig, OccupancyGrid
 from .pica import CubenessConfig, cubeness_loss_backward
 from .graphs import GraphedField, compile_available
@@ -24,6 +25,24 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
+class EmptyField(RuntimeError):
+    """Training settled into the empty field: no ray of a window of batches met any density."""
+
+
+# A window of batches whose rays average below this opacity saw an empty field: every colour
+# is the background, and (with ReLU or a float32 softplus far below zero) no gradient reaches
+# the density again. A trained field, even of an object a hundredth of the image, is far above.
+EMPTY_OPACITY = 1e-5
+
+# For the first steps of stage 1, at least this share of each batch's rays shows the object
+# (pixels with alpha > 0), as NeRF's "precrop" draws its first batches from the images' centres,
+# but wherever the object is. An object seen by a few pixels of each image on a plain
+# background otherwise gets a ray or two of a batch, and the hundreds of background rays say
+# "less density" everywhere at once, object included, until the field is empty for good.
+FOREGROUND_SHARE = 0.25
+FOREGROUND_STEPS = 256
+
+
 @dataclass
 class Views:
     """One split on the training device."""
@@ -33,6 +52,7 @@ class Views:
     intrinsics: torch.Tensor  # (N, 4) fx, fy, cx, cy
     height: int
     width: int
+    alpha: torch.Tensor = None  # (N, H, W) the images' opacity, where they have one
 
     def __len__(self):
         return self.images.shape[0]
@@ -54,7 +74,7 @@ def make_field(cfg: TrainConfig, box) -> RadianceField:
     scale = float(max(abs(v) for corner in box for v in corner))
     fc = FieldConfig(width=cfg.width, depth=cfg.depth, pos_freqs=cfg.pos_freqs,
                      dir_freqs=cfg.dir_freqs, density_activation=cfg.density_activation,
-                     scene_scale=scale)
+                     scene_scale=scale, initial_sigma=initial_density(math.dist(box[0], box[1])))
     return RadianceField(fc)
 
 
@@ -193,6 +213,7 @@ class Trainer:
         self.train_seconds = 0.0  # of optimization, kept across --resume
         self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
+        self._opacity_sum = self._opacity_steps = 0  # batches' mean opacity, since last read
         # what a training step evaluates: the field, or its passes replayed as CUDA graphs
         graphs = cfg.cuda_graphs and device.type == "cuda"
         if graphs and cfg.compile and not compile_available():
@@ -210,6 +231,11 @@ class Trainer:
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
+        self.foreground_pixels = self._foreground(self.hit_pixels)
+        # the share of a batch drawn from them, so that with the rest (uniform) FOREGROUND_SHARE
+        # of the rays show the object: f = share + (1 - share) c, c the object's share of pixels
+        c = 0.0 if self.foreground_pixels is None else self.foreground_pixels.shape[0] / self.hit_pixels.shape[0]
+        self.foreground_draw = max(0.0, (FOREGROUND_SHARE - c) / (1.0 - c))
 
     # ---- batches ------------------------------------------------------------------------
     def _pixels_that_see_the_box(self) -> torch.Tensor:
@@ -225,6 +251,14 @@ class Trainer:
             idx = torch.arange(start, min(start + chunk, n * h * w), device=self.device)
             keep.append(idx[self._rays(idx).hit])
         return torch.cat(keep)
+
+    def _foreground(self, pixels: torch.Tensor) -> torch.Tensor | None:
+        """Those of ``pixels`` that show something (alpha > 0); None where every pixel does
+        (images without alpha, or an object covering them) or none does."""
+        if self.train.alpha is None:
+            return None
+        fg = pixels[self.train.alpha.reshape(-1)[pixels] > 0]
+        return fg if 0 < fg.shape[0] < pixels.shape[0] else None
 
     def _rays(self, flat_index: torch.Tensor) -> ops.Rays:
         h, w = self.train.height, self.train.width
@@ -248,11 +282,18 @@ class Trainer:
         return self.cfg.rays if self.planner is None else self.planner.n_rays
 
     def _batch(self):
-        pick = torch.randint(0, self.hit_pixels.shape[0], (self.n_rays,), device=self.device,
-                             generator=self.generator)
-        flat = self.hit_pixels[pick]
+        n = self.n_rays
+        flat = self._draw(self.hit_pixels, n)
+        if self.stage == 1 and self.step < FOREGROUND_STEPS and self.foreground_draw > 0:
+            k = round(n * self.foreground_draw)
+            flat = torch.cat([self._draw(self.foreground_pixels, k), flat[k:]])
         target = self.train.images.reshape(-1, 3)[flat]
         return self._rays(flat), target
+
+    def _draw(self, pixels: torch.Tensor, n: int) -> torch.Tensor:
+        """n of ``pixels``, uniformly with replacement."""
+        pick = torch.randint(0, pixels.shape[0], (n,), device=self.device, generator=self.generator)
+        return pixels[pick]
 
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
@@ -263,12 +304,26 @@ class Trainer:
                           seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
+        self._opacity_sum = self._opacity_sum + out.opacity.detach().mean()
+        self._opacity_steps += 1
         error = ((out.color - target) ** 2).mean(-1)
         if out.complete is None:  # stratified: every ray has all its samples
             return error.mean()
         self.planner.record(self.sampler.last_counts)
         ok = out.complete.to(error.dtype)
         return (error * ok).sum() / ok.sum().clamp(min=1.0)
+
+    def mean_opacity(self) -> float:
+        """The batches' mean ray opacity since the last call (reading it syncs with the device)."""
+        mean = float(self._opacity_sum) / max(self._opacity_steps, 1)
+        self._opacity_sum = self._opacity_steps = 0
+        return mean
+
+    def check_not_empty(self) -> None:
+        """Raise :class:`EmptyField` if the batches since the last check met no density."""
+        if self._opacity_steps and self.mean_opacity() < EMPTY_OPACITY:
+            raise EmptyField(f"the field became empty by step {self.step}: no density anywhere, "
+                             "every ray renders the background")
 
     def progress(self) -> float:
         """How far the current stage is, 0 -> 1: stage 1 by steps, or by the --max-seconds budget
