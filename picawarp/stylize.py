@@ -394,7 +394,7 @@ def save_deformation(path, deformed: DeformedField, cfg: StylizeConfig, extra: d
 
 
 def load_deformed(path, base: nn.Module) -> DeformedField:
-    return deformed_from_state(torch.load(path, map_location="cpu", weights_only=False), base).eval()
+    return deformed_from_state(torch.load(path, map_location="cpu", weights_only=True), base).eval()
 
 
 

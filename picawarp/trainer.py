@@ -5,6 +5,7 @@ training images, the Warp renderer, Adam with a decaying learning rate, atomic c
 from __future__ import annotations
 
 import math
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -447,12 +448,19 @@ class Trainer:
 
 
 def load_checkpoint(path: Path) -> dict:
+    """A checkpoint's contents, read as data only (``weights_only``): tensors, numbers, strings,
+    lists and dicts. A file that holds anything else is refused, since unpickling it could run
+    code; checkpoints are files people share."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=False)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise cli.UserError(f"checkpoint {path} does not exist") from None
+    except pickle.UnpicklingError:
+        raise cli.UserError(f"checkpoint {path} holds objects other than tensors and plain data: "
+                            "refused, since loading it could run code") from None
     except Exception as e:  # a truncated or foreign file
-        raise cli.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {e}") from None
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise cli.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {first}") from None
 
 
 @dataclass

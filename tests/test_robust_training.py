@@ -37,7 +37,7 @@ def test_default_run_on_blender_data_learns_the_object(scene, tmp_path):
     blank = all_background_psnr(data.load_split(root, "test"))
     assert m["test_psnr"] > blank + 6.0, (blank, m["test_psnr"])
     assert "restarts" not in m["stages"]
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
     occupied = state["occupancy"]["occupied"].float().mean().item()
     assert 0.0 < occupied < 0.5, occupied
 

@@ -32,7 +32,7 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", *TINY])
     m = json.loads((out / "metrics.json").read_text())
     # the same views, rendered by the untrained field, give the baseline
-    state = torch.load(out / "checkpoint.pt", weights_only=False)
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["step"] == 250
     from picawarp.train import load_views
     from picawarp.trainer import Trainer
@@ -59,7 +59,7 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path):
     assert r.returncode == 2 and "already holds a run" in r.stderr and "Traceback" not in r.stderr
     assert (out / "checkpoint.pt").read_bytes() == first  # nothing overwritten
     train.main(["--out", str(out), "--resume", "--iters", "30"])
-    assert torch.load(out / "checkpoint.pt", weights_only=False)["step"] == 30
+    assert torch.load(out / "checkpoint.pt", weights_only=True)["step"] == 30
 
 
 @pytest.mark.parametrize("bad, message", [
@@ -103,7 +103,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     assert s1["iterations"] == 120 and s2["iterations"] == 160
     assert s2["cubeness_loss"] < 0.9 * s2["cubeness_loss_start"], s2
     assert (out / "stage1.pt").is_file()
-    assert torch.load(out / "stage1.pt", weights_only=False)["step"] == 120
+    assert torch.load(out / "stage1.pt", weights_only=True)["step"] == 120
     # --init starts a new stage-2 run from the stage-1 checkpoint
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
@@ -136,7 +136,7 @@ def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset,
                 "--report", "no", *TINY])
     m = json.loads((out / "metrics.json").read_text())
     assert m["stages"]["stage2_method"] == method and "cubeness_after" in m["stages"][method]
-    before = torch.load(out / "stage1.pt", weights_only=False)
+    before = torch.load(out / "stage1.pt", weights_only=True)
     after = load_field(out / "checkpoint.pt")
     assert isinstance(after.field, DeformedField)
     base = after.field.base  # guided: the stage-1 field inside its density lattice
