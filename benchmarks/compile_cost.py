@@ -22,9 +22,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.train import config  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
 
 MARKS = (1, 2, 5, 20, 50, 100)  # steps after which the wall time is read (with a sync)
 

@@ -24,7 +24,12 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from picawarp import bridge, cli, cubify, metrics  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp import checks
+from picawarp import files
+from picawarp.cli import common
+from picawarp.stylize import cubify
+from picawarp.geometry import metrics  # noqa: E402
 
 
 def geodesic_sphere(frequency: int):
@@ -113,14 +118,14 @@ def print_table(rows):
 
 
 def main(argv=None):
-    p = cli.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=cli.formatter)
-    p.add_argument("--sizes", type=cli.positive_int, nargs="*", default=[1000, 2500, 10000, 40000],
+    p = common.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=common.formatter)
+    p.add_argument("--sizes", type=checks.positive_int, nargs="*", default=[1000, 2500, 10000, 40000],
                    help="approximate vertex counts of the geodesic spheres")
     p.add_argument("--mesh", type=Path, nargs="*", default=[], help="more meshes to time")
     p.add_argument("--device", default="cpu", help="Warp device of the local step")
     p.add_argument("--dtype", choices=["float64", "float32"], default="float64")
-    p.add_argument("--lambda", dest="lam", type=cli.nonnegative_float, default=cubify.DEFAULT_LAMBDA)
-    p.add_argument("--max-iters", type=cli.positive_int, default=cubify.DEFAULT_MAX_ITERS)
+    p.add_argument("--lambda", dest="lam", type=checks.nonnegative_float, default=cubify.DEFAULT_LAMBDA)
+    p.add_argument("--max-iters", type=checks.positive_int, default=cubify.DEFAULT_MAX_ITERS)
     p.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
     args = p.parse_args(argv)
 
@@ -147,7 +152,7 @@ def main(argv=None):
         info = {"device": args.device, "dtype": args.dtype, "lambda": args.lam, "machine": platform.machine(),
                 "processor": platform.processor(), "python": platform.python_version(),
                 "warp": __import__("warp").config.version}
-        with cli.atomic_path(args.out) as tmp:
+        with files.atomic_path(args.out) as tmp:
             tmp.write_text(json.dumps({"settings": info, "rows": rows}, indent=2) + "\n")
     return rows
 

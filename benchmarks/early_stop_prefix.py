@@ -8,8 +8,8 @@ training views that meet the scene box, marched with ``--march-steps`` steps acr
 diagonal: per ray, the marched samples, the samples exact early termination keeps at
 ``--early-stop``, and for each K the density pass's samples (the first K of each ray) and the
 samples a batch then holds (rays that do not stop within K keep all they marched). Work is
-counted as training samples plus ``render.DENSITY_PASS_COST`` x density-pass samples, relative
-to exact early termination. Also the K that the trainer's rule picks (``render.BatchPlanner``:
+counted as training samples plus ``planner.DENSITY_PASS_COST`` x density-pass samples, relative
+to exact early termination. Also the K that the trainer's rule picks (``planner.BatchPlanner``:
 F x the kept samples of a ray that marched any, ``--prefix-factor`` F). Prints a table, writes
 JSON.
 """
@@ -26,10 +26,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, ops, render  # noqa: E402
-from picawarp.data import load_split  # noqa: E402
-from picawarp.occupancy import OccupancyConfig, OccupancyGrid  # noqa: E402
-from picawarp.trainer import load_field  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.warp_ops import ops
+from picawarp.nerf import planner, render  # noqa: E402
+from picawarp.data.nerf_synthetic import load_split  # noqa: E402
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid  # noqa: E402
+from picawarp.train.checkpoint import load_field  # noqa: E402
 
 
 def box_rays(split, box, n: int, generator) -> ops.Rays:
@@ -66,7 +68,7 @@ def main(argv=None) -> int:
     p.add_argument("--updates", type=int, default=3, help="grid updates over every cell")
     p.add_argument("--early-stop", type=float, default=1e-2)
     p.add_argument("--prefixes", type=int, nargs="+", default=[8, 16, 24, 32, 48, 64])
-    p.add_argument("--prefix-factor", type=float, default=render.EARLY_STOP_PREFIX)
+    p.add_argument("--prefix-factor", type=float, default=planner.EARLY_STOP_PREFIX)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results/early_stop_prefix.json")
     args = p.parse_args(argv)
@@ -85,8 +87,8 @@ def main(argv=None) -> int:
     n_marched = marched.offsets.diff()
     exact = ops.early_stop(marched, sigma, args.early_stop).offsets.diff()
     hit = int((n_marched > 0).sum())
-    work_exact = float(exact.sum()) + render.DENSITY_PASS_COST * float(n_marched.sum())
-    rule = render.density_prefix(args.prefix_factor * float(exact.sum()) / max(hit, 1))
+    work_exact = float(exact.sum()) + planner.DENSITY_PASS_COST * float(n_marched.sum())
+    rule = planner.density_prefix(args.prefix_factor * float(exact.sum()) / max(hit, 1))
     n = args.rays
     print(f"{n} rays meeting the box, {hit} marched a sample; a ray: {float(n_marched.sum()) / n:.2f} "
           f"marched, {float(exact.sum()) / n:.2f} kept ({float(exact.sum()) / max(hit, 1):.2f} a ray "
@@ -95,7 +97,7 @@ def main(argv=None) -> int:
     rows = []
     for k in sorted(set(args.prefixes + [rule])):
         kept, first = kept_within(marched, sigma, args.early_stop, k)
-        work = float(kept.sum()) + render.DENSITY_PASS_COST * float(first.sum())
+        work = float(kept.sum()) + planner.DENSITY_PASS_COST * float(first.sum())
         row = {"prefix": k, "density_per_ray": float(first.sum()) / n, "batch_per_ray": float(kept.sum()) / n,
                "rays_not_stopped": float((kept > exact).float().mean()), "work": work / work_exact,
                "rule": k == rule}

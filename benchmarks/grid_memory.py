@@ -112,7 +112,7 @@ def seed_pass(field, cfg, step):
     """The original listing's way: one batch, autograd create_graph=True, torch L1, one backward."""
     import torch
 
-    from picawarp import pica
+    from picawarp.stylize import pica
 
     param = next(field.parameters())
     p = pica.cell_samples(cfg, 0, cfg.cells, step, device=param.device, dtype=param.dtype)
@@ -132,8 +132,9 @@ def run_one(args) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    from picawarp import bridge, pica
-    from picawarp.field import FieldConfig, RadianceField
+    from picawarp.warp_ops import bridge
+    from picawarp.stylize import pica
+    from picawarp.nerf.field import FieldConfig, RadianceField
 
     bridge.init_warp()
     import warp as wp

@@ -27,9 +27,12 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, render, scenes  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.train import config
+from picawarp.nerf import render, planner
+from picawarp.data import scenes  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
 
@@ -129,7 +132,7 @@ def main(argv=None):
     p.add_argument("--res", type=int, default=64)
     p.add_argument("--steps", type=int, default=1200)
     p.add_argument("--every", type=int, default=200)
-    p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
+    p.add_argument("--early-stop-below", type=float, default=planner.EARLY_STOP_PAYS_BELOW,
                    help="run early termination while it keeps under this fraction of the marched "
                         "samples (above 1: always)")
     config.add_option(p, "early_stop_prefix")

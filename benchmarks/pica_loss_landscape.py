@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from picawarp import pica  # noqa: E402
+from picawarp.stylize import pica  # noqa: E402
 
 W = 3.0
 

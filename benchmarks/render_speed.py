@@ -23,9 +23,15 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, cli, config, metrics  # noqa: E402
-from picawarp.train import CHECKPOINT, dataset_root, load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer, load_checkpoint  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp import checks
+from picawarp.cli import common
+from picawarp.train import config
+from picawarp.geometry import metrics  # noqa: E402
+from picawarp.train.checkpoint import CHECKPOINT
+from picawarp.train.run import dataset_root, load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer
+from picawarp.train.checkpoint import load_checkpoint  # noqa: E402
 from train_speed import sync  # noqa: E402 (beside this script)
 
 
@@ -38,7 +44,7 @@ def load_trainer(run: Path, data: str | None, device: torch.device):
         cfg.data, cfg.mesh = data, None
     root = dataset_root(cfg, run)
     if not (Path(root) / "transforms_test.json").is_file():
-        raise cli.UserError(f"no test views at {root}: give --data, a NeRF-synthetic folder")
+        raise checks.UserError(f"no test views at {root}: give --data, a NeRF-synthetic folder")
     train_views, split = load_views(Path(root), "train", cfg, device)
     trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
     trainer.load(state)
@@ -62,7 +68,7 @@ def time_view(trainer: Trainer, views, i: int, repeats: int, device: torch.devic
             "psnr": metrics.psnr(out.color, views.images[i])}
 
 
-@cli.main_wrapper
+@common.main_wrapper
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -74,10 +80,10 @@ def main(argv=None):
     p.add_argument("--out", default="benchmarks/results/render_speed.json")
     args = p.parse_args(argv)
     if args.views < 1 or args.repeats < 1:
-        raise cli.UserError("--views and --repeats must be at least 1")
+        raise checks.UserError("--views and --repeats must be at least 1")
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise cli.UserError("--device cuda: no CUDA device here")
+        raise checks.UserError("--device cuda: no CUDA device here")
     bridge.init_warp()
     trainer, views = load_trainer(Path(args.run), args.data, device)
     picked = list(range(0, len(views), max(1, len(views) // args.views)))[:args.views]

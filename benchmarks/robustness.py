@@ -27,8 +27,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, data, metrics  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.train import config
+from picawarp.data import nerf_synthetic
+from picawarp.geometry import metrics  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
 
 from train_speed import SeedTrainer  # noqa: E402  (beside this script)
 
@@ -52,7 +55,7 @@ def parse_case_options(opts: list[str]):
 
 def blank_psnr(root: Path, background: str) -> float:
     bg = (1.0, 1.0, 1.0) if background == "white" else (0.0, 0.0, 0.0)
-    split = data.load_split(root, "test", background=bg)
+    split = nerf_synthetic.load_split(root, "test", background=bg)
     fill = torch.tensor(bg)
     return sum(metrics.psnr(fill.expand_as(im), im) for im in split.images) / len(split)
 

@@ -27,9 +27,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, metrics, ops, render  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.train import config
+from picawarp.geometry import metrics
+from picawarp.warp_ops import ops
+from picawarp.nerf import render  # noqa: E402
+from picawarp.nerf.planner import EARLY_STOP_PREFIX  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
 
 
 def test_pixels(test, n_pixels: int, seed: int = 123, n_views: int = 5):
@@ -68,7 +73,7 @@ def main(argv=None):
     p.add_argument("--iters", type=int, default=1580, help="schedule length in steps")
     p.add_argument("--march-steps", type=int, default=0, help="0: the trainer's default")
     p.add_argument("--early-stop", type=float, default=1e-2, help="the trainer's CUDA default")
-    config.add_option(p, "early_stop_prefix", default=render.EARLY_STOP_PREFIX,
+    config.add_option(p, "early_stop_prefix", default=EARLY_STOP_PREFIX,
                       help="the trainer's --early-stop-prefix F, by default its CUDA value (on any "
                            "device, as this benchmark runs the GPU's regime)")
     config.add_option(p, "early_stop_from", default="field",

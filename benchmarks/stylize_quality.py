@@ -40,10 +40,20 @@ import trimesh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from picawarp import bridge, cubify, geometry, guided, metrics, scenes, stylize, visualize  # noqa: E402
-from picawarp.render import StratifiedSampler, render_image, render_rays  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer, background_color, load_checkpoint, load_field  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.stylize import cubify
+from picawarp.geometry import extraction
+from picawarp.stylize import guided
+from picawarp.geometry import metrics
+from picawarp.data import scenes
+from picawarp.stylize import learned
+from picawarp.stylize.deformed import save_deformation
+from picawarp.data import images  # noqa: E402
+from picawarp.nerf.render import StratifiedSampler, render_image, render_rays  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer
+from picawarp.nerf.render import background_color
+from picawarp.train.checkpoint import load_checkpoint, load_field  # noqa: E402
 
 MESH_CACHE = Path.home() / ".cache" / "picawarp" / "meshes"
 CGAL_DATA = "usr/share/doc/libcgal-dev/data.tar.gz"
@@ -98,7 +108,7 @@ class Scene:
         root = run / "dataset"
         self.test, split = load_views(root, "test", self.cfg, "cpu")
         self.box = self.trained.box
-        self.threshold = geometry.default_threshold(self.box, self.cfg.samples)
+        self.threshold = extraction.default_threshold(self.box, self.cfg.samples)
         self.sampler = StratifiedSampler(self.cfg.samples)
         self.background = background_color(self.cfg.background)
         self.source = trimesh.load(root / "scene_mesh.ply", process=False)
@@ -106,7 +116,7 @@ class Scene:
         self.stage1_opacity = self.appearance(self.trained.field)["opacity"]
 
     def extract(self, sigma_fn) -> trimesh.Trimesh:
-        return geometry.extract_mesh(sigma_fn, self.box, self.threshold, self.args.res).scene_mesh
+        return extraction.extract_mesh(sigma_fn, self.box, self.threshold, self.args.res).scene_mesh
 
     @torch.no_grad()
     def appearance(self, field_fn) -> dict:
@@ -122,7 +132,7 @@ class Scene:
         n, largest = metrics.connected_components(mesh)
         smooth = trimesh.smoothing.filter_taubin(mesh.copy(), iterations=20)
         return {"cubeness": metrics.mesh_cubeness(mesh), "cubeness_smooth": metrics.mesh_cubeness(smooth),
-                "euler_largest": geometry.largest_component(mesh).euler_number,
+                "euler_largest": extraction.largest_component(mesh).euler_number,
                 "chamfer": metrics.chamfer_distance(mesh, self.stage1_mesh),
                 "hausdorff": metrics.hausdorff_distance(mesh, self.stage1_mesh),
                 "volume_ratio": metrics.volume_ratio(mesh, self.stage1_mesh),
@@ -155,7 +165,7 @@ def picture(scene: Scene, field_fn, sigma_fn, path: Path) -> None:
         panels.append(rgb.reshape(scene.test.height, 2, scene.test.width, 2, 3).mean((1, 3)))
     except Exception:
         panels.append(np.ones_like(panels[0]))
-    visualize.write_png(path, visualize.side_by_side(*panels))
+    images.write_png(path, images.side_by_side(*panels))
 
 
 def strip(img_dir: Path, name: str) -> None:
@@ -222,7 +232,7 @@ def surface_step(trainer: Trainer, weight: float) -> None:
 
 
 def run_deform(scene: Scene, args) -> list:
-    cfg = stylize.StylizeConfig(lam=args.deform_lambda, iters=args.deform_iters, res=args.res,
+    cfg = learned.StylizeConfig(lam=args.deform_lambda, iters=args.deform_iters, res=args.res,
                                 freqs=args.deform_freqs, normal_step=args.deform_normal_step,
                                 normals=args.deform_normals)
     history = []
@@ -233,9 +243,9 @@ def run_deform(scene: Scene, args) -> list:
             history.append(scene.measure(deformed, deformed.sigma, step))
             print(f"  deform step {step}: {short(history[-1])}", flush=True)
 
-    result = stylize.stylize(scene.trained.field, scene.box, cfg, threshold=scene.threshold,
+    result = learned.stylize(scene.trained.field, scene.box, cfg, threshold=scene.threshold,
                              callback=callback)
-    stylize.save_deformation(scene.run / "deformation.pt", result.field, cfg)
+    save_deformation(scene.run / "deformation.pt", result.field, cfg)
     history[-1]["seconds"] = result.seconds
     return history, result.field, result.field.sigma
 
@@ -292,11 +302,11 @@ def parse_args(argv=None):
     p.add_argument("--grid", type=int, default=32)
     p.add_argument("--surface-weight", type=float, default=0.05, help="surface: weight of the mean")
     p.add_argument("--deform-iters", type=int, default=300)
-    p.add_argument("--deform-lambda", type=float, default=stylize.StylizeConfig.lam)
-    p.add_argument("--deform-freqs", type=int, default=stylize.StylizeConfig.freqs)
-    p.add_argument("--deform-normal-step", type=float, default=stylize.StylizeConfig.normal_step)
+    p.add_argument("--deform-lambda", type=float, default=learned.StylizeConfig.lam)
+    p.add_argument("--deform-freqs", type=int, default=learned.StylizeConfig.freqs)
+    p.add_argument("--deform-normal-step", type=float, default=learned.StylizeConfig.normal_step)
     p.add_argument("--deform-normals", choices=["rotation", "jacobian"],
-                   default=stylize.StylizeConfig.normals)
+                   default=learned.StylizeConfig.normals)
     p.add_argument("--guided-lambda", type=float, default=guided.GuidedConfig.lam)
     p.add_argument("--guided-smooth", type=float, default=guided.GuidedConfig.smooth)
     p.add_argument("--guided-floaters", type=float, default=guided.GuidedConfig.floaters,

@@ -26,9 +26,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp import bridge, config, metrics, render, scenes, torch_reference  # noqa: E402
-from picawarp.train import load_views, scene_box  # noqa: E402
-from picawarp.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
+from picawarp.train import config
+from picawarp.geometry import metrics
+from picawarp.nerf import render, planner
+from picawarp.data import scenes
+from picawarp.nerf import torch_reference  # noqa: E402
+from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
 
@@ -205,7 +210,7 @@ def main(argv=None):
                    help="occupancy: transmittance below which a ray stops")
     config.add_option(p, "early_stop_prefix")
     config.add_option(p, "early_stop_from")
-    p.add_argument("--early-stop-below", type=float, default=render.EARLY_STOP_PAYS_BELOW,
+    p.add_argument("--early-stop-below", type=float, default=planner.EARLY_STOP_PAYS_BELOW,
                    help="occupancy: run early termination while it keeps under this fraction of "
                         "the marched samples (above 1: always, as before 2026-12-14)")
     field_paths.add_options(p)  # --fused-layers, --compile

@@ -1,32 +1,11 @@
-"""picawarp: cubic stylization of neural radiance fields, with NVIDIA Warp kernels."""
+"""picawarp: cubic stylization of neural radiance fields, with NVIDIA Warp kernels.
 
-import importlib.util as _ilu
-import os as _os
-import sys as _sys
+Layers, lowest first; each imports only from those below it:
+``kernels`` (Warp only) -> ``warp_ops`` (torch <-> Warp: views, launches, autograd Functions)
+-> ``data`` (datasets in and out, scenes, pictures) and ``nerf`` (field, samplers, occupancy
+grid, renderer) -> ``geometry`` (extraction, metrics) -> ``stylize`` (deformed fields, the
+guided and learned stylizations, the original cubeness loss, the mesh stylizer) -> ``train``
+(configuration, trainer, run folders and checkpoints, report) -> ``cli`` (the commands).
+"""
 
 __version__ = "0.1.0"
-
-
-def _mount_kernels():
-    """Make ``picawarp.kernels`` importable from a source checkout too.
-
-    An install maps the top-level ``kernels/`` folder to ``picawarp.kernels`` (pyproject's
-    package-dir). Running from the checkout (``python -m picawarp.train`` in the repo root)
-    finds this package first, without that mapping, so mount the folder by hand.
-    """
-    name = __name__ + ".kernels"
-    if name in _sys.modules:
-        return
-    here = _os.path.dirname(_os.path.abspath(__file__))
-    if _os.path.isdir(_os.path.join(here, "kernels")):
-        return  # installed layout: the subpackage is a real folder
-    src = _os.path.join(_os.path.dirname(here), "kernels")
-    spec = _ilu.spec_from_file_location(
-        name, _os.path.join(src, "__init__.py"), submodule_search_locations=[src]
-    )
-    module = _ilu.module_from_spec(spec)
-    _sys.modules[name] = module
-    spec.loader.exec_module(module)
-
-
-_mount_kernels()

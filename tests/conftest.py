@@ -3,7 +3,7 @@ import os
 import pytest
 import torch
 
-from picawarp import bridge
+from picawarp.warp_ops import bridge
 
 bridge.init_warp()
 # One torch thread per test process: the suite runs as `pytest -n 2` on 2 cores, and two

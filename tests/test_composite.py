@@ -1,8 +1,8 @@
 import pytest
 import torch
-
-from picawarp import ops
 from reference import composite_reference
+
+from picawarp.warp_ops import ops
 
 
 def random_rays(gen, n_rays, n_samples, dtype):

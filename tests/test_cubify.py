@@ -8,9 +8,11 @@ import trimesh
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from picawarp import bridge, cubify, cubify_mesh, metrics
+from picawarp.cli import cubify_mesh
+from picawarp.geometry import metrics
 from picawarp.kernels import cubify as kernels
-
+from picawarp.stylize import cubify
+from picawarp.warp_ops import bridge
 
 # ---- an independent float64 reference of the local step -------------------------------------
 

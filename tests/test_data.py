@@ -9,10 +9,10 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
-
-from picawarp import data
-from picawarp.cli import UserError
 from reference import look_at
+
+from picawarp.checks import UserError
+from picawarp.data import nerf_synthetic
 
 H, W, N = 6, 8, 3
 ANGLE = 0.7
@@ -30,7 +30,7 @@ def _random_split(seed=0, n=N, h=H, w=W):
 
 def _write(root, split="train", seed=0, **kw):
     rgba, c2w = _random_split(seed, **kw)
-    data.write_split(root, split, rgba, c2w, ANGLE)
+    nerf_synthetic.write_split(root, split, rgba, c2w, ANGLE)
     return rgba, c2w
 
 
@@ -48,7 +48,7 @@ def _composite(rgba, bg):
 @pytest.mark.parametrize("bg", [(1.0, 1.0, 1.0), (0.0, 0.0, 0.0), (0.2, 0.5, 0.9)])
 def test_rgba_composited_on_background_and_cameras_read_back(tmp_path, bg):
     rgba, c2w = _write(tmp_path)
-    s = data.load_split(tmp_path, "train", background=bg)
+    s = nerf_synthetic.load_split(tmp_path, "train", background=bg)
     assert (s.H, s.W, len(s)) == (H, W, N)
     assert s.images.dtype == s.alpha.dtype == s.c2w.dtype == s.intrinsics.dtype == torch.float32
     np.testing.assert_allclose(s.images.numpy(), _composite(rgba, bg), atol=1e-6)
@@ -60,7 +60,7 @@ def test_rgba_composited_on_background_and_cameras_read_back(tmp_path, bg):
     np.testing.assert_allclose(s.images[:, 0].numpy(), rgba[:, 0, :, :3] / 255.0, atol=1e-6)
     np.testing.assert_allclose(s.images[:, 1].numpy(), np.broadcast_to(bg, (N, W, 3)), atol=1e-7)
     assert s.file_names == [str(tmp_path / f"./train/r_{i}.png") for i in range(N)]
-    torch.testing.assert_close(s.box, torch.tensor(data.DEFAULT_BOX))
+    torch.testing.assert_close(s.box, torch.tensor(nerf_synthetic.DEFAULT_BOX))
     assert s.normalization is None
 
 
@@ -80,7 +80,7 @@ def test_file_paths_with_extension_and_rgb_images(tmp_path):
         iio.imwrite(tmp_path / "train" / f"rgb_{i}.png", rgba[i, ..., :3])
     _edit_json(tmp_path / "transforms_train.json",
                lambda m: [f.update(file_path=f"./train/rgb_{i}.png") for i, f in enumerate(m["frames"])])
-    s = data.load_split(tmp_path, "train")
+    s = nerf_synthetic.load_split(tmp_path, "train")
     np.testing.assert_allclose(s.images.numpy(), rgba[..., :3] / 255.0, atol=1e-6)
     assert torch.all(s.alpha == 1)
 
@@ -88,7 +88,7 @@ def test_file_paths_with_extension_and_rgb_images(tmp_path):
 def test_downscale_averages_premultiplied_colour_and_alpha(tmp_path):
     rgba, _ = _write(tmp_path, h=7, w=9)  # 7x9 -> 3x4, the last row and column cropped
     bg = (1.0, 0.0, 0.5)
-    s = data.load_split(tmp_path, "train", background=bg, downscale=2)
+    s = nerf_synthetic.load_split(tmp_path, "train", background=bg, downscale=2)
     x = rgba[:, :6, :8].astype(np.float64) / 255.0
     a = x[..., 3].reshape(N, 3, 2, 4, 2).mean((2, 4))
     premult = (x[..., :3] * x[..., 3:]).reshape(N, 3, 2, 4, 2, 3).mean((2, 4))
@@ -109,7 +109,7 @@ def test_instant_ngp_intrinsics_per_file_and_per_frame(tmp_path):
         meta["frames"][1].update(fl_x=50.0, cx=9.0)  # a frame's own keys win
 
     _edit_json(tmp_path / "transforms_train.json", to_ngp)
-    s = data.load_split(tmp_path, "train")
+    s = nerf_synthetic.load_split(tmp_path, "train")
     np.testing.assert_allclose(s.intrinsics.numpy(), [[15, 16, 3.5, 2.5], [25, 16, 4.5, 2.5], [15, 16, 3.5, 2.5]])
 
 
@@ -118,7 +118,7 @@ def test_16_bit_rgba_png(tmp_path):
     g = np.random.default_rng(3)
     img = g.integers(0, 65536, size=(H, W, 4), dtype=np.uint16)
     _write_png16(tmp_path / "train" / "r_0.png", img)
-    s = data.load_split(tmp_path, "train", background=(0, 0, 0))
+    s = nerf_synthetic.load_split(tmp_path, "train", background=(0, 0, 0))
     x = img.astype(np.float64) / 65535.0
     # Pillow reads 16-bit colour at 8-bit precision: within 1/255 (premultiplied, so 2/255)
     np.testing.assert_allclose(s.alpha[0].numpy(), x[..., 3], atol=1 / 255)
@@ -139,20 +139,20 @@ def _write_png16(path, img):
 
 def test_missing_val_falls_back_to_test(tmp_path):
     _, c2w = _write(tmp_path, "test", seed=4)
-    s = data.load_split(tmp_path, "val")
+    s = nerf_synthetic.load_split(tmp_path, "val")
     assert s.transforms_path.name == "transforms_test.json" and s.split == "val"
     np.testing.assert_allclose(s.c2w.numpy(), c2w, atol=1e-6)
     with pytest.raises(UserError, match="transforms_train.json"):
-        data.load_split(tmp_path, "train")
+        nerf_synthetic.load_split(tmp_path, "train")
 
 
 def test_picawarp_keys_are_read(tmp_path):
     rgba, c2w = _random_split()
     box = [[-1.0, -0.5, -0.25], [1.0, 0.5, 0.25]]
     norm = {"scale": 2.0, "offset": [1.0, 2.0, 3.0]}
-    data.write_split(tmp_path, "train", rgba, c2w, ANGLE,
-                     extra={data.BOX_KEY: box, data.NORMALIZATION_KEY: norm})
-    s = data.load_split(tmp_path, "train")
+    nerf_synthetic.write_split(tmp_path, "train", rgba, c2w, ANGLE,
+                     extra={nerf_synthetic.BOX_KEY: box, nerf_synthetic.NORMALIZATION_KEY: norm})
+    s = nerf_synthetic.load_split(tmp_path, "train")
     torch.testing.assert_close(s.box, torch.tensor(box))
     assert s.normalization == norm
 
@@ -192,22 +192,22 @@ def test_bad_transforms_raise_one_line_user_error(tmp_path, case):
     spoil, message = BAD_JSON[case]
     spoil(path)
     with pytest.raises(UserError, match=message) as e:
-        data.load_split(tmp_path, "train")
+        nerf_synthetic.load_split(tmp_path, "train")
     assert "\n" not in str(e.value)
     assert str(path) in str(e.value) or "nope" in str(e.value)
 
 
 def test_bad_images_and_folders_raise_user_error(tmp_path):
     with pytest.raises(UserError, match="does not exist"):
-        data.load_split(tmp_path / "nowhere", "train")
+        nerf_synthetic.load_split(tmp_path / "nowhere", "train")
     with pytest.raises(UserError, match="transforms_train.json: transforms file not found"):
-        data.load_split(tmp_path, "train")
+        nerf_synthetic.load_split(tmp_path, "train")
     _write(tmp_path)
     iio.imwrite(tmp_path / "train" / "r_2.png", np.zeros((H + 1, W, 4), np.uint8))
     with pytest.raises(UserError, match=f"r_2.png: image is {W}x{H + 1}, but .*r_0.png is {W}x{H}"):
-        data.load_split(tmp_path, "train")
+        nerf_synthetic.load_split(tmp_path, "train")
     (tmp_path / "train" / "r_1.png").write_bytes(b"not a png")
     with pytest.raises(UserError, match="r_1.png: cannot read image"):
-        data.load_split(tmp_path, "train")
+        nerf_synthetic.load_split(tmp_path, "train")
     with pytest.raises(UserError, match="downscale"):
-        data.load_split(tmp_path, "train", downscale=0)
+        nerf_synthetic.load_split(tmp_path, "train", downscale=0)

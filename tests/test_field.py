@@ -3,8 +3,8 @@ import math
 import pytest
 import torch
 
-from picawarp.field import (FieldConfig, RadianceField, encoded_size, padded_encoding,
-                            positional_encoding)
+from picawarp.nerf.field import (FieldConfig, RadianceField, encoded_size, padded_encoding,
+                                 positional_encoding)
 
 
 def test_positional_encoding_matches_nerf_formula(rng):
@@ -50,7 +50,7 @@ def test_bf16_autocast_gives_float32_outputs_close_to_fp32_and_padding_is_invisi
     """Under compute_precision("bf16") the outputs are float32, of the input's shape (1500 rows:
     padded to 2048 inside and cut back), within bfloat16 rounding of the fp32 field, and
     gradients reach every parameter."""
-    from picawarp.field import compute_precision, resolve_precision
+    from picawarp.nerf.field import compute_precision, resolve_precision
 
     torch.manual_seed(0)
     f = RadianceField(FieldConfig(width=64, depth=4))
@@ -72,7 +72,7 @@ def test_bf16_autocast_gives_float32_outputs_close_to_fp32_and_padding_is_invisi
 
 def test_fused_gemm_relu_layer_gradcheck(rng):
     """The hand-written backward of relu(x W^T + b) in one GEMM, against finite differences."""
-    from picawarp.field import _LinearReLU
+    from picawarp.nerf.field import _LinearReLU
 
     x = torch.randn(9, 5, generator=rng, dtype=torch.float64, requires_grad=True)
     w = torch.randn(4, 5, generator=rng, dtype=torch.float64, requires_grad=True)
@@ -103,7 +103,7 @@ def test_warp_encoding_is_gamma_of_float32_angles_rounded_once(rng):
     """ops.write_positional_encoding (one Warp launch) against float64 sin/cos of the float32
     angles torch forms, (2^k pi) p: within float32 rounding, and within half a bfloat16 step
     in bfloat16; the pad columns are zero and the lead columns untouched."""
-    from picawarp.ops import write_positional_encoding
+    from picawarp.warp_ops.ops import write_positional_encoding
 
     p = torch.rand(301, 3, generator=rng) * 4 - 2
     for n_freqs, lead in ((10, 0), (4, 128), (0, 5)):

@@ -7,8 +7,11 @@ import pytest
 import torch
 import trimesh
 
-from picawarp import bridge, extract, geometry, metrics, scenes
-from picawarp.cli import UserError
+from picawarp.checks import UserError
+from picawarp.cli import extract
+from picawarp.data import scenes
+from picawarp.geometry import extraction, metrics
+from picawarp.warp_ops import bridge
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
@@ -31,7 +34,7 @@ def near_lattice_plane(values, box, res, fraction=0.01):
     last inner node plane: with the faces 0.01 cell past one, the chamfers are negligible.
     """
     lo = np.asarray(box[0])
-    h = geometry.lattice_spacing(box, res)
+    h = extraction.lattice_spacing(box, res)
     return lo + (np.round((np.asarray(values) - lo) / h) + fraction) * h
 
 
@@ -45,20 +48,20 @@ def test_lattice_layout_and_chunking():
         batches.append(x.shape[0])
         return x[:, 0] + 10 * x[:, 1] + 100 * x[:, 2]
 
-    whole = geometry.density_lattice(f, box, 5, chunk=1000)
+    whole = extraction.density_lattice(f, box, 5, chunk=1000)
     batches.clear()
-    chunked = geometry.density_lattice(f, box, 5, chunk=7)
+    chunked = extraction.density_lattice(f, box, 5, chunk=7)
     assert torch.equal(whole, chunked)
     assert max(batches) == 7 and sum(batches) == 125  # the field never sees more than a chunk
     x, y, z = (np.linspace(box[0][k], box[1][k], 5) for k in range(3))
     expected = x[:, None, None] + 10 * y[None, :, None] + 100 * z[None, None, :]
     np.testing.assert_allclose(whole.numpy(), expected, rtol=1e-6)
-    assert geometry.lattice_chunks(5, 7) == math.ceil(125 / 7)
+    assert extraction.lattice_chunks(5, 7) == math.ceil(125 / 7)
 
 
 def test_lattice_is_evaluated_without_gradients():
     w = torch.ones(3, requires_grad=True)
-    lattice = geometry.density_lattice(lambda x: x @ w, BOX, 4)
+    lattice = extraction.density_lattice(lambda x: x @ w, BOX, 4)
     assert not lattice.requires_grad
 
 
@@ -66,8 +69,8 @@ def test_lattice_is_evaluated_without_gradients():
 
 def test_sphere_radius_error_below_a_cell():
     res, center, radius = 40, (0.1, -0.2, 0.15), 0.6
-    e = geometry.extract_mesh(sphere_sdf(center, radius), BOX, 0.0, res)
-    cell = geometry.lattice_spacing(BOX, res).max()
+    e = extraction.extract_mesh(sphere_sdf(center, radius), BOX, 0.0, res)
+    cell = extraction.lattice_spacing(BOX, res).max()
     r = np.linalg.norm(e.mesh.vertices - np.asarray(center), axis=1)
     assert np.abs(r - radius).max() < cell
     assert metrics.is_watertight(e.mesh)
@@ -80,7 +83,7 @@ def test_sphere_radius_error_below_a_cell():
 def test_box_cubeness_is_one_and_watertight():
     res = 33
     half = near_lattice_plane([0.5, 0.3, 0.7], BOX, res)
-    e = geometry.extract_mesh(box_field(half), BOX, 0.0, res)
+    e = extraction.extract_mesh(box_field(half), BOX, 0.0, res)
     assert e.mesh_cubeness == pytest.approx(1.0, abs=1e-3)
     assert e.field_cubeness == pytest.approx(1.0, abs=1e-3)
     assert metrics.is_watertight(e.mesh)
@@ -90,7 +93,7 @@ def test_box_cubeness_is_one_and_watertight():
 
 def test_surface_touching_the_box_is_closed():
     """Density above the threshold up to the box's faces: the mesh is closed along the box."""
-    e = geometry.extract_mesh(lambda x: 1.0 - x[:, 2], BOX, 0.5, 9)  # solid below z = 0.5
+    e = extraction.extract_mesh(lambda x: 1.0 - x[:, 2], BOX, 0.5, 9)  # solid below z = 0.5
     assert metrics.is_watertight(e.mesh)
     assert metrics.signed_volume(e.mesh) > 0
     assert e.mesh.bounds[1, 2] == pytest.approx(0.5, abs=1e-5)
@@ -99,8 +102,8 @@ def test_surface_touching_the_box_is_closed():
 def test_largest_component_keeps_the_bigger_sphere():
     a, b = sphere_sdf((-0.5, 0, 0), 0.35), sphere_sdf((0.55, 0, 0), 0.2)
     f = lambda x: torch.maximum(a(x), b(x))  # noqa: E731
-    both = geometry.extract_mesh(f, BOX, 0.0, 36)
-    one = geometry.extract_mesh(f, BOX, 0.0, 36, largest=True)
+    both = extraction.extract_mesh(f, BOX, 0.0, 36)
+    one = extraction.extract_mesh(f, BOX, 0.0, 36, largest=True)
     assert metrics.connected_components(both.mesh)[0] == 2
     assert metrics.connected_components(one.mesh)[0] == 1
     assert one.mesh.vertices[:, 0].max() < 0  # only the sphere at x = -0.5 is left
@@ -115,9 +118,9 @@ def test_vertex_colours_are_seen_along_the_inward_normal():
     def field(x, d):
         return sigma(x), 0.5 * (1.0 - d)
 
-    e = geometry.extract_mesh(sigma, BOX, 0.0, 32, field_fn=field)
+    e = extraction.extract_mesh(sigma, BOX, 0.0, 32, field_fn=field)
     colors = np.asarray(e.mesh.visual.vertex_colors)[:, :3] / 255.0
-    n = geometry.vertex_normals(e.mesh.vertices, e.mesh.faces)
+    n = extraction.vertex_normals(e.mesh.vertices, e.mesh.faces)
     np.testing.assert_allclose(colors, 0.5 * (1 + n), atol=0.5 / 255 + 1e-6)  # 8-bit rounding
     radial = e.mesh.vertices / np.linalg.norm(e.mesh.vertices, axis=1, keepdims=True)
     np.testing.assert_allclose(colors, 0.5 * (1 + radial), atol=0.05)  # n is outward
@@ -127,8 +130,8 @@ def test_marching_cubes_on_cuda_matches_cpu():
     if not bridge.cuda_available():
         pytest.skip("no CUDA device")
     f = sphere_sdf((0.1, 0, 0), 0.5)
-    cpu = geometry.extract_mesh(f, BOX, 0.0, 24)
-    gpu = geometry.extract_mesh(lambda x: f(x.cpu()).to(x.device), BOX, 0.0, 24, device="cuda")
+    cpu = extraction.extract_mesh(f, BOX, 0.0, 24)
+    gpu = extraction.extract_mesh(lambda x: f(x.cpu()).to(x.device), BOX, 0.0, 24, device="cuda")
     assert len(gpu.mesh.faces) == len(cpu.mesh.faces)
     assert gpu.mesh_cubeness == pytest.approx(cpu.mesh_cubeness, abs=1e-5)
 
@@ -144,8 +147,8 @@ def test_normalization_round_trip_gives_source_coordinates():
     box = tuple(map(tuple, scenes.scene_box(scene_mesh)))
     res = 41
     half = near_lattice_plane(scene_mesh.bounds[1], box, res)
-    e = geometry.extract_mesh(box_field(half), box, 0.0, res, normalization=norm)
-    cell = geometry.lattice_spacing(box, res).max() / norm["scale"]
+    e = extraction.extract_mesh(box_field(half), box, 0.0, res, normalization=norm)
+    cell = extraction.lattice_spacing(box, res).max() / norm["scale"]
     np.testing.assert_allclose(e.mesh.bounds, source.bounds, atol=cell)
     assert metrics.chamfer_distance(e.mesh, source, n=20_000) < 0.01
     np.testing.assert_allclose(e.scene_mesh.bounds, [-half, half], atol=1e-5)  # scene copy kept
@@ -156,8 +159,8 @@ def test_normalization_round_trip_gives_source_coordinates():
 def test_default_threshold_formula():
     box = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
     delta = math.sqrt(27) / 48
-    assert geometry.step_length(box, 48) == pytest.approx(delta)
-    tau = geometry.default_threshold(box, 48)
+    assert extraction.step_length(box, 48) == pytest.approx(delta)
+    tau = extraction.default_threshold(box, 48)
     assert tau == pytest.approx(math.log(2) / delta)
     assert 1 - math.exp(-tau * delta) == pytest.approx(0.5)  # one step half opaque
 
@@ -167,44 +170,44 @@ def test_default_threshold_finds_the_surface_of_a_soft_solid_and_ignores_haze():
     sphere r* = R + w ln(s_max / tau - 1) (within a cell), one training step from R at most;
     the haze, never half opaque in one step, leaves no surface."""
     samples, R, w, s_max = 64, 0.55, 0.01, 200.0
-    tau = geometry.default_threshold(BOX, samples)
+    tau = extraction.default_threshold(BOX, samples)
     haze = lambda x: 0.9 * tau * torch.exp(-((x - 0.8) ** 2).sum(-1) / 0.02)  # noqa: E731
     field = lambda x: s_max * torch.sigmoid((R - x.norm(dim=-1)) / w) + haze(x)  # noqa: E731
-    e = geometry.extract_mesh(field, BOX, tau, 48)
+    e = extraction.extract_mesh(field, BOX, tau, 48)
     r_star = R + w * math.log(s_max / tau - 1)
     r = np.linalg.norm(e.mesh.vertices, axis=1)
-    assert np.abs(r - r_star).max() < geometry.lattice_spacing(BOX, 48).max()
-    assert abs(r_star - R) < geometry.step_length(BOX, samples)
+    assert np.abs(r - r_star).max() < extraction.lattice_spacing(BOX, 48).max()
+    assert abs(r_star - R) < extraction.step_length(BOX, samples)
     assert metrics.connected_components(e.mesh)[0] == 1
 
 
 @pytest.mark.parametrize("threshold, words", [(2.0, "below it everywhere"), (0.5, "above it everywhere")])
 def test_empty_level_set_is_a_user_error(threshold, words):
     with pytest.raises(UserError, match=words):
-        geometry.extract_mesh(lambda x: torch.ones(x.shape[0]), BOX, threshold, 8)
+        extraction.extract_mesh(lambda x: torch.ones(x.shape[0]), BOX, threshold, 8)
 
 
 def test_bad_resolution_is_a_user_error():
     with pytest.raises(UserError, match="resolution"):
-        geometry.density_lattice(lambda x: x[:, 0], BOX, 1)
+        extraction.density_lattice(lambda x: x[:, 0], BOX, 1)
 
 
 # ---- files ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("ext", ["ply", "obj", "glb"])
 def test_export_by_extension(ext, tmp_path):
-    e = geometry.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 12)
+    e = extraction.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 12)
     path = tmp_path / f"m.{ext}"
-    geometry.export_mesh(e.mesh, path)
+    extraction.export_mesh(e.mesh, path)
     back = scenes.load_mesh(path)
     assert len(back.faces) == len(e.mesh.faces)
     assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left
 
 
 def test_export_refuses_unknown_extension(tmp_path):
-    e = geometry.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 8)
+    e = extraction.extract_mesh(sphere_sdf((0, 0, 0), 0.5), BOX, 0.0, 8)
     with pytest.raises(UserError, match="unknown mesh format"):
-        geometry.export_mesh(e.mesh, tmp_path / "m.stl")
+        extraction.export_mesh(e.mesh, tmp_path / "m.stl")
 
 
 @pytest.mark.parametrize("args, words", [

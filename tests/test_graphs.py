@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from picawarp.field import FieldConfig, RadianceField, compute_precision
+from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
 
@@ -14,7 +14,7 @@ cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device"
                           ("bf16", False, True)])
 def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, compile,
                                                                    warp_encoding):
-    from picawarp.graphs import GraphedField, compile_available
+    from picawarp.nerf.graphs import GraphedField, compile_available
 
     if compile and not compile_available():
         pytest.skip("torch.compile needs Triton on CUDA")
@@ -56,7 +56,7 @@ def test_graphed_training_pass_matches_eager_outputs_and_gradients(precision, co
 
 @cuda
 def test_graphed_density_passes_match_eager_with_and_without_graphs():
-    from picawarp.graphs import GraphedField
+    from picawarp.nerf.graphs import GraphedField
 
     torch.manual_seed(1)
     device = torch.device("cuda")

@@ -4,7 +4,10 @@ Liu & Jacobson's cube, and its checkpoint round trip."""
 import numpy as np
 import torch
 
-from picawarp import geometry, guided, metrics, stylize
+from picawarp.geometry import extraction, metrics
+from picawarp.stylize import guided
+from picawarp.stylize.deformed import (DeformedField, LatticeDensityField, deformation_state,
+                                       deformed_from_state)
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
@@ -75,8 +78,8 @@ def test_sphere_is_carried_onto_the_cubified_mesh():
     base = Sphere()
     result = guided.guided_deformation(base.sigma, BOX, 25.0, cfg)
     deformed = guided.guided_field(base, result, BOX)
-    before = geometry.extract_mesh(base.sigma, BOX, 25.0, 40).scene_mesh
-    after = geometry.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh
+    before = extraction.extract_mesh(base.sigma, BOX, 25.0, 40).scene_mesh
+    after = extraction.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh
     target = metrics.mesh_cubeness(result.stylized_mesh)
     assert metrics.mesh_cubeness(before) > 1.45 and target < 1.2  # L&J made a cube of it
     assert metrics.mesh_cubeness(after) < target + 0.03  # and the field followed
@@ -88,24 +91,24 @@ def test_sphere_is_carried_onto_the_cubified_mesh():
 def test_guided_deformation_survives_a_checkpoint():
     rng = np.random.default_rng(3)
     d = guided.GridDeformation(BOX, 5, torch.from_numpy(rng.normal(size=(3, 5, 5, 5)) * 0.05))
-    lattice = geometry.density_lattice(Sphere().sigma, BOX, 12)
+    lattice = extraction.density_lattice(Sphere().sigma, BOX, 12)
     keep = np.ones((12, 12, 12), dtype=bool)
     keep[:3] = False
-    deformed = stylize.DeformedField(stylize.LatticeDensityField(Sphere(), lattice, BOX), d, BOX, keep)
-    state = stylize.deformation_state(deformed, guided.GuidedConfig())
-    again = stylize.deformed_from_state(state, Sphere())
+    deformed = DeformedField(LatticeDensityField(Sphere(), lattice, BOX), d, BOX, keep)
+    state = deformation_state(deformed, guided.GuidedConfig())
+    again = deformed_from_state(state, Sphere())
     x = torch.rand(300, 3) * 2 - 1
     assert torch.equal(deformed.sigma(x), again.sigma(x))
     assert (deformed.sigma(x) == 0).any() and (deformed.sigma(x) > 0).any()
     assert isinstance(again.deformation, guided.GridDeformation)
-    assert isinstance(again.base, stylize.LatticeDensityField)
+    assert isinstance(again.base, LatticeDensityField)
 
 
 def test_lattice_density_interpolates_the_nodes():
     """At the nodes the lattice field is the field itself; between them, trilinear."""
-    lattice = geometry.density_lattice(Sphere().sigma, BOX, 9)
-    field = stylize.LatticeDensityField(Sphere(), lattice, BOX)
-    nodes = geometry.lattice_points(BOX, 9, 0, 9 ** 3)
+    lattice = extraction.density_lattice(Sphere().sigma, BOX, 9)
+    field = LatticeDensityField(Sphere(), lattice, BOX)
+    nodes = extraction.lattice_points(BOX, 9, 0, 9 ** 3)
     assert torch.allclose(field.sigma(nodes), lattice.reshape(-1), atol=1e-4)
     p = torch.rand(200, 3, dtype=torch.float64) * 2 - 1
     ref = trilinear_reference(lattice.double().numpy()[None].repeat(3, 0), BOX, p.numpy())[:, 0]
@@ -122,15 +125,15 @@ def test_floaters_are_left_out_and_the_objects_kept():
             return super().sigma(x) + speck
 
     base = SphereAndSpeck()
-    lattice = geometry.density_lattice(base.sigma, BOX, 40)
+    lattice = extraction.density_lattice(base.sigma, BOX, 40)
     keep = guided.keep_mask(lattice, 25.0, 0.01, 2)
-    pts = geometry.lattice_points(BOX, 40, 0, 40 ** 3).reshape(40, 40, 40, 3)
+    pts = extraction.lattice_points(BOX, 40, 0, 40 ** 3).reshape(40, 40, 40, 3)
     inside_sphere = pts.norm(dim=-1) < 0.6
     assert keep[inside_sphere.numpy()].all()
     speck_nodes = (pts - torch.tensor([0.8, 0.8, 0.8])).norm(dim=-1) < 0.06
     assert speck_nodes.any() and not keep[speck_nodes.numpy()].any()
     identity = guided.GridDeformation(BOX, 4)
-    deformed = stylize.DeformedField(base, identity, BOX, keep)
+    deformed = DeformedField(base, identity, BOX, keep)
     probe = torch.tensor([[0.8, 0.8, 0.8], [0.0, 0.0, 0.0]])
     assert deformed.sigma(probe)[0] == 0 and deformed.sigma(probe)[1] > 45
-    assert metrics.connected_components(geometry.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh)[0] == 1
+    assert metrics.connected_components(extraction.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh)[0] == 1

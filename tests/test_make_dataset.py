@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-
-from picawarp import data, make_dataset, scenes
 from reference import look_at, pinhole_dirs
+
+from picawarp.cli import make_dataset
+from picawarp.data import nerf_synthetic, scenes
 
 CPU = "cpu"
 REPO = Path(__file__).resolve().parents[1]
@@ -149,7 +150,7 @@ def test_write_load_round_trip_reproduces_cameras_and_images(tmp_path):
                                     seed=3, progress=False, device=CPU)
     assert sorted(p.name for p in tmp_path.iterdir()) == [scenes.SCENE_MESH_FILE, "train", "transforms_train.json",
                                                          "transforms_val.json", "val"]
-    s = data.load_split(tmp_path, "train", background=(0, 0, 0))
+    s = nerf_synthetic.load_split(tmp_path, "train", background=(0, 0, 0))
     expected = scenes.sphere_cameras(4, info["radius"], seed=3 * 3 + 0)
     np.testing.assert_allclose(s.c2w.numpy(), expected, atol=1e-6)
     f = 0.5 * 24 / math.tan(math.radians(25))
@@ -161,7 +162,7 @@ def test_write_load_round_trip_reproduces_cameras_and_images(tmp_path):
     rgba, _ = scenes.MeshRenderer(normalized, CPU).render(s.c2w[1], s.intrinsics[1], 20, 24, seed=(9 * 1000003 + 1))
     np.testing.assert_allclose(s.alpha[1].numpy(), scenes.to_uint8(rgba)[..., 3] / 255.0, atol=1e-6)
     assert 0.05 < s.alpha.mean() < 0.9
-    assert len(data.load_split(tmp_path, "val")) == 2
+    assert len(nerf_synthetic.load_split(tmp_path, "val")) == 2
     loaded = trimesh.load(tmp_path / scenes.SCENE_MESH_FILE)
     np.testing.assert_allclose(loaded.bounds, normalized.bounds, atol=1e-6)
 
@@ -187,7 +188,7 @@ def test_builtin_scene_has_flat_and_curved_coloured_parts_inside_the_box(tmp_pat
     info = scenes.builtin_dataset(tmp_path, res=16, n_train=3, n_val=1, n_test=1, progress=False, device=CPU)
     box = np.asarray(info["box"])
     assert np.all(box[0] >= -1.25) and np.all(box[1] <= 1.25)
-    s = data.load_split(tmp_path, "test")
+    s = nerf_synthetic.load_split(tmp_path, "test")
     assert (len(s), s.H, s.W) == (1, 16, 16) and 0.1 < s.alpha.mean() < 0.9
 
 
@@ -227,12 +228,12 @@ def test_cli_writes_a_dataset_and_never_overwrites_without_flag(tmp_path, capsys
     done = _main(capsys, mesh, out, *args)
     assert done.returncode == 0 and "wrote 4 views of 12x10" in done.stdout, done.stderr
     meta = json.loads((out / "transforms_train.json").read_text())
-    assert len(meta["frames"]) == 2 and data.BOX_KEY in meta and data.NORMALIZATION_KEY in meta
+    assert len(meta["frames"]) == 2 and nerf_synthetic.BOX_KEY in meta and nerf_synthetic.NORMALIZATION_KEY in meta
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
     _assert_one_line_error(_cli("builtin", out, *args), "not empty")  # a real process
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
     assert _main(capsys, "builtin", out, *args[:6], "--res", 8, "--overwrite", "--quiet").returncode == 0
-    assert data.load_split(out, "train").W == 8
+    assert nerf_synthetic.load_split(out, "train").W == 8
 
 
 def _main(capsys, *args):

@@ -5,7 +5,7 @@ import pytest
 import torch
 import trimesh
 
-from picawarp import metrics
+from picawarp.geometry import metrics
 
 
 def rotation_z(degrees):

@@ -7,8 +7,8 @@ import pytest
 import torch
 import warp as wp
 
-from picawarp import bridge, ops
-from picawarp.occupancy import OccupancyConfig, OccupancyGrid
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
+from picawarp.warp_ops import bridge, ops
 
 needs_cuda = pytest.mark.skipif(not bridge.cuda_available(), reason="no CUDA device")
 DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
@@ -240,7 +240,7 @@ def test_early_stop_in_rounds_keeps_what_one_pass_keeps_and_reads_less(rng, firs
     """The renders' density pass: the first samples of every ray, then the next ones (the window
     doubling) of the rays still going. It keeps exactly what one pass over all samples keeps,
     and reads each sample at most once and only in the windows a ray reached before stopping."""
-    from picawarp.render import early_stop_in_rounds
+    from picawarp.nerf.render import early_stop_in_rounds
 
     counts = [5, 0, 30, 12, 1, 40, 9, 25, 16, 70]
     s = packed_samples(rng, counts)
@@ -377,7 +377,7 @@ def _ball_field(x, d=None):
 
 def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     """Training's fixed buffers change nothing for the rays they hold; the others are flagged."""
-    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+    from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
 
     grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
     grid.update(_ball_field, step=0, generator=rng)
@@ -401,7 +401,7 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
 
 def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
     """early_stop=False: no density pass at all, and the batch is exactly what marching gave."""
-    from picawarp.render import OccupancySampler, SampleBudget
+    from picawarp.nerf.render import OccupancySampler, SampleBudget
 
     grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
     grid.update(_ball_field, step=0, generator=rng)
@@ -430,7 +430,7 @@ def counts(rays, marched, kept, evaluated=None, hit=None, cut=0.0):
 def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rng):
     """A budget's prefix: the density pass sees far fewer samples, and what is kept differs
     only behind the point where T fell below the threshold (a remainder under it)."""
-    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+    from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
 
     grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
     grid.update(_ball_field, step=0, generator=rng)
@@ -460,7 +460,7 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     """A budget's grid_stop: a step never calls the field for early termination and keeps
     what marching with the grid's stop gives; the ball's opaque cells stop rays with a colour
     within the threshold of the field's own stop. A render (no budget) still stops by the field."""
-    from picawarp.render import OccupancySampler, SampleBudget, render_rays
+    from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
 
     grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=16), 0.02, "cpu")
     grid.update(_ball_field, step=0, generator=rng)
@@ -495,7 +495,7 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
 
 
 def test_a_planner_without_a_density_pass_never_runs_one():
-    from picawarp.render import BatchPlanner
+    from picawarp.nerf.planner import BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      probe_every=1, density_pass=False)
@@ -506,7 +506,7 @@ def test_a_planner_without_a_density_pass_never_runs_one():
 
 
 def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
-    from picawarp.render import BatchPlanner
+    from picawarp.nerf.planner import BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      early_stop_below=0.7, probe_every=3)
@@ -524,7 +524,7 @@ def test_the_planner_runs_early_stop_only_while_it_drops_enough_samples():
 
 
 def test_the_planner_lets_the_density_pass_see_twice_the_samples_a_hit_ray_keeps():
-    from picawarp.render import MIN_PREFIX, BatchPlanner
+    from picawarp.nerf.planner import MIN_PREFIX, BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      early_stop_below=0.7, prefix_factor=2.0)
@@ -548,7 +548,7 @@ def test_the_planner_lets_the_density_pass_see_twice_the_samples_a_hit_ray_keeps
 
 
 def test_the_prefix_doubles_while_too_many_rays_do_not_stop_within_it():
-    from picawarp.render import MAX_CUT_SHORT, BatchPlanner
+    from picawarp.nerf.planner import MAX_CUT_SHORT, BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=401, n_rays=200, multiple=1000, every=1,
                      early_stop_below=2.0, prefix_factor=2.0)
@@ -566,7 +566,7 @@ def test_the_prefix_doubles_while_too_many_rays_do_not_stop_within_it():
 def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
     """kept / marched 0.8 is too much for a pass over every marched sample (0.7), not for one
     over 30% of them: 0.8 + 0.25 x (0.3 - 1) = 0.625."""
-    from picawarp.render import BatchPlanner
+    from picawarp.nerf.planner import BatchPlanner
 
     for evaluated, expected in ((40.0, False), (12.0, True)):
         p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
@@ -576,7 +576,7 @@ def test_a_cheaper_density_pass_pays_for_early_stop_sooner():
 
 
 def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
-    from picawarp.render import BatchPlanner
+    from picawarp.nerf.planner import BatchPlanner
 
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=16,
                      early_stop_below=2.0)  # early termination always on (see the next test)
@@ -600,7 +600,7 @@ def test_the_batch_planner_sizes_rays_and_buffers_from_what_it_saw():
 
 
 def test_planner_buckets_give_few_distinct_buffer_sizes():
-    from picawarp.render import BatchPlanner
+    from picawarp.nerf.planner import BatchPlanner
 
     p = BatchPlanner(target=65536, max_per_ray=801, n_rays=512, multiple=8192, buckets_per_octave=4)
     assert [p._round(n) for n in (1, 8192, 8193, 300_000, 410_112)] == [8192, 8192, 16384, 327_680, 458_752]

@@ -9,9 +9,10 @@ import math
 import pytest
 import torch
 
-from picawarp import pica
-from picawarp.cli import UserError
-from picawarp.field import FieldConfig, RadianceField
+from picawarp.checks import UserError
+from picawarp.nerf.field import FieldConfig, RadianceField
+from picawarp.stylize import pica
+from picawarp.train import config
 
 
 class Gaussians:
@@ -312,7 +313,7 @@ class Bumps:
 
 
 def occupancy_of(box, res, occupied_cells):
-    from picawarp.occupancy import OccupancyConfig, OccupancyGrid
+    from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 
     grid = OccupancyGrid(box, OccupancyConfig(resolution=res), 0.01, "cpu")
     grid.occupied = occupied_cells.reshape(-1).to(torch.uint8)
@@ -421,7 +422,7 @@ def test_bad_weight_and_mutated_config_raise_user_error():
 
 
 def test_threshold_argument_type():
-    assert pica.threshold_arg("mean") == "mean" and pica.threshold_arg("0.5") == 0.5
+    assert config.threshold_arg("mean") == "mean" and config.threshold_arg("0.5") == 0.5
     for bad in ("-1", "nan", "median"):
         with pytest.raises(argparse.ArgumentTypeError):
-            pica.threshold_arg(bad)
+            config.threshold_arg(bad)

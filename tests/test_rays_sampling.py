@@ -2,9 +2,9 @@ import math
 
 import pytest
 import torch
-
-from picawarp import ops
 from reference import box_interval, look_at, pinhole_dirs, random_rotation
+
+from picawarp.warp_ops import ops
 
 BOX = torch.tensor([[-1.0, -1.5, -0.5], [1.0, 1.5, 0.5]], dtype=torch.float64)
 

@@ -10,8 +10,11 @@ import numpy as np
 import pytest
 import torch
 
-from picawarp import metrics, report, scenes, train
-from picawarp.cli import UserError
+from picawarp.checks import UserError
+from picawarp.cli import train
+from picawarp.data import scenes
+from picawarp.geometry import metrics
+from picawarp.train import report
 
 TINY = ["--res", "16", "--width", "32", "--depth", "4", "--pos-freqs", "6", "--dir-freqs", "2",
         "--rays", "256", "--samples", "8", "--lr", "1e-2", "--warmup", "5", "--test-views", "1",

@@ -9,14 +9,17 @@ from pathlib import Path
 import pytest
 import torch
 
-from picawarp import config, data, train
-from picawarp.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.trainer import EMPTY_OPACITY, EmptyField, Trainer, psnr_from_mse
+from picawarp.cli import train
+from picawarp.data import nerf_synthetic
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
+from picawarp.train import config
+from picawarp.train.run import load_views
+from picawarp.train.trainer import EMPTY_OPACITY, EmptyField, Trainer, psnr_from_mse
 
 BLENDER = Path(__file__).parent / "data"
 
 
-def all_background_psnr(split: data.Split) -> float:
+def all_background_psnr(split: nerf_synthetic.Split) -> float:
     """PSNR of the empty field's renders: the background colour at every pixel."""
     bg = torch.tensor(split.background)
     return sum(psnr_from_mse(((im - bg) ** 2).mean().item()) for im in split.images) / len(split)
@@ -29,12 +32,12 @@ def test_default_run_on_blender_data_learns_the_object(scene, tmp_path):
     density of 0.5 everywhere: rays across the box 90% opaque) the field was empty by step 10."""
     root = BLENDER / scene
     meta = json.loads((root / "transforms_train.json").read_text())
-    assert data.BOX_KEY not in meta  # the user's kind of dataset
+    assert nerf_synthetic.BOX_KEY not in meta  # the user's kind of dataset
     out = tmp_path / "run"
     train.main(["--data", str(root), "--out", str(out), "--iters", "300", "--device", "cpu",
                 "--turntable-frames", "0"])
     m = json.loads((out / "metrics.json").read_text())
-    blank = all_background_psnr(data.load_split(root, "test"))
+    blank = all_background_psnr(nerf_synthetic.load_split(root, "test"))
     assert m["test_psnr"] > blank + 6.0, (blank, m["test_psnr"])
     assert "restarts" not in m["stages"]
     state = torch.load(out / "checkpoint.pt", weights_only=True)
@@ -55,7 +58,7 @@ def test_an_empty_grid_marches_everywhere():
 @pytest.fixture(scope="module")
 def suzanne_views():
     cfg = config.TrainConfig(device="cpu", iters=60)
-    views, split = train.load_views(BLENDER / "blender_suzanne_32", "train", cfg, "cpu")
+    views, split = load_views(BLENDER / "blender_suzanne_32", "train", cfg, "cpu")
     return cfg, views, tuple(map(tuple, split.box.tolist()))
 
 

@@ -8,8 +8,10 @@ import sys
 import pytest
 import torch
 
-from picawarp import scenes, train
-from picawarp.trainer import psnr_from_mse
+from picawarp.cli import train
+from picawarp.data import scenes
+from picawarp.train import run
+from picawarp.train.trainer import psnr_from_mse
 
 TINY = ["--width", "64", "--rays", "256", "--samples", "24", "--turntable-frames", "2",
         "--lr", "3e-3", "--warmup", "20"]
@@ -34,9 +36,9 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     # the same views, rendered by the untrained field, give the baseline
     state = torch.load(out / "checkpoint.pt", weights_only=True)
     assert state["step"] == 250
-    from picawarp.train import load_views
-    from picawarp.trainer import Trainer
-    from picawarp import config
+    from picawarp.train import config
+    from picawarp.train.run import load_views
+    from picawarp.train.trainer import Trainer
     cfg = config.TrainConfig.from_dict(state["config"])
     test_views, split = load_views(tiny_dataset, "test", cfg, "cpu")
     fresh = Trainer(cfg, test_views, tuple(map(tuple, split.box.tolist())), torch.device("cpu"))
@@ -77,7 +79,7 @@ def test_bad_options_give_one_line_errors(bad, message, tmp_path):
 
 
 def test_warm_cache_names_an_unknown_device(capsys):
-    from picawarp import warm_cache
+    from picawarp.cli import warm_cache
     with pytest.raises(SystemExit) as exit_info:
         warm_cache.main(["cuda:7"])
     assert exit_info.value.code == 2
@@ -127,8 +129,8 @@ def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
 def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path, method):
     """Stage 2 by deformation (learnt, or guided by Liu & Jacobson on the extracted surface)
     freezes the stage-1 field and adds x -> x + D(x)."""
-    from picawarp.stylize import DeformedField
-    from picawarp.trainer import load_field
+    from picawarp.stylize.deformed import DeformedField
+    from picawarp.train.checkpoint import load_field
 
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", "--stage2-iters", "20",
@@ -156,8 +158,8 @@ def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path):
 
 
 def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
-    from picawarp.config import TrainConfig
-    from picawarp.trainer import min_transmittance
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.trainer import min_transmittance
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert min_transmittance(TrainConfig(), cpu) == 1e-4
@@ -168,8 +170,8 @@ def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
 
 
 def test_the_density_pass_prefix_defaults_by_device():
-    from picawarp.config import TrainConfig
-    from picawarp.trainer import early_stop_prefix, make_planner
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.trainer import early_stop_prefix, make_planner
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert early_stop_prefix(TrainConfig(), cpu) == 0.0 and early_stop_prefix(TrainConfig(), cuda) == 2.0
@@ -180,8 +182,8 @@ def test_the_density_pass_prefix_defaults_by_device():
 
 
 def test_early_termination_comes_from_the_grid_on_the_cpu_and_the_field_on_cuda():
-    from picawarp.config import TrainConfig
-    from picawarp.trainer import early_stop_from, make_planner
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.trainer import early_stop_from, make_planner
 
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert early_stop_from(TrainConfig(), cpu) == "grid" and early_stop_from(TrainConfig(), cuda) == "field"
@@ -201,14 +203,14 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
     each ray's first samples reads nothing back either; nor does marching with the grid's stop."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    from picawarp import config
-    from picawarp.trainer import Trainer
+    from picawarp.train import config
+    from picawarp.train.trainer import Trainer
 
     cpu = torch.device("cpu")
     cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096,
                              early_stop_prefix=prefix, early_stop_from=stop_from)
-    views, split = train.load_views(tiny_dataset, "train", cfg, cpu)
-    trainer = Trainer(cfg, views, train.scene_box(cfg, split), cpu)
+    views, split = run.load_views(tiny_dataset, "train", cfg, cpu)
+    trainer = Trainer(cfg, views, run.scene_box(cfg, split), cpu)
     assert trainer.optimizer.defaults["fused"]  # torch's single-tensor Adam reads its steps back
     if prefix:
         trainer.planner.early_stop_below = 2.0  # early termination in every step
@@ -237,8 +239,8 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
 
 
 def test_grid_update_interval_and_warmup_are_instant_ngps_unless_given():
-    from picawarp.config import TrainConfig
-    from picawarp.trainer import make_grid
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.trainer import make_grid
 
     box = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
     cpu = torch.device("cpu")

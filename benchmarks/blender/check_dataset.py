@@ -26,8 +26,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from picawarp.data import SPLITS, load_split
-from picawarp.scenes import render_mesh
+from picawarp.data.nerf_synthetic import SPLITS, load_split
+from picawarp.data.scenes import render_mesh
 
 
 def centre_ray_miss(c2w: np.ndarray, intrinsics: np.ndarray, H: int, W: int) -> np.ndarray:

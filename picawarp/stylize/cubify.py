@@ -34,8 +34,8 @@ import scipy.sparse.csgraph
 import scipy.sparse.linalg
 import warp as wp
 
-from . import bridge
-from .kernels import cubify as kernels
+from picawarp.kernels import cubify as kernels
+from picawarp.warp_ops import bridge
 
 DEFAULT_LAMBDA = 0.2
 DEFAULT_TOL = 1e-3

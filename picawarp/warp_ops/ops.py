@@ -14,12 +14,12 @@ from dataclasses import dataclass
 import torch
 import warp as wp
 
-from . import bridge
-from .kernels import composite as composite_kernels
-from .kernels import encoding as encoding_kernels
-from .kernels import occupancy as occupancy_kernels
-from .kernels import rays as ray_kernels
-from .kernels import sampling as sampling_kernels
+from picawarp.kernels import composite as composite_kernels
+from picawarp.kernels import encoding as encoding_kernels
+from picawarp.kernels import occupancy as occupancy_kernels
+from picawarp.kernels import rays as ray_kernels
+from picawarp.kernels import sampling as sampling_kernels
+from picawarp.warp_ops import bridge
 
 view = bridge.launch_arg  # kernel arguments only
 

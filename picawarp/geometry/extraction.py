@@ -42,8 +42,11 @@ import numpy as np
 import torch
 import trimesh
 
-from . import bridge, metrics, scenes
-from .cli import UserError, atomic_path
+from picawarp.checks import UserError
+from picawarp.data import scenes
+from picawarp.files import atomic_path
+from picawarp.geometry import metrics
+from picawarp.warp_ops import bridge
 
 DEFAULT_CHUNK = 1 << 16  # lattice nodes per MLP evaluation
 LN2 = math.log(2.0)

@@ -58,10 +58,10 @@ import torch
 import warp as wp
 from torch.autograd.function import once_differentiable
 
-from . import bridge
-from .cli import UserError
-from .kernels import cubeness as cubeness_kernels
-from .kernels import grid as grid_kernels
+from picawarp.checks import UserError
+from picawarp.kernels import cubeness as cubeness_kernels
+from picawarp.kernels import grid as grid_kernels
+from picawarp.warp_ops import bridge
 
 view = bridge.launch_arg  # kernel arguments only
 
@@ -142,21 +142,6 @@ def _check_positive(name, value):
     _check_finite(name, value)
     if value <= 0:
         raise UserError(f"{name} must be positive, not {value!r}")
-
-
-def threshold_arg(text: str) -> float | str:
-    """argparse type of ``--grad-threshold``: a number >= 0 or ``mean``."""
-    import argparse
-
-    if text == "mean":
-        return text
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number or 'mean'") from None
-    if not math.isfinite(value) or value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be a number >= 0 or 'mean'")
-    return value
 
 
 def step_seed(seed: int, step: int) -> int:
@@ -420,7 +405,7 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
 
 
 __all__ = [
-    "CubenessConfig", "MODES", "FD_STEP_CELLS", "threshold_arg", "step_seed",
+    "CubenessConfig", "MODES", "FD_STEP_CELLS", "step_seed",
     "cell_samples", "samples_of_cells", "cells_near_occupied", "occupancy_margin", "stencil_points",
     "fd_gradient", "cubeness_terms", "density_gradients",
     "grid_threshold", "cubeness_loss", "cubeness_loss_backward",

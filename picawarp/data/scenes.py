@@ -30,10 +30,11 @@ import numpy as np
 import torch
 import warp as wp
 
-from . import bridge, ops
-from .cli import UserError, prepare_output_dir
-from .data import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
-from .kernels import raycast as raycast_kernels
+from picawarp.checks import UserError
+from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
+from picawarp.files import prepare_output_dir
+from picawarp.kernels import raycast as raycast_kernels
+from picawarp.warp_ops import bridge, ops
 
 CLAY = (0.72, 0.70, 0.66)  # albedo of a mesh without colours
 # (unit direction towards the light, intensity); plus AMBIENT. Key light from the front right

@@ -1,10 +1,5 @@
-"""Train a NeRF: Warp ray sampling and compositing around a torch MLP.
-
-With no arguments it trains on the built-in scene on the best device available and writes
-the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable GIF and
-metrics.json. ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
-mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resume`` goes on.
-"""
+"""A training run, start to end: the dataset, stage 1 (vanilla NeRF, started again should the
+field become empty), stage 2 (the stylization), the test renders, metrics.json and the report."""
 
 from __future__ import annotations
 
@@ -17,28 +12,14 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from . import bridge, cli, config, data, scenes, visualize
-from .trainer import (EmptyField, NonFiniteLoss, Trainer, Views, background_color,
-                      load_checkpoint, psnr_from_mse, resolve_device)
+from picawarp import checks, files
+from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.nerf.render import background_color
+from picawarp.train import config
+from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, resolve_device
+from picawarp.train.report import write_report
+from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views, psnr_from_mse
 
-CHECKPOINT = "checkpoint.pt"
-STAGE1_CHECKPOINT = "stage1.pt"  # the field at the end of stage 1, kept by a two-stage run
-
-
-def build_parser() -> cli.ArgumentParser:
-    p = cli.ArgumentParser(prog="python -m picawarp.train", description=__doc__.split("\n\n")[0],
-                           formatter_class=cli.formatter,
-                           epilog="Outputs in OUT: checkpoint.pt, metrics.json, test/ (renders), "
-                                  "compare_*.png (ground truth | render | depth), turntable.gif.")
-    config.add_arguments(p)
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its checkpoint (its configuration is kept; "
-                        "--iters may raise the step count)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
-    return p
-
-
-# ---- data --------------------------------------------------------------------------------
 
 def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     """The NeRF-synthetic folder to train on; a mesh or the built-in scene is rendered first."""
@@ -53,82 +34,40 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     return root
 
 
-def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, data.Split]:
-    s = data.load_split(root, split, background=background_color(cfg.background).tolist(),
+def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, nerf_synthetic.Split]:
+    s = nerf_synthetic.load_split(root, split, background=background_color(cfg.background).tolist(),
                         downscale=cfg.downscale)
     return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W,
                  s.alpha.to(device)), s
 
 
-def scene_box(cfg: config.TrainConfig, split: data.Split):
+def scene_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
     """--box if given, else the dataset's own box (picawarp_box), else NeRF-synthetic's."""
     if cfg.box:
         lo, hi = cfg.box[:3], cfg.box[3:]
         if any(a >= b for a, b in zip(lo, hi)):
-            raise cli.UserError(f"--box {cfg.box}: each lo must be below its hi")
+            raise checks.UserError(f"--box {cfg.box}: each lo must be below its hi")
         return (tuple(lo), tuple(hi))
     lo, hi = split.box.tolist()
     return (tuple(lo), tuple(hi))
 
 
-# ---- the run -----------------------------------------------------------------------------
-
 def check_config(cfg: config.TrainConfig) -> None:
     if cfg.data and cfg.mesh:
-        raise cli.UserError("give --data or --mesh, not both")
+        raise checks.UserError("give --data or --mesh, not both")
     if cfg.data and not Path(cfg.data).is_dir():
-        raise cli.UserError(f"--data {cfg.data}: no such folder")
+        raise checks.UserError(f"--data {cfg.data}: no such folder")
     if cfg.mesh and not Path(cfg.mesh).is_file():
-        raise cli.UserError(f"--mesh {cfg.mesh}: no such file")
+        raise checks.UserError(f"--mesh {cfg.mesh}: no such file")
     if cfg.lr and cfg.lr_final > cfg.lr:
-        raise cli.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
+        raise checks.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
     if not cfg.adam_beta2 < 1:
-        raise cli.UserError(f"--adam-beta2 {cfg.adam_beta2}: must be below 1")
+        raise checks.UserError(f"--adam-beta2 {cfg.adam_beta2}: must be below 1")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
-        raise cli.UserError("--grid-cells occupied needs the occupancy grid of --sampler occupancy")
+        raise checks.UserError("--grid-cells occupied needs the occupancy grid of --sampler occupancy")
 
 
 UNCAPPED_ITERS = 10**9  # --iters of a run given --max-seconds alone
-
-# Options a stage-2 run started with --init takes from its stage-1 checkpoint.
-INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
-             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
-             "early_stop", "seed")
-
-
-def _given(argv: list[str], *flags: str) -> bool:
-    return any(a == f or a.startswith(f + "=") for a in argv for f in flags)
-
-
-def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
-    """The configuration, run folder, --resume state and --init state of this invocation."""
-    cfg = config.from_namespace(args)
-    run = Path(cfg.out)
-    if args.resume:
-        state = load_checkpoint(run / CHECKPOINT)
-        saved = config.TrainConfig.from_dict(state["config"])
-        if _given(argv, "--iters", "--stage1-iters"):
-            saved.iters = cfg.iters
-        if _given(argv, "--stage2-iters"):
-            saved.stage2_iters = cfg.stage2_iters
-        saved.out = cfg.out
-        return saved, run, state, None
-    init = None
-    if cfg.init:
-        init = load_checkpoint(Path(cfg.init))
-        stage1 = config.TrainConfig.from_dict(init["config"])
-        for name in INHERITED:
-            setattr(cfg, name, getattr(stage1, name))
-        if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
-            cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
-        cfg.iters = int(init["step"])
-        if cfg.stage2_iters == 0:
-            raise cli.UserError("--init starts stage 2: give --stage2-iters too")
-    if cfg.max_seconds > 0 and not init and not _given(argv, "--iters", "--stage1-iters"):
-        cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
-    check_config(cfg)
-    cli.prepare_output_dir(run, overwrite=args.overwrite)
-    return cfg, run, None, init
 
 
 def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None = None) -> dict:
@@ -177,15 +116,13 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
         "stages": trainer.stage_metrics,
         "config": cfg.to_dict(),
     })
-    with cli.atomic_path(run / "metrics.json") as tmp:
+    with files.atomic_path(run / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))
     before = run / STAGE1_CHECKPOINT
     if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
         before = Path(cfg.init)
     if trainer.stage == 2 and before.exists() and cfg.report:
-        from . import report  # geometry and pictures of the stylization: before | after
-
-        report.write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True)
+        write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True)
     return metrics
 
 
@@ -319,11 +256,11 @@ def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Pat
         out = trainer.render(views, i)
         psnrs.append(psnr_from_mse(torch.mean((out.color - views.images[i]) ** 2).item()))
         if run is not None:
-            visualize.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
+            images.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
         if run is not None and i < 3:
-            panel = visualize.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
-                                           visualize.colorize_depth(out.depth, out.opacity).cpu().numpy())
-            visualize.write_png(run / f"compare_{i}.png", panel)
+            panel = images.side_by_side(views.images[i].cpu().numpy(), out.color.cpu().numpy(),
+                                           images.colorize_depth(out.depth, out.opacity).cpu().numpy())
+            images.write_png(run / f"compare_{i}.png", panel)
     return psnrs
 
 
@@ -331,24 +268,8 @@ def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig)
     """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
     psnrs = test_psnrs(trainer, views, cfg, run)
     if cfg.turntable_frames:
-        cams = visualize.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
+        cams = images.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
         frames = [trainer.render(views, 0, c2w=c).color.cpu().numpy()
                   for c in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None)]
-        visualize.write_gif(run / "turntable.gif", frames)
+        images.write_gif(run / "turntable.gif", frames)
     return {"test_psnr": sum(psnrs) / len(psnrs), "test_psnr_per_view": psnrs}
-
-
-@cli.main_wrapper
-def main(argv=None):
-    argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    bridge.init_warp()
-    cfg, run, state, init = open_run(args, argv)
-    metrics = train(cfg, run, state, init)
-    print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
-          f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
-    return 0
-
-
-if __name__ == "__main__":
-    main()

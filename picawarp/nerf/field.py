@@ -24,8 +24,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from . import ops
-from .kernels.encoding import encoded_size
+from picawarp.kernels.encoding import encoded_size
+from picawarp.warp_ops import ops
 
 # Opacity of a ray across the whole scene box (its diagonal) when training starts: the field
 # begins nearly transparent, whatever the box. A start much denser than the scene (a box of

@@ -47,8 +47,9 @@ import torch
 import trimesh
 from torch import nn
 
-from . import cubify, geometry, metrics
-from .stylize import DeformedField, GridDeformation, LatticeDensityField
+from picawarp.geometry import extraction, metrics
+from picawarp.stylize import cubify
+from picawarp.stylize.deformed import DeformedField, GridDeformation, LatticeDensityField
 
 
 @dataclass
@@ -188,7 +189,7 @@ def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trime
     """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
     lo, hi = (torch.as_tensor(c, dtype=torch.float64) for c in box)
     centres = torch.tensor(mesh.triangles_center, dtype=torch.float64)
-    ijk = geometry.nearest_node(centres, lo, hi, keep.shape[0]).numpy()
+    ijk = extraction.nearest_node(centres, lo, hi, keep.shape[0]).numpy()
     out = mesh.copy()
     out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
     out.remove_unreferenced_vertices()
@@ -211,11 +212,11 @@ def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = Guid
     field ``sigma_fn`` (``lattice``: its cfg.res^3 density lattice, if already evaluated)."""
     t0 = time.perf_counter()
     if lattice is None:
-        lattice = geometry.density_lattice(sigma_fn, box, cfg.res)
+        lattice = extraction.density_lattice(sigma_fn, box, cfg.res)
     filled = 0
     if cfg.fill_cavities:
         lattice, filled = fill_cavities(lattice, threshold)
-    rest = clean_mesh(trimesh.Trimesh(*geometry.marching_cubes(lattice, box, threshold),
+    rest = clean_mesh(trimesh.Trimesh(*extraction.marching_cubes(lattice, box, threshold),
                                       process=False))
     keep = None
     if cfg.floaters > 0:
@@ -261,13 +262,13 @@ def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold:
     with the extracted meshes' cubeness and shape metrics before and after (as
     ``stylize.run_stage2``). ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
     if threshold is None:
-        threshold = cfg.threshold or geometry.default_threshold(trained.box, trained.config.samples)
+        threshold = cfg.threshold or extraction.default_threshold(trained.box, trained.config.samples)
     # the stage-1 lattice is evaluated once: for the mesh before, and for the method itself
-    lattice = geometry.density_lattice(trained.field.sigma, trained.box, cfg.res)
-    before = trimesh.Trimesh(*geometry.marching_cubes(lattice, trained.box, threshold), process=False)
+    lattice = extraction.density_lattice(trained.field.sigma, trained.box, cfg.res)
+    before = trimesh.Trimesh(*extraction.marching_cubes(lattice, trained.box, threshold), process=False)
     result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress, lattice)
     deformed = guided_field(trained.field, result, trained.box)
-    after = geometry.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
+    after = extraction.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
     summary = {"threshold": threshold, **result.summary,
                "cubeness_before": metrics.mesh_cubeness(before),
                "cubeness_after": after.mesh_cubeness,

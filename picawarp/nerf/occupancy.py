@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from . import ops
+from picawarp.warp_ops import ops
 
 
 @dataclass

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 from dataclasses import dataclass, field
 
-from . import cli
-from .pica import threshold_arg
+from picawarp import checks
 
 
 def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None):
@@ -27,6 +27,21 @@ def _bool(text: str) -> bool:
     raise argparse.ArgumentTypeError(f"{text!r} is not yes or no")
 
 
+def threshold_arg(text: str) -> float | str:
+    """argparse type of ``--grad-threshold``: a number >= 0 or ``mean``."""
+    import argparse
+
+    if text == "mean":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number or 'mean'") from None
+    if not math.isfinite(value) or value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be a number >= 0 or 'mean'")
+    return value
+
+
 @dataclass
 class TrainConfig:
     # --- data --------------------------------------------------------------------------------
@@ -34,60 +49,60 @@ class TrainConfig:
                              "default: the built-in scene", type=str, metavar="DIR")
     mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
     res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
-                      type=cli.positive_int)
+                      type=checks.positive_int)
     downscale: int = option(1, "load --data images downscaled by this integer factor",
-                            type=cli.positive_int)
+                            type=checks.positive_int)
     background: str = option("white", "background the RGBA images are composited on and the "
                                       "renderer shows behind the scene", choices=["white", "black"])
     box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
                              "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
     # --- model -------------------------------------------------------------------------------
-    width: int = option(128, "hidden units per MLP layer", type=cli.positive_int)
+    width: int = option(128, "hidden units per MLP layer", type=checks.positive_int)
     depth: int = option(8, "layers of the position branch (skip of the encoded x after half)",
-                        type=cli.positive_int)
-    pos_freqs: int = option(10, "positional-encoding frequencies of x", type=cli.nonnegative_int)
+                        type=checks.positive_int)
+    pos_freqs: int = option(10, "positional-encoding frequencies of x", type=checks.nonnegative_int)
     dir_freqs: int = option(4, "positional-encoding frequencies of the view direction",
-                            type=cli.nonnegative_int)
+                            type=checks.nonnegative_int)
     density_activation: str = option("relu", "activation of sigma: relu (NeRF) or softplus "
                                              "(smooth, for the cubeness term)",
                                      choices=["relu", "softplus"])
     # --- optimization ------------------------------------------------------------------------
-    iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=cli.positive_int,
+    iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=checks.positive_int,
                         flag=("--iters", "--stage1-iters"))
     rays: int = option(512, "rays per batch, drawn from all training images (occupancy sampler: "
-                            "of the first batch; then --batch-samples sets it)", type=cli.positive_int)
+                            "of the first batch; then --batch-samples sets it)", type=checks.positive_int)
     samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",
-                          type=cli.positive_int)
+                          type=checks.positive_int)
     sampler: str = option("occupancy", "stratified: samples in bins on every ray; occupancy: fixed "
                                         "steps through the cells an occupancy grid marks occupied, "
                                         "with early ray termination", choices=["stratified", "occupancy"])
     occ_res: int = option(0, "occupancy grid cells per axis (0: 128 on CUDA, 48 on CPU)",
-                          type=cli.nonnegative_int)
+                          type=checks.nonnegative_int)
     occ_update_every: int = option(0, "occupancy grid: steps between its updates from the field's "
-                                      "density (0: 16, instant-ngp's)", type=cli.nonnegative_int)
+                                      "density (0: 16, instant-ngp's)", type=checks.nonnegative_int)
     occ_warmup: int = option(None, "occupancy grid: first steps in which its updates evaluate every "
                                    "cell, not a quarter of them plus the occupied ones (default: "
                                    "256, instant-ngp's; on the 2-core CPU 64 or 0 took 7%% more "
-                                   "steps to 30 dB, and steps 20%% slower)", type=cli.nonnegative_int)
+                                   "steps to 30 dB, and steps 20%% slower)", type=checks.nonnegative_int)
     march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
                                  "diagonal (step = diagonal / this; 0: the image size, "
                                  "within 128..1024, so that a step is about a pixel's footprint)",
-                              type=cli.nonnegative_int)
+                              type=checks.nonnegative_int)
     batch_samples: int = option(0, "occupancy sampler: samples per batch; the rays per batch adapt "
                                    "to keep it (0: 8192 on CPU, 262144 on CUDA)",
-                                type=cli.nonnegative_int)
+                                type=checks.nonnegative_int)
     early_stop: float = option(None, "occupancy sampler: a ray stops once its transmittance is "
                                      "below this (0: never; default: 1e-2 on CUDA, where it "
                                      "reached 30 dB in 10%% fewer steps than 1e-4 and no later, "
                                      "1e-4 on CPU, where the longer marched buffers cost more "
-                                     "than the steps saved)", type=cli.unit_float)
+                                     "than the steps saved)", type=checks.unit_float)
     early_stop_prefix: float = option(None, "occupancy sampler: early termination's no-grad "
                                             "density pass sees each ray's first F x (samples a "
                                             "ray that meets anything keeps) marched samples, at "
                                             "least 16; a ray that does not stop within them "
                                             "keeps all its samples (0: the pass sees every "
                                             "marched sample; default: 2 on CUDA, 0 on CPU)",
-                                      type=cli.nonnegative_float, metavar="F")
+                                      type=checks.nonnegative_float, metavar="F")
     early_stop_from: str = option(None, "occupancy sampler, training steps: where early "
                                          "termination's density comes from: a no-grad pass of "
                                          "the field over the marched samples (field), or the "
@@ -100,7 +115,7 @@ class TrainConfig:
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
                                      "comes first), and the learning-rate schedule follows the budget",
-                                type=cli.nonnegative_float)
+                                type=checks.nonnegative_float)
     precision: str = option("auto", "arithmetic of the MLP in stage 1: bf16 (autocast: bfloat16 "
                                     "matmuls, float32 weights and outputs), fp32, or auto (bf16 "
                                     "where the CPU has AMX/AVX512-BF16 or the GPU has bf16 tensor "
@@ -116,21 +131,21 @@ class TrainConfig:
                            type=_bool)
     lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
                             "sampler, 2e-3 with stratified samples)",
-                       type=cli.nonnegative_float)
+                       type=checks.nonnegative_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
-                             type=cli.positive_float)
+                             type=checks.positive_float)
     warmup: int = option(30, "steps of linear learning-rate warm-up (30 reached 29.7 dB 10-20%% "
-                             "sooner than 100 on the CPU's default run)", type=cli.nonnegative_int)
+                             "sooner than 100 on the CPU's default run)", type=checks.nonnegative_int)
     adam_beta2: float = option(0.99, "Adam's beta2 (instant-ngp's 0.99; 0.999, torch's default, "
                                      "ended the CPU's default run 0.75 dB lower)",
-                               type=cli.positive_float)
+                               type=checks.positive_float)
     seed: int = option(0, "random seed (weights, batches, samples)", type=int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
     # --- stage 2: cubic stylization (L_NeRF + lambda L_n) ---------------------------------
     stage2_iters: int = option(0, "steps of stage 2, after stage 1 (0: none; guided: the most "
                                   "Liu & Jacobson iterations, it stops when converged)",
-                               type=cli.nonnegative_int)
+                               type=checks.nonnegative_int)
     stage2_method: str = option("guided", "guided: freeze the stage-1 field, cubify its extracted "
                                           "surface (Liu & Jacobson) and move the field with it by a "
                                           "lattice deformation x -> x + D(x); deform: learn D from "
@@ -139,19 +154,19 @@ class TrainConfig:
                                           "the field itself (docs/stylization.md)",
                                 choices=["guided", "deform", "original"])
     guided_lambda: float = option(0.2, "guided: Liu & Jacobson's lambda (on the unit box)",
-                                  type=cli.nonnegative_float)
+                                  type=checks.nonnegative_float)
     stylize_lambda: float = option(1.0, "deform: weight of the cubeness term against ARAP",
-                                   type=cli.nonnegative_float)
+                                   type=checks.nonnegative_float)
     stylize_res: int = option(128, "guided, deform: lattice of the stage-1 surface extraction "
                                    "(guided: and of D)",
-                              type=cli.positive_int)
+                              type=checks.positive_int)
     init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "
                              "options are used; stage 1 is skipped)", type=str, metavar="CKPT")
     pica_weight: float = option(1e-3, "original: lambda, the weight of the cubeness term L_n",
-                                type=cli.nonnegative_float)
-    grid: int = option(64, "G: cells per axis of the cubeness grid", type=cli.positive_int)
+                                type=checks.nonnegative_float)
+    grid: int = option(64, "G: cells per axis of the cubeness grid", type=checks.positive_int)
     grid_width: float = option(0.0, "W: the cubeness grid covers [-W/2, W/2]^3 (0: the scene "
-                                    "box's largest extent)", type=cli.nonnegative_float)
+                                    "box's largest extent)", type=checks.nonnegative_float)
     grad_threshold: str = option("mean", "s: |grad sigma| at or below which a cell's normal is 0: "
                                          "a number >= 0, or mean (the grid's mean |grad sigma| at "
                                          "that step)", type=threshold_arg)
@@ -159,9 +174,9 @@ class TrainConfig:
                                   "order autograd) or autograd (double backward)",
                             choices=["fd", "autograd"])
     fd_step: float = option(0.0, "h of the central differences (0: half a cell, W / 2G)",
-                            type=cli.nonnegative_float)
+                            type=checks.nonnegative_float)
     grid_chunk: int = option(8192, "cells per forward/backward chunk of the grid pass (sets the "
-                                   "peak memory, whatever G is)", type=cli.positive_int)
+                                   "peak memory, whatever G is)", type=checks.positive_int)
     grid_cells: str = option("auto", "original: the cells L_n is evaluated in: all of the grid "
                                      "(as PicaNeRF), occupied: only those near the cells the "
                                      "occupancy grid marks occupied (--sampler occupancy; "
@@ -170,18 +185,18 @@ class TrainConfig:
                                      "volume: 3-3.6x less on CPU), or auto: occupied "
                                      "with the occupancy sampler, else all",
                              choices=["auto", "all", "occupied"])
-    pica_every: int = option(1, "apply L_n every k steps of stage 2", type=cli.positive_int)
+    pica_every: int = option(1, "apply L_n every k steps of stage 2", type=checks.positive_int)
     stage2_lr: float = option(5e-4, "learning rate at the start of stage 2 (decays to "
-                                    "--lr-final)", type=cli.positive_float)
+                                    "--lr-final)", type=checks.positive_float)
     # --- outputs -----------------------------------------------------------------------------
     out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str,
                       metavar="DIR")
     ckpt_every: int = option(500, "write a checkpoint every K steps (and at the end)",
-                             type=cli.positive_int)
+                             type=checks.positive_int)
     test_views: int = option(0, "render this many test views at the end (0: all)",
-                             type=cli.nonnegative_int)
+                             type=checks.nonnegative_int)
     turntable_frames: int = option(36, "frames of the turntable GIF (0: none)",
-                                   type=cli.nonnegative_int)
+                                   type=checks.nonnegative_int)
     report: bool = option(True, "after a two-stage run, write OUT/report/ (meshes, metrics and "
                                 "pictures before | after)", type=_bool)
 

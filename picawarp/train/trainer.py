@@ -5,22 +5,27 @@ training images, the Warp renderer, Adam with a decaying learning rate, atomic c
 from __future__ import annotations
 
 import math
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
-from . import bridge, cli, ops
-from .config import TrainConfig
-from .field import (FieldConfig, RadianceField, compute_precision, initial_density,
-                    resolve_precision)
-from .occupancy import OccupancyConfig, OccupancyGrid
-from .pica import CubenessConfig, cubeness_loss_backward
-from .graphs import GraphedField, compile_available
-from .guided import GuidedConfig, run_guided_stage2
-from .stylize import StylizeConfig, deformation_state, deformed_from_state, run_stage2
-from .render import BatchPlanner, OccupancySampler, StratifiedSampler, render_image, render_rays
+from picawarp import checks, files
+from picawarp.nerf.field import (FieldConfig, RadianceField, compute_precision, initial_density,
+                                 resolve_precision)
+from picawarp.nerf.graphs import GraphedField, compile_available
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
+from picawarp.nerf.planner import BatchPlanner
+from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
+                                  render_image, render_rays)
+from picawarp.stylize.deformed import deformation_state, deformed_from_state
+from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
+from picawarp.stylize.learned import StylizeConfig, run_stage2
+from picawarp.stylize.pica import CubenessConfig, cubeness_loss_backward
+from picawarp.train.checkpoint import TrainedField
+from picawarp.train.config import TrainConfig
+from picawarp.warp_ops import ops
+
 
 class NonFiniteLoss(RuntimeError):
     pass
@@ -57,18 +62,6 @@ class Views:
 
     def __len__(self):
         return self.images.shape[0]
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device(bridge.best_device())
-    if name == "cuda" and not bridge.cuda_available():
-        raise cli.UserError("--device cuda: no CUDA device is visible to both torch and Warp")
-    return torch.device(name)
-
-
-def background_color(name: str) -> torch.Tensor:
-    return torch.ones(3) if name == "white" else torch.zeros(3)
 
 
 def make_field(cfg: TrainConfig, box) -> RadianceField:
@@ -218,7 +211,7 @@ class Trainer:
         # what a training step evaluates: the field, or its passes replayed as CUDA graphs
         graphs = cfg.cuda_graphs and device.type == "cuda"
         if graphs and cfg.compile and not compile_available():
-            raise cli.UserError("--compile needs Triton (torch.compile's GPU code generator), "
+            raise checks.UserError("--compile needs Triton (torch.compile's GPU code generator), "
                                 "which is not installed here")
         self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field
         self.grid = self.planner = None
@@ -386,7 +379,7 @@ class Trainer:
                 "occupancy": self.grid.state_dict() if self.grid is not None else None}
 
     def save(self, path: Path) -> None:
-        with cli.atomic_path(path) as tmp:
+        with files.atomic_path(path) as tmp:
             torch.save(self.state(), tmp)
 
     def load(self, state: dict) -> None:
@@ -447,45 +440,3 @@ class Trainer:
         return summary
 
 
-def load_checkpoint(path: Path) -> dict:
-    """A checkpoint's contents, read as data only (``weights_only``): tensors, numbers, strings,
-    lists and dicts. A file that holds anything else is refused, since unpickling it could run
-    code; checkpoints are files people share."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except FileNotFoundError:
-        raise cli.UserError(f"checkpoint {path} does not exist") from None
-    except pickle.UnpicklingError:
-        raise cli.UserError(f"checkpoint {path} holds objects other than tensors and plain data: "
-                            "refused, since loading it could run code") from None
-    except Exception as e:  # a truncated or foreign file
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        raise cli.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {first}") from None
-
-
-@dataclass
-class TrainedField:
-    """A trained field with what is needed to use it: its scene box and its run's configuration."""
-
-    field: RadianceField  # or a DeformedField (same calls: .sigma(x), field(x, d))
-    box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
-    config: TrainConfig
-    step: int
-
-
-def load_field(path, device="cpu") -> TrainedField:
-    """The field of a checkpoint (``RUN/checkpoint.pt`` or any ``*.pt`` the trainer wrote), in eval mode."""
-    return field_from_state(load_checkpoint(Path(path)), device, source=path)
-
-
-def field_from_state(state: dict, device="cpu", source="the checkpoint") -> TrainedField:
-    """:func:`load_field` of a checkpoint already read (``source`` names it in errors)."""
-    if "field" not in state or "field_config" not in state:
-        raise cli.UserError(f"{source} is not a picawarp checkpoint (no field in it)")
-    field = RadianceField(FieldConfig(**state["field_config"]))
-    field.load_state_dict(state["field"])
-    box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
-    if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
-        field = deformed_from_state(state, field)
-    field.to(device).eval()
-    return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))

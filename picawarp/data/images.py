@@ -8,7 +8,7 @@ import imageio.v3 as iio
 import numpy as np
 import torch
 
-from . import cli
+from picawarp import files
 
 
 def to_uint8(image) -> np.ndarray:
@@ -50,12 +50,12 @@ def side_by_side(*images) -> np.ndarray:
 
 
 def write_png(path, image) -> None:
-    with cli.atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         iio.imwrite(tmp, image if image.dtype == np.uint8 else to_uint8(image), extension=".png")
 
 
 def write_gif(path, frames, fps: int = 12) -> None:
-    with cli.atomic_path(path) as tmp:
+    with files.atomic_path(path) as tmp:
         iio.imwrite(tmp, [to_uint8(f) if f.dtype != np.uint8 else f for f in frames],
                     extension=".gif", duration=1000 / fps, loop=0)
 
@@ -63,7 +63,7 @@ def write_gif(path, frames, fps: int = 12) -> None:
 def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:
     """Camera-to-world matrices on a circle about +Z (Blender's up) at the cameras' mean radius
     and elevation (clamped to 10-60 degrees above the horizon), looking at the origin."""
-    from .scenes import look_at
+    from picawarp.data.scenes import look_at
 
     eyes = c2w[:, :3, 3].double()
     radius = eyes.norm(dim=-1).mean().item()

@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .cli import UserError, atomic_path
+from picawarp.checks import UserError
+from picawarp.files import atomic_path
 
 SPLITS = ("train", "val", "test")
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG", ".webp")
@@ -124,7 +125,7 @@ def load_split(root, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1)
         c2w=torch.from_numpy(c2w), intrinsics=torch.from_numpy(intrinsics),
         H=images.shape[1], W=images.shape[2], file_names=names, split=split,
         transforms_path=path, background=bg, box=_box(meta, path),
-        normalization=_normalization(meta, path),
+        normalization=read_normalization(meta, path),
     )
 
 
@@ -294,7 +295,7 @@ def _box(meta: dict, path: Path) -> torch.Tensor:
     return torch.tensor(box, dtype=torch.float32)
 
 
-def _normalization(meta: dict, path: Path) -> dict | None:
+def read_normalization(meta: dict, path: Path) -> dict | None:
     norm = meta.get(NORMALIZATION_KEY)
     if norm is None:
         return None

@@ -1,0 +1,40 @@
+"""Bad input from the user, and the checks of values a user gives (command-line numbers).
+
+Bad input raises :class:`UserError`; the commands (``picawarp.cli``) report it as one line,
+``error: <message>``, with exit code 2 and no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+
+class UserError(Exception):
+    """Bad input from the user: reported in one line, exit code 2."""
+
+
+# ---- argparse types: each rejects a bad value with a message that names it -----------------
+
+def _number(kind, name, ok, what):
+    def parse(text):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a {name}") from None
+        if isinstance(value, float) and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if not ok(value):
+            raise argparse.ArgumentTypeError(f"{text!r} must be {what}")
+        return value
+
+    parse.__name__ = name
+    return parse
+
+
+positive_int = _number(int, "integer", lambda v: v > 0, "a positive integer")
+nonnegative_int = _number(int, "integer", lambda v: v >= 0, "zero or a positive integer")
+positive_float = _number(float, "number", lambda v: v > 0, "positive")
+nonnegative_float = _number(float, "number", lambda v: v >= 0, "zero or positive")
+finite_float = _number(float, "number", lambda v: True, "finite")
+unit_float = _number(float, "number", lambda v: 0 <= v <= 1, "between 0 and 1")

@@ -1,0 +1,95 @@
+"""Train a NeRF: Warp ray sampling and compositing around a torch MLP.
+
+With no arguments it trains on the built-in scene on the best device available and writes
+the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable GIF and
+metrics.json. ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
+mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resume`` goes on.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from picawarp import checks, files
+from picawarp.cli import common
+from picawarp.train import config
+from picawarp.train.checkpoint import CHECKPOINT, load_checkpoint
+from picawarp.train.run import UNCAPPED_ITERS, check_config, train
+from picawarp.warp_ops import bridge
+
+
+def build_parser() -> common.ArgumentParser:
+    p = common.ArgumentParser(prog="python -m picawarp.train", description=__doc__.split("\n\n")[0],
+                           formatter_class=common.formatter,
+                           epilog="Outputs in OUT: checkpoint.pt, metrics.json, test/ (renders), "
+                                  "compare_*.png (ground truth | render | depth), turntable.gif.")
+    config.add_arguments(p)
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint (its configuration is kept; "
+                        "--iters may raise the step count)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    return p
+
+
+# ---- data --------------------------------------------------------------------------------
+
+
+# ---- the run -----------------------------------------------------------------------------
+
+
+# Options a stage-2 run started with --init takes from its stage-1 checkpoint.
+INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
+             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
+             "early_stop", "seed")
+
+
+def _given(argv: list[str], *flags: str) -> bool:
+    return any(a == f or a.startswith(f + "=") for a in argv for f in flags)
+
+
+def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
+    """The configuration, run folder, --resume state and --init state of this invocation."""
+    cfg = config.from_namespace(args)
+    run = Path(cfg.out)
+    if args.resume:
+        state = load_checkpoint(run / CHECKPOINT)
+        saved = config.TrainConfig.from_dict(state["config"])
+        if _given(argv, "--iters", "--stage1-iters"):
+            saved.iters = cfg.iters
+        if _given(argv, "--stage2-iters"):
+            saved.stage2_iters = cfg.stage2_iters
+        saved.out = cfg.out
+        return saved, run, state, None
+    init = None
+    if cfg.init:
+        init = load_checkpoint(Path(cfg.init))
+        stage1 = config.TrainConfig.from_dict(init["config"])
+        for name in INHERITED:
+            setattr(cfg, name, getattr(stage1, name))
+        if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
+            cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
+        cfg.iters = int(init["step"])
+        if cfg.stage2_iters == 0:
+            raise checks.UserError("--init starts stage 2: give --stage2-iters too")
+    if cfg.max_seconds > 0 and not init and not _given(argv, "--iters", "--stage1-iters"):
+        cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
+    check_config(cfg)
+    files.prepare_output_dir(run, overwrite=args.overwrite)
+    return cfg, run, None, init
+
+
+@common.main_wrapper
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = build_parser().parse_args(argv)
+    bridge.init_warp()
+    cfg, run, state, init = open_run(args, argv)
+    metrics = train(cfg, run, state, init)
+    print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
+          f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
+    return 0
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,39 @@
+"""Writing outputs safely: atomically (a temporary file, then ``os.replace``), so that an
+interrupted run never leaves a half-written checkpoint or image, and never into a user's
+existing run unless asked."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from contextlib import contextmanager
+from pathlib import Path
+
+from picawarp.checks import UserError
+
+
+@contextmanager
+def atomic_path(path):
+    """Yield a temporary path beside ``path``; on success it replaces ``path`` in one step."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix + ".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def prepare_output_dir(path, overwrite: bool, what: str = "run") -> Path:
+    """Create ``path``; an existing non-empty folder is refused unless ``overwrite``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise UserError(f"output {path} exists and is not a folder")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise UserError(f"output folder {path} already holds a {what}; choose another --out, "
+                        f"or pass --overwrite (or --resume to continue it)")
+    path.mkdir(parents=True, exist_ok=True)
+    return path

@@ -1,0 +1,1 @@
+"""Training: configuration, the trainer, run folders and checkpoints, the stylization report."""

@@ -1,0 +1,5 @@
+"""python -m picawarp.train: see picawarp.cli.train."""
+
+from picawarp.cli.train import main
+
+main()

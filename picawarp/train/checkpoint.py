@@ -1,0 +1,92 @@
+"""Run folders and checkpoints: what a command needs to render, extract, stylize or resume a
+run. Checkpoints are read as data only (tensors, numbers, strings, lists, dicts)."""
+
+from __future__ import annotations
+
+import json
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from picawarp import checks
+from picawarp.data import nerf_synthetic
+from picawarp.nerf.field import FieldConfig, RadianceField
+from picawarp.stylize.deformed import deformed_from_state
+from picawarp.train.config import TrainConfig
+from picawarp.warp_ops import bridge
+
+CHECKPOINT = "checkpoint.pt"  # a run's latest state: RUN/checkpoint.pt
+STAGE1_CHECKPOINT = "stage1.pt"  # the field at the end of stage 1, kept by a two-stage run
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device(bridge.best_device())
+    if name == "cuda" and not bridge.cuda_available():
+        raise checks.UserError("--device cuda: no CUDA device is visible to both torch and Warp")
+    return torch.device(name)
+
+
+def load_checkpoint(path: Path) -> dict:
+    """A checkpoint's contents, read as data only (``weights_only``): tensors, numbers, strings,
+    lists and dicts. A file that holds anything else is refused, since unpickling it could run
+    code; checkpoints are files people share."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise checks.UserError(f"checkpoint {path} does not exist") from None
+    except pickle.UnpicklingError:
+        raise checks.UserError(f"checkpoint {path} holds objects other than tensors and plain data: "
+                            "refused, since loading it could run code") from None
+    except Exception as e:  # a truncated or foreign file
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise checks.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {first}") from None
+
+
+@dataclass
+class TrainedField:
+    """A trained field with what is needed to use it: its scene box and its run's configuration."""
+
+    field: RadianceField  # or a DeformedField (same calls: .sigma(x), field(x, d))
+    box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
+    config: TrainConfig
+    step: int
+
+
+def load_field(path, device="cpu") -> TrainedField:
+    """The field of a checkpoint (``RUN/checkpoint.pt`` or any ``*.pt`` the trainer wrote), in eval mode."""
+    return field_from_state(load_checkpoint(Path(path)), device, source=path)
+
+
+def field_from_state(state: dict, device="cpu", source="the checkpoint") -> TrainedField:
+    """:func:`load_field` of a checkpoint already read (``source`` names it in errors)."""
+    if "field" not in state or "field_config" not in state:
+        raise checks.UserError(f"{source} is not a picawarp checkpoint (no field in it)")
+    field = RadianceField(FieldConfig(**state["field_config"]))
+    field.load_state_dict(state["field"])
+    box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
+    if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
+        field = deformed_from_state(state, field)
+    field.to(device).eval()
+    return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))
+
+
+def run_dataset(run, config) -> Path | None:
+    """The dataset a run trained on: its --data folder, else RUN/dataset; None if absent."""
+    root = Path(config.data) if config.data else Path(run) / "dataset"
+    return root if (root / "transforms_train.json").is_file() else None
+
+
+def run_normalization(run, config) -> dict | None:
+    """The run's ``picawarp_normalization`` ({"scale", "offset"}), None for a dataset without one."""
+    root = run_dataset(run, config)
+    if root is None:
+        return None
+    path = root / "transforms_train.json"
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise checks.UserError(f"{path}: cannot read ({e})") from None
+    return nerf_synthetic.read_normalization(meta if isinstance(meta, dict) else {}, path)

@@ -1,0 +1,321 @@
+"""``python -m picawarp.report RUN``: what stylization did, checkpoint before vs checkpoint after.
+
+Writes RUN/report/ (or --out):
+
+* ``before.ply``, ``after.ply``: each field's surface (``picawarp.geometry``: the default
+  threshold ln 2 / delta, vertex colours), in the dataset's world coordinates;
+* ``metrics.json`` and ``metrics.md``: cubeness of each mesh and of each field (density
+  gradients on its level set), its shape metrics against the reference mesh and the after
+  mesh's against the before mesh (Chamfer/Hausdorff in units of the second one's bounding-box
+  diagonal, volume/area ratios, components, watertight: ``picawarp.metrics``), and appearance
+  on the test views (PSNR, SSIM, mean opacity);
+* ``views_{i}.png``: ground truth | before | after of test view i;
+* ``normals_{i}.png``: before | after normal maps of the rendered surface: x = o + (depth /
+  opacity) d, each pixel's expected termination point, n = normalize(dx/du x dx/dv) (central
+  differences over the image, turned to the camera);
+* ``grad_normals_{i}.png``: the same with n = -grad sigma / |grad sigma| at x, the normals the
+  cubeness loss and the field cubeness see (noisy on a vanilla NeRF);
+  both shown as (n + 1) / 2 in world axes, faded to white by the opacity;
+* ``turntable.gif``: both meshes ray-cast (``scenes.MeshRenderer``, clay) side by side, orbiting.
+
+The two checkpoints default to RUN/stage1.pt and RUN/checkpoint.pt, the stage-1 and the final
+field of a two-stage run; any two checkpoints of a run's scene can be compared. The reference
+defaults to the mesh the run's dataset was rendered from (its ``scene_mesh.ply``, the
+normalization undone, or the run's ``--mesh`` file).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import trimesh
+from tqdm import tqdm
+
+from picawarp import checks, files
+from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.geometry import extraction, metrics
+from picawarp.nerf.render import background_color, render_image
+from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, load_field, resolve_device,
+                                       run_dataset, run_normalization)
+from picawarp.warp_ops import ops
+
+REPORT = "report"
+WHICH = ("before", "after")
+PICTURE_HEIGHT = 192  # test views and normal maps are enlarged to at least this many rows
+TURNTABLE_WIDTH = 256  # pixels per mesh in a turntable frame
+
+
+# ---- inputs ------------------------------------------------------------------------------
+
+def reference_mesh(reference, root: Path | None, normalization: dict | None, config):
+    """(mesh in world coordinates or None, where it came from)."""
+    if reference is not None:
+        if isinstance(reference, (str, Path)):
+            return scenes.load_mesh(reference), str(reference)
+        return scenes.as_mesh(reference, "the reference"), "given mesh"
+    scene_file = root / scenes.SCENE_MESH_FILE if root is not None else None
+    if scene_file is not None and scene_file.is_file():
+        mesh = scenes.load_mesh(scene_file)
+        mesh = scenes.denormalize_mesh(mesh, normalization) if normalization else mesh
+        return mesh, f"{scene_file} (denormalized)" if normalization else str(scene_file)
+    if config.mesh and Path(config.mesh).is_file():
+        return scenes.load_mesh(config.mesh), str(config.mesh)
+    return None, None
+
+
+def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
+    if root is None:
+        raise checks.UserError(f"run {run} has no dataset ({run / 'dataset'} or its --data folder): "
+                            f"the report needs its test views")
+    return nerf_synthetic.load_split(root, "test", background=background_color(config.background).tolist(),
+                           downscale=config.downscale)
+
+
+# ---- appearance --------------------------------------------------------------------------
+
+def render_view(trained, split: nerf_synthetic.Split, i: int, device):
+    cfg = trained.config
+    return render_image(trained.field, split.c2w[i], split.intrinsics[i], split.H, split.W,
+                        trained.box, cfg.samples, background_color(cfg.background), device=device)
+
+
+def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):
+    """({psnr, ssim, opacity: means and per view}, the first ``keep`` renders)."""
+    psnrs, ssims, opacities, kept = [], [], [], []
+    for i in range(n_views):
+        out = render_view(trained, split, i, device)
+        color, gt = out.color.cpu(), split.images[i]
+        psnrs.append(metrics.psnr(color, gt))
+        ssims.append(metrics.ssim(color, gt) if min(split.H, split.W) >= 11 else None)
+        opacities.append(float(out.opacity.mean()))
+        if i < keep:
+            kept.append(out)
+    valid = [s for s in ssims if s is not None]
+    return {"psnr": float(np.mean(psnrs)), "ssim": float(np.mean(valid)) if valid else None,
+            "mean_opacity": float(np.mean(opacities)), "psnr_per_view": psnrs,
+            "ssim_per_view": ssims, "opacity_per_view": opacities, "views": n_views}, kept
+
+
+def surface_points(trained, split: nerf_synthetic.Split, i: int, rendered, device):
+    """(points (H W, 3), ray directions (H W, 3), opacity (H W,)): each pixel's expected
+    termination point x = o + (depth / opacity) d."""
+    H, W = split.H, split.W
+    v, u = torch.meshgrid(torch.arange(H, device=device), torch.arange(W, device=device), indexing="ij")
+    pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+    cam = torch.zeros(pixels.shape[0], dtype=torch.int32, device=device)
+    rays = ops.camera_rays(split.c2w[i:i + 1].to(device), split.intrinsics[i:i + 1].to(device), cam,
+                           pixels, trained.box)
+    opacity = rendered.opacity.reshape(-1).to(device)
+    t = rendered.depth.reshape(-1).to(device) / opacity.clamp(min=1e-6)
+    return rays.origins + t[:, None] * rays.dirs, rays.dirs, opacity
+
+
+def shade_normals(n: torch.Tensor, opacity: torch.Tensor, H: int, W: int) -> np.ndarray:
+    """(H, W, 3): (n + 1) / 2 in world axes, blended to white by the opacity."""
+    a = opacity.clamp(0, 1)[:, None]
+    return (0.5 * (n + 1.0) * a + (1.0 - a)).reshape(H, W, 3).detach().cpu().numpy()
+
+
+def gradient_normal_map(trained, split: nerf_synthetic.Split, i: int, rendered, device) -> np.ndarray:
+    """n = -grad sigma / |grad sigma| at the surface points: the normals the cubeness loss sees."""
+    x, _, opacity = surface_points(trained, split, i, rendered, device)
+    n = -torch.nn.functional.normalize(extraction.density_gradients(trained.field.sigma, x), dim=-1)
+    return shade_normals(n, opacity, split.H, split.W)
+
+
+def depth_normal_map(trained, split: nerf_synthetic.Split, i: int, rendered, device) -> np.ndarray:
+    """n = normalize(dx/du x dx/dv) of the surface points over the image (central differences),
+    turned towards the camera: the normals of the geometry a viewer sees."""
+    H, W = split.H, split.W
+    x, d, opacity = surface_points(trained, split, i, rendered, device)
+    x = x.reshape(H, W, 3)
+    dv, du = torch.gradient(x, dim=(0, 1)) if min(H, W) > 1 else (x * 0, x * 0)
+    n = torch.nn.functional.normalize(torch.linalg.cross(du, dv), dim=-1).reshape(-1, 3)
+    n = torch.where(((n * d).sum(-1) > 0)[:, None], -n, n)
+    return shade_normals(n, opacity, H, W)
+
+
+# ---- geometry ----------------------------------------------------------------------------
+
+def geometry_summary(result: extraction.Extraction) -> dict:
+    """Cubeness and shape facts of one extracted mesh (world units)."""
+    mesh = result.mesh
+    components, largest = metrics.connected_components(mesh)
+    return {"mesh_cubeness": result.mesh_cubeness, "field_cubeness": result.field_cubeness,
+            "threshold": result.threshold, "vertices": int(len(mesh.vertices)),
+            "faces": int(len(mesh.faces)), "components": components,
+            "largest_component_area_fraction": largest, "watertight": metrics.is_watertight(mesh),
+            "area": metrics.surface_area(mesh), "volume": metrics.signed_volume(mesh),
+            "extraction_seconds": result.seconds}
+
+
+def compare_shapes(mesh, reference, samples: int) -> dict:
+    """The distance and ratio metrics of ``metrics.shape_report`` (units: reference diagonal)."""
+    r = metrics.shape_report(mesh, reference, n=samples)
+    keys = ("chamfer", "hausdorff", "volume_ratio", "area_ratio", "reference_cubeness")
+    return {k: r[k] for k in keys}
+
+
+# ---- pictures ----------------------------------------------------------------------------
+
+def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width: int = TURNTABLE_WIDTH) -> list:
+    """Frames of the scene-space meshes side by side, clay, on white, orbiting the scene."""
+    scale = width / split.W
+    H, W = max(1, round(split.H * scale)), width
+    K = split.intrinsics[0].double() * scale
+    renderers = [scenes.MeshRenderer(trimesh.Trimesh(m.vertices, m.faces, process=False), device)
+                 for m in meshes]
+    frames = []
+    for c2w in images.orbit_cameras(split.c2w, n_frames):
+        panels = []
+        for r in renderers:
+            rgba, _ = r.render(c2w, K, H, W, supersample=2)
+            rgba = rgba.cpu().numpy()
+            panels.append(rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:]))
+        frames.append(images.side_by_side(*panels))
+    return frames
+
+
+def enlarge(image: np.ndarray, min_height: int = PICTURE_HEIGHT) -> np.ndarray:
+    """Nearest-neighbour enlargement by the smallest integer k with k H >= min_height (k >= 1):
+    test views are often tiny, and each pixel stays a visible square."""
+    k = max(1, -(-min_height // image.shape[0]))
+    return np.repeat(np.repeat(image, k, axis=0), k, axis=1)
+
+
+def write_pictures(out: Path, trained: dict, split, renders: dict, device) -> list[Path]:
+    """views_{i}.png (ground truth | before | after); normals_{i}.png and grad_normals_{i}.png
+    (before | after)."""
+    written = []
+    for i in range(len(renders["after"])):
+        panels = [split.images[i].numpy(), *(renders[w][i].color.cpu().numpy() for w in WHICH)]
+        written.append(out / f"views_{i}.png")
+        images.write_png(written[-1], images.side_by_side(*map(enlarge, panels)))
+        for name, normal_map in (("normals", depth_normal_map), ("grad_normals", gradient_normal_map)):
+            normals = [normal_map(trained[w], split, i, renders[w][i], device) for w in WHICH]
+            written.append(out / f"{name}_{i}.png")
+            images.write_png(written[-1], images.side_by_side(*map(enlarge, normals)))
+    return written
+
+
+# ---- the table ---------------------------------------------------------------------------
+
+TABLE_ROWS = (  # (label, section, key, format)
+    ("mesh cubeness", "geometry", "mesh_cubeness", ".4f"),
+    ("field cubeness", "geometry", "field_cubeness", ".4f"),
+    ("threshold (sigma)", "geometry", "threshold", ".4g"),
+    ("vertices", "geometry", "vertices", "d"),
+    ("faces", "geometry", "faces", "d"),
+    ("components", "geometry", "components", "d"),
+    ("largest component (area)", "geometry", "largest_component_area_fraction", ".4f"),
+    ("watertight", "geometry", "watertight", ""),
+    ("surface area", "geometry", "area", ".4g"),
+    ("volume", "geometry", "volume", ".4g"),
+    ("Chamfer to reference", "vs_reference", "chamfer", ".5f"),
+    ("Hausdorff to reference", "vs_reference", "hausdorff", ".5f"),
+    ("volume / reference", "vs_reference", "volume_ratio", ".4f"),
+    ("area / reference", "vs_reference", "area_ratio", ".4f"),
+    ("test PSNR (dB)", "appearance", "psnr", ".2f"),
+    ("test SSIM", "appearance", "ssim", ".4f"),
+    ("mean test opacity", "appearance", "mean_opacity", ".4f"),
+)
+
+
+def _cell(value, fmt: str) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool) or not fmt:
+        return str(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return format(value, fmt)
+
+
+def markdown(report: dict) -> str:
+    """The metrics as Markdown: one table before | after, then the after-vs-before distances."""
+    b, a = report["before"], report["after"]
+    lines = [f"# Stylization report: {report['run']}", "",
+             f"before: `{b['checkpoint']}` (step {b['step']}); after: `{a['checkpoint']}` "
+             f"(step {a['step']}); reference: {report['reference'] or 'none'}; "
+             f"lattice {report['res']}^3; distances in units of the reference's bounding-box diagonal.",
+             "", "| metric | before | after |", "|---|---|---|"]
+    for label, section, key, fmt in TABLE_ROWS:
+        if b.get(section) is None:
+            continue
+        lines.append(f"| {label} | {_cell(b[section].get(key), fmt)} | {_cell(a[section].get(key), fmt)} |")
+    d = report["after_vs_before"]
+    lines += ["", "## After against before (units: the before mesh's diagonal)", "",
+              "| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {_cell(d[k], '.5f')} |" for k in ("chamfer", "hausdorff", "volume_ratio", "area_ratio")]
+    return "\n".join(lines) + "\n"
+
+
+# ---- the report --------------------------------------------------------------------------
+
+def _bar(total: int, desc: str, progress: bool):
+    return tqdm(total=total, desc=desc, unit="chunk", dynamic_ncols=True, disable=None if progress else True)
+
+
+def _extract(trained, res, normalization, device, progress, desc):
+    with _bar(extraction.lattice_chunks(res), desc, progress) as bar:
+        return extraction.extract_trained(trained, res, colors=True, normalization=normalization,
+                                        device=device, progress=bar.update)
+
+
+def write_report(run, before=None, after=None, reference=None, *, res: int = 128, out=None,
+                 views: int = 0, pictures: int = 3, turntable_frames: int = 24,
+                 samples: int = metrics.DEFAULT_SAMPLES, device="auto", overwrite: bool = False,
+                 progress: bool = True) -> dict:
+    """Write the report of checkpoint ``before`` vs ``after`` of ``run`` (module docstring).
+
+    before/after default to RUN/stage1.pt and RUN/checkpoint.pt; reference: a mesh file or
+    trimesh in world coordinates, default the run's source mesh (None if it has none). Returns
+    the metrics (what metrics.json holds) with ``files``, the paths written.
+    """
+    t0 = time.perf_counter()
+    run = Path(run)
+    paths = {"before": Path(before) if before else run / STAGE1_CHECKPOINT, "after": Path(after) if after else run / CHECKPOINT}
+    for w, p in paths.items():
+        if not p.is_file():
+            raise checks.UserError(f"{w} checkpoint {p} does not exist")
+    out = Path(out) if out else run / REPORT
+    device = resolve_device(device)
+    trained = {w: load_field(p, device) for w, p in paths.items()}
+    config = trained["after"].config
+    root = run_dataset(run, config)
+    split = test_split(root, run, config)
+    normalization = run_normalization(run, config)
+    ref, ref_name = reference_mesh(reference, root, normalization, config)
+    files.prepare_output_dir(out, overwrite, what="report")
+
+    n_views = len(split) if views == 0 else min(views, len(split))
+    keep = min(pictures, n_views)
+    report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}
+    extractions, renders, written = {}, {}, []
+    for w in WHICH:
+        extractions[w] = _extract(trained[w], res, normalization, device, progress, f"{w}: density")
+        written.append(out / f"{w}.ply")
+        extraction.export_mesh(extractions[w].mesh, written[-1])
+        look, renders[w] = appearance(trained[w], split, n_views, device, keep)
+        report[w] = {"checkpoint": str(paths[w]), "step": trained[w].step,
+                     "geometry": geometry_summary(extractions[w]), "appearance": look,
+                     "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
+    report["after_vs_before"] = compare_shapes(extractions["after"].mesh, extractions["before"].mesh, samples)
+    written += write_pictures(out, trained, split, renders, device)
+    if turntable_frames:
+        written.append(out / "turntable.gif")
+        images.write_gif(written[-1], turntable([extractions[w].scene_mesh for w in WHICH], split,
+                                                 turntable_frames, device))
+    written += [out / "metrics.json", out / "metrics.md"]
+    report["files"] = [str(f) for f in written]
+    report["seconds"] = time.perf_counter() - t0
+    with files.atomic_path(out / "metrics.json") as tmp:
+        tmp.write_text(json.dumps(report, indent=2))
+    with files.atomic_path(out / "metrics.md") as tmp:
+        tmp.write_text(markdown(report))
+    return report
