@@ -87,7 +87,7 @@ def stage1_run(scene: str, runs: Path, args) -> Path:
     if (run / "checkpoint.pt").exists():
         return run
     cmd = [PYTHON, "-m", "picawarp.train", "--out", str(run), "--res", str(args.image_res),
-           "--iters", str(args.stage1_iters), "--rays", "512", "--samples", "32",
+           "--iters", str(args.stage1_iters),
            "--density-activation", "softplus", "--turntable-frames", "0", "--test-views", "5",
            "--overwrite"]
     if scene != "builtin":

@@ -1,3 +1,4 @@
+import json
 import os
 
 import pytest
@@ -9,6 +10,20 @@ bridge.init_warp()
 # One torch thread per test process: the suite runs as `pytest -n 2` on 2 cores, and two
 # processes of two spinning OpenMP threads each made small torch ops ~100x slower there.
 torch.set_num_threads(1)
+
+
+@pytest.fixture
+def settings(tmp_path):
+    """settings(**values) -> ["--config", FILE]: advanced training settings as the train
+    command takes them, in a JSON file of the test's own folder."""
+    count = iter(range(1000))
+
+    def write(**values):
+        path = tmp_path / f"settings_{next(count)}.json"
+        path.write_text(json.dumps(values))
+        return ["--config", str(path)]
+
+    return write
 
 
 @pytest.fixture

@@ -16,9 +16,9 @@ from picawarp.data import scenes
 from picawarp.geometry import metrics
 from picawarp.train import report
 
-TINY = ["--res", "16", "--width", "32", "--depth", "4", "--pos-freqs", "6", "--dir-freqs", "2",
-        "--rays", "256", "--samples", "8", "--lr", "1e-2", "--warmup", "5", "--test-views", "1",
+TINY = ["--res", "16", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "1",
         "--turntable-frames", "0"]
+TINY_SETTINGS = {"pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5}
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -34,9 +34,10 @@ def one_torch_thread():
 def tiny_run(tmp_path_factory, one_torch_thread):
     """A two-stage built-in-scene run: stage1.pt (40 steps) and checkpoint.pt (40 + 20 of L_n)."""
     run = tmp_path_factory.mktemp("report") / "run"
-    train.main(["--out", str(run), "--iters", "40", "--stage2-iters", "20", "--grid", "8",
-                "--stage2-method", "original",
-                "--pica-weight", "1e-2", "--report", "no", *TINY])
+    settings = run.parent / "settings.json"
+    settings.write_text(json.dumps({**TINY_SETTINGS, "grid": 8, "pica_weight": 1e-2}))
+    train.main(["--out", str(run), "--iters", "40", "--stage2-iters", "20",
+                "--stage2-method", "original", "--report", "no", *TINY, "--config", str(settings)])
     return run
 
 

@@ -13,8 +13,14 @@ from picawarp.data import scenes
 from picawarp.train import run
 from picawarp.train.trainer import psnr_from_mse
 
-TINY = ["--width", "64", "--rays", "256", "--samples", "24", "--turntable-frames", "2",
-        "--lr", "3e-3", "--warmup", "20"]
+TINY = ["--width", "64", "--turntable-frames", "2", "--lr", "3e-3"]
+TINY_SETTINGS = {"rays": 256, "samples": 24, "warmup": 20}
+
+
+@pytest.fixture
+def tiny(settings):
+    """The tiny run's options: TINY and its advanced settings in a --config file."""
+    return [*TINY, *settings(**TINY_SETTINGS)]
 
 
 @pytest.fixture(scope="module")
@@ -29,9 +35,9 @@ def run_cli(*args):
                           text=True, timeout=300)
 
 
-def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, tmp_path):
+def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, tmp_path, tiny):
     out = tmp_path / "run"
-    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", *TINY])
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", *tiny])
     m = json.loads((out / "metrics.json").read_text())
     # the same views, rendered by the untrained field, give the baseline
     state = torch.load(out / "checkpoint.pt", weights_only=True)
@@ -52,10 +58,10 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
         assert (out / name).is_file(), name
 
 
-def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path):
+def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, settings):
     out = tmp_path / "run"
     args = ["--data", str(tiny_dataset), "--out", str(out), "--test-views", "1", *TINY]
-    train.main([*args, "--iters", "20", "--ckpt-every", "10"])
+    train.main([*args, "--iters", "20", *settings(**TINY_SETTINGS, ckpt_every=10)])
     first = (out / "checkpoint.pt").read_bytes()
     r = run_cli(*args, "--iters", "20")
     assert r.returncode == 2 and "already holds a run" in r.stderr and "Traceback" not in r.stderr
@@ -64,15 +70,18 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path):
     assert torch.load(out / "checkpoint.pt", weights_only=True)["step"] == 30
 
 
-@pytest.mark.parametrize("bad, message", [
-    (["--iters", "0"], "--iters"),
-    (["--lr", "nan"], "--lr"),
-    (["--rays", "-5"], "--rays"),
-    (["--samples", "abc"], "--samples"),
-    (["--data", "/nonexistent/folder"], "no such folder"),
+@pytest.mark.parametrize("bad, values, message", [
+    (["--iters", "0"], None, "--iters"),
+    (["--lr", "nan"], None, "--lr"),
+    ([], {"rays": -5}, "rays: '-5' must be a positive integer"),
+    ([], {"samples": "abc"}, "samples: 'abc' is not a integer"),
+    ([], {"raise": 1}, "unknown setting 'raise'"),
+    ([], {"box": [1, 2]}, "box: expected a list of 6 values"),
+    ([], {"sampler": "cones"}, "sampler: 'cones' is not one of stratified, occupancy"),
+    (["--data", "/nonexistent/folder"], None, "no such folder"),
 ])
-def test_bad_options_give_one_line_errors(bad, message, tmp_path):
-    r = run_cli("--out", str(tmp_path / "run"), *bad)
+def test_bad_options_give_one_line_errors(bad, values, message, tmp_path, settings):
+    r = run_cli("--out", str(tmp_path / "run"), *bad, *(settings(**values) if values else []))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith(("error:", "python -m picawarp.train: error"))
@@ -94,12 +103,12 @@ def test_missing_transforms_is_a_one_line_error(tmp_path):
     assert len(r.stderr.strip().splitlines()) == 1
 
 
-def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
+def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path, settings):
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
-                "--stage2-method", "original",
-                "--grid", "12", "--pica-weight", "0.05", "--density-activation", "softplus",
-                "--test-views", "1", "--report", "no", *TINY])
+                "--stage2-method", "original", "--density-activation", "softplus",
+                "--test-views", "1", "--report", "no", *TINY,
+                *settings(**TINY_SETTINGS, grid=12, pica_weight=0.05)])
     m = json.loads((out / "metrics.json").read_text())
     s1, s2 = m["stages"]["stage1"], m["stages"]["stage2"]
     assert s1["iterations"] == 120 and s2["iterations"] == 160
@@ -109,33 +118,35 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path):
     # --init starts a new stage-2 run from the stage-1 checkpoint
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
-                "--stage2-method", "original", "--grid-cells", "all",
-                "--grid", "8", "--test-views", "1", "--turntable-frames", "0", "--report", "no"])
+                "--stage2-method", "original", "--test-views", "1", "--turntable-frames", "0",
+                "--report", "no", *settings(grid_cells="all", grid=8)])
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["iterations"] == 125 and m2["config"]["width"] == 64
 
 
-@pytest.mark.parametrize("bad", [["--grid", "0"], ["--grid-width", "-1"], ["--pica-weight", "-0.1"],
-                                 ["--grad-threshold", "-1"], ["--grid-chunk", "0"],
-                                 ["--grad-mode", "spline"], ["--grid-cells", "occupied", "--sampler", "stratified"],
-                                 ["--adam-beta2", "1"], ["--adam-beta2", "0"]])
-def test_bad_stage2_options_give_one_line_errors(bad, tmp_path):
-    r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *bad)
+@pytest.mark.parametrize("values, argv", [
+    ({"grid": 0}, []), ({"grid_width": -1}, []), ({"pica_weight": -0.1}, []),
+    ({"grad_threshold": -1}, []), ({"grid_chunk": 0}, []), ({"grad_mode": "spline"}, []),
+    ({"grid_cells": "occupied"}, ["--sampler", "stratified"]),
+    ({"adam_beta2": 1}, []), ({"adam_beta2": 0}, [])])
+def test_bad_stage2_settings_give_one_line_errors(values, argv, tmp_path, settings):
+    r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *argv, *settings(**values))
     assert r.returncode == 2 and "Traceback" not in r.stderr
-    assert bad[0] in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and next(iter(values)) in r.stderr
 
 
 @pytest.mark.parametrize("method", ["deform", "guided"])
-def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path, method):
+def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path, method,
+                                                                   tiny):
     """Stage 2 by deformation (learnt, or guided by Liu & Jacobson on the extracted surface)
     freezes the stage-1 field and adds x -> x + D(x)."""
     from picawarp.stylize.deformed import DeformedField
     from picawarp.train.checkpoint import load_field
 
     out = tmp_path / "run"
-    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", "--stage2-iters", "20",
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "400", "--stage2-iters", "20",
                 "--stage2-method", method, "--stylize-res", "32", "--test-views", "1",
-                "--report", "no", *TINY])
+                "--report", "no", *tiny])
     m = json.loads((out / "metrics.json").read_text())
     assert m["stages"]["stage2_method"] == method and "cubeness_after" in m["stages"][method]
     before = torch.load(out / "stage1.pt", weights_only=True)
@@ -147,51 +158,14 @@ def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset,
         assert torch.equal(base.state_dict()[k], v)
 
 
-def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path):
+def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path, tiny):
     """--max-seconds without --iters: the budget, not the default step count, ends the run."""
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--max-seconds", "4",
-                "--test-views", "1", *TINY])
+                "--test-views", "1", *tiny])
     m = json.loads((out / "metrics.json").read_text())
     assert 4.0 <= m["train_seconds"] < 8.0
     assert 10 < m["iterations"] < m["config"]["iters"]
-
-
-def test_early_termination_defaults_by_device_and_keeps_an_explicit_zero():
-    from picawarp.train.config import TrainConfig
-    from picawarp.train.trainer import min_transmittance
-
-    cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    assert min_transmittance(TrainConfig(), cpu) == 1e-4
-    assert min_transmittance(TrainConfig(), cuda) == 1e-2
-    assert min_transmittance(TrainConfig(early_stop=0.0), cuda) == 0.0  # 0: never, not the default
-    assert min_transmittance(TrainConfig(early_stop=3e-3), cpu) == 3e-3
-    assert train.build_parser().parse_args([]).early_stop is None  # the CLI leaves it to the device
-
-
-def test_the_density_pass_prefix_defaults_by_device():
-    from picawarp.train.config import TrainConfig
-    from picawarp.train.trainer import early_stop_prefix, make_planner
-
-    cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    assert early_stop_prefix(TrainConfig(), cpu) == 0.0 and early_stop_prefix(TrainConfig(), cuda) == 2.0
-    assert early_stop_prefix(TrainConfig(early_stop_prefix=0.0), cuda) == 0.0
-    assert make_planner(TrainConfig(early_stop_prefix=3.0), cpu, 64).prefix_factor == 3.0
-    assert train.build_parser().parse_args(["--early-stop-prefix", "1.5"]).early_stop_prefix == 1.5
-    assert train.build_parser().parse_args([]).early_stop_prefix is None
-
-
-def test_early_termination_comes_from_the_grid_on_the_cpu_and_the_field_on_cuda():
-    from picawarp.train.config import TrainConfig
-    from picawarp.train.trainer import early_stop_from, make_planner
-
-    cpu, cuda = torch.device("cpu"), torch.device("cuda")
-    assert early_stop_from(TrainConfig(), cpu) == "grid" and early_stop_from(TrainConfig(), cuda) == "field"
-    assert early_stop_from(TrainConfig(early_stop_from="field"), cpu) == "field"
-    assert not make_planner(TrainConfig(), cpu, 64).density_pass
-    assert make_planner(TrainConfig(early_stop_from="field"), cpu, 64).density_pass
-    assert train.build_parser().parse_args(["--early-stop-from", "grid"]).early_stop_from == "grid"
-    assert train.build_parser().parse_args([]).early_stop_from is None
 
 
 @pytest.mark.parametrize("prefix, stop_from", [(None, "field"), (2.0, "field"), (None, "grid")])
@@ -238,15 +212,3 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
     assert trainer.step == 40 and seen == []
 
 
-def test_grid_update_interval_and_warmup_are_instant_ngps_unless_given():
-    from picawarp.train.config import TrainConfig
-    from picawarp.train.trainer import make_grid
-
-    box = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
-    cpu = torch.device("cpu")
-    assert make_grid(TrainConfig(), box, cpu, 64).config.update_every == 16
-    assert make_grid(TrainConfig(occ_update_every=5), box, cpu, 64).config.update_every == 5
-    assert train.build_parser().parse_args(["--occ-update-every", "7"]).occ_update_every == 7
-    assert make_grid(TrainConfig(), box, cpu, 64).config.warmup_steps == 256
-    assert make_grid(TrainConfig(occ_warmup=0), box, cpu, 64).config.warmup_steps == 0
-    assert train.build_parser().parse_args(["--occ-warmup", "64"]).occ_warmup == 64

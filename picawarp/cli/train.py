@@ -8,6 +8,8 @@ mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resu
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -24,18 +26,42 @@ def build_parser() -> common.ArgumentParser:
                            formatter_class=common.formatter,
                            epilog="Outputs in OUT: checkpoint.pt, metrics.json, test/ (renders), "
                                   "compare_*.png (ground truth | render | depth), turntable.gif.")
-    config.add_arguments(p)
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its checkpoint (its configuration is kept; "
-                        "--iters may raise the step count)")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    groups = config.add_arguments(p)
+    out = groups["output"]
+    out.add_argument("--resume", action="store_true",
+                     help="continue the run in --out from its checkpoint (its configuration is "
+                          "kept; --iters may raise the step count)")
+    out.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
+    more = p.add_argument_group("advanced settings")
+    more.add_argument("--config", metavar="FILE",
+                      help="a JSON object of settings by name (any option above, and the advanced "
+                           "ones); options given on the command line win")
+    more.add_argument("--help-advanced", action=_AdvancedHelp,
+                      help="list the advanced settings with their defaults, and exit")
     return p
 
 
-# ---- data --------------------------------------------------------------------------------
+class _AdvancedHelp(argparse.Action):
+    def __init__(self, option_strings, dest, **kwargs):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(config.advanced_help())
+        parser.exit()
 
 
-# ---- the run -----------------------------------------------------------------------------
+def _option_flags(name: str) -> tuple:
+    flag = next(f for f in dataclasses.fields(config.TrainConfig) if f.name == name).metadata.get("flag")
+    flag = flag or "--" + name.replace("_", "-")
+    return (flag,) if isinstance(flag, str) else tuple(flag)
+
+
+def apply_config_file(cfg: config.TrainConfig, path, argv: list[str]) -> None:
+    """Settings of a --config file into ``cfg``, except options given on the command line."""
+    for name, value in config.from_file(path).items():
+        if name in config.COMMAND_LINE and _given(argv, *_option_flags(name)):
+            continue
+        setattr(cfg, name, value)
 
 
 # Options a stage-2 run started with --init takes from its stage-1 checkpoint.
@@ -51,6 +77,8 @@ def _given(argv: list[str], *flags: str) -> bool:
 def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
     """The configuration, run folder, --resume state and --init state of this invocation."""
     cfg = config.from_namespace(args)
+    if args.config and not args.resume:
+        apply_config_file(cfg, args.config, argv)
     run = Path(cfg.out)
     if args.resume:
         state = load_checkpoint(run / CHECKPOINT)

@@ -82,8 +82,7 @@ class TrainConfig:
                                       "density (0: 16, instant-ngp's)", type=checks.nonnegative_int)
     occ_warmup: int = option(None, "occupancy grid: first steps in which its updates evaluate every "
                                    "cell, not a quarter of them plus the occupied ones (default: "
-                                   "256, instant-ngp's; on the 2-core CPU 64 or 0 took 7%% more "
-                                   "steps to 30 dB, and steps 20%% slower)", type=checks.nonnegative_int)
+                                   "256, instant-ngp's)", type=checks.nonnegative_int)
     march_steps: int = option(0, "occupancy sampler: marching steps across the scene box's "
                                  "diagonal (step = diagonal / this; 0: the image size, "
                                  "within 128..1024, so that a step is about a pixel's footprint)",
@@ -92,10 +91,8 @@ class TrainConfig:
                                    "to keep it (0: 8192 on CPU, 262144 on CUDA)",
                                 type=checks.nonnegative_int)
     early_stop: float = option(None, "occupancy sampler: a ray stops once its transmittance is "
-                                     "below this (0: never; default: 1e-2 on CUDA, where it "
-                                     "reached 30 dB in 10%% fewer steps than 1e-4 and no later, "
-                                     "1e-4 on CPU, where the longer marched buffers cost more "
-                                     "than the steps saved)", type=checks.unit_float)
+                                     "below this (0: never; default: 1e-2 on CUDA, 1e-4 on CPU)",
+                               type=checks.unit_float)
     early_stop_prefix: float = option(None, "occupancy sampler: early termination's no-grad "
                                             "density pass sees each ray's first F x (samples a "
                                             "ray that meets anything keeps) marched samples, at "
@@ -109,8 +106,7 @@ class TrainConfig:
                                          "occupancy grid's own per-cell estimate as rays march "
                                          "(grid: no pass; each ray keeps a cell diagonal's "
                                          "samples past the grid's stop). Default: grid on the "
-                                         "CPU (30 dB 14-29%% sooner), field on CUDA (grid not "
-                                         "yet timed there). Renders always stop by the field",
+                                         "CPU, field on CUDA. Renders always stop by the field",
                                   choices=["field", "grid"])
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
@@ -124,21 +120,16 @@ class TrainConfig:
                                      "density passes as CUDA graphs (fixed batch shapes; removes "
                                      "the kernel-launch overhead that bounds a step)", type=_bool)
     compile: bool = option(False, "on CUDA with --cuda-graphs, capture torch.compile's build "
-                                  "of the MLP passes (needs Triton): a 1.3x faster training pass "
-                                  "(H100, 2^18 samples: 3.4 against 4.4 ms; H200: 3.08 against "
-                                  "3.29 ms, and no faster step) for a one-off 8-19 s of "
-                                  "compiling in the first step, so it can pay in runs of minutes",
+                                  "of the MLP passes (needs Triton; seconds of compiling in the "
+                                  "first step)",
                            type=_bool)
     lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
                             "sampler, 2e-3 with stratified samples)",
                        type=checks.nonnegative_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=checks.positive_float)
-    warmup: int = option(30, "steps of linear learning-rate warm-up (30 reached 29.7 dB 10-20%% "
-                             "sooner than 100 on the CPU's default run)", type=checks.nonnegative_int)
-    adam_beta2: float = option(0.99, "Adam's beta2 (instant-ngp's 0.99; 0.999, torch's default, "
-                                     "ended the CPU's default run 0.75 dB lower)",
-                               type=checks.positive_float)
+    warmup: int = option(30, "steps of linear learning-rate warm-up", type=checks.nonnegative_int)
+    adam_beta2: float = option(0.99, "Adam's beta2 (instant-ngp's 0.99)", type=checks.positive_float)
     seed: int = option(0, "random seed (weights, batches, samples)", type=int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
@@ -181,9 +172,8 @@ class TrainConfig:
                                      "(as PicaNeRF), occupied: only those near the cells the "
                                      "occupancy grid marks occupied (--sampler occupancy; "
                                      "nearly the same L_n, since empty space has almost no "
-                                     "density gradient, at a cost that follows the occupied "
-                                     "volume: 3-3.6x less on CPU), or auto: occupied "
-                                     "with the occupancy sampler, else all",
+                                     "density gradient), or auto: occupied with the occupancy "
+                                     "sampler, else all",
                              choices=["auto", "all", "occupied"])
     pica_every: int = option(1, "apply L_n every k steps of stage 2", type=checks.positive_int)
     stage2_lr: float = option(5e-4, "learning rate at the start of stage 2 (decays to "
@@ -209,10 +199,84 @@ class TrainConfig:
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
-def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> None:
-    """Add one ``--name`` option per config field, its default, type and help from metadata."""
-    for f in dataclasses.fields(cls):
-        _add_field(parser, f)
+# The options of `python -m picawarp.train --help`, by group. Every other field is an advanced
+# setting (an experiment's knob): it is given in a JSON file with --config, and listed with
+# its meaning and default by --help-advanced.
+GROUPS = {
+    "data": ["data", "mesh", "res", "downscale", "background", "box"],
+    "model": ["width", "depth", "density_activation"],
+    "training": ["iters", "max_seconds", "lr", "lr_final", "sampler", "precision", "seed", "device"],
+    "stylization (stage 2)": ["stage2_iters", "stage2_method", "guided_lambda", "stylize_res", "init"],
+    "output": ["out", "test_views", "turntable_frames", "report"],
+}
+COMMAND_LINE = {name for names in GROUPS.values() for name in names}
+
+
+def advanced_fields(cls=TrainConfig) -> list:
+    return [f for f in dataclasses.fields(cls) if f.name not in COMMAND_LINE]
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls=TrainConfig) -> dict:
+    """Add the command-line options of :data:`GROUPS` (default, type and help from each field's
+    metadata), one argparse group each; returns the groups by title."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    groups = {}
+    for title, names in GROUPS.items():
+        groups[title] = parser.add_argument_group(title)
+        for name in names:
+            _add_field(groups[title], fields[name])
+    return groups
+
+
+def advanced_help(cls=TrainConfig) -> str:
+    """The advanced settings, one a line: name, default and meaning."""
+    lines = ["advanced settings (a JSON object of these names in --config FILE):"]
+    for f in advanced_fields(cls):
+        lines.append(f"  {f.name} (default: {f.default!r}): {f.metadata['help'].replace('%%', '%')}")
+    return "\n".join(lines)
+
+
+def from_file(path, cls=TrainConfig) -> dict:
+    """The settings of a --config JSON file (an object of field names), each checked as its
+    command-line option would be; a bad file or value raises a one-line UserError."""
+    import json
+
+    try:
+        values = json.loads(open(path, encoding="utf-8").read())
+    except OSError as e:
+        raise checks.UserError(f"--config {path}: cannot read it ({e.strerror})") from None
+    except ValueError as e:
+        raise checks.UserError(f"--config {path}: not JSON ({e})") from None
+    if not isinstance(values, dict):
+        raise checks.UserError(f"--config {path}: expected a JSON object of settings")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    out = {}
+    for name, value in values.items():
+        if name not in fields:
+            raise checks.UserError(f"--config {path}: unknown setting {name!r}")
+        try:
+            out[name] = _checked(fields[name], value)
+        except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
+            raise checks.UserError(f"--config {path}: {name}: {e}") from None
+    return out
+
+
+def _checked(f: dataclasses.Field, value):
+    m = f.metadata
+    if value is None:
+        return None
+    if m.get("nargs"):
+        if not isinstance(value, list) or len(value) != m["nargs"]:
+            raise ValueError(f"expected a list of {m['nargs']} values")
+        return [m["type"](str(v)) for v in value]
+    if isinstance(f.default, bool) and isinstance(value, bool):
+        return value
+    if isinstance(value, (list, dict)):
+        raise ValueError(f"{value!r} is not a single value")
+    value = m["type"](str(value)) if m.get("type") else value
+    if m.get("choices") and value not in m["choices"]:
+        raise ValueError(f"{value!r} is not one of {', '.join(m['choices'])}")
+    return value
 
 
 def add_option(parser: argparse.ArgumentParser, name: str, cls=TrainConfig, **overrides) -> None:
@@ -239,4 +303,5 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **override
 
 
 def from_namespace(ns: argparse.Namespace, cls=TrainConfig):
-    return cls(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(cls)})
+    """The configuration of parsed options; a field without an option keeps its default."""
+    return cls(**{f.name: getattr(ns, f.name, f.default) for f in dataclasses.fields(cls)})

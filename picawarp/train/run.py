@@ -62,9 +62,9 @@ def check_config(cfg: config.TrainConfig) -> None:
     if cfg.lr and cfg.lr_final > cfg.lr:
         raise checks.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
     if not cfg.adam_beta2 < 1:
-        raise checks.UserError(f"--adam-beta2 {cfg.adam_beta2}: must be below 1")
+        raise checks.UserError(f"adam_beta2 {cfg.adam_beta2}: must be below 1")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
-        raise checks.UserError("--grid-cells occupied needs the occupancy grid of --sampler occupancy")
+        raise checks.UserError("grid_cells occupied needs the occupancy grid of --sampler occupancy")
 
 
 UNCAPPED_ITERS = 10**9  # --iters of a run given --max-seconds alone
@@ -114,7 +114,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
         "scene_box": [list(box[0]), list(box[1])],
         "background": cfg.background,
         "stages": trainer.stage_metrics,
-        "config": cfg.to_dict(),
+        "config": trainer.cfg.to_dict(),  # resolved: the values this run used
     })
     with files.atomic_path(run / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))

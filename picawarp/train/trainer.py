@@ -11,8 +11,7 @@ from pathlib import Path
 import torch
 
 from picawarp import checks, files
-from picawarp.nerf.field import (FieldConfig, RadianceField, compute_precision, initial_density,
-                                 resolve_precision)
+from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
@@ -24,6 +23,7 @@ from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.stylize.pica import CubenessConfig, cubeness_loss_backward
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
+from picawarp.train.defaults import resolve
 from picawarp.warp_ops import ops
 
 
@@ -83,93 +83,24 @@ def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float,
     return decay
 
 
-def march_steps(cfg: TrainConfig, image_size: int) -> int:
-    """--march-steps, or (0) the image size within 128..1024: a step about a pixel's footprint
-    at the object (nerfacc marches 800x800 Blender scenes in ~1000 steps). Twice as many steps
-    cost twice the samples a ray and bought nothing (H100, bunny 400x400: 38.17 dB after 40 s
-    with 800 steps, 38.33 dB with 400; 30 dB at 6.0 / 5.0 s against 4.5 / 4.5 s)."""
-    return cfg.march_steps or min(max(image_size, 128), 1024)
-
-
-def min_transmittance(cfg: TrainConfig, device: torch.device) -> float:
-    """--early-stop, or (None) 1e-2 on CUDA and 1e-4 on the CPU. A batch holds a fixed number of
-    kept samples, so stopping rays sooner puts more rays in it. On an H100 (bunny 400x400, 2^18
-    samples) 1e-2 reached 30 dB in 352-456 steps against 400-521, never later; on the 2-core CPU
-    (8192 samples) its marched buffers grew more than the steps shrank (29.10 dB against 29.65
-    at 40 s of the default run)."""
-    if cfg.early_stop is not None:
-        return cfg.early_stop
-    return 1e-2 if device.type == "cuda" else 1e-4
-
-
-def early_stop_prefix(cfg: TrainConfig, device: torch.device) -> float:
-    """--early-stop-prefix, or (None) 2 on CUDA and 0 on the CPU. On an H200 the density pass of
-    early termination was a quarter of a step (2.0 of 8.2 ms profiled, over 2.4 marched samples
-    for each kept one), and on a trained bunny field at the GPU's settings a prefix of 2x the
-    kept samples cut the work on samples by 30% (benchmarks/early_stop_prefix.py; not yet timed
-    on a GPU). On the 2-core CPU early termination seldom runs and drops little: the default run
-    reached 30 dB in 849 steps without a prefix and 907 with it (140 and 160 s, within this
-    machine's spread)."""
-    if cfg.early_stop_prefix is not None:
-        return cfg.early_stop_prefix
-    return 2.0 if device.type == "cuda" else 0.0
-
-
-def early_stop_from(cfg: TrainConfig, device: torch.device) -> str:
-    """--early-stop-from, or (None) the grid on the CPU and the field on CUDA. On the 2-core
-    CPU's default run the grid's stop reached 30 dB at 120 and 120 s (812, 785 steps) against
-    140 and 170 s (859, 890) with the field's density pass. In the GPU's regime, counted on the
-    CPU (steps_to_psnr.py, bunny 400x400, fp32, seed 0), it took 450 steps to 30 dB against 425,
-    with no density pass (on an H200 a quarter of a step); not yet timed on a GPU."""
-    if cfg.early_stop_from is not None:
-        return cfg.early_stop_from
-    return "field" if device.type == "cuda" else "grid"
-
-
-def grid_update_every(cfg: TrainConfig) -> int:
-    """--occ-update-every, or (0) instant-ngp's 16 steps. Also best on the 2-core CPU, whose
-    batches are 32x smaller (fp32, built-in scene: 24.7 dB after 40 s of training, against 22.5
-    every 8 steps, whose updates cost more than the fresher grid gains, and 23.1 every 32 and
-    22.4 every 64, whose staler grid lets the field learn slower)."""
-    return cfg.occ_update_every or OccupancyConfig.update_every
-
-
-def make_grid(cfg: TrainConfig, box, device: torch.device, image_size: int) -> OccupancyGrid:
-    """The occupancy grid of the occupancy sampler; its marching step is diagonal / march steps."""
-    res = cfg.occ_res or (128 if device.type == "cuda" else 48)
-    diagonal = math.dist(box[0], box[1])
-    step = diagonal / march_steps(cfg, image_size)
+def make_grid(cfg: TrainConfig, box, device: torch.device) -> OccupancyGrid:
+    """The occupancy grid of the occupancy sampler (``cfg`` resolved); its marching step is the
+    box diagonal / march steps."""
+    step = math.dist(box[0], box[1]) / cfg.march_steps
     chunk = 1 << 18 if device.type == "cuda" else 1 << 16  # points per density pass of an update
-    warmup = OccupancyConfig.warmup_steps if cfg.occ_warmup is None else cfg.occ_warmup
-    grid_config = OccupancyConfig(resolution=res, eval_chunk=chunk, warmup_steps=warmup,
-                                  update_every=grid_update_every(cfg))
+    grid_config = OccupancyConfig(resolution=cfg.occ_res, eval_chunk=chunk,
+                                  warmup_steps=cfg.occ_warmup, update_every=cfg.occ_update_every)
     return OccupancyGrid(box, grid_config, step, device)
 
 
-def batch_samples(cfg: TrainConfig, device: torch.device) -> int:
-    """--batch-samples, or (0) 8192 on the CPU and 2^18 on CUDA (where a step costs about the
-    same up to there: an H200 reached 30 dB in 6-8 s at 2^18 against 10 s at 2^16)."""
-    return cfg.batch_samples or (1 << 18 if device.type == "cuda" else 8192)
-
-
-def base_learning_rate(cfg: TrainConfig) -> float:
-    """--lr, or (0) 6e-3 for the occupancy sampler and 2e-3 for stratified batches. Measured for
-    the occupancy sampler: on an H200 at 2^18 samples, 30 dB after 6 s at 6e-3, 6-8.5 s at 4e-3,
-    8 s at 2e-3; on the 2-core CPU at 8192 (fp32, built-in scene), 29.7 dB after 750-790
-    steps at 6e-3, 750 at 8e-3, 920 at 4e-3, 1000 at 3e-3 and 1100 at 2e-3."""
-    if cfg.lr:
-        return cfg.lr
-    return 6e-3 if cfg.sampler == "occupancy" else 2e-3
-
-
-def make_planner(cfg: TrainConfig, device: torch.device, image_size: int) -> BatchPlanner:
-    """Rays and sample buffers of the occupancy sampler for :func:`batch_samples` kept samples;
-    a ray marches at most --march-steps + 1 samples."""
+def make_planner(cfg: TrainConfig, device: torch.device) -> BatchPlanner:
+    """Rays and sample buffers of the occupancy sampler for ``cfg.batch_samples`` kept samples
+    (``cfg`` resolved); a ray marches at most --march-steps + 1 samples."""
     buffers = (dict(multiple=8192, buckets_per_octave=4) if device.type == "cuda"  # few distinct
                else dict(multiple=1024))  # buffer sizes on CUDA: each is a CUDA graph to capture
-    return BatchPlanner(batch_samples(cfg, device), march_steps(cfg, image_size) + 1, cfg.rays,
-                        prefix_factor=early_stop_prefix(cfg, device),
-                        density_pass=early_stop_from(cfg, device) == "field", **buffers)
+    return BatchPlanner(cfg.batch_samples, cfg.march_steps + 1, cfg.rays,
+                        prefix_factor=cfg.early_stop_prefix,
+                        density_pass=cfg.early_stop_from == "field", **buffers)
 
 
 def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
@@ -186,14 +117,17 @@ def psnr_from_mse(mse: float) -> float:
 
 class Trainer:
     def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device):
+        """``cfg``'s device- and data-dependent defaults are resolved here (``self.cfg`` holds
+        the values, which checkpoints record)."""
+        cfg = resolve(cfg, torch.device(device), max(train.height, train.width))
         self.cfg, self.train, self.device = cfg, train, device
         self.box = torch.tensor(box, dtype=torch.float32, device=device)
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
-        self.precision = resolve_precision(cfg.precision, device)  # of stage-1 steps
+        self.precision = cfg.precision  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
-        self.base_lr = base_learning_rate(cfg)  # of stage 1
+        self.base_lr = cfg.lr  # of stage 1
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
                                           betas=(0.9, cfg.adam_beta2),
                                           fused=True)  # one kernel for all weights (CPU too)
@@ -216,12 +150,11 @@ class Trainer:
         self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field
         self.grid = self.planner = None
         if cfg.sampler == "occupancy":
-            image_size = max(train.height, train.width)
-            self.grid = make_grid(cfg, box, device, image_size)
-            stop = min_transmittance(cfg, device)
+            self.grid = make_grid(cfg, box, device)
+            stop = cfg.early_stop
             self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
             self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
-            self.planner = make_planner(cfg, device, image_size)
+            self.planner = make_planner(cfg, device)
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()

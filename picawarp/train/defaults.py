@@ -1,0 +1,51 @@
+"""The defaults that depend on the device or the data, resolved once per run.
+
+Options whose default is "the device's" (0, None or auto in :class:`TrainConfig`) get their
+value here, so that the trainer reads plain numbers and every checkpoint and metrics.json
+records the configuration the run actually used. Why each value: docs/benchmarks.md.
+
+| option | CPU | CUDA |
+|---|---|---|
+| device | cpu | cuda |
+| precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
+| lr (0) | 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
+| march_steps (0) | the image size within 128..1024 (a step about a pixel's footprint) | the same |
+| occ_res (0) | 48 | 128 |
+| occ_update_every (0) | 16 (instant-ngp) | 16 |
+| occ_warmup (None) | 256 (instant-ngp) | 256 |
+| batch_samples (0) | 8192 | 2^18 |
+| early_stop (None) | 1e-4 | 1e-2 |
+| early_stop_prefix (None) | 0 | 2 |
+| early_stop_from (None) | grid | field |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import torch
+
+from picawarp.nerf.field import resolve_precision
+from picawarp.nerf.occupancy import OccupancyConfig
+from picawarp.train.config import TrainConfig
+
+
+def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainConfig:
+    """A copy of ``cfg`` with every device- or data-dependent default replaced by its value on
+    ``device`` for images of ``image_size`` pixels (the larger side). Resolving a resolved
+    configuration changes nothing."""
+    cuda = device.type == "cuda"
+    return dataclasses.replace(
+        cfg,
+        device=device.type,
+        precision=resolve_precision(cfg.precision, device),
+        lr=cfg.lr or (6e-3 if cfg.sampler == "occupancy" else 2e-3),
+        march_steps=cfg.march_steps or min(max(int(image_size), 128), 1024),
+        occ_res=cfg.occ_res or (128 if cuda else 48),
+        occ_update_every=cfg.occ_update_every or OccupancyConfig.update_every,
+        occ_warmup=OccupancyConfig.warmup_steps if cfg.occ_warmup is None else cfg.occ_warmup,
+        batch_samples=cfg.batch_samples or (1 << 18 if cuda else 8192),
+        early_stop=(1e-2 if cuda else 1e-4) if cfg.early_stop is None else cfg.early_stop,
+        early_stop_prefix=(2.0 if cuda else 0.0) if cfg.early_stop_prefix is None else cfg.early_stop_prefix,
+        early_stop_from=("field" if cuda else "grid") if cfg.early_stop_from is None else cfg.early_stop_from,
+    )

@@ -1,0 +1,85 @@
+"""The defaults that depend on the device or the data: resolved once (train.defaults.resolve),
+read by the trainer as plain values, and recorded by the run."""
+
+import json
+
+import pytest
+import torch
+
+from picawarp.train.config import TrainConfig
+from picawarp.train.defaults import resolve
+from picawarp.train.trainer import make_grid, make_planner
+
+CPU, CUDA = torch.device("cpu"), torch.device("cuda")
+
+# (option, given, device, image size, resolved value)
+TABLE = [
+    ("device", "auto", CPU, 64, "cpu"),
+    ("device", "auto", CUDA, 64, "cuda"),
+    ("precision", "fp32", CUDA, 64, "fp32"),
+    ("lr", 0.0, CPU, 64, 6e-3),
+    ("lr", 3e-3, CPU, 64, 3e-3),
+    ("march_steps", 0, CPU, 64, 128),  # the image size within 128..1024
+    ("march_steps", 0, CPU, 400, 400),
+    ("march_steps", 0, CUDA, 4000, 1024),
+    ("march_steps", 77, CPU, 400, 77),
+    ("occ_res", 0, CPU, 64, 48),
+    ("occ_res", 0, CUDA, 64, 128),
+    ("occ_res", 32, CUDA, 64, 32),
+    ("occ_update_every", 0, CPU, 64, 16),
+    ("occ_update_every", 5, CPU, 64, 5),
+    ("occ_warmup", None, CPU, 64, 256),
+    ("occ_warmup", 0, CPU, 64, 0),  # 0 is a value, not "the default"
+    ("batch_samples", 0, CPU, 64, 8192),
+    ("batch_samples", 0, CUDA, 64, 1 << 18),
+    ("early_stop", None, CPU, 64, 1e-4),
+    ("early_stop", None, CUDA, 64, 1e-2),
+    ("early_stop", 0.0, CUDA, 64, 0.0),  # 0: never, not the default
+    ("early_stop_prefix", None, CPU, 64, 0.0),
+    ("early_stop_prefix", None, CUDA, 64, 2.0),
+    ("early_stop_prefix", 0.0, CUDA, 64, 0.0),
+    ("early_stop_from", None, CPU, 64, "grid"),
+    ("early_stop_from", None, CUDA, 64, "field"),
+    ("early_stop_from", "field", CPU, 64, "field"),
+]
+
+
+@pytest.mark.parametrize("name, given, device, size, expected", TABLE)
+def test_resolved_defaults(name, given, device, size, expected):
+    cfg = resolve(TrainConfig(**{name: given}), device, size)
+    assert getattr(cfg, name) == expected
+    assert resolve(cfg, device, size) == cfg  # resolving again changes nothing
+
+
+def test_the_stratified_sampler_defaults_to_its_own_learning_rate():
+    assert resolve(TrainConfig(sampler="stratified"), CPU, 64).lr == 2e-3
+
+
+def test_the_trainers_parts_read_the_resolved_values():
+    box = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+    cfg = resolve(TrainConfig(occ_update_every=5, occ_warmup=0, early_stop_prefix=3.0), CPU, 64)
+    grid = make_grid(cfg, box, CPU)
+    assert grid.config.update_every == 5 and grid.config.warmup_steps == 0
+    assert grid.config.resolution == 48 and grid.step_size == pytest.approx(2 * 3 ** 0.5 / 128)
+    planner = make_planner(cfg, CPU)
+    assert planner.prefix_factor == 3.0 and not planner.density_pass  # the grid's stop on the CPU
+    assert planner.target == 8192 and planner.max_per_ray == 129
+    assert make_planner(resolve(TrainConfig(early_stop_from="field"), CPU, 64), CPU).density_pass
+
+
+def test_a_run_records_the_values_it_used(tmp_path):
+    """metrics.json and the checkpoint hold the resolved configuration, not 0 / None / auto."""
+    from picawarp.cli import train
+    from picawarp.data import scenes
+
+    data = tmp_path / "data"
+    scenes.builtin_dataset(data, res=16, n_train=4, n_val=1, n_test=1, progress=False)
+    out = tmp_path / "run"
+    train.main(["--data", str(data), "--out", str(out), "--iters", "3", "--device", "cpu",
+                "--turntable-frames", "0", "--width", "32"])
+    recorded = json.loads((out / "metrics.json").read_text())["config"]
+    assert recorded["device"] == "cpu" and recorded["lr"] == 6e-3 and recorded["occ_res"] == 48
+    assert recorded["march_steps"] == 128 and recorded["early_stop"] == 1e-4
+    assert recorded["precision"] in ("fp32", "bf16") and recorded["early_stop_from"] == "grid"
+    state = torch.load(out / "checkpoint.pt", weights_only=True)
+    assert state["config"] == recorded
