@@ -110,40 +110,5 @@ def composite_backward(
         t_next = trans[i]
 
 
-def _forward_signature(T):
-    return {
-        "sigma": wp.array(dtype=T),
-        "rgb": wp.array2d(dtype=T),
-        "t": wp.array(dtype=T),
-        "delta": wp.array(dtype=T),
-        "offsets": wp.array(dtype=wp.int32),
-        "background": wp.array2d(dtype=T),
-        "color": wp.array2d(dtype=T),
-        "opacity": wp.array(dtype=T),
-        "depth": wp.array(dtype=T),
-        "trans": wp.array(dtype=T),
-        "weights": wp.array(dtype=T),
-    }
-
-
-def _backward_signature(T):
-    return {
-        "sigma": wp.array(dtype=T),
-        "rgb": wp.array2d(dtype=T),
-        "t": wp.array(dtype=T),
-        "delta": wp.array(dtype=T),
-        "offsets": wp.array(dtype=wp.int32),
-        "background": wp.array2d(dtype=T),
-        "opacity": wp.array(dtype=T),
-        "trans": wp.array(dtype=T),
-        "weights": wp.array(dtype=T),
-        "grad_color": wp.array2d(dtype=T),
-        "grad_opacity": wp.array(dtype=T),
-        "grad_depth": wp.array(dtype=T),
-        "grad_sigma": wp.array(dtype=T),
-        "grad_rgb": wp.array2d(dtype=T),
-    }
-
-
-overload_floats(composite_forward, _forward_signature)
-overload_floats(composite_backward, _backward_signature)
+overload_floats(composite_forward)
+overload_floats(composite_backward)

@@ -102,24 +102,5 @@ def cubeness_backward(
         grad_g[c, 2] = zero
 
 
-overload_floats(
-    cubeness_forward,
-    lambda T: {
-        "g": wp.array2d(dtype=T),
-        "threshold": wp.array(dtype=T),
-        "eps": T,
-        "volume": T,
-        "l": wp.array(dtype=T),
-    },
-)
-overload_floats(
-    cubeness_backward,
-    lambda T: {
-        "g": wp.array2d(dtype=T),
-        "threshold": wp.array(dtype=T),
-        "eps": T,
-        "volume": T,
-        "grad_l": wp.array(dtype=T),
-        "grad_g": wp.array2d(dtype=T),
-    },
-)
+overload_floats(cubeness_forward)
+overload_floats(cubeness_backward)

@@ -122,36 +122,16 @@ def admm_rotations(
     iterations[i] = taken
 
 
-def _covariance_signature(T):
-    return {
-        "faces": wp.array2d(dtype=wp.int32),
-        "rest_edges": wp.array2d(dtype=wp.types.vector(3, T)),
-        "weights": wp.array2d(dtype=T),
-        "positions": wp.array(dtype=wp.types.vector(3, T)),
-        "vf_offsets": wp.array(dtype=wp.int32),
-        "vf_faces": wp.array(dtype=wp.int32),
-        "covariance": wp.array(dtype=wp.types.matrix((3, 3), T)),
-    }
+def _vec3(T):
+    return wp.types.vector(3, T)
 
 
-def _admm_signature(T):
-    vec3, mat33 = wp.types.vector(3, T), wp.types.matrix((3, 3), T)
-    return {
-        "covariance": wp.array(dtype=mat33),
-        "normals": wp.array(dtype=vec3),
-        "penalty": wp.array(dtype=T),
-        "z_state": wp.array(dtype=vec3),
-        "u_state": wp.array(dtype=vec3),
-        "rho_state": wp.array(dtype=T),
-        "max_iters": int,
-        "abstol": T,
-        "reltol": T,
-        "mu": T,
-        "tau": T,
-        "rotations": wp.array(dtype=mat33),
-        "iterations": wp.array(dtype=wp.int32),
-    }
+def _mat33(T):
+    return wp.types.matrix((3, 3), T)
 
 
-overload_floats(spokes_rims_covariance, _covariance_signature)
-overload_floats(admm_rotations, _admm_signature)
+overload_floats(spokes_rims_covariance, lambda T: {
+    "rest_edges": _vec3(T), "positions": _vec3(T), "covariance": _mat33(T)})
+overload_floats(admm_rotations, lambda T: {
+    "covariance": _mat33(T), "normals": _vec3(T), "z_state": _vec3(T), "u_state": _vec3(T),
+    "rotations": _mat33(T)})

@@ -134,14 +134,7 @@ def near_occupied(
         near[t] = wp.uint8(1)
 
 
-overload_floats(
-    cell_samples,
-    lambda T: {"cells": wp.array(dtype=wp.int32), "grid": int, "width": T, "seed": int,
-               "p": wp.array2d(dtype=T)},
-)
-overload_floats(stencil, lambda T: {"p": wp.array2d(dtype=T), "h": T, "q": wp.array2d(dtype=T)})
-overload_floats(fd_gradient, lambda T: {"sigma": wp.array(dtype=T), "h": T, "g": wp.array2d(dtype=T)})
-overload_floats(
-    fd_gradient_backward,
-    lambda T: {"grad_g": wp.array2d(dtype=T), "h": T, "grad_sigma": wp.array(dtype=T)},
-)
+overload_floats(cell_samples)
+overload_floats(stencil)
+overload_floats(fd_gradient)
+overload_floats(fd_gradient_backward)

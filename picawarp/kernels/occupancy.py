@@ -147,18 +147,7 @@ def early_stop_counts(
     kept[r] = n
 
 
-overload_floats(
-    early_stop_counts,
-    lambda T: {
-        "sigma": wp.array(dtype=T),
-        "delta": wp.array(dtype=T),
-        "first": wp.array(dtype=wp.int32),
-        "end": wp.array(dtype=wp.int32),
-        "offsets": wp.array(dtype=wp.int32),
-        "min_transmittance": float,
-        "kept": wp.array(dtype=wp.int32),
-    },
-)
+overload_floats(early_stop_counts)
 
 
 @wp.kernel

@@ -86,18 +86,4 @@ def camera_rays(
         hit[r] = 0
 
 
-overload_floats(
-    camera_rays,
-    lambda T: {
-        "c2w": wp.array3d(dtype=T),
-        "intrinsics": wp.array2d(dtype=T),
-        "cam": wp.array(dtype=wp.int32),
-        "pixel": wp.array2d(dtype=T),
-        "box": wp.array2d(dtype=T),
-        "origins": wp.array2d(dtype=T),
-        "dirs": wp.array2d(dtype=T),
-        "near": wp.array(dtype=T),
-        "far": wp.array(dtype=T),
-        "hit": wp.array(dtype=wp.int32),
-    },
-)
+overload_floats(camera_rays)

@@ -54,19 +54,4 @@ def stratified_samples(
     delta[base + n_samples - 1] = far[r] - t_prev
 
 
-overload_floats(
-    stratified_samples,
-    lambda T: {
-        "origins": wp.array2d(dtype=T),
-        "dirs": wp.array2d(dtype=T),
-        "near": wp.array(dtype=T),
-        "far": wp.array(dtype=T),
-        "n_samples": int,
-        "seed": int,
-        "jitter": int,
-        "t": wp.array(dtype=T),
-        "delta": wp.array(dtype=T),
-        "positions": wp.array2d(dtype=T),
-        "directions": wp.array2d(dtype=T),
-    },
-)
+overload_floats(stratified_samples)
