@@ -28,7 +28,8 @@ def settings(tmp_path):
 
 @pytest.fixture
 def rng():
-    """A fresh generator per test: new random inputs on every run, printed on failure."""
-    seed = int.from_bytes(os.urandom(4), "little")
+    """A fresh generator per test: new random inputs on every run, printed on failure;
+    PICAWARP_TEST_SEED=N replays a failure with the seed it printed."""
+    seed = int(os.environ.get("PICAWARP_TEST_SEED") or int.from_bytes(os.urandom(4), "little"))
     print(f"torch seed {seed}")
     return torch.Generator().manual_seed(seed)

@@ -67,6 +67,7 @@ def test_the_trainers_parts_read_the_resolved_values():
     assert make_planner(resolve(TrainConfig(early_stop_from="field"), CPU, 64), CPU).density_pass
 
 
+@pytest.mark.slow
 def test_a_run_records_the_values_it_used(tmp_path):
     """metrics.json and the checkpoint hold the resolved configuration, not 0 / None / auto."""
     from picawarp.cli import train

@@ -16,6 +16,8 @@ from picawarp.train import config
 from picawarp.train.run import load_views
 from picawarp.train.trainer import EMPTY_OPACITY, EmptyField, Trainer, psnr_from_mse
 
+pytestmark = pytest.mark.slow  # trains fields or runs the commands
+
 BLENDER = Path(__file__).parent / "data"
 
 

@@ -9,6 +9,8 @@ import sys
 import pytest
 import torch
 
+pytestmark = pytest.mark.slow  # trains fields or runs the commands
+
 
 class _RunsCode:
     """Unpickling this calls os.system (what a malicious checkpoint would do)."""

@@ -13,6 +13,8 @@ from picawarp.data import scenes
 from picawarp.train import run
 from picawarp.train.trainer import psnr_from_mse
 
+pytestmark = pytest.mark.slow  # trains fields or runs the commands
+
 TINY = ["--width", "64", "--turntable-frames", "2", "--lr", "3e-3"]
 TINY_SETTINGS = {"rays": 256, "samples": 24, "warmup": 20}
 
