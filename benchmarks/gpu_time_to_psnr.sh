@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Time to 30 dB on one GPU (issue 6), the protocol of docs/benchmarks.md: a make_dataset render
+# Time to 30 dB on one GPU, the protocol of docs/benchmarks.md: a make_dataset render
 # of MESH at 400x400 with 100 training views, 5 test views, evaluation not counted.
 #
 #   [OPTS_<name>="..."] benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR JOB...
@@ -20,8 +20,8 @@
 #               encoding and with the Warp kernel's, and with the skip's concatenation
 #   tests       the CUDA tests
 # Each job writes OUT_DIR/JOB.txt (its output) and, for the training runs, OUT_DIR/JOB.json;
-# OUT_DIR/calls.txt gets a line a job, and OUT_DIR.tgz is repacked after each job (a GPU
-# machine hands back only a few files, and a call cut off by its time limit keeps what is done).
+# OUT_DIR/jobs.txt gets a line a job, and OUT_DIR.tgz is repacked after each job, so that a
+# run stopped early keeps the jobs it finished in one file.
 # Runs before 2026-12-18 used earlier forms of this script: MESH OUT_DIR [SEEDS] [OPTIONS...]
 # at commit 33daf27, and MESH OUT_DIR [OCCUPANCY_BUDGET_S] [TORCH_BUDGET_S] [EVAL_EVERY_S]
 # [SEED] at commit d267668.
@@ -40,12 +40,12 @@ speed="python3 benchmarks/train_speed.py --device cuda --data $data --psnr 30 --
 occupancy="--pipelines occupancy --budget 15 --eval-every 0.1 --eval-after 1.2"
 seed_torch="--pipelines torch --rays 1024 --samples 64 --budget 40 --eval-every 0.25 --eval-after 12"
 
-job() {  # NAME LIMIT_S COMMAND...: its output kept, a line in calls.txt, the pack refreshed
+job() {  # NAME LIMIT_S COMMAND...: its output kept, a line in jobs.txt, the pack refreshed
     local job_name=$1 limit=$2 start=$SECONDS
     shift 2
     timeout "$limit" "$@" > "$out/$job_name.txt" 2>&1
     local rc=$?
-    echo "$job_name rc=$rc $((SECONDS - start)) s: $(grep -E '^(occupancy|torch) |passed|failed' "$out/$job_name.txt" | tail -1)" | tee -a "$out/calls.txt"
+    echo "$job_name rc=$rc $((SECONDS - start)) s: $(grep -E '^(occupancy|torch) |passed|failed' "$out/$job_name.txt" | tail -1)" | tee -a "$out/jobs.txt"
     tar -czf "$out.tgz" -C "$(dirname "$out")" "$(basename "$out")"
 }
 
@@ -69,9 +69,9 @@ for j in "$@"; do
         occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;
         torch_[0-9]*) job "$j" 200 $speed $seed_torch --seed "$seed" --out "$out/$j.json" ;;
         *_*) var=OPTS_${j%_*}
-             if [ -z "${!var+set}" ]; then echo "$j: $var is not set" | tee -a "$out/calls.txt"; continue; fi
+             if [ -z "${!var+set}" ]; then echo "$j: $var is not set" | tee -a "$out/jobs.txt"; continue; fi
              case $j in torch*) base=$seed_torch limit=200 ;; *) base=$occupancy limit=150 ;; esac
              job "$j" $limit $speed $base --seed "$seed" ${!var} --out "$out/$j.json" ;;
-        *) echo "$j: unknown job" | tee -a "$out/calls.txt" ;;
+        *) echo "$j: unknown job" | tee -a "$out/jobs.txt" ;;
     esac
 done

@@ -28,7 +28,7 @@ DENSITY_PASS_COST = 0.25  # of the density pass on a sample, relative to trainin
 
 # The density pass need not see every marched sample: most rays stop within their first few.
 # Seeing each ray's first F x (samples a ray that marched any keeps) only, a ray that does not
-# stop within them keeps all it marched. benchmarks/early_stop_prefix.py, a trained bunny
+# stop within them keeps all it marched. benchmarks/studies/early_stop_prefix.py, a trained bunny
 # field, rays through its 400x400 views, 128^3 grid, 400 steps, 1e-2: 15.6 kept a ray that
 # marched any, of 23.9 marched a ray; with F = 2 (K = 32) the density pass saw 9.1 samples a
 # ray and the batch held 5.3 instead of 4.9: 30% less work on samples (K = 24: 27%, 48: 25%).

@@ -1,6 +1,6 @@
 """What the original L_n rewards: its value on analytic densities that differ in one way each.
 
-    python benchmarks/pica_loss_landscape.py [--grid 32] [--out FILE.json]
+    python benchmarks/studies/pica_loss_landscape.py [--grid 32] [--out FILE.json]
 
 L_n = sum over cells of |n(p_c)|_1 (W/G)^3 where |grad sigma(p_c)| > s (picawarp.pica, fd, one
 jittered sample per cell), evaluated for: a sphere; the same sphere with a 10x smaller density
@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from picawarp.stylize import pica  # noqa: E402
 
 W = 3.0

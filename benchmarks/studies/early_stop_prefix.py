@@ -1,6 +1,6 @@
 """What early termination's density pass costs when it sees only each ray's first K samples.
 
-    python benchmarks/early_stop_prefix.py --checkpoint RUN/checkpoint.pt --data DATA
+    python benchmarks/studies/early_stop_prefix.py --checkpoint RUN/checkpoint.pt --data DATA
 
 For the field of a trained run, a fresh occupancy grid at the GPU's settings (``--occ-res``,
 128^3; every cell evaluated ``--updates`` times) and rays through random pixels of the
@@ -24,7 +24,7 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's picawarp
 
 from picawarp.warp_ops import bridge
 from picawarp.warp_ops import ops
