@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's 
 
 from picawarp.warp_ops import bridge
 from picawarp.train import config  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
 
 MARKS = (1, 2, 5, 20, 50, 100)  # steps after which the wall time is read (with a sync)
@@ -44,7 +44,7 @@ def main(argv=None):
     device = torch.device("cuda")
     cfg = config.TrainConfig(device="cuda", seed=args.seed, compile=bool(args.compile))
     views, split = load_views(Path(args.data), "train", cfg, device)
-    trainer = Trainer(cfg, views, scene_box(cfg, split), device)
+    trainer = Trainer(cfg, views, dataset_box(cfg, split), device)
     setup = time.perf_counter() - t_start
     after, t0 = {}, time.perf_counter()
     for step in range(1, MARKS[-1] + 1):

@@ -31,7 +31,7 @@ from picawarp.warp_ops import bridge
 from picawarp.train import config
 from picawarp.nerf import render, planner
 from picawarp.data import scenes  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
@@ -152,7 +152,7 @@ def main(argv=None):
                              compile=bool(args.compile), early_stop_prefix=args.early_stop_prefix,
                              early_stop_from=args.early_stop_from)
     train_views, split = load_views(root, "train", cfg, device)
-    trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
+    trainer = Trainer(cfg, train_views, dataset_box(cfg, split), device)
     trainer.planner.early_stop_below = args.early_stop_below
     field_paths.apply(trainer.field, args)
     clock = PhaseClock(device)

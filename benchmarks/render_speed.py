@@ -29,7 +29,7 @@ from picawarp.cli import common
 from picawarp.train import config
 from picawarp.geometry import metrics  # noqa: E402
 from picawarp.train.checkpoint import CHECKPOINT
-from picawarp.train.run import dataset_root, load_views, scene_box  # noqa: E402
+from picawarp.train.run import dataset_root, load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer
 from picawarp.train.checkpoint import load_checkpoint  # noqa: E402
 from train_speed import sync  # noqa: E402 (beside this script)
@@ -46,7 +46,7 @@ def load_trainer(run: Path, data: str | None, device: torch.device):
     if not (Path(root) / "transforms_test.json").is_file():
         raise checks.UserError(f"no test views at {root}: give --data, a NeRF-synthetic folder")
     train_views, split = load_views(Path(root), "train", cfg, device)
-    trainer = Trainer(cfg, train_views, scene_box(cfg, split), device)
+    trainer = Trainer(cfg, train_views, dataset_box(cfg, split), device)
     trainer.load(state)
     test_views, _ = load_views(Path(root), "test", cfg, device)
     return trainer, test_views

@@ -31,7 +31,7 @@ from picawarp.warp_ops import bridge
 from picawarp.train import config
 from picawarp.data import nerf_synthetic
 from picawarp.geometry import metrics  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 
 from train_speed import SeedTrainer  # noqa: E402  (beside this script)
 
@@ -88,7 +88,7 @@ def run_seed_pipeline(root: Path, seed: int, budget: float, opts: list[str]) -> 
     device = torch.device("cpu")
     views, split = load_views(root, "train", cfg, device)
     test_views, _ = load_views(root, "test", cfg, device)
-    trainer = SeedTrainer(cfg, views, scene_box(cfg, split), device)
+    trainer = SeedTrainer(cfg, views, dataset_box(cfg, split), device)
     trainer.field.fused_layers = False
     t0 = time.perf_counter()
     while trainer.train_seconds < budget:

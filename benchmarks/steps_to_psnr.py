@@ -33,7 +33,7 @@ from picawarp.geometry import metrics
 from picawarp.warp_ops import ops
 from picawarp.nerf import render  # noqa: E402
 from picawarp.nerf.planner import EARLY_STOP_PREFIX  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
 
 
@@ -96,7 +96,7 @@ def main(argv=None):
                              device=device.type, seed=args.seed)
     train, split = load_views(Path(args.data), "train", cfg, device)
     test, _ = load_views(Path(args.data), "test", cfg, device)
-    trainer = Trainer(cfg, train, scene_box(cfg, split), device)
+    trainer = Trainer(cfg, train, dataset_box(cfg, split), device)
     cam, pixels, target = test_pixels(test, args.pixels)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

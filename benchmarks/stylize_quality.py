@@ -50,7 +50,7 @@ from picawarp.stylize import learned
 from picawarp.stylize.deformed import save_deformation
 from picawarp.data import images  # noqa: E402
 from picawarp.nerf.render import StratifiedSampler, render_image, render_rays  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer
 from picawarp.nerf.render import background_color
 from picawarp.train.checkpoint import load_checkpoint, load_field  # noqa: E402
@@ -190,7 +190,7 @@ def run_original(scene: Scene, args, fd_cells: float, surface: bool = False) -> 
     cfg.fd_step = fd_cells * width / args.grid
     cfg.rays = 512
     train, split = load_views(scene.run / "dataset", "train", cfg, "cpu")
-    trainer = Trainer(cfg, train, scene_box(cfg, split), torch.device("cpu"))
+    trainer = Trainer(cfg, train, dataset_box(cfg, split), torch.device("cpu"))
     trainer.load(load_checkpoint(scene.run / "checkpoint.pt"))
     trainer.begin_stage2()
     history = []

@@ -32,7 +32,7 @@ from picawarp.geometry import metrics
 from picawarp.nerf import render, planner
 from picawarp.data import scenes
 from picawarp.nerf import torch_reference  # noqa: E402
-from picawarp.train.run import load_views, scene_box  # noqa: E402
+from picawarp.train.run import load_views, dataset_box  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
 
 import field_paths  # beside this script
@@ -233,7 +233,7 @@ def main(argv=None):
     cfg0 = config.TrainConfig()
     train_views, split = load_views(root, "train", cfg0, device)
     test_views, _ = load_views(root, "test", cfg0, device)
-    box = scene_box(cfg0, split)
+    box = dataset_box(cfg0, split)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else (platform.processor() or "cpu")
     print(f"device {device} ({name}), data {root} ({train_views.width}x{train_views.height}, "
           f"{len(train_views)} views), {args.rays} rays x {args.samples} samples, torch threads "

@@ -11,10 +11,11 @@ import torch
 
 from picawarp.cli import train
 from picawarp.data import nerf_synthetic
+from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.train import config
 from picawarp.train.run import load_views
-from picawarp.train.trainer import EMPTY_OPACITY, EmptyField, Trainer, psnr_from_mse
+from picawarp.train.trainer import EMPTY_OPACITY, EmptyField, Trainer
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 

@@ -10,8 +10,8 @@ import torch
 
 from picawarp.cli import train
 from picawarp.data import scenes
+from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.train import run
-from picawarp.train.trainer import psnr_from_mse
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
@@ -186,7 +186,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
     cfg = config.TrainConfig(device="cpu", seed=0, rays=256, batch_samples=4096,
                              early_stop_prefix=prefix, early_stop_from=stop_from)
     views, split = run.load_views(tiny_dataset, "train", cfg, cpu)
-    trainer = Trainer(cfg, views, run.scene_box(cfg, split), cpu)
+    trainer = Trainer(cfg, views, run.dataset_box(cfg, split), cpu)
     assert trainer.optimizer.defaults["fused"]  # torch's single-tensor Adam reads its steps back
     if prefix:
         trainer.planner.early_stop_below = 2.0  # early termination in every step

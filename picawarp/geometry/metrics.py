@@ -216,11 +216,17 @@ def _as_image(x) -> torch.Tensor:
     return t[..., None] if t.ndim == 2 else t
 
 
+def psnr_from_mse(mse: float) -> float:
+    """-10 log10(mse): the PSNR in dB of images in [0, 1] with that mean squared error (100 dB
+    for a zero error, as a training loss can reach)."""
+    return -10.0 * math.log10(max(mse, 1e-10))
+
+
 def psnr(a, b) -> float:
     """Peak signal-to-noise ratio in dB of images in [0, 1] (inf for identical images)."""
     a, b = _as_image(a), _as_image(b)
     mse = float(torch.mean((a - b) ** 2))
-    return math.inf if mse == 0 else -10.0 * math.log10(mse)
+    return math.inf if mse == 0 else psnr_from_mse(mse)
 
 
 def gaussian_window(size: int = 11, sigma: float = 1.5) -> torch.Tensor:

@@ -14,11 +14,12 @@ from tqdm import tqdm
 
 from picawarp import checks, files
 from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.render import background_color
 from picawarp.train import config
 from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, resolve_device
 from picawarp.train.report import write_report
-from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views, psnr_from_mse
+from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
 
 
 def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
@@ -41,7 +42,7 @@ def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple
                  s.alpha.to(device)), s
 
 
-def scene_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
+def dataset_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
     """--box if given, else the dataset's own box (picawarp_box), else NeRF-synthetic's."""
     if cfg.box:
         lo, hi = cfg.box[:3], cfg.box[3:]
@@ -75,7 +76,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
     train_views, train_split = load_views(root, "train", cfg, device)
-    box = scene_box(cfg, train_split)
+    box = dataset_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     test_views, _ = load_views(root, "test", cfg, device)
     if state is not None:

@@ -111,10 +111,6 @@ def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
                           seed=cfg.seed)
 
 
-def psnr_from_mse(mse: float) -> float:
-    return -10.0 * math.log10(max(mse, 1e-12))
-
-
 class Trainer:
     def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device):
         """``cfg``'s device- and data-dependent defaults are resolved here (``self.cfg`` holds
