@@ -181,7 +181,7 @@ def clean(vertices, faces, lam):
 
 # ---- main ----------------------------------------------------------------------------------
 
-def stylize(args, vertices, faces, lam):
+def cubify_mesh(args, vertices, faces, lam):
     """Run the stylization with a progress bar; MeshError becomes a one-line UserError."""
     from tqdm import tqdm
 
@@ -267,7 +267,7 @@ def main(argv=None):
     vertices, faces, lam, notes = clean(vertices, faces, lam)
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    result = stylize(args, vertices, faces, lam)
+    result = cubify_mesh(args, vertices, faces, lam)
     write_mesh(args.output, result.vertices, result.faces, None if notes else mesh.visual)
     table = report(args, (vertices, faces), result)
     with files.atomic_path(metrics_path) as tmp:
