@@ -34,11 +34,11 @@ def one_torch_thread():
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory, one_torch_thread):
-    """A two-stage built-in-scene run: stage1.pt (40 steps) and checkpoint.pt (40 + 20 of L_n)."""
+    """A two-stage built-in-scene run: stage1.pt (100 steps) and checkpoint.pt (100 + 20 of L_n)."""
     run = tmp_path_factory.mktemp("report") / "run"
     settings = run.parent / "settings.json"
     settings.write_text(json.dumps({**TINY_SETTINGS, "grid": 8, "pica_weight": 1e-2}))
-    train.main(["--out", str(run), "--iters", "40", "--stage2-iters", "20",
+    train.main(["--out", str(run), "--iters", "100", "--stage2-iters", "20",
                 "--stage2-method", "original", "--report", "no", *TINY, "--config", str(settings)])
     return run
 
@@ -58,7 +58,7 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert sorted(p.name for p in out.iterdir()) == sorted(promised)
     assert sorted(r["files"]) == sorted(str(out / name) for name in promised)
     saved = json.loads((out / "metrics.json").read_text())
-    assert saved["before"]["step"] == 40 and saved["after"]["step"] == 60
+    assert saved["before"]["step"] == 100 and saved["after"]["step"] == 120
     for w in ("before", "after"):
         g, a, ref = saved[w]["geometry"], saved[w]["appearance"], saved[w]["vs_reference"]
         assert 1.0 <= g["mesh_cubeness"] <= 3 ** 0.5 and 1.0 <= g["field_cubeness"] <= 3 ** 0.5
