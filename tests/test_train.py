@@ -53,6 +53,18 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     before = sum(psnr_from_mse(((fresh.render(test_views, i).color - test_views.images[i]) ** 2).mean().item())
                  for i in range(len(test_views))) / len(test_views)
     assert m["test_psnr"] > before + 4.0, (before, m["test_psnr"])
+    # one renderer for every PSNR: the checkpoint's own sampler (its occupancy grid) renders
+    # the test view the run measured to the same PSNR (stratified bins give another)
+    from picawarp.nerf.render import OccupancySampler, background_color, render_image
+    from picawarp.train.checkpoint import load_field
+    trained = load_field(out / "checkpoint.pt")
+    sampler = trained.sampler()
+    assert isinstance(sampler, OccupancySampler)
+    again = render_image(trained.field, test_views.c2w[0], test_views.intrinsics[0],
+                         test_views.height, test_views.width, trained.box, sampler,
+                         background_color(cfg.background))
+    psnr = psnr_from_mse(((again.color - test_views.images[0]) ** 2).mean().item())
+    assert psnr == pytest.approx(m["test_psnr_per_view"][0], abs=1e-3)
     assert len(m["test_psnr_per_view"]) == 3 and all(math.isfinite(p) for p in m["test_psnr_per_view"])
     assert m["iterations"] == 250 and m["train_seconds"] > 0 and m["rays_per_second"] > 0
     assert m["device"] == "cpu" and m["config"]["iters"] == 250

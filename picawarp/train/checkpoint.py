@@ -4,6 +4,7 @@ run. Checkpoints are read as data only (tensors, numbers, strings, lists, dicts)
 from __future__ import annotations
 
 import json
+import math
 import pickle
 from dataclasses import dataclass
 from pathlib import Path
@@ -13,7 +14,9 @@ import torch
 from picawarp import checks
 from picawarp.data import nerf_synthetic
 from picawarp.nerf.field import FieldConfig, RadianceField
-from picawarp.stylize.deformed import deformed_from_state
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
+from picawarp.nerf.render import OccupancySampler, StratifiedSampler
+from picawarp.stylize.deformed import DeformedField, deformed_from_state
 from picawarp.train.config import TrainConfig
 from picawarp.warp_ops import bridge
 
@@ -53,6 +56,22 @@ class TrainedField:
     box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
     config: TrainConfig
     step: int
+    occupancy: dict | None = None  # the occupancy grid's state, where the run kept one
+
+    def sampler(self, device="cpu"):
+        """The sampler the run renders its test views with, so that every PSNR of a run comes
+        from one renderer: the occupancy grid of a stage-1 field trained with it (rebuilt from
+        the checkpoint), else stratified bins (a deformed field: the grid knows the stage-1
+        shape only; a checkpoint that did not record its marching step)."""
+        cfg = self.config
+        if (self.occupancy is None or cfg.sampler != "occupancy" or not cfg.march_steps
+                or cfg.early_stop is None or isinstance(self.field, DeformedField)):
+            return StratifiedSampler(cfg.samples)
+        resolution = round(self.occupancy["occupied"].numel() ** (1 / 3))
+        step = math.dist(self.box[0], self.box[1]) / cfg.march_steps
+        grid = OccupancyGrid(self.box, OccupancyConfig(resolution=resolution), step, device)
+        grid.load_state_dict(self.occupancy)
+        return OccupancySampler(grid, self.field.sigma, cfg.early_stop)
 
 
 def load_field(path, device="cpu") -> TrainedField:
@@ -70,7 +89,8 @@ def field_from_state(state: dict, device="cpu", source="the checkpoint") -> Trai
     if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
         field = deformed_from_state(state, field)
     field.to(device).eval()
-    return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]))
+    return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]),
+                        occupancy=state.get("occupancy"))
 
 
 def run_dataset(run, config) -> Path | None:

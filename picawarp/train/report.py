@@ -81,7 +81,8 @@ def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
 def render_view(trained, split: nerf_synthetic.Split, i: int, device):
     cfg = trained.config
     return render_image(trained.field, split.c2w[i], split.intrinsics[i], split.H, split.W,
-                        trained.box, cfg.samples, background_color(cfg.background), device=device)
+                        trained.box, trained.sampler(device), background_color(cfg.background),
+                        device=device)
 
 
 def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):

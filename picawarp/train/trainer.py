@@ -345,7 +345,9 @@ class Trainer:
             self.field.train()
 
     def trained_field(self) -> "TrainedField":
-        return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step)
+        occupancy = self.grid.state_dict() if self.grid is not None else None
+        return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step,
+                            occupancy=occupancy)
 
     def stylize_by_deformation(self, progress=None) -> dict:
         """Stage 2 of the deform or guided method: x -> x + D(x) on the frozen field (learnt, or
