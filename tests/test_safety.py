@@ -1,6 +1,7 @@
 """Checkpoints are data only: a crafted checkpoint whose pickle would run code is refused with a
 one-line error by every command that reads one, and its code never runs."""
 
+import json
 import os
 import pickle
 import subprocess
@@ -60,3 +61,58 @@ def test_the_same_pickle_does_run_code_without_the_safe_loader(malicious_run):
     assert marker.exists()
     with pytest.raises(pickle.UnpicklingError):
         torch.load(run / "checkpoint.pt", weights_only=True)
+
+
+# ---- outputs ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("umask, mode", [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_outputs_are_written_with_the_users_umask(tmp_path, umask, mode):
+    """Atomic writes go through a temporary file (mkstemp makes it 0600); the result gets the
+    mode a plain open() would give it."""
+    from picawarp.files import atomic_path
+
+    old = os.umask(umask)
+    try:
+        with atomic_path(tmp_path / "out.json") as tmp:
+            tmp.write_text("{}")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "out.json").stat().st_mode & 0o777 == mode
+
+
+def test_overwrite_renders_the_new_mesh_not_the_previous_runs(tmp_path):
+    """train --mesh A --out R, then --mesh B --out R --overwrite trains on B's renders."""
+    import trimesh
+
+    from picawarp.cli import train
+
+    a, b = tmp_path / "a.ply", tmp_path / "b.ply"
+    trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(a)
+    trimesh.creation.icosphere(subdivisions=2).export(b)
+    out = tmp_path / "run"
+    tiny = ["--out", str(out), "--iters", "2", "--res", "8", "--width", "16", "--depth", "2",
+            "--device", "cpu", "--turntable-frames", "0", "--test-views", "1"]
+    train.main(["--mesh", str(a), *tiny])
+    first = trimesh.load(out / "dataset" / "scene_mesh.ply")
+    train.main(["--mesh", str(b), "--overwrite", *tiny])
+    second = trimesh.load(out / "dataset" / "scene_mesh.ply")
+    assert len(first.vertices) == 8 and len(second.vertices) == 162  # the box, then the sphere
+    source = json.loads((out / "dataset" / "source.json").read_text())
+    assert source["mesh"] == str(b.resolve())
+
+
+def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch, capsys):
+    from picawarp.cli import train
+    from picawarp.data import scenes
+    from picawarp.train.trainer import Trainer
+
+    data = tmp_path / "data"
+    scenes.builtin_dataset(data, res=8, n_train=3, n_val=1, n_test=1, progress=False)
+    monkeypatch.setattr(Trainer, "train_step", lambda self: torch.tensor(float("nan")))
+    with pytest.raises(SystemExit) as exit_info:
+        train.main(["--data", str(data), "--out", str(tmp_path / "run"), "--iters", "5",
+                    "--device", "cpu", "--width", "16"])
+    assert exit_info.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "non-finite" in err and "no checkpoint was written before it" in err
+    assert not (tmp_path / "run" / "checkpoint.pt").exists()

@@ -3,6 +3,7 @@ field become empty), stage 2 (the stylization), the test renders, metrics.json a
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 import sys
@@ -27,12 +28,30 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     if cfg.data:
         return Path(cfg.data)
     root = run / "dataset"
-    if not (root / "transforms_train.json").exists():  # written last: absent if unfinished
+    source = dataset_source(cfg)
+    stamp = root / DATASET_SOURCE
+    # transforms_train.json is written last (absent if unfinished); the stamp says what was
+    # rendered, so that a run replaced with --overwrite never trains on the previous one's mesh
+    if not (root / "transforms_train.json").exists() or not stamp.exists() or \
+            json.loads(stamp.read_text()) != source:
+        stamp.unlink(missing_ok=True)  # written again once the new dataset is complete
         if cfg.mesh:
             scenes.make_mesh_dataset(cfg.mesh, root, H=cfg.res, W=cfg.res, overwrite=True)
         else:
             scenes.builtin_dataset(root, res=cfg.res, overwrite=True)
+        with files.atomic_path(stamp) as tmp:
+            tmp.write_text(json.dumps(source))
     return root
+
+
+DATASET_SOURCE = "source.json"  # in RUN/dataset: the mesh (path and SHA-256) and size it renders
+
+
+def dataset_source(cfg: config.TrainConfig) -> dict:
+    if not cfg.mesh:
+        return {"mesh": "builtin", "res": cfg.res}
+    path = Path(cfg.mesh).resolve()
+    return {"mesh": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "res": cfg.res}
 
 
 def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, nerf_synthetic.Split]:
@@ -236,7 +255,9 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                 trainer.save(run / CHECKPOINT)
     except NonFiniteLoss as e:
         bar.close()
-        print(f"error: {e}; stopped, the last good checkpoint is {run / CHECKPOINT}", file=sys.stderr)
+        kept = (f"the last good checkpoint is {run / CHECKPOINT}" if (run / CHECKPOINT).exists()
+                else "no checkpoint was written before it")
+        print(f"error: {e}; stopped, {kept}", file=sys.stderr)
         raise SystemExit(1) from None
     finally:
         bar.close()
