@@ -100,7 +100,7 @@ def test_the_run_starts_again_when_the_field_becomes_empty(tmp_path, monkeypatch
         if not made:
             with torch.no_grad():
                 self.field.sigma_head.bias.fill_(-1e3)
-        made.append(self.base_lr)
+        made.append(self.cfg.lr)
 
     monkeypatch.setattr(Trainer, "__init__", init)
     out = tmp_path / "run"

@@ -78,18 +78,19 @@ def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
 
 # ---- appearance --------------------------------------------------------------------------
 
-def render_view(trained, split: nerf_synthetic.Split, i: int, device):
-    cfg = trained.config
+def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler):
+    """Test view i of ``trained`` rendered with ``sampler`` (the run's own: ``trained.sampler``)."""
     return render_image(trained.field, split.c2w[i], split.intrinsics[i], split.H, split.W,
-                        trained.box, trained.sampler(device), background_color(cfg.background),
+                        trained.box, sampler, background_color(trained.config.background),
                         device=device)
 
 
 def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):
     """({psnr, ssim, opacity: means and per view}, the first ``keep`` renders)."""
     psnrs, ssims, opacities, kept = [], [], [], []
+    sampler = trained.sampler(device)  # its occupancy grid is rebuilt once, not once a view
     for i in range(n_views):
-        out = render_view(trained, split, i, device)
+        out = render_view(trained, split, i, device, sampler)
         color, gt = out.color.cpu(), split.images[i]
         psnrs.append(metrics.psnr(color, gt))
         ssims.append(metrics.ssim(color, gt) if min(split.H, split.W) >= 11 else None)

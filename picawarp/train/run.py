@@ -166,7 +166,7 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
                       "the scene box may be far larger than the object (set --box around it) or "
                       "the background wrong (--background)", file=sys.stderr)
                 raise SystemExit(1) from None
-            lr = trainer.base_lr / 2
+            lr = trainer.cfg.lr / 2
             restarts.append({"step": trainer.step, "reason": str(e), "new_lr": lr})
             print(f"warning: {e}; starting stage 1 again with --lr {lr:g} "
                   f"({len(restarts)} of {MAX_RESTARTS})", file=sys.stderr)

@@ -121,10 +121,8 @@ class Trainer:
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
-        self.precision = cfg.precision  # of stage-1 steps
         self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
-        self.base_lr = cfg.lr  # of stage 1
-        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=self.base_lr, eps=1e-15,
+        self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15,
                                           betas=(0.9, cfg.adam_beta2),
                                           fused=True)  # one kernel for all weights (CPU too)
         self.generator = torch.Generator(device=device).manual_seed(cfg.seed)
@@ -268,7 +266,7 @@ class Trainer:
         if self.stage == 2:
             return learning_rate(self.cfg, self.step - self.stage_start, self.progress(),
                                  start=self.cfg.stage2_lr, warmup=0)
-        return learning_rate(self.cfg, self.step, self.progress(), start=self.base_lr)
+        return learning_rate(self.cfg, self.step, self.progress(), start=self.cfg.lr)  # stage 1's
 
     def train_step(self) -> torch.Tensor:
         """One Adam step: L_NeRF, plus lambda L_n (chunked over the grid) in stage 2."""
@@ -276,7 +274,7 @@ class Trainer:
             group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
         # stage 2 (the original method's derivatives of sigma) stays in float32
-        with compute_precision(self.device, self.precision if self.stage == 1 else "fp32"):
+        with compute_precision(self.device, self.cfg.precision if self.stage == 1 else "fp32"):
             if self.grid is not None:
                 self.grid.maybe_update(self.training_field.sigma, self.step, self.generator)
             loss = self.photometric_loss()
