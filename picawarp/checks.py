@@ -38,3 +38,12 @@ positive_float = _number(float, "number", lambda v: v > 0, "positive")
 nonnegative_float = _number(float, "number", lambda v: v >= 0, "zero or positive")
 finite_float = _number(float, "number", lambda v: True, "finite")
 unit_float = _number(float, "number", lambda v: 0 <= v <= 1, "between 0 and 1")
+
+
+def yes_no(text: str) -> bool:
+    """argparse type of a yes/no option: 1/true/yes/on or 0/false/no/off."""
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not yes or no")

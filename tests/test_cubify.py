@@ -223,6 +223,38 @@ def test_every_connected_component_is_pinned():
         assert metrics.mesh_cubeness((result.vertices, both.faces[half])) < 1.45
 
 
+def test_pinned_vertices_stay_and_their_component_is_not_moved():
+    """User pins keep their rest positions exactly (and replace the component's own pin);
+    the free vertices are stylized around them."""
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    pinned = np.nonzero(sphere.vertices[:, 0] > 0.8)[0]
+    solver = cubify.CubicStylizer(sphere.vertices, sphere.faces, 0.5, pinned=pinned)
+    assert np.array_equal(solver.pins, pinned)  # no extra pin: the component has some
+    result = cubify.cubify(sphere.vertices, sphere.faces, 0.5, pinned=pinned)
+    assert np.abs(result.vertices[pinned] - sphere.vertices[pinned]).max() < 1e-12
+    free = np.setdiff1d(np.arange(len(sphere.vertices)), pinned)
+    assert np.abs(result.vertices[free] - sphere.vertices[free]).max() > 0.05
+    with pytest.raises(ValueError):
+        cubify.CubicStylizer(sphere.vertices, sphere.faces, 0.2, pinned=[len(sphere.vertices)])
+
+
+def test_an_unpinned_result_keeps_its_area_weighted_centroid():
+    """The energy ignores translations; the result is placed where the rest shape was (area-
+    weighted centroid, per component), whichever vertex the solver pinned: the same shape
+    with its vertices in another order lands in the same place."""
+    rng = np.random.default_rng()
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    sphere.vertices[:, 0] *= 1.4  # an ellipsoid: L&J move it a lot
+    order = rng.permutation(len(sphere.vertices))
+    inverse = np.argsort(order)
+    a = cubify.cubify(sphere.vertices, sphere.faces, 1.0).vertices
+    b = cubify.cubify(sphere.vertices[order], inverse[sphere.faces], 1.0).vertices[inverse]
+    areas = cubify.barycentric_areas(sphere.vertices, sphere.faces)
+    centroid = lambda v: areas @ v / areas.sum()  # noqa: E731
+    assert np.abs(centroid(a) - centroid(sphere.vertices)).max() < 1e-9
+    assert np.abs(a - b).max() < 1e-4
+
+
 def test_bad_meshes_are_refused():
     box = trimesh.creation.box()
     with pytest.raises(cubify.MeshError, match="no triangle faces"):

@@ -77,7 +77,7 @@ def test_a_run_records_the_values_it_used(tmp_path):
     scenes.builtin_dataset(data, res=16, n_train=4, n_val=1, n_test=1, progress=False)
     out = tmp_path / "run"
     train.main(["--data", str(data), "--out", str(out), "--iters", "3", "--device", "cpu",
-                "--turntable-frames", "0", "--width", "32"])
+                "--turntable-frames", "0", "--width", "32", "--stage2", "off"])
     recorded = json.loads((out / "metrics.json").read_text())["config"]
     assert recorded["device"] == "cpu" and recorded["lr"] == 6e-3 and recorded["occ_res"] == 48
     assert recorded["march_steps"] == 128 and recorded["early_stop"] == 1e-4

@@ -1,139 +1,267 @@
-"""The guided stylization: the lattice deformation, its least-squares fit, a sphere carried onto
-Liu & Jacobson's cube, and its checkpoint round trip."""
+"""The guided stylization: the closest-point lattices of a mesh (Warp) against analytic
+distances, the bilateral normal filter on a noisy sphere and a noisy cube, the surface density
+profile, flat faces rendered flat, a sphere carried onto Liu & Jacobson's cube, the controls
+(pins, per-region lambda, the cube's rotation), floaters, and the checkpoint round trip."""
+
+import math
 
 import numpy as np
+import pytest
 import torch
+import trimesh
 
-from picawarp.geometry import extraction, metrics
-from picawarp.stylize import guided
-from picawarp.stylize.deformed import (DeformedField, LatticeDensityField, deformation_state,
-                                       deformed_from_state)
+from picawarp.geometry import denoise, extraction, metrics
+from picawarp.stylize import cubify, guided
+from picawarp.stylize.deformed import (GridDeformation, StylizedField, SurfaceProfile,
+                                       deformation_state, deformed_from_state)
+from picawarp.warp_ops.meshes import closest_point_lattices
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
 
 class Sphere(torch.nn.Module):
-    """Analytic density: a smooth step from 50 inside to 0 outside a sphere of radius 0.6."""
+    """Analytic density: a smooth step from 50 inside to 0 outside a sphere of radius 0.6;
+    colour: the position itself (so that where colour comes from can be read back)."""
 
     def sigma(self, x):
         return 50.0 * torch.sigmoid((0.6 - x.norm(dim=-1)) / 0.02)
 
     def forward(self, x, d):
-        return self.sigma(x), torch.full_like(x, 0.5)
+        return self.sigma(x), x.clone()
 
 
-def trilinear_reference(values: np.ndarray, box, p: np.ndarray) -> np.ndarray:
-    """float64 trilinear interpolation of (3, n, n, n) node values at points p (P, 3), by hand."""
-    n = values.shape[-1]
-    lo, hi = (np.asarray(c, np.float64) for c in box)
-    u = (p - lo) / (hi - lo) * (n - 1)
-    i0 = np.clip(np.floor(u).astype(int), 0, n - 2)
-    f = u - i0
-    out = np.zeros((len(p), 3))
-    for dx in (0, 1):
-        for dy in (0, 1):
-            for dz in (0, 1):
-                w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
-                     * (f[:, 2] if dz else 1 - f[:, 2]))
-                out += w[:, None] * values[:, i0[:, 0] + dx, i0[:, 1] + dy, i0[:, 2] + dz].T
-    return out
+def lattice_nodes(n: int, box=BOX) -> torch.Tensor:
+    """(n, n, n, 3) float64 node positions, node [i, j, k] at lo + (i, j, k) (hi - lo) / (n - 1)."""
+    axes = [torch.linspace(lo, hi, n, dtype=torch.float64) for lo, hi in zip(*box)]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1)
 
 
-def test_grid_deformation_is_trilinear_on_an_anisotropic_box():
-    rng = np.random.default_rng(0)
-    box = ((-1.0, -0.5, 0.0), (1.0, 1.5, 0.5))
-    values = rng.normal(size=(3, 7, 7, 7)).astype(np.float32).astype(np.float64)  # as stored
-    d = guided.GridDeformation(box, 7, torch.from_numpy(values))
-    lo, hi = np.array(box[0]), np.array(box[1])
-    p = lo + (hi - lo) * rng.random((400, 3))
-    got = d(torch.from_numpy(p)).numpy()  # float64 in, float64 out
-    assert np.allclose(got, trilinear_reference(values, box, p), atol=1e-10)
-    # and the sparse matrix of the fit is the same interpolation
-    A = guided.trilinear_matrix(p, lo, hi, 7)
-    assert np.allclose(np.stack([A @ values[c].reshape(-1) for c in range(3)], 1), got, atol=1e-10)
-    assert np.allclose(A.sum(1), 1.0)
+def noisy_sphere(rng, radius=0.6, noise=0.01, subdivisions=4):
+    m = trimesh.creation.icosphere(subdivisions=subdivisions, radius=radius)
+    v = m.vertices + noise * rng.normal(size=m.vertices.shape)
+    return trimesh.Trimesh(v, m.faces, process=False)
 
 
-def test_lattice_fit_recovers_a_smooth_displacement():
-    """Points on a sphere displaced by a smooth field t(p): the fit reproduces it there to well
-    under 1% of its size, and a heavy smoothness weight flattens it (the weight acts)."""
-    rng = np.random.default_rng(1)
-    p = rng.normal(size=(6000, 3))
-    p = 0.6 * p / np.linalg.norm(p, axis=1, keepdims=True)
-    t = 0.1 * np.stack([np.sin(2 * p[:, 1]), p[:, 0] * p[:, 2], np.cos(p[:, 0])], 1)
-    w = np.full(len(p), 4 * np.pi * 0.36 / len(p))
-    for smooth, bound in ((1e-3, 0.01), (1e3, None)):
-        values = guided.fit_deformation(p, t, w, BOX, 32, smooth, 400)
-        fit = guided.GridDeformation(BOX, 32, torch.from_numpy(values))(torch.from_numpy(p)).numpy()
-        err = np.linalg.norm(fit - t, axis=1).mean() / np.linalg.norm(t, axis=1).mean()
-        if bound is not None:
-            assert err < bound
-        else:
-            assert err > 0.3
+# ---- the Warp closest-point lattices ----------------------------------------------------------
+
+@pytest.mark.parametrize("winding", [False, True])
+def test_closest_point_lattices_of_a_sphere_match_the_analytic_distance(winding):
+    """Sphere of radius r, moved pose = the rest pose scaled by s: d = |x| - s r (up to the
+    facets' chord error) inside the band, +-band beyond with the right sign, and D = the
+    point of the rest sphere in the same direction minus the moved one: -(s - 1) r x / |x|."""
+    r, s, n, band = 0.5, 1.3, 33, 0.3
+    rest = trimesh.creation.icosphere(subdivisions=5, radius=r)
+    distance, displacement = closest_point_lattices(rest.vertices * s, rest.faces, BOX, n, band,
+                                                    rest_vertices=rest.vertices, winding=winding)
+    x = lattice_nodes(n)
+    norm = x.norm(dim=-1)
+    exact = norm - s * r
+    chord = 2e-3  # a subdivision-5 icosphere's facets lie this close to the sphere at radius 0.65
+    near = exact.abs() < band - 2 * chord
+    assert (distance.double() - exact)[near].abs().max() < chord
+    far = exact.abs() > band + 2 * chord
+    assert torch.allclose(distance[far].double(), torch.sign(exact[far]) * band, rtol=1e-7, atol=0)
+    expected = -(s - 1) * r * x / norm[..., None].clamp(min=1e-9)
+    got = displacement.permute(1, 2, 3, 0).double()
+    assert (got - expected)[near & (norm > 0.2)].norm(dim=-1).max() < 3 * chord
 
 
-def test_sphere_is_carried_onto_the_cubified_mesh():
+def test_open_or_folded_surfaces_get_their_sign_from_the_winding_number():
+    """Two overlapping spheres (a self-intersecting surface): by the closest face's normal,
+    points inside both can come out on the wrong side; the winding number counts them in."""
+    a = trimesh.creation.icosphere(subdivisions=3, radius=0.5)
+    b = a.copy()
+    b.apply_translation([0.3, 0, 0])
+    both = trimesh.util.concatenate([a, b])
+    distance, _ = closest_point_lattices(both.vertices, both.faces, BOX, 21, None, winding=True)
+    x = lattice_nodes(21)
+    inside = ((x.norm(dim=-1) < 0.45) | ((x - torch.tensor([0.3, 0, 0], dtype=torch.float64)).norm(dim=-1) < 0.45))
+    outside = (x.norm(dim=-1) > 0.55) & ((x - torch.tensor([0.3, 0, 0], dtype=torch.float64)).norm(dim=-1) > 0.55)
+    assert (distance[inside] <= 0).all() and (distance[outside] > 0).all()  # (0: on a's wall in b)
+
+
+# ---- denoising -----------------------------------------------------------------------------------
+
+def test_bilateral_normal_filter_smooths_a_noisy_sphere():
+    rng = np.random.default_rng()
+    m = noisy_sphere(rng)
+    clean = denoise.bilateral_normal_filter(m.vertices, m.faces)
+    radial = lambda v: np.linalg.norm(v, axis=1).std()  # noqa: E731
+    assert radial(clean) < 0.5 * radial(m.vertices)
+    assert abs(np.linalg.norm(clean, axis=1).mean() - 0.6) < 0.01  # no shrinking
+    def normal_error(v):  # mean angle between the face normals and the sphere's
+        mesh = trimesh.Trimesh(v, m.faces, process=False)
+        radial = mesh.triangles_center / np.linalg.norm(mesh.triangles_center, axis=1, keepdims=True)
+        return np.arccos(np.clip(np.sum(mesh.face_normals * radial, axis=1), -1, 1)).mean()
+
+    assert normal_error(clean) < 0.5 * normal_error(m.vertices)
+
+
+def test_bilateral_normal_filter_keeps_a_noisy_cube_s_edges():
+    """A finely tessellated cube with noise: the filter flattens the faces (cubeness back near
+    1) and leaves the corners where they were; Taubin smoothing, for contrast, rounds them."""
+    rng = np.random.default_rng()
+    cube = trimesh.creation.box(extents=(1, 1, 1))
+    cube = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(cube.vertices, cube.faces, 0.05), process=True)
+    corner = np.argmax(cube.vertices.sum(1))  # the (0.5, 0.5, 0.5) corner
+    noisy = cube.vertices + 0.005 * rng.normal(size=cube.vertices.shape)  # 14% of an edge
+    clean = denoise.bilateral_normal_filter(noisy, cube.faces, normal_iters=20, vertex_iters=20)
+    assert metrics.mesh_cubeness(trimesh.Trimesh(noisy, cube.faces)) > 1.05
+    assert metrics.mesh_cubeness(trimesh.Trimesh(clean, cube.faces)) < 1.02
+    assert np.linalg.norm(clean[corner] - 0.5) < 0.01
+    taubin = trimesh.smoothing.filter_taubin(trimesh.Trimesh(noisy, cube.faces, process=False), iterations=20)
+    assert np.linalg.norm(taubin.vertices[corner] - 0.5) > np.linalg.norm(clean[corner] - 0.5)
+
+
+# ---- the stylized field ---------------------------------------------------------------------------
+
+def test_surface_profile_is_the_threshold_on_the_surface():
+    p = SurfaceProfile(sigma_inside=60.0, threshold=8.0, width=0.01)
+    d = torch.tensor([-1.0, -0.05, 0.0, 0.05, 1.0], dtype=torch.float64)
+    s = p(d)
+    assert s[2].item() == pytest.approx(8.0, rel=1e-12)
+    assert s[0].item() == pytest.approx(60.0, rel=1e-9) and s[-1].item() < 1e-30
+    assert torch.all(s[:-1] > s[1:])
+    # its slope at the surface: sigma_in p (1 - p) / w, p = tau / sigma_in
+    x = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+    (g,) = torch.autograd.grad(p(x).sum(), x)
+    assert -g.item() == pytest.approx(60.0 * (8 / 60) * (1 - 8 / 60) / 0.01, rel=1e-9)
+
+
+def stylized_cube(n=41, half=0.5):
+    """A StylizedField whose surface is an axis-aligned cube (the identity deformation)."""
+    cube = trimesh.creation.box(extents=(2 * half,) * 3)
+    distance, displacement = closest_point_lattices(cube.vertices, cube.faces, BOX, n, None, winding=True)
+    return StylizedField(Sphere(), GridDeformation(BOX, n, displacement), distance, BOX,
+                         SurfaceProfile(50.0, 10.0, 0.02))
+
+
+def test_flat_faces_of_the_stylized_surface_are_flat_level_sets():
+    """The field's level set sigma = tau of a cube's distance lattice is the cube: marching
+    cubes of the field gives cubeness 1 on the faces' interior, and along a ray through a face
+    the density reaches tau exactly at the face (trilinear distance is exact for a plane)."""
+    field = stylized_cube()
+    mesh = extraction.extract_mesh(field.sigma, BOX, 10.0, 41).scene_mesh
+    centres = mesh.triangles_center
+    interior = (np.max(np.abs(centres), axis=1) > 0.45) & (mesh.area_faces > 1e-8)
+    interior &= np.sort(np.abs(centres), axis=1)[:, 1] < 0.4  # away from the cube's edges
+    normals = mesh.face_normals[interior]
+    assert np.abs(normals).max(axis=1).min() > 0.999  # every face there is axis-aligned
+    y, z = torch.rand(50, dtype=torch.float64) * 0.6 - 0.3, torch.rand(50, dtype=torch.float64) * 0.6 - 0.3
+    on_face = torch.stack([torch.full_like(y, 0.5), y, z], -1)
+    assert torch.allclose(field.sigma(on_face), torch.full_like(y, 10.0), rtol=1e-4)
+
+
+def test_stylized_field_colour_comes_from_where_the_surface_was():
+    """rgb'(x) = rgb0(x + D(x)): with the rest surface a sphere of radius 0.5 and the stylized
+    one that sphere scaled by 1.4, a point on the stylized sphere takes the colour (here: the
+    position) of the rest point in its direction."""
+    rest = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
+    distance, displacement = closest_point_lattices(rest.vertices * 1.4, rest.faces, BOX, 65, 0.3,
+                                                    rest_vertices=rest.vertices, winding=True)
+    field = StylizedField(Sphere(), GridDeformation(BOX, 65, displacement), distance, BOX,
+                          SurfaceProfile(50.0, 10.0, 0.02))
+    u = torch.nn.functional.normalize(torch.randn(100, 3), dim=-1)
+    _, colour = field(0.7 * u, u)
+    assert (colour - 0.5 * u).norm(dim=-1).max() < 0.01
+
+
+def test_occupancy_grid_of_a_stylized_field_holds_its_surface():
+    """No point of the cube's surface or inside lies in a cell the grid calls empty."""
+    field = stylized_cube()
+    grid = field.occupancy_grid(32, 0.01)
+    pts = torch.rand(20000, 3) - 0.5  # inside and on the cube
+    r = 32
+    ijk = ((pts - grid.lo) / grid.cell_size).long().clamp(0, r - 1)
+    flat = (ijk[:, 0] * r + ijk[:, 1]) * r + ijk[:, 2]
+    assert grid.occupied[flat].all()
+    assert grid.occupied.float().mean() < 0.3  # and most of the box is empty
+
+
+# ---- the method ----------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def sphere_result():
     torch.set_num_threads(1)
-    cfg = guided.GuidedConfig(res=40)
-    base = Sphere()
-    result = guided.guided_deformation(base.sigma, BOX, 25.0, cfg)
-    deformed = guided.guided_field(base, result, BOX)
-    before = extraction.extract_mesh(base.sigma, BOX, 25.0, 40).scene_mesh
-    after = extraction.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh
+    return guided.guided_stylization(Sphere(), BOX, 25.0, guided.GuidedConfig(res=40, lam=1.0))
+
+
+def test_sphere_is_carried_onto_the_cubified_mesh(sphere_result):
+    result = sphere_result
+    before = extraction.extract_mesh(Sphere().sigma, BOX, 25.0, 40).scene_mesh
+    after = extraction.extract_mesh(result.field.sigma, BOX, 25.0, 40).scene_mesh
     target = metrics.mesh_cubeness(result.stylized_mesh)
-    assert metrics.mesh_cubeness(before) > 1.45 and target < 1.2  # L&J made a cube of it
-    assert metrics.mesh_cubeness(after) < target + 0.03  # and the field followed
-    assert metrics.chamfer_distance(after, result.stylized_mesh) < 0.01
+    assert metrics.mesh_cubeness(before) > 1.45 and target < 1.15  # L&J made a cube of it
+    assert abs(metrics.mesh_cubeness(after) - target) < 0.03  # and the field is that surface
+    assert metrics.chamfer_distance(after, result.stylized_mesh) < 0.005
     assert metrics.connected_components(after)[0] == 1
-    assert result.summary["fit_residual_mean"] < 0.05 * result.summary["displacement_mean"]
+    # the profile is the stage-1 field's: its density inside, its wall's width
+    assert result.field.profile.sigma_inside == pytest.approx(50.0, rel=0.02)
+    slope = 50.0 * 0.25 / 0.02  # the sigmoid's slope at its level 25 (= sigma_in / 2)
+    # (measured at the lattice's nodes nearest the surface, up to sqrt(3) h / 2 = 0.04 off a
+    # wall 0.02 wide, where the slope is lower: the estimate is wider by up to a third)
+    assert result.field.profile.width == pytest.approx(25.0 * (1 - 25.0 / 50.0) / slope, rel=0.35)
 
 
-def test_guided_deformation_survives_a_checkpoint():
-    rng = np.random.default_rng(3)
-    d = guided.GridDeformation(BOX, 5, torch.from_numpy(rng.normal(size=(3, 5, 5, 5)) * 0.05))
-    lattice = extraction.density_lattice(Sphere().sigma, BOX, 12)
-    keep = np.ones((12, 12, 12), dtype=bool)
-    keep[:3] = False
-    deformed = DeformedField(LatticeDensityField(Sphere(), lattice, BOX), d, BOX, keep)
-    state = deformation_state(deformed, guided.GuidedConfig())
-    again = deformed_from_state(state, Sphere())
-    x = torch.rand(300, 3) * 2 - 1
-    assert torch.equal(deformed.sigma(x), again.sigma(x))
-    assert (deformed.sigma(x) == 0).any() and (deformed.sigma(x) > 0).any()
-    assert isinstance(again.deformation, guided.GridDeformation)
-    assert isinstance(again.base, LatticeDensityField)
+def test_pinned_region_does_not_move_and_lambda_regions_apply():
+    """Pins: every vertex of the rest surface in the pinned box keeps its place, while the rest
+    is stylized. A region of lambda 0 over half the sphere: that half stays rounder."""
+    rng = np.random.default_rng()
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=0.6)
+    pin = [-1.0, -1.0, 0.3, 1.0, 1.0, 1.0]  # the cap above z = 0.3
+    cfg = guided.GuidedConfig(lam=1.0, pins=[pin], denoise_iters=0)
+    rest, styl, summary = guided.stylize_surface(sphere, cfg)
+    pinned = sphere.vertices[:, 2] >= 0.3
+    assert summary["pinned_vertices"] == pinned.sum() > 0
+    assert np.abs(styl.vertices[pinned] - sphere.vertices[pinned]).max() < 1e-9
+    assert np.abs(styl.vertices[~pinned] - sphere.vertices[~pinned]).max() > 0.02
+    half = [-1.0, -1.0, -1.0, 1.0, 1.0, 0.0, 0.0]
+    lam = guided.vertex_lambdas(sphere.vertices, guided.GuidedConfig(lam=1.0, regions=[half]))
+    assert np.all(lam[sphere.vertices[:, 2] <= 0] == 0) and np.all(lam[sphere.vertices[:, 2] > 0] == 1)
+    _, styl, _ = guided.stylize_surface(sphere, guided.GuidedConfig(lam=1.0, regions=[half], denoise_iters=0))
+    n = styl.vertex_normals
+    low, high = sphere.vertices[:, 2] < -0.2, sphere.vertices[:, 2] > 0.2
+    assert np.abs(n[high]).sum(1).mean() < np.abs(n[low]).sum(1).mean() - 0.05
+    del rng
 
 
-def test_lattice_density_interpolates_the_nodes():
-    """At the nodes the lattice field is the field itself; between them, trilinear."""
-    lattice = extraction.density_lattice(Sphere().sigma, BOX, 9)
-    field = LatticeDensityField(Sphere(), lattice, BOX)
-    nodes = extraction.lattice_points(BOX, 9, 0, 9 ** 3)
-    assert torch.allclose(field.sigma(nodes), lattice.reshape(-1), atol=1e-4)
-    p = torch.rand(200, 3, dtype=torch.float64) * 2 - 1
-    ref = trilinear_reference(lattice.double().numpy()[None].repeat(3, 0), BOX, p.numpy())[:, 0]
-    assert np.allclose(field.sigma(p).numpy(), ref, atol=1e-9)
+def test_rotated_cube_stays_a_cube_when_the_axes_follow_it():
+    """A cube turned by (20, 30, 40) degrees, stylized about axes turned the same way, barely
+    moves; about the scene's axes it is pulled towards them."""
+    R = cubify.rotation_from_degrees(20, 30, 40)
+    box = trimesh.creation.box(extents=(0.8, 0.8, 0.8))
+    box = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(box.vertices, box.faces, 0.08), process=True)
+    turned = trimesh.Trimesh(box.vertices @ R.T, box.faces, process=False)
+    follow = guided.stylize_surface(turned, guided.GuidedConfig(lam=1.0, rotation=[20, 30, 40],
+                                                                 denoise_iters=0))[1]
+    fixed = guided.stylize_surface(turned, guided.GuidedConfig(lam=1.0, denoise_iters=0))[1]
+    moved = lambda m: np.linalg.norm(m.vertices - turned.vertices, axis=1).mean()  # noqa: E731
+    assert moved(follow) < 0.002 and moved(fixed) > 5 * moved(follow)
+    unturned = trimesh.Trimesh(follow.vertices @ R, follow.faces)
+    assert metrics.mesh_cubeness(unturned) < 1.01
 
 
-def test_floaters_are_left_out_and_the_objects_kept():
-    """A sphere and a speck far from it: the keep lattice drops the speck, keeps the sphere
-    with its margin, and the deformed field has no density at the speck."""
+def test_floaters_are_left_out_of_the_rest_surface():
+    """A sphere and a speck far from it: the speck is not part of the surface that is stylized."""
 
     class SphereAndSpeck(Sphere):
         def sigma(self, x):
             speck = 50.0 * torch.sigmoid((0.08 - (x - torch.tensor([0.8, 0.8, 0.8])).norm(dim=-1)) / 0.01)
             return super().sigma(x) + speck
 
-    base = SphereAndSpeck()
-    lattice = extraction.density_lattice(base.sigma, BOX, 40)
-    keep = guided.keep_mask(lattice, 25.0, 0.01, 2)
-    pts = extraction.lattice_points(BOX, 40, 0, 40 ** 3).reshape(40, 40, 40, 3)
-    inside_sphere = pts.norm(dim=-1) < 0.6
-    assert keep[inside_sphere.numpy()].all()
-    speck_nodes = (pts - torch.tensor([0.8, 0.8, 0.8])).norm(dim=-1) < 0.06
-    assert speck_nodes.any() and not keep[speck_nodes.numpy()].any()
-    identity = guided.GridDeformation(BOX, 4)
-    deformed = DeformedField(base, identity, BOX, keep)
-    probe = torch.tensor([[0.8, 0.8, 0.8], [0.0, 0.0, 0.0]])
-    assert deformed.sigma(probe)[0] == 0 and deformed.sigma(probe)[1] > 45
-    assert metrics.connected_components(extraction.extract_mesh(deformed.sigma, BOX, 25.0, 40).scene_mesh)[0] == 1
+    lattice = extraction.density_lattice(SphereAndSpeck().sigma, BOX, 40)
+    rest, _ = guided.rest_surface(lattice, BOX, 25.0, guided.GuidedConfig(res=40))
+    assert metrics.connected_components(rest)[0] == 1
+    assert np.linalg.norm(rest.vertices, axis=1).max() < 0.7
+
+
+def test_stylized_field_survives_a_checkpoint(sphere_result):
+    field = sphere_result.field
+    state = deformation_state(field, guided.GuidedConfig(res=40, lam=1.0))
+    again = deformed_from_state(state, Sphere())
+    x = torch.rand(300, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(300, 3), dim=-1)
+    assert isinstance(again, StylizedField) and again.profile == field.profile
+    assert torch.equal(field.sigma(x), again.sigma(x))
+    assert torch.equal(field(x, d)[1], again(x, d)[1])
+    assert math.isinf(float(again.signed_distance(torch.tensor([[2.0, 0.0, 0.0]]))))

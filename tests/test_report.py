@@ -39,7 +39,7 @@ def tiny_run(tmp_path_factory, one_torch_thread):
     settings = run.parent / "settings.json"
     settings.write_text(json.dumps({**TINY_SETTINGS, "grid": 8, "pica_weight": 1e-2}))
     train.main(["--out", str(run), "--iters", "100", "--stage2-iters", "20",
-                "--stage2-method", "original", "--report", "no", *TINY, "--config", str(settings)])
+                "--stage2", "original", "--report", "no", *TINY, "--config", str(settings)])
     return run
 
 
@@ -50,11 +50,11 @@ def run_module(module, *args):
 
 def test_report_writes_every_file_it_promises(tiny_run):
     r = report.write_report(tiny_run, res=32, views=2, pictures=2, turntable_frames=3, samples=5000,
-                            progress=False)
+                            render_size=64, progress=False)
     out = tiny_run / "report"
     promised = ["before.ply", "after.ply", "metrics.json", "metrics.md", "views_0.png", "views_1.png",
                 "normals_0.png", "normals_1.png", "grad_normals_0.png", "grad_normals_1.png",
-                "turntable.gif"]
+                "turntable.gif", "turntable.mp4", "mesh_turntable.gif"]  # (no strip: not guided)
     assert sorted(p.name for p in out.iterdir()) == sorted(promised)
     assert sorted(r["files"]) == sorted(str(out / name) for name in promised)
     saved = json.loads((out / "metrics.json").read_text())
@@ -71,12 +71,15 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert "denormalized" in saved["reference"]
     md = (out / "metrics.md").read_text()
     assert "| mesh cubeness |" in md and "| test PSNR (dB) |" in md and "Chamfer to reference" in md
-    # pictures: ground truth | before | after, before | after: 16 px panels enlarged 12 times,
-    # 2 px gaps; turntable frames of two meshes side by side
-    assert iio.imread(out / "views_0.png").shape == (192, 3 * 192 + 4, 3)
+    # pictures: ground truth (enlarged) | before | after rendered at render_size; normals: 16 px
+    # panels enlarged 12 times, 2 px gaps; turntable frames of the two fields, and of the two
+    # meshes, side by side
+    assert iio.imread(out / "views_0.png").shape == (64, 3 * 64 + 4, 3)
     assert iio.imread(out / "normals_1.png").shape == (192, 2 * 192 + 2, 3)
     assert iio.imread(out / "grad_normals_0.png").shape == (192, 2 * 192 + 2, 3)
     frames = iio.imread(out / "turntable.gif", index=None)
+    assert frames.shape[0] == 3 and frames.shape[1:3] == (64, 2 * 64 + 2)
+    frames = iio.imread(out / "mesh_turntable.gif", index=None)
     assert frames.shape[0] == 3 and frames.shape[2] == 2 * report.TURNTABLE_WIDTH + 2
     assert scenes.load_mesh(out / "before.ply").visual.kind == "vertex"  # field colours
 

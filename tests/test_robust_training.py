@@ -38,7 +38,7 @@ def test_default_run_on_blender_data_learns_the_object(scene, tmp_path):
     assert nerf_synthetic.BOX_KEY not in meta  # the user's kind of dataset
     out = tmp_path / "run"
     train.main(["--data", str(root), "--out", str(out), "--iters", "300", "--device", "cpu",
-                "--turntable-frames", "0"])
+                "--turntable-frames", "0", "--stage2", "off"])
     m = json.loads((out / "metrics.json").read_text())
     blank = all_background_psnr(nerf_synthetic.load_split(root, "test"))
     assert m["test_psnr"] > blank + 6.0, (blank, m["test_psnr"])
@@ -105,7 +105,7 @@ def test_the_run_starts_again_when_the_field_becomes_empty(tmp_path, monkeypatch
     monkeypatch.setattr(Trainer, "__init__", init)
     out = tmp_path / "run"
     train.main(["--data", str(BLENDER / "blender_suzanne_32"), "--out", str(out), "--iters", "80",
-                "--device", "cpu", "--turntable-frames", "0", "--test-views", "2"])
+                "--device", "cpu", "--turntable-frames", "0", "--test-views", "2", "--stage2", "off"])
     m = json.loads((out / "metrics.json").read_text())
     assert len(made) == 2 and math.isclose(made[1], made[0] / 2)
     (restart,) = m["stages"]["restarts"]

@@ -91,7 +91,7 @@ def test_overwrite_renders_the_new_mesh_not_the_previous_runs(tmp_path):
     trimesh.creation.icosphere(subdivisions=2).export(b)
     out = tmp_path / "run"
     tiny = ["--out", str(out), "--iters", "2", "--res", "8", "--width", "16", "--depth", "2",
-            "--device", "cpu", "--turntable-frames", "0", "--test-views", "1"]
+            "--device", "cpu", "--turntable-frames", "0", "--test-views", "1", "--stage2", "off"]
     train.main(["--mesh", str(a), *tiny])
     first = trimesh.load(out / "dataset" / "scene_mesh.ply")
     train.main(["--mesh", str(b), "--overwrite", *tiny])
@@ -111,7 +111,7 @@ def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch
     monkeypatch.setattr(Trainer, "train_step", lambda self: torch.tensor(float("nan")))
     with pytest.raises(SystemExit) as exit_info:
         train.main(["--data", str(data), "--out", str(tmp_path / "run"), "--iters", "5",
-                    "--device", "cpu", "--width", "16"])
+                    "--device", "cpu", "--width", "16", "--stage2", "off"])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "non-finite" in err and "no checkpoint was written before it" in err

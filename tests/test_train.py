@@ -39,7 +39,7 @@ def run_cli(*args):
 
 def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, tmp_path, tiny):
     out = tmp_path / "run"
-    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", *tiny])
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "250", "--stage2", "off", *tiny])
     m = json.loads((out / "metrics.json").read_text())
     # the same views, rendered by the untrained field, give the baseline
     state = torch.load(out / "checkpoint.pt", weights_only=True)
@@ -74,7 +74,7 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
 
 def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, settings):
     out = tmp_path / "run"
-    args = ["--data", str(tiny_dataset), "--out", str(out), "--test-views", "1", *TINY]
+    args = ["--data", str(tiny_dataset), "--out", str(out), "--test-views", "1", "--stage2", "off", *TINY]
     train.main([*args, "--iters", "20", *settings(**TINY_SETTINGS, ckpt_every=10)])
     first = (out / "checkpoint.pt").read_bytes()
     r = run_cli(*args, "--iters", "20")
@@ -120,7 +120,7 @@ def test_missing_transforms_is_a_one_line_error(tmp_path):
 def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path, settings):
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
-                "--stage2-method", "original", "--density-activation", "softplus",
+                "--stage2", "original", "--density-activation", "softplus",
                 "--test-views", "1", "--report", "no", *TINY,
                 *settings(**TINY_SETTINGS, grid=12, pica_weight=0.05)])
     m = json.loads((out / "metrics.json").read_text())
@@ -132,7 +132,7 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path, settings
     # --init starts a new stage-2 run from the stage-1 checkpoint
     again = tmp_path / "again"
     train.main(["--init", str(out / "stage1.pt"), "--out", str(again), "--stage2-iters", "5",
-                "--stage2-method", "original", "--test-views", "1", "--turntable-frames", "0",
+                "--stage2", "original", "--test-views", "1", "--turntable-frames", "0",
                 "--report", "no", *settings(grid_cells="all", grid=8)])
     m2 = json.loads((again / "metrics.json").read_text())
     assert m2["iterations"] == 125 and m2["config"]["width"] == 64
@@ -151,32 +151,54 @@ def test_bad_stage2_settings_give_one_line_errors(values, argv, tmp_path, settin
 
 @pytest.mark.parametrize("method", ["deform", "guided"])
 def test_deformation_stage2_keeps_the_field_and_adds_a_deformation(tiny_dataset, tmp_path, method,
-                                                                   tiny):
+                                                                   settings):
     """Stage 2 by deformation (learnt, or guided by Liu & Jacobson on the extracted surface)
     freezes the stage-1 field and adds x -> x + D(x)."""
-    from picawarp.stylize.deformed import DeformedField
+    from picawarp.stylize.deformed import DeformedField, StylizedField
     from picawarp.train.checkpoint import load_field
 
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "400", "--stage2-iters", "20",
-                "--stage2-method", method, "--stylize-res", "32", "--test-views", "1",
-                "--report", "no", *tiny])
+                "--stage2", method, "--test-views", "1", "--report", "no", *TINY,
+                *settings(**TINY_SETTINGS, stylize_res=32)])
     m = json.loads((out / "metrics.json").read_text())
     assert m["stages"]["stage2_method"] == method and "cubeness_after" in m["stages"][method]
     before = torch.load(out / "stage1.pt", weights_only=True)
     after = load_field(out / "checkpoint.pt")
-    assert isinstance(after.field, DeformedField)
-    base = after.field.base  # guided: the stage-1 field inside its density lattice
-    base = getattr(base, "base", base)
+    assert isinstance(after.field, StylizedField if method == "guided" else DeformedField)
     for k, v in before["field"].items():  # the stage-1 field itself is untouched
-        assert torch.equal(base.state_dict()[k], v)
+        assert torch.equal(after.field.base.state_dict()[k], v)
+
+
+def test_the_default_run_stylizes_and_writes_the_report(tmp_path, settings):
+    """`python -m picawarp.train` with no stage-2 option: stage 1, the guided stylization, and
+    report/ with the fields' views at 256 pixels, the turntable (GIF, MP4) and the lambda strip;
+    the stylized field is more cubic than stage 1."""
+    import imageio.v3 as iio
+
+    out = tmp_path / "run"
+    train.main(["--out", str(out), "--res", "24", "--iters", "300", "--test-views", "2",
+                "--turntable-frames", "2", *TINY,
+                *settings(**TINY_SETTINGS, stylize_res=48)])
+    m = json.loads((out / "metrics.json").read_text())
+    guided = m["stages"]["guided"]
+    assert m["stages"]["stage2_method"] == "guided" and m["config"]["stage2"] == "guided"
+    assert guided["cubeness_after"] < guided["cubeness_before"] - 0.05
+    report = out / "report"
+    for name in ("views_0.png", "turntable.gif", "turntable.mp4", "mesh_turntable.gif",
+                 "lambda_strip.png", "metrics.json", "before.ply", "after.ply"):
+        assert (report / name).is_file(), name
+    assert iio.imread(report / "views_0.png").shape[0] == 256
+    strip = iio.imread(report / "lambda_strip.png")
+    assert strip.shape[1] == 5 * 256 + 4 * 2  # five panels and their gaps
+    assert (report / "turntable.mp4").stat().st_size > 1000
 
 
 def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path, tiny):
     """--max-seconds without --iters: the budget, not the default step count, ends the run."""
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--max-seconds", "4",
-                "--test-views", "1", *tiny])
+                "--test-views", "1", "--stage2", "off", *tiny])
     m = json.loads((out / "metrics.json").read_text())
     assert 4.0 <= m["train_seconds"] < 8.0
     assert 10 < m["iterations"] < m["config"]["iters"]

@@ -27,6 +27,10 @@ def build_parser() -> common.ArgumentParser:
     p.add_argument("--views", type=checks.nonnegative_int, default=0, help="test views to score (0: all)")
     p.add_argument("--pictures", type=checks.nonnegative_int, default=3, help="test views to draw")
     p.add_argument("--turntable-frames", type=checks.nonnegative_int, default=24, help="0: no turntable")
+    p.add_argument("--render-size", type=checks.positive_int, default=256,
+                   help="pixels across the fields' renders (views and turntable)")
+    p.add_argument("--strip", type=checks.yes_no, default=True,
+                   help="a guided stylization: also render the strip over lambda 0, 0.2, 0.5, 1, 2")
     p.add_argument("--samples", type=checks.positive_int, default=metrics.DEFAULT_SAMPLES,
                    help="surface samples per mesh for Chamfer/Hausdorff")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
@@ -40,6 +44,7 @@ def main(argv=None):
     bridge.init_warp()
     r = write_report(args.run, args.before, args.after, args.reference, res=args.res, out=args.out,
                      views=args.views, pictures=args.pictures, turntable_frames=args.turntable_frames,
+                     render_size=args.render_size, strip=args.strip,
                      samples=args.samples, device=args.device, overwrite=args.overwrite)
     b, a = r["before"]["geometry"], r["after"]["geometry"]
     print(f"cubeness mesh {b['mesh_cubeness']:.4f} -> {a['mesh_cubeness']:.4f}, field "

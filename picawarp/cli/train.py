@@ -1,8 +1,9 @@
 """Train a NeRF: Warp ray sampling and compositing around a torch MLP.
 
-With no arguments it trains on the built-in scene on the best device available and writes
-the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable GIF and
-metrics.json. ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
+With no arguments it trains on the built-in scene on the best device available, stylizes it
+(stage 2, guided: Liu & Jacobson's cubic stylization; --stage2 off for stage 1 alone) and
+writes the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable,
+metrics.json and report/ (stage 1 | stylized, a strip over lambda). ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
 mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resume`` goes on.
 """
 
@@ -98,8 +99,8 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
         if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
             cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
         cfg.iters = int(init["step"])
-        if cfg.stage2_iters == 0:
-            raise checks.UserError("--init starts stage 2: give --stage2-iters too")
+        if cfg.stage2 == "off":
+            raise checks.UserError("--init starts stage 2: it can't be --stage2 off")
     if cfg.max_seconds > 0 and not init and not _given(argv, "--iters", "--stage1-iters"):
         cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
     check_config(cfg)

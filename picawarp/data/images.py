@@ -1,4 +1,5 @@
-"""Pictures people look at: depth colour maps, side-by-side panels, turntable cameras and GIFs."""
+"""Pictures people look at: depth colour maps, side-by-side panels, turntable cameras, GIFs and
+MP4s."""
 
 from __future__ import annotations
 
@@ -49,6 +50,13 @@ def side_by_side(*images) -> np.ndarray:
     return np.concatenate(parts, axis=1)
 
 
+def resize_nearest(image: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(height, width, C): nearest-neighbour resampling (each source pixel a visible block)."""
+    rows = np.minimum((np.arange(height) * image.shape[0]) // height, image.shape[0] - 1)
+    cols = np.minimum((np.arange(width) * image.shape[1]) // width, image.shape[1] - 1)
+    return image[rows][:, cols]
+
+
 def write_png(path, image) -> None:
     with files.atomic_path(path) as tmp:
         iio.imwrite(tmp, image if image.dtype == np.uint8 else to_uint8(image), extension=".png")
@@ -58,6 +66,29 @@ def write_gif(path, frames, fps: int = 12) -> None:
     with files.atomic_path(path) as tmp:
         iio.imwrite(tmp, [to_uint8(f) if f.dtype != np.uint8 else f for f in frames],
                     extension=".gif", duration=1000 / fps, loop=0)
+
+
+def write_mp4(path, frames, fps: int = 24) -> bool:
+    """An H.264 MP4 (yuv420p, the format every player reads) through imageio-ffmpeg; returns
+    False, writing nothing, where no ffmpeg is installed. Frames are padded to even sizes."""
+    try:
+        import imageio_ffmpeg
+        imageio_ffmpeg.get_ffmpeg_exe()
+    except (ImportError, RuntimeError):
+        return False
+    frames = [to_uint8(f) if f.dtype != np.uint8 else f for f in frames]
+    h, w = frames[0].shape[:2]
+    pad = ((0, h % 2), (0, w % 2), (0, 0))
+    with files.atomic_path(path) as tmp:
+        writer = imageio_ffmpeg.write_frames(str(tmp), (w + w % 2, h + h % 2), fps=fps, codec="libx264",
+                                             pix_fmt_out="yuv420p", quality=8, macro_block_size=1,
+                                             ffmpeg_log_level="error",
+                                             output_params=["-f", "mp4"])  # (the temp name's suffix is .tmp)
+        writer.send(None)
+        for frame in frames:
+            writer.send(np.ascontiguousarray(np.pad(frame, pad, mode="edge")))
+        writer.close()
+    return True
 
 
 def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:

@@ -17,8 +17,13 @@ Local-global iterations:
       sum_{e = (j -> k) in f, f} w_e (3 (u_k - u_j) - R_f d_e) = 0 at every free vertex,
   i.e. L U = K R: L the cotangent Laplacian sum_f w_e (positive semi-definite), K R = G b / 3
   with b_fe = w_e R_f d_e and G the edge incidence (+1 at the head, -1 at the tail of an edge).
-  One vertex per connected component is pinned to its rest position;
-  L restricted to the free vertices is factored once (SuperLU) and solved for x, y, z.
+  The vertices the caller pins keep their rest positions, and so does one vertex of every
+  connected component without such a pin (the energy ignores translations); L restricted to
+  the free vertices is factored once (SuperLU) and solved for x, y, z.
+- the result: a component without pins is moved (rigidly, which changes no term of E) so that
+  its area-weighted centroid is the rest one's. The paper keeps its one pinned vertex fixed,
+  which puts the shrunken result wherever that vertex happens to be: the same shape tessellated
+  twice would land in two places.
 - stop when max |U - U_prev| <= tol max |U - V| (the paper's relative displacement, 1e-3).
 """
 
@@ -192,13 +197,21 @@ def rotation_rhs_matrix(faces, rest_edges, weights, n_vertices):
     return (edge_incidence(faces, n_vertices) @ M / 3.0).tocsr()
 
 
-def component_pins(faces, n_vertices):
-    """The lowest-index vertex of each connected component (the vertices to pin)."""
+def component_labels(faces, n_vertices) -> np.ndarray:
+    """(V,) the connected component of every vertex (0, 1, ...)."""
     j, k = (x.reshape(-1) for x in _edge_ends(faces))
     graph = sp.coo_matrix((np.ones(len(j)), (j, k)), shape=(n_vertices, n_vertices))
-    _, label = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    return scipy.sparse.csgraph.connected_components(graph, directed=False)[1]
+
+
+def component_pins(faces, n_vertices, pinned=()):
+    """The vertices to pin: ``pinned``, and the lowest-index vertex of each connected component
+    that has none of them."""
+    label = component_labels(faces, n_vertices)
+    pinned = np.unique(np.asarray(pinned, dtype=np.int64))
     _, first = np.unique(label, return_index=True)
-    return np.sort(first)
+    unpinned = first[~np.isin(label[first], label[pinned])]
+    return np.union1d(pinned, unpinned)
 
 
 def vertex_face_csr(faces, n_vertices):
@@ -216,14 +229,15 @@ class CubicStylizer:
 
     vertices (V, 3), faces (F, 3): the input mesh (any position and scale).
     lam: lambda, a number or one value per vertex (>= 0).
+    pinned: indices of vertices that must not move (the rest are free).
     axes_rotation: 3x3 rotation whose columns are the cube's axes; the mesh is stylized in that
         frame (normalized there too) and turned back. None: the coordinate axes.
     device: Warp device of the local step ("cpu", "cuda", "cuda:0"); the global step is scipy.
     dtype: "float64" (default) or "float32" for the local step; the global step is float64.
     """
 
-    def __init__(self, vertices, faces, lam=DEFAULT_LAMBDA, *, axes_rotation=None, device="cpu",
-                 dtype="float64", admm: ADMMSettings = ADMMSettings()):
+    def __init__(self, vertices, faces, lam=DEFAULT_LAMBDA, *, pinned=(), axes_rotation=None,
+                 device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings()):
         bridge.init_warp()
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
@@ -235,6 +249,10 @@ class CubicStylizer:
         self.axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
         if not np.allclose(self.axes @ self.axes.T, np.eye(3), atol=1e-9) or np.linalg.det(self.axes) < 0:
             raise ValueError("axes_rotation must be a rotation matrix")
+        pinned = np.asarray(pinned, dtype=np.int64).reshape(-1)
+        if len(pinned) and (pinned.min() < 0 or pinned.max() >= len(vertices)):
+            raise ValueError("a pinned vertex index is out of range")
+        self.user_pins = np.unique(pinned)
         self.rest, self.centre, self.scale = normalize_to_unit_box(vertices @ self.axes)
         self.U = self.rest.copy()
         V = len(vertices)
@@ -256,7 +274,9 @@ class CubicStylizer:
         self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
         # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
         self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
-        self.pins = component_pins(faces, V)
+        self.pins = component_pins(faces, V, self.user_pins)
+        self.labels = component_labels(faces, V)
+        self.areas = barycentric_areas(self.rest, faces)
         self.free = np.setdiff1d(np.arange(V), self.pins)
         self.L_fp = L[self.free][:, self.pins]
         self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(),
@@ -348,14 +368,27 @@ class CubicStylizer:
         Rn = (R * self.normals[:, None, :]).sum(axis=-1)
         return float(arap + np.abs(Rn).sum(axis=1) @ self.penalty)
 
+    def anchored(self, U) -> np.ndarray:
+        """U with every component that has no user pin moved so that its area-weighted centroid
+        (rest areas) is the rest one's."""
+        U = U.copy()
+        n = self.labels.max() + 1
+        held = np.zeros(n, dtype=bool)
+        held[self.labels[self.user_pins]] = True
+        weight = np.bincount(self.labels, weights=self.areas, minlength=n)
+        for c in range(3):
+            shift = np.bincount(self.labels, weights=self.areas * (self.rest[:, c] - U[:, c]), minlength=n)
+            U[:, c] += np.where(held, 0.0, shift / np.maximum(weight, 1e-300))[self.labels]
+        return U
+
     def output_vertices(self, U=None) -> np.ndarray:
-        """U mapped back to the input's frame, position and scale."""
-        U = self.U if U is None else U
+        """U (anchored) mapped back to the input's frame, position and scale."""
+        U = self.anchored(self.U if U is None else U)
         return (U * self.scale + self.centre) @ self.axes.T
 
 
 def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, tol=DEFAULT_TOL,
-           axes_rotation=None, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
+           pinned=(), axes_rotation=None, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
            callback=None) -> CubifyResult:
     """Stylize (vertices, faces) until the relative displacement is <= tol or max_iters.
 
@@ -363,7 +396,7 @@ def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, 
     iteration (a progress bar). See :class:`CubicStylizer` for the other arguments.
     """
     start = time.perf_counter()
-    solver = CubicStylizer(vertices, faces, lam, axes_rotation=axes_rotation, device=device,
+    solver = CubicStylizer(vertices, faces, lam, pinned=pinned, axes_rotation=axes_rotation, device=device,
                            dtype=dtype, admm=admm)
     result = CubifyResult(vertices=None, faces=solver.faces, iterations=0, converged=False,
                           initial_energy=solver.energy())

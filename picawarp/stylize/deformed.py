@@ -2,18 +2,22 @@
 
     sigma'(x) = sigma0(x + D(x)),   rgb'(x, d) = rgb0(x + D(x), d)
 
-D is a small MLP (the learned deformation) or a lattice (the guided one); the guided method also
-resamples the density on a lattice (:class:`LatticeDensityField`). These types and their
+D is a small MLP (the learned deformation) or a lattice (the guided one); the guided method's
+field (:class:`StylizedField`) takes its density from the stylized surface itself. These types and their
 checkpoint state are a leaf: every layer above may import them.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
-from picawarp.geometry import extraction
 from picawarp.nerf.field import encoded_size, positional_encoding
+from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 
 
 class Deformation(nn.Module):
@@ -72,43 +76,14 @@ class GridDeformation(nn.Module):
         return sample_lattice(self.values, self.lo, self.hi, x.reshape(-1, 3)).reshape(x.shape)
 
 
-class LatticeDensityField(nn.Module):
-    """A field whose density is the trilinear interpolation of a (n, n, n) lattice of densities
-    over ``box`` (node [i, j, k] at lo + (i, j, k) (hi - lo) / (n - 1), as geometry's lattices;
-    0 outside the box) and whose colour is ``base``'s: the stage-1 density resampled at the
-    extraction's resolution (as DVGO or Plenoxels store density), without the NeRF's sub-lattice
-    bumps, which a deformation at that resolution can't flatten."""
-
-    def __init__(self, base: nn.Module, values: torch.Tensor, box):
-        super().__init__()
-        self.base = base
-        box = torch.as_tensor(box, dtype=torch.float32).reshape(2, 3)
-        self.register_buffer("lo", box[0].clone())
-        self.register_buffer("hi", box[1].clone())
-        self.register_buffer("values", torch.as_tensor(values, dtype=torch.float32).clone())
-
-    def sigma(self, x: torch.Tensor) -> torch.Tensor:
-        return sample_lattice(self.values[None], self.lo, self.hi, x.reshape(-1, 3)).reshape(x.shape[:-1])
-
-    def forward(self, x: torch.Tensor, d: torch.Tensor):
-        _, rgb = self.base(x, d)
-        return self.sigma(x), rgb
-
-
 class DeformedField(nn.Module):
     """sigma'(x) = sigma0(x + D(x)), rgb'(x, d) = rgb0(x + D(x), d): a field callable for
-    ``render.render_rays`` / ``render_image`` and ``extraction.extract_mesh`` (``.sigma``).
+    ``render.render_rays`` / ``render_image`` and ``extraction.extract_mesh`` (``.sigma``)."""
 
-    ``keep``: an optional (n, n, n) bool lattice over ``box`` in the stage-1 (rest) space; density
-    is kept only where B(x) falls on a true node (nearest), e.g. to leave out floaters."""
-
-    def __init__(self, base: nn.Module, deformation: Deformation, box=None, keep=None):
+    def __init__(self, base: nn.Module, deformation: nn.Module, box=None):
         super().__init__()
         self.base, self.deformation = base, deformation
         self.box = None if box is None else torch.tensor(box, dtype=torch.float32).reshape(2, 3)
-        self.keep = None if keep is None else torch.as_tensor(keep).to(torch.bool)
-        if self.keep is not None and self.box is None:
-            raise ValueError("a keep lattice needs the box it covers")
         for p in self.base.parameters():
             p.requires_grad_(False)
 
@@ -118,17 +93,11 @@ class DeformedField(nn.Module):
 
     def _inside(self, b: torch.Tensor) -> torch.Tensor:
         """1 where B(x) lies in the scene box (the stage-1 field was never trained outside it:
-        the renderer saw no density there) and on a kept node, else 0; all ones without a box."""
+        the renderer saw no density there), else 0; all ones without a box."""
         if self.box is None:
             return torch.ones_like(b[..., 0])
         lo, hi = self.box.to(b)
-        inside = (b >= lo) & (b <= hi)
-        inside = inside.all(-1)
-        if self.keep is not None:
-            ijk = extraction.nearest_node(b, lo, hi, self.keep.shape[0])
-            keep = self.keep.to(b.device)
-            inside = inside & keep[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
-        return inside.to(b.dtype)
+        return ((b >= lo) & (b <= hi)).all(-1).to(b.dtype)
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         b = self.warp(x)
@@ -140,14 +109,81 @@ class DeformedField(nn.Module):
         return sigma * self._inside(b), rgb
 
 
+@dataclass(frozen=True)
+class SurfaceProfile:
+    """The density across a surface at signed distance d (negative inside):
+
+        sigma(d) = sigma_inside * sigmoid(c - d / width),   c = logit(threshold / sigma_inside)
+
+    so that sigma = threshold exactly on the surface (d = 0: the level set extraction finds),
+    sigma -> sigma_inside inside and -> 0 outside, the step about ``width`` wide."""
+
+    sigma_inside: float
+    threshold: float
+    width: float
+
+    def __call__(self, d: torch.Tensor) -> torch.Tensor:
+        c = math.log(self.threshold / (self.sigma_inside - self.threshold))
+        return self.sigma_inside * torch.sigmoid(c - d / self.width)
+
+
+class StylizedField(DeformedField):
+    """The guided stylization: the density of the stylized surface itself, the colour of the
+    stage-1 field carried along:
+
+        sigma'(x) = profile(d(x)),   rgb'(x, v) = rgb0(x + D(x), v)
+
+    d the trilinear interpolation of a lattice of signed distances to the stylized surface
+    (+inf outside the lattice's box: no density there), D the lattice of displacements back to
+    the rest surface (:class:`GridDeformation`). Flat faces of the stylized mesh are exactly flat
+    level sets (trilinear interpolation reproduces a plane's distance exactly)."""
+
+    def __init__(self, base: nn.Module, deformation: GridDeformation, distance: torch.Tensor, box,
+                 profile: SurfaceProfile):
+        super().__init__(base, deformation, box)
+        self.register_buffer("distance", torch.as_tensor(distance, dtype=torch.float32).clone())
+        self.profile = profile
+
+    def signed_distance(self, x: torch.Tensor) -> torch.Tensor:
+        lo, hi = self.box.to(x)
+        d = sample_lattice(self.distance[None], lo, hi, x.reshape(-1, 3)).reshape(x.shape[:-1])
+        inside = ((x >= lo) & (x <= hi)).all(-1)
+        return torch.where(inside, d, torch.full_like(d, math.inf))
+
+    def sigma(self, x: torch.Tensor) -> torch.Tensor:
+        return self.profile(self.signed_distance(x))
+
+    def forward(self, x: torch.Tensor, d: torch.Tensor):
+        _, rgb = self.base(self.warp(x), d)
+        return self.sigma(x), rgb
+
+    @torch.no_grad()
+    def occupancy_grid(self, resolution: int, step_size: float, device="cpu") -> OccupancyGrid:
+        """An occupancy grid of this field (for :class:`render.OccupancySampler`): a cell's value
+        bounds the opacity of a step anywhere in it, sigma'(d(centre) - half its diagonal)
+        x step (d is 1-Lipschitz: no point of the cell is nearer the inside)."""
+        box = self.box.tolist()
+        grid = OccupancyGrid(box, OccupancyConfig(resolution=resolution), step_size, device)
+        cells = torch.arange(grid.n_cells, device=grid.device)
+        r = resolution
+        ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], -1)
+        centres = grid.lo + (ijk.float() + 0.5) * grid.cell_size
+        half_diagonal = 0.5 * float(grid.cell_size.norm())
+        d = self.signed_distance(centres.to(self.distance.device)).to(grid.device)
+        grid.occupancy = self.profile(d - half_diagonal) * grid.step_size
+        grid.occupied = (grid.occupancy > grid.config.threshold).to(torch.uint8)
+        return grid
+
+
 def deformation_state(deformed: DeformedField, cfg) -> dict:
     """What a checkpoint needs of a stylization (a deformation file, or the trainer's checkpoint);
     ``cfg``: the method's configuration (a StylizeConfig, a guided.GuidedConfig, or its dict)."""
-    lattice = deformed.base.values.cpu() if isinstance(deformed.base, LatticeDensityField) else None
+    surface = None
+    if isinstance(deformed, StylizedField):
+        surface = {"distance": deformed.distance.cpu(), **dataclasses.asdict(deformed.profile)}
     return {"deformation": deformed.deformation.state_dict(),
             "box": None if deformed.box is None else deformed.box.tolist(),
-            "density_lattice": lattice,
-            "keep": None if deformed.keep is None else deformed.keep.to(torch.uint8).cpu(),
+            "surface": surface,
             "deformation_config": deformed.deformation.config(),
             "stylize_config": cfg if isinstance(cfg, dict) else cfg.to_dict()}
 
@@ -164,9 +200,11 @@ def deformed_from_state(state: dict, base: nn.Module) -> DeformedField:
     """``base`` seen through the deformation that ``state`` (see :func:`deformation_state`) holds."""
     d = deformation_from_config(state["deformation_config"])
     d.load_state_dict(state["deformation"])
-    if state.get("density_lattice") is not None:  # the guided method's resampled density
-        base = LatticeDensityField(base, state["density_lattice"], state["box"])
-    return DeformedField(base, d, state.get("box"), state.get("keep"))
+    surface = state.get("surface")
+    if surface is not None:  # the guided method: the stylized surface's own density
+        profile = SurfaceProfile(*(float(surface[k]) for k in ("sigma_inside", "threshold", "width")))
+        return StylizedField(base, d, surface["distance"], state["box"], profile)
+    return DeformedField(base, d, state.get("box"))
 
 
 def save_deformation(path, deformed: DeformedField, cfg, extra: dict | None = None):

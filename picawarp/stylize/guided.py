@@ -1,69 +1,60 @@
-"""Stage 2 by a mesh-guided deformation: Liu & Jacobson on the extracted stage-1 surface, carried
-to the field as a backward deformation on a lattice.
+"""Stage 2 by Liu & Jacobson on the extracted stage-1 surface: the stylized field is built from
+the stylized surface itself, its colour carried from the stage-1 field.
 
-The frozen stage-1 field F0 = (sigma0, rgb0) is stylized by moving it, as in ``stylize`` (the
-``deform`` method), but the deformation is not learned from the field's normals: it is the one
-Liu & Jacobson's cubic stylization (``picawarp.cubify``, ARAP + lambda a_i |R_i n_i|_1, per-vertex
-rotations) gives the stage-1 surface itself:
+The stage-1 field F0 = (sigma0, rgb0) stays frozen:
 
-0. the stage-1 density is resampled on the res^3 extraction lattice (trilinear between nodes,
-   ``stylize.LatticeDensityField``): the NeRF's bumps below the lattice scale would otherwise
-   come back when the moved field is extracted again (bunny: 1.458 against the stylized mesh's
-   1.408 with the MLP's density, 1.357 with the lattice's);
-1. S = its level set sigma0 = tau, extracted on that lattice (``geometry``);
-2. v_i -> v'_i: S cubified at lambda (0.2 on the unit box, the paper's default);
-3. the backward map B(x) = x + D(x) must send each stylized vertex back where it came from,
-   B(v'_i) = v_i; D lives on a lattice of the scene box (trilinear) and is the smoothest field
-   that does so, in the least-squares sense
+1. its density on the res^3 extraction lattice; the cavities inside solids (nodes below tau
+   enclosed by occupied ones: bubbles no camera sees) filled; S the level set sigma0 = tau
+   (``geometry.extraction``), cleaned, with the floaters (pieces of {sigma0 > tau} under 1% of
+   it) left out: Liu & Jacobson stylize a clean mesh, not a NeRF's haze;
+2. S denoised by bilateral normal filtering (``geometry.denoise``): the NeRF's bumps at the
+   lattice scale go, its edges and corners stay (without it, L&J spend their per-vertex
+   rotations on the bumps);
+3. S -> S' by Liu & Jacobson (``stylize.cubify``) at lambda (a number, or per region of the
+   scene box), about the cube axes given by a rotation, with pinned regions kept in place;
+4. d(x), the signed distance to S', and D(x) = c0(x) - c(x), c(x) the point of S' nearest x and
+   c0(x) where that point was on S, both on the res^3 lattice (one Warp pass,
+   ``warp_ops.meshes``);
+5. sigma'(x) = sigma_in sigmoid(logit(tau / sigma_in) - d(x) / w) (``deformed.SurfaceProfile``:
+   tau on S' exactly, sigma_in and the step width w those of the stage-1 field across S), and
+   rgb'(x, v) = rgb0(x + D(x), v) (``deformed.StylizedField``).
 
-       min_D  sum_i a_i |D(v'_i) - (v_i - v'_i)|^2  +  mu h sum_(a,b) |D_a - D_b|^2
-
-   (a_i the stylized vertex areas, (a, b) the lattice edges, h the lattice step, mu = smooth
-   cells x h, so that D keeps the displacement's detail down to about that many cells and
-   extends it harmonically into empty space and the interior);
-4. sigma'(x) = sigma0(B(x)) (the lattice's), rgb'(x, d) = rgb0(B(x), d) (the MLP's;
-   ``stylize.DeformedField``): the level set
-   of sigma' is S moved onto the stylized mesh, colour carried along.
-
-Floaters and bubbles: the small pieces of {sigma0 > tau} (each under ``floaters`` = 1% of it)
-are left out of the stylized field (its density is 0 where B(x) falls near them), and the
-cavities inside solids (lattice nodes below tau enclosed by occupied ones) are filled, so the
-stylized scene is its objects alone: Liu & Jacobson stylize a clean mesh, not a NeRF's haze.
-
-Density is only moved: the geometry can neither vaporize nor crumple, and it is exactly as cubic
-as the mesh stylization of the same surface, up to the lattice's interpolation.
+The stylized field's level set is S' itself, up to the lattice's trilinear interpolation of
+the distance (exact on flat faces): it can neither vaporize nor crumple, and it is exactly as
+cubic as the mesh stylization.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import scipy.ndimage as ndimage
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 import torch
 import trimesh
-from torch import nn
 
-from picawarp.geometry import extraction, metrics
+from picawarp.geometry import denoise, extraction, metrics
 from picawarp.stylize import cubify
-from picawarp.stylize.deformed import DeformedField, GridDeformation, LatticeDensityField
+from picawarp.stylize.deformed import GridDeformation, StylizedField, SurfaceProfile
+from picawarp.warp_ops.meshes import closest_point_lattices
 
 
 @dataclass
 class GuidedConfig:
     lam: float = cubify.DEFAULT_LAMBDA  # Liu & Jacobson's lambda (on the unit box)
-    res: int = 128  # lattice of the stage-1 extraction (the surface that is stylized)
-    grid: int = 0  # nodes per axis of the deformation lattice (0: res; a finer lattice than
-    #                the surface's vertices leaves tents between them, measured on a sphere)
-    smooth: float = 0.01  # mu in lattice steps (sphere, 64^3: fit residual 0.3% of the motion)
-    cg_iters: int = 400  # conjugate-gradient iterations at the finest level
+    regions: list = field(default_factory=list)  # [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z, lambda]:
+    #                                              lambda of the vertices in that box (later wins)
+    pins: list = field(default_factory=list)  # [lo_x, lo_y, lo_z, hi_x, hi_y, hi_z]: the surface in
+    #                                           these boxes does not move
+    rotation: list | None = None  # [rx, ry, rz] degrees: the cube's axes (cubify.rotation_from_degrees)
+    res: int = 128  # lattice of the extraction and of the stylized field's d and D
     max_cubify_iters: int = cubify.DEFAULT_MAX_ITERS
+    denoise_iters: int = denoise.DEFAULT_NORMAL_ITERS  # bilateral normal filtering (0: none)
+    denoise_sigma: float = denoise.DEFAULT_SIGMA_NORMAL
+    band: float = 8.0  # lattice steps around S' where d and D are exact (beyond: clamped)
     threshold: float | None = None  # level of the surface; None: geometry's default
-    floaters: float = 0.01  # density is left out of the pieces of {sigma0 > tau} holding less
-    #                         than this share of it (NeRF floaters; 0: keep everything)
+    floaters: float = 0.01  # pieces of {sigma0 > tau} holding less than this share are left out
     floater_margin: int = 2  # lattice nodes left out around a floater
     fill_cavities: bool = True  # fill the bubbles inside solids (unseen, but extra surfaces)
 
@@ -71,74 +62,7 @@ class GuidedConfig:
         return asdict(self)
 
 
-# ---- the least-squares lattice fit ------------------------------------------------------------
-
-def trilinear_matrix(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, n: int) -> sp.csr_matrix:
-    """(P, n^3) weights of trilinear interpolation of node values at ``points`` (flat node index
-    (i * n + j) * n + k); points outside the lattice are clamped to it."""
-    u = np.clip((points - lo) / (hi - lo) * (n - 1), 0.0, n - 1 - 1e-9)
-    base = np.floor(u).astype(np.int64)
-    f = u - base
-    rows, cols, vals = [], [], []
-    for corner in range(8):
-        o = np.array([(corner >> 2) & 1, (corner >> 1) & 1, corner & 1])
-        idx = base + o
-        w = np.prod(np.where(o == 1, f, 1.0 - f), axis=1)
-        rows.append(np.arange(len(points)))
-        cols.append((idx[:, 0] * n + idx[:, 1]) * n + idx[:, 2])
-        vals.append(w)
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                         shape=(len(points), n ** 3))
-
-
-def lattice_laplacian(n: int) -> sp.csr_matrix:
-    """sum over the lattice edges (a, b) of |x_a - x_b|^2 as x^T L x (the graph Laplacian)."""
-    diff = sp.diags([-np.ones(n - 1), np.ones(n - 1)], [0, 1], shape=(n - 1, n))
-    d1 = (diff.T @ diff).tocsr()
-    eye = sp.identity(n, format="csr")
-    return (sp.kron(sp.kron(d1, eye), eye) + sp.kron(sp.kron(eye, d1), eye)
-            + sp.kron(sp.kron(eye, eye), d1)).tocsr()
-
-
-def upsample_lattice(values: np.ndarray, n: int) -> np.ndarray:
-    """(3, m, m, m) node values -> (3, n, n, n) by trilinear interpolation (coarse-to-fine start)."""
-    v = torch.as_tensor(values, dtype=torch.float64)[None]
-    return nn.functional.interpolate(v, size=(n, n, n), mode="trilinear",
-                                     align_corners=True)[0].numpy()
-
-
-def fit_lattice(points: np.ndarray, targets: np.ndarray, weights: np.ndarray, box, n: int,
-                smooth: float, iters: int, x0: np.ndarray | None = None) -> np.ndarray:
-    """(3, n, n, n) lattice D minimizing sum_i w_i |D(p_i) - t_i|^2 + mu h sum_edges |D_a - D_b|^2
-    (w_i areas: the first sum is the surface integral of the misfit; mu h sum_edges |dD|^2 is
-    mu times the volume integral of |grad D|^2; mu = smooth h), by Jacobi-preconditioned
-    conjugate gradients on the normal equations."""
-    lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
-    h = float(np.max(hi - lo)) / (n - 1)
-    A = trilinear_matrix(points, lo, hi, n)
-    W = sp.diags(weights)
-    M = (A.T @ W @ A + (smooth * h * h) * lattice_laplacian(n)).tocsr()
-    precond = sp.diags(1.0 / np.maximum(M.diagonal(), 1e-30))
-    out = np.empty((3, n ** 3))
-    for c in range(3):
-        b = A.T @ (weights * targets[:, c])
-        start = None if x0 is None else x0[c].reshape(-1)
-        out[c], _ = spla.cg(M, b, x0=start, M=precond, maxiter=iters, rtol=1e-8)
-    return out.reshape(3, n, n, n)
-
-
-def fit_deformation(points, targets, weights, box, n: int, smooth: float, iters: int) -> np.ndarray:
-    """:func:`fit_lattice` coarse to fine (n/4, n/2, n), each level started from the last one
-    upsampled: the harmonic extension far from the surface converges on the coarse lattices."""
-    levels = [m for m in (n // 4, n // 2) if m >= 8] + [n]
-    values = None
-    for m in levels:
-        start = None if values is None else upsample_lattice(values, m)
-        values = fit_lattice(points, targets, weights, box, m, smooth, iters, start)
-    return values
-
-
-# ---- the method ---------------------------------------------------------------------------------
+# ---- the rest surface ----------------------------------------------------------------------
 
 def keep_mask(lattice: torch.Tensor, threshold: float, min_share: float, margin: int) -> np.ndarray:
     """(n, n, n) bool, False around the floaters: the connected pieces (26-neighbours) of
@@ -159,9 +83,8 @@ def keep_mask(lattice: torch.Tensor, threshold: float, min_share: float, margin:
 
 def fill_cavities(lattice: torch.Tensor, threshold: float) -> tuple[torch.Tensor, int]:
     """The lattice with its cavities filled: nodes below ``threshold`` that no path of such
-    nodes joins to the box's boundary (bubbles inside a solid, which no camera sees but whose
-    walls are extra surface pieces) get the density of their nearest occupied node. Returns
-    (lattice, number of filled nodes)."""
+    nodes joins to the box's boundary get the density of their nearest occupied node.
+    Returns (lattice, number of filled nodes)."""
     occupied = lattice.cpu().numpy() > threshold
     cavities = ndimage.binary_fill_holes(occupied) & ~occupied
     if not cavities.any():
@@ -196,81 +119,133 @@ def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trime
     return out
 
 
-@dataclass
-class GuidedResult:
-    lattice: torch.Tensor  # (res^3) stage-1 densities at the extraction lattice's nodes
-    deformation: GridDeformation
-    keep: np.ndarray | None  # (res^3) bool lattice: where density is kept (None: everywhere)
-    rest_mesh: trimesh.Trimesh  # the stage-1 surface that was stylized (scene coordinates)
-    stylized_mesh: trimesh.Trimesh  # Liu & Jacobson's result on it
-    summary: dict
-
-
-def guided_deformation(sigma_fn, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
-                       progress=None, lattice: torch.Tensor | None = None) -> GuidedResult:
-    """Steps 0-3 of the module docstring: the density lattice and the deformation D for the
-    field ``sigma_fn`` (``lattice``: its cfg.res^3 density lattice, if already evaluated)."""
-    t0 = time.perf_counter()
-    if lattice is None:
-        lattice = extraction.density_lattice(sigma_fn, box, cfg.res)
+def rest_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig):
+    """Step 1: (the level set mesh, cleaned and without floaters; nodes of filled cavities)."""
     filled = 0
     if cfg.fill_cavities:
         lattice, filled = fill_cavities(lattice, threshold)
     rest = clean_mesh(trimesh.Trimesh(*extraction.marching_cubes(lattice, box, threshold),
                                       process=False))
-    keep = None
     if cfg.floaters > 0:
-        keep = keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin)
-        rest = drop_floaters(rest, keep, box)
+        rest = drop_floaters(rest, keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin), box)
+    return rest, filled
+
+
+def surface_profile(lattice: torch.Tensor, box, threshold: float, vertices: np.ndarray) -> SurfaceProfile:
+    """The stage-1 field's density across its surface: sigma_in the median density of the
+    lattice's nodes above the threshold, and the width that gives the profile the stage-1
+    field's median |grad sigma| at the surface's vertices (central differences on the
+    lattice), sigma_in sigmoid'(c) / w = tau (1 - tau / sigma_in) / w; at least a quarter and
+    at most two lattice steps."""
+    values = lattice.cpu().numpy().astype(np.float64)
+    lo, hi = extraction.box_arrays(box)
+    h = (hi - lo) / (values.shape[0] - 1)
+    above = values[values > threshold]
+    sigma_in = max(float(np.median(above)) if len(above) else 2.0 * threshold, 1.5 * threshold)
+    ijk = extraction.nearest_node(torch.from_numpy(vertices), torch.from_numpy(lo), torch.from_numpy(hi),
+                                  values.shape[0]).numpy()
+    grads = np.stack(np.gradient(values, *h), -1)[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    slope = float(np.median(np.linalg.norm(grads, axis=1)))
+    step = float(h.max())
+    width = threshold * (1.0 - threshold / sigma_in) / max(slope, 1e-12)
+    return SurfaceProfile(sigma_in, float(threshold), float(np.clip(width, 0.25 * step, 2.0 * step)))
+
+
+# ---- the controls --------------------------------------------------------------------------
+
+def _in_box(points: np.ndarray, box) -> np.ndarray:
+    lo, hi = np.asarray(box[:3], dtype=np.float64), np.asarray(box[3:6], dtype=np.float64)
+    return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def vertex_lambdas(vertices: np.ndarray, cfg: GuidedConfig) -> np.ndarray:
+    """(V,) lambda per vertex: cfg.lam, then each region's lambda inside its box (in order)."""
+    lam = np.full(len(vertices), float(cfg.lam))
+    for region in cfg.regions:
+        lam[_in_box(vertices, region)] = float(region[6])
+    return lam
+
+
+def pinned_vertices(vertices: np.ndarray, cfg: GuidedConfig) -> np.ndarray:
+    """Indices of the vertices inside any of cfg.pins' boxes."""
+    pinned = np.zeros(len(vertices), dtype=bool)
+    for box in cfg.pins:
+        pinned |= _in_box(vertices, box)
+    return np.nonzero(pinned)[0]
+
+
+# ---- the method ----------------------------------------------------------------------------
+
+@dataclass
+class GuidedResult:
+    field: StylizedField
+    rest_mesh: trimesh.Trimesh  # the stage-1 surface that was stylized, denoised (scene coordinates)
+    stylized_mesh: trimesh.Trimesh  # Liu & Jacobson's result on it
+    summary: dict
+
+
+def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None) -> tuple[trimesh.Trimesh, dict]:
+    """Steps 2-3: (S denoised, S' = Liu & Jacobson's stylization of it) and a summary."""
+    t0 = time.perf_counter()
     vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
-    callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
-    styl = cubify.cubify(vertices, faces, cfg.lam, max_iters=cfg.max_cubify_iters, callback=callback)
+    if cfg.denoise_iters > 0:
+        vertices = denoise.bilateral_normal_filter(vertices, faces, sigma_normal=cfg.denoise_sigma,
+                                                   normal_iters=cfg.denoise_iters,
+                                                   vertex_iters=cfg.denoise_iters)
+    denoised = trimesh.Trimesh(vertices, faces, process=False)
     t1 = time.perf_counter()
-    moved = styl.vertices
-    areas = cubify.barycentric_areas(moved, faces)
-    n = cfg.grid or cfg.res
-    values = fit_deformation(moved, vertices - moved, areas, box, n, cfg.smooth, cfg.cg_iters)
-    deformation = GridDeformation(box, n, torch.from_numpy(values))
-    with torch.no_grad():
-        fitted = deformation(torch.from_numpy(moved).float()).double().numpy() + moved
-    residual = np.linalg.norm(fitted - vertices, axis=1)
-    stylized = trimesh.Trimesh(moved, faces, process=False)
-    summary = {"cubify_iterations": styl.iterations, "cubify_seconds": t1 - t0,
-               "fit_seconds": time.perf_counter() - t1,
-               "cubeness_rest": metrics.mesh_cubeness(rest),
-               "cubeness_stylized_mesh": metrics.mesh_cubeness(stylized),
-               "fit_residual_mean": float(np.average(residual, weights=areas)),
-               "fit_residual_max": float(residual.max()),
-               "displacement_mean": float(np.average(np.linalg.norm(vertices - moved, axis=1),
-                                                     weights=areas)),
-               "cavity_nodes_filled": filled}
-    if keep is not None:
-        summary["kept_fraction"] = float(keep.mean())
-    return GuidedResult(lattice, deformation, keep, rest, stylized, summary)
+    axes = None if cfg.rotation is None else cubify.rotation_from_degrees(*cfg.rotation)
+    pinned = pinned_vertices(vertices, cfg)
+    callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
+    styl = cubify.cubify(vertices, faces, vertex_lambdas(vertices, cfg), max_iters=cfg.max_cubify_iters,
+                         pinned=pinned, axes_rotation=axes, callback=callback)
+    summary = {"denoise_seconds": t1 - t0, "cubify_seconds": time.perf_counter() - t1,
+               "cubify_iterations": styl.iterations, "pinned_vertices": int(len(pinned))}
+    return denoised, trimesh.Trimesh(styl.vertices, faces, process=False), summary
 
 
-def guided_field(base: nn.Module, result: GuidedResult, box) -> DeformedField:
-    """The stylized field: ``base``'s density resampled on the lattice, moved by B, floaters out;
-    colour rgb0(B(x), d)."""
-    return DeformedField(LatticeDensityField(base, result.lattice, box), result.deformation, box,
-                         result.keep)
+def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
+                       progress=None, lattice: torch.Tensor | None = None) -> GuidedResult:
+    """Steps 1-5 of the module docstring for the field ``base`` (``.sigma(x)``, ``base(x, d)``)
+    over ``box``; ``lattice``: its cfg.res^3 density lattice, if already evaluated."""
+    t0 = time.perf_counter()
+    if lattice is None:
+        lattice = extraction.density_lattice(base.sigma, box, cfg.res)
+    rest, filled = rest_surface(lattice, box, threshold, cfg)
+    denoised, stylized, summary = stylize_surface(rest, cfg, progress)
+    t1 = time.perf_counter()
+    lo, hi = extraction.box_arrays(box)
+    band = cfg.band * float(np.max(hi - lo)) / (cfg.res - 1)
+    distance, displacement = closest_point_lattices(stylized.vertices, stylized.faces, box, cfg.res,
+                                                    band, rest_vertices=denoised.vertices, winding=True)
+    profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
+    deformation = GridDeformation(box, cfg.res, displacement)
+    styled = StylizedField(base, deformation, distance, box, profile).eval()
+    moved = np.linalg.norm(np.asarray(stylized.vertices) - np.asarray(denoised.vertices), axis=1)
+    areas = cubify.barycentric_areas(np.asarray(denoised.vertices), np.asarray(denoised.faces))
+    summary.update({
+        "threshold": float(threshold), "lambda": float(cfg.lam), "seconds": time.perf_counter() - t0,
+        "field_seconds": time.perf_counter() - t1, "cavity_nodes_filled": filled,
+        "profile_sigma_inside": profile.sigma_inside, "profile_width": profile.width,
+        "cubeness_rest": metrics.mesh_cubeness(rest), "cubeness_denoised": metrics.mesh_cubeness(denoised),
+        "cubeness_stylized_mesh": metrics.mesh_cubeness(stylized),
+        "displacement_mean": float(np.average(moved, weights=areas))})
+    return GuidedResult(styled, denoised, stylized, summary)
 
 
 def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold: float | None = None,
-                      progress=None) -> tuple[DeformedField, dict]:
-    """Stylize a ``trainer.TrainedField`` (frozen) by the guided method: (DeformedField, summary)
-    with the extracted meshes' cubeness and shape metrics before and after (as
-    ``stylize.run_stage2``). ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
+                      progress=None) -> tuple[StylizedField, dict]:
+    """Stylize a ``train.checkpoint.TrainedField`` (frozen) by the guided method:
+    (StylizedField, summary) with the extracted meshes' cubeness and shape metrics before and
+    after. ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
     if threshold is None:
         threshold = cfg.threshold or extraction.default_threshold(trained.box, trained.config.samples)
     # the stage-1 lattice is evaluated once: for the mesh before, and for the method itself
     lattice = extraction.density_lattice(trained.field.sigma, trained.box, cfg.res)
     before = trimesh.Trimesh(*extraction.marching_cubes(lattice, trained.box, threshold), process=False)
-    result = guided_deformation(trained.field.sigma, trained.box, threshold, cfg, progress, lattice)
-    deformed = guided_field(trained.field, result, trained.box)
-    after = extraction.extract_mesh(deformed.sigma, trained.box, threshold, cfg.res)
-    summary = {"threshold": threshold, **result.summary,
-               "cubeness_before": metrics.mesh_cubeness(before),
+    result = guided_stylization(trained.field, trained.box, threshold, cfg, progress, lattice)
+    after = extraction.extract_mesh(result.field.sigma, trained.box, threshold, cfg.res)
+    summary = {**result.summary, "cubeness_before": metrics.mesh_cubeness(before),
                "cubeness_after": after.mesh_cubeness,
                **metrics.shape_report(after.scene_mesh, before)}
-    return deformed, summary
+    return result.field, summary

@@ -404,7 +404,26 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
     return total.to(dtype)
 
 
+@dataclass
+class CubenessRegularizer:
+    """The original method as stage 2's regularizer (``train.trainer.Trainer(regularizer=)``):
+    at every ``every``-th step, weight * L_n's gradient added to the field's (``use_occupancy``:
+    only the cells near those the trainer's occupancy grid marks occupied); returns L_n."""
+
+    config: CubenessConfig
+    weight: float
+    every: int = 1
+    use_occupancy: bool = True
+
+    def __call__(self, field, step: int, grid=None):
+        if step % self.every:
+            return None
+        return cubeness_loss_backward(field, self.config, step, weight=self.weight,
+                                      occupancy=grid if self.use_occupancy else None)
+
+
 __all__ = [
+    "CubenessRegularizer",
     "CubenessConfig", "MODES", "FD_STEP_CELLS", "step_seed",
     "cell_samples", "samples_of_cells", "cells_near_occupied", "occupancy_margin", "stencil_points",
     "fd_gradient", "cubeness_terms", "density_gradients",

@@ -16,7 +16,7 @@ from picawarp.data import nerf_synthetic
 from picawarp.nerf.field import FieldConfig, RadianceField
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.render import OccupancySampler, StratifiedSampler
-from picawarp.stylize.deformed import DeformedField, deformed_from_state
+from picawarp.stylize.deformed import DeformedField, StylizedField, deformed_from_state
 from picawarp.train.config import TrainConfig
 from picawarp.warp_ops import bridge
 
@@ -48,6 +48,9 @@ def load_checkpoint(path: Path) -> dict:
         raise checks.UserError(f"checkpoint {path} cannot be read: {type(e).__name__}: {first}") from None
 
 
+STYLIZED_GRID = 128  # occupancy cells per axis of a stylized field's sampler
+
+
 @dataclass
 class TrainedField:
     """A trained field with what is needed to use it: its scene box and its run's configuration."""
@@ -57,13 +60,21 @@ class TrainedField:
     config: TrainConfig
     step: int
     occupancy: dict | None = None  # the occupancy grid's state, where the run kept one
+    stylize_config: dict | None = None  # the settings of the stylization the field is, if one
 
     def sampler(self, device="cpu"):
         """The sampler the run renders its test views with, so that every PSNR of a run comes
         from one renderer: the occupancy grid of a stage-1 field trained with it (rebuilt from
-        the checkpoint), else stratified bins (a deformed field: the grid knows the stage-1
-        shape only; a checkpoint that did not record its marching step)."""
+        the checkpoint); for a guided stylization, the stylized field's own grid
+        (``StylizedField.occupancy_grid``) at a step no longer than its surface's width; else
+        stratified bins (a learnt deformation: the grid knows the stage-1 shape only; a
+        checkpoint that did not record its marching step)."""
         cfg = self.config
+        if isinstance(self.field, StylizedField):
+            diagonal = math.dist(self.box[0], self.box[1])
+            step = min(diagonal / (cfg.march_steps or 128), self.field.profile.width)
+            grid = self.field.occupancy_grid(STYLIZED_GRID, step, device)
+            return OccupancySampler(grid, self.field.sigma, cfg.early_stop or 1e-4)
         if (self.occupancy is None or cfg.sampler != "occupancy" or not cfg.march_steps
                 or cfg.early_stop is None or isinstance(self.field, DeformedField)):
             return StratifiedSampler(cfg.samples)
@@ -86,11 +97,13 @@ def field_from_state(state: dict, device="cpu", source="the checkpoint") -> Trai
     field = RadianceField(FieldConfig(**state["field_config"]))
     field.load_state_dict(state["field"])
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
-    if "deformation" in state:  # a deform stage 2: the frozen field seen through x -> x + D(x)
-        field = deformed_from_state(state, field)
+    stylization = state.get("stylization")
+    if stylization is not None:  # stage 2 by guided or deform: the frozen field seen through
+        field = deformed_from_state(stylization, field)  # x -> x + D(x)
     field.to(device).eval()
     return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]),
-                        occupancy=state.get("occupancy"))
+                        occupancy=state.get("occupancy"),
+                        stylize_config=None if stylization is None else dict(stylization["stylize_config"]))
 
 
 def run_dataset(run, config) -> Path | None:

@@ -14,17 +14,16 @@ from dataclasses import dataclass, field
 from picawarp import checks
 
 
-def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None):
+def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None,
+           repeat=False):
+    """A field with its command-line option; ``repeat``: the option may be given several times
+    (a list of its values, each ``nargs`` numbers)."""
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default),
+                     metadata=dict(help=help, type=type, choices=choices, nargs=nargs, flag=flag,
+                                   metavar=metavar, repeat=repeat))
     return field(default=default, metadata=dict(help=help, type=type, choices=choices, nargs=nargs,
-                                                flag=flag, metavar=metavar))
-
-
-def _bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"{text!r} is not yes or no")
+                                                flag=flag, metavar=metavar, repeat=repeat))
 
 
 def threshold_arg(text: str) -> float | str:
@@ -118,11 +117,11 @@ class TrainConfig:
                                     "cores)", choices=["auto", "fp32", "bf16"])
     cuda_graphs: bool = option(True, "on CUDA, replay the MLP's training forward/backward and its "
                                      "density passes as CUDA graphs (fixed batch shapes; removes "
-                                     "the kernel-launch overhead that bounds a step)", type=_bool)
+                                     "the kernel-launch overhead that bounds a step)", type=checks.yes_no)
     compile: bool = option(False, "on CUDA with --cuda-graphs, capture torch.compile's build "
                                   "of the MLP passes (needs Triton; seconds of compiling in the "
                                   "first step)",
-                           type=_bool)
+                           type=checks.yes_no)
     lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
                             "sampler, 2e-3 with stratified samples)",
                        type=checks.nonnegative_float)
@@ -133,24 +132,41 @@ class TrainConfig:
     seed: int = option(0, "random seed (weights, batches, samples)", type=int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
-    # --- stage 2: cubic stylization (L_NeRF + lambda L_n) ---------------------------------
-    stage2_iters: int = option(0, "steps of stage 2, after stage 1 (0: none; guided: the most "
-                                  "Liu & Jacobson iterations, it stops when converged)",
-                               type=checks.nonnegative_int)
-    stage2_method: str = option("guided", "guided: freeze the stage-1 field, cubify its extracted "
-                                          "surface (Liu & Jacobson) and move the field with it by a "
-                                          "lattice deformation x -> x + D(x); deform: learn D from "
-                                          "the cubeness of the rotated surface normals + ARAP on its "
-                                          "Jacobian; original: PicaNeRF's L_NeRF + lambda L_n on "
-                                          "the field itself (docs/stylization.md)",
-                                choices=["guided", "deform", "original"])
-    guided_lambda: float = option(0.2, "guided: Liu & Jacobson's lambda (on the unit box)",
-                                  type=checks.nonnegative_float)
+    # --- stage 2: cubic stylization ---------------------------------------------------------
+    stage2: str = option("guided", "the stylization after stage 1. guided: Liu & Jacobson's cubic "
+                                   "stylization of the field's extracted, denoised surface; the "
+                                   "stylized field's density is that surface's own, its colour "
+                                   "the stage-1 field's carried along. deform: a deformation "
+                                   "learnt from the cubeness of the rotated surface normals + "
+                                   "ARAP. original: PicaNeRF's L_NeRF + lambda L_n on the field "
+                                   "itself (docs/stylization.md). off: stage 1 only",
+                         choices=["guided", "deform", "original", "off"])
+    stage2_iters: int = option(0, "steps of stage 2 (0: the method's own: guided at most 1000 "
+                                  "Liu & Jacobson iterations, stopping when converged; deform "
+                                  "300; original 200)", type=checks.nonnegative_int)
+    guided_lambda: float = option(0.2, "guided: the cubeness strength, Liu & Jacobson's lambda on "
+                                       "the unit box (0: none; 0.2 the paper's default; 1-2 strong)",
+                                  type=checks.nonnegative_float, flag=("--lambda", "--guided-lambda"),
+                                  metavar="LAMBDA")
+    lambda_regions: list = option([], "guided: lambda L inside the box lo_x lo_y lo_z hi_x hi_y "
+                                      "hi_z (scene coordinates, as --box); repeat for more boxes, "
+                                      "a later one wins where they overlap",
+                                  type=float, nargs=7, repeat=True, flag="--lambda-region",
+                                  metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1", "L"))
+    pins: list = option([], "guided: the surface inside the box lo_x lo_y lo_z hi_x hi_y hi_z "
+                            "does not move; repeat for more boxes", type=float, nargs=6, repeat=True,
+                        flag="--pin", metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"))
+    cube_rotation: list = option(None, "guided: the cube's orientation, turns in degrees about x, "
+                                       "then y, then z (default: the scene's axes)", type=float,
+                                 nargs=3, metavar=("RX", "RY", "RZ"))
+    stylize_res: int = option(128, "guided, deform: lattice of the stage-1 surface extraction "
+                                   "(guided: and of the stylized field's distance and colour maps)",
+                              type=checks.positive_int)
+    denoise_iters: int = option(10, "guided: iterations of the bilateral normal filter on the "
+                                    "stage-1 surface before it is stylized (0: none)",
+                                type=checks.nonnegative_int)
     stylize_lambda: float = option(1.0, "deform: weight of the cubeness term against ARAP",
                                    type=checks.nonnegative_float)
-    stylize_res: int = option(128, "guided, deform: lattice of the stage-1 surface extraction "
-                                   "(guided: and of D)",
-                              type=checks.positive_int)
     init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "
                              "options are used; stage 1 is skipped)", type=str, metavar="CKPT")
     pica_weight: float = option(1e-3, "original: lambda, the weight of the cubeness term L_n",
@@ -188,7 +204,7 @@ class TrainConfig:
     turntable_frames: int = option(36, "frames of the turntable GIF (0: none)",
                                    type=checks.nonnegative_int)
     report: bool = option(True, "after a two-stage run, write OUT/report/ (meshes, metrics and "
-                                "pictures before | after)", type=_bool)
+                                "pictures before | after)", type=checks.yes_no)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -205,8 +221,9 @@ class TrainConfig:
 GROUPS = {
     "data": ["data", "mesh", "res", "downscale", "background", "box"],
     "model": ["width", "depth", "density_activation"],
-    "training": ["iters", "max_seconds", "lr", "lr_final", "sampler", "precision", "seed", "device"],
-    "stylization (stage 2)": ["stage2_iters", "stage2_method", "guided_lambda", "stylize_res", "init"],
+    "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
+    "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",
+                              "stage2_iters", "init"],
     "output": ["out", "test_views", "turntable_frames", "report"],
 }
 COMMAND_LINE = {name for names in GROUPS.values() for name in names}
@@ -232,7 +249,8 @@ def advanced_help(cls=TrainConfig) -> str:
     """The advanced settings, one a line: name, default and meaning."""
     lines = ["advanced settings (a JSON object of these names in --config FILE):"]
     for f in advanced_fields(cls):
-        lines.append(f"  {f.name} (default: {f.default!r}): {f.metadata['help'].replace('%%', '%')}")
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        lines.append(f"  {f.name} (default: {default!r}): {f.metadata['help'].replace('%%', '%')}")
     return "\n".join(lines)
 
 
@@ -265,10 +283,12 @@ def _checked(f: dataclasses.Field, value):
     m = f.metadata
     if value is None:
         return None
+    if m.get("repeat"):
+        if not isinstance(value, list):
+            raise ValueError(f"expected a list of lists of {m['nargs']} values")
+        return [_checked_list(m, v) for v in value]
     if m.get("nargs"):
-        if not isinstance(value, list) or len(value) != m["nargs"]:
-            raise ValueError(f"expected a list of {m['nargs']} values")
-        return [m["type"](str(v)) for v in value]
+        return _checked_list(m, value)
     if isinstance(f.default, bool) and isinstance(value, bool):
         return value
     if isinstance(value, (list, dict)):
@@ -277,6 +297,12 @@ def _checked(f: dataclasses.Field, value):
     if m.get("choices") and value not in m["choices"]:
         raise ValueError(f"{value!r} is not one of {', '.join(m['choices'])}")
     return value
+
+
+def _checked_list(m: dict, value) -> list:
+    if not isinstance(value, list) or len(value) != m["nargs"]:
+        raise ValueError(f"expected a list of {m['nargs']} values")
+    return [m["type"](str(v)) for v in value]
 
 
 def add_option(parser: argparse.ArgumentParser, name: str, cls=TrainConfig, **overrides) -> None:
@@ -289,7 +315,8 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **override
     m = f.metadata
     flags = m.get("flag") or "--" + f.name.replace("_", "-")
     flags = (flags,) if isinstance(flags, str) else flags
-    kw = dict(dest=f.name, default=f.default, help=m["help"])
+    default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+    kw = dict(dest=f.name, default=default, help=m["help"])
     if m.get("choices"):
         kw["choices"] = m["choices"]
     if m.get("type"):
@@ -297,6 +324,9 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **override
     if m.get("nargs"):
         kw["nargs"] = m["nargs"]
         kw["metavar"] = "V"
+    if m.get("repeat"):
+        kw["action"] = "append"
+        kw["default"] = None  # argparse appends to a given default list; None -> the field's
     if m.get("metavar"):
         kw["metavar"] = m["metavar"]
     parser.add_argument(*flags, **{**kw, **overrides})
@@ -304,4 +334,9 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **override
 
 def from_namespace(ns: argparse.Namespace, cls=TrainConfig):
     """The configuration of parsed options; a field without an option keeps its default."""
-    return cls(**{f.name: getattr(ns, f.name, f.default) for f in dataclasses.fields(cls)})
+    def value(f):
+        default = f.default_factory() if f.default is dataclasses.MISSING else f.default
+        given = getattr(ns, f.name, default)
+        return default if given is None and f.metadata.get("repeat") else given
+
+    return cls(**{f.name: value(f) for f in dataclasses.fields(cls)})

@@ -17,6 +17,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | early_stop (None) | 1e-4 | 1e-2 |
 | early_stop_prefix (None) | 0 | 2 |
 | early_stop_from (None) | grid | field |
+| stage2_iters (0) | guided 1000 (at most; Liu & Jacobson stop when converged), deform 300, original 200 | the same |
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ import torch
 from picawarp.nerf.field import resolve_precision
 from picawarp.nerf.occupancy import OccupancyConfig
 from picawarp.train.config import TrainConfig
+
+STAGE2_STEPS = {"guided": 1000, "deform": 300, "original": 200, "off": 0}
 
 
 def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainConfig:
@@ -48,4 +51,5 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
         early_stop=(1e-2 if cuda else 1e-4) if cfg.early_stop is None else cfg.early_stop,
         early_stop_prefix=(2.0 if cuda else 0.0) if cfg.early_stop_prefix is None else cfg.early_stop_prefix,
         early_stop_from=("field" if cuda else "grid") if cfg.early_stop_from is None else cfg.early_stop_from,
+        stage2_iters=cfg.stage2_iters or STAGE2_STEPS[cfg.stage2],
     )

@@ -9,14 +9,20 @@ Writes RUN/report/ (or --out):
   mesh's against the before mesh (Chamfer/Hausdorff in units of the second one's bounding-box
   diagonal, volume/area ratios, components, watertight: ``picawarp.metrics``), and appearance
   on the test views (PSNR, SSIM, mean opacity);
-* ``views_{i}.png``: ground truth | before | after of test view i;
+* ``views_{i}.png``: ground truth | before | after of test view i, the fields rendered at
+  ``--render-size`` (256) pixels whatever the dataset's size (the ground truth enlarged);
 * ``normals_{i}.png``: before | after normal maps of the rendered surface: x = o + (depth /
   opacity) d, each pixel's expected termination point, n = normalize(dx/du x dx/dv) (central
   differences over the image, turned to the camera);
 * ``grad_normals_{i}.png``: the same with n = -grad sigma / |grad sigma| at x, the normals the
   cubeness loss and the field cubeness see (noisy on a vanilla NeRF);
   both shown as (n + 1) / 2 in world axes, faded to white by the opacity;
-* ``turntable.gif``: both meshes ray-cast (``scenes.MeshRenderer``, clay) side by side, orbiting.
+* ``turntable.gif`` and ``turntable.mp4``: both radiance fields rendered side by side (before |
+  after, ``--render-size`` each), orbiting the scene (the MP4 where imageio-ffmpeg is installed);
+* ``mesh_turntable.gif``: both meshes ray-cast (``scenes.MeshRenderer``, clay) side by side;
+* ``lambda_strip.png`` (a guided stylization): test view 0 of the field stylized again from the
+  before field at lambda 0 (the before field), 0.2, 0.5, 1 and 2, left to right, with the
+  after run's other settings.
 
 The two checkpoints default to RUN/stage1.pt and RUN/checkpoint.pt, the stage-1 and the final
 field of a two-stage run; any two checkpoints of a run's scene can be compared. The reference
@@ -26,6 +32,7 @@ normalization undone, or the run's ``--mesh`` file).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -46,8 +53,12 @@ from picawarp.warp_ops import ops
 
 REPORT = "report"
 WHICH = ("before", "after")
-PICTURE_HEIGHT = 192  # test views and normal maps are enlarged to at least this many rows
-TURNTABLE_WIDTH = 256  # pixels per mesh in a turntable frame
+PICTURE_HEIGHT = 192  # normal maps are enlarged to at least this many rows
+RENDER_SIZE = 256  # pixels per side of the fields' renders in views_*.png and the turntable
+TURNTABLE_WIDTH = 256  # pixels per mesh in a mesh turntable frame
+STRIP_LAMBDAS = (0.0, 0.2, 0.5, 1.0, 2.0)
+STRIP_RES = 96  # lattice of the strip's other stylizations (previews: Liu & Jacobson's time
+#                 grows with the surface's vertices, about res^2)
 
 
 # ---- inputs ------------------------------------------------------------------------------
@@ -78,9 +89,16 @@ def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
 
 # ---- appearance --------------------------------------------------------------------------
 
-def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler):
-    """Test view i of ``trained`` rendered with ``sampler`` (the run's own: ``trained.sampler``)."""
-    return render_image(trained.field, split.c2w[i], split.intrinsics[i], split.H, split.W,
+def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler, size: int = None,
+                c2w=None):
+    """Test view i of ``trained`` rendered with ``sampler`` (the run's own: ``trained.sampler``),
+    at the dataset's size or, with ``size``, at ``size`` pixels across (the same camera);
+    ``c2w``: another camera pose with view i's intrinsics."""
+    H, W, K = split.H, split.W, split.intrinsics[i]
+    if size:
+        scale = size / W
+        H, W, K = max(1, round(H * scale)), size, K * scale
+    return render_image(trained.field, split.c2w[i] if c2w is None else c2w, K, H, W,
                         trained.box, sampler, background_color(trained.config.background),
                         device=device)
 
@@ -165,6 +183,47 @@ def compare_shapes(mesh, reference, samples: int) -> dict:
 
 # ---- pictures ----------------------------------------------------------------------------
 
+def field_turntable(fields, split: nerf_synthetic.Split, n_frames: int, device,
+                    size: int = RENDER_SIZE, progress: bool = True) -> list:
+    """Frames of the radiance fields side by side, each with its own sampler, orbiting."""
+    samplers = [f.sampler(device) for f in fields]
+    frames = []
+    cams = images.orbit_cameras(split.c2w, n_frames)
+    for c2w in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None if progress else True):
+        frames.append(images.side_by_side(*(render_view(f, split, 0, device, s, size, c2w).color.cpu().numpy()
+                                            for f, s in zip(fields, samplers))))
+    return frames
+
+
+def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int = RENDER_SIZE,
+                 lambdas=STRIP_LAMBDAS, progress: bool = True) -> np.ndarray | None:
+    """Test view 0 of ``before`` stylized by the guided method at each lambda (0: ``before``
+    itself; ``after``'s own lambda: ``after``; the others on a lattice of at most
+    :data:`STRIP_RES`), the other settings those of ``after``'s stylization; None unless
+    ``after`` is a guided stylization."""
+    from picawarp.stylize import guided
+    from picawarp.stylize.deformed import StylizedField
+
+    if not isinstance(after.field, StylizedField) or after.stylize_config is None:
+        return None
+    known = {f for f in guided.GuidedConfig.__dataclass_fields__}
+    cfg = guided.GuidedConfig(**{k: v for k, v in after.stylize_config.items() if k in known})
+    threshold = after.field.profile.threshold
+    cfg = dataclasses.replace(cfg, res=min(cfg.res, STRIP_RES))
+    lattice = extraction.density_lattice(before.field.sigma, before.box, cfg.res, device=device)
+    panels = []
+    for lam in tqdm(lambdas, desc="lambda strip", dynamic_ncols=True, disable=None if progress else True):
+        field = before
+        if lam == after.stylize_config.get("lam"):
+            field = after
+        elif lam > 0:
+            styl = guided.guided_stylization(before.field, before.box, threshold,
+                                             dataclasses.replace(cfg, lam=float(lam)), lattice=lattice)
+            field = dataclasses.replace(before, field=styl.field.to(device))
+        panels.append(render_view(field, split, 0, device, field.sampler(device), size).color.cpu().numpy())
+    return images.side_by_side(*panels)
+
+
 def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width: int = TURNTABLE_WIDTH) -> list:
     """Frames of the scene-space meshes side by side, clay, on white, orbiting the scene."""
     scale = width / split.W
@@ -190,14 +249,18 @@ def enlarge(image: np.ndarray, min_height: int = PICTURE_HEIGHT) -> np.ndarray:
     return np.repeat(np.repeat(image, k, axis=0), k, axis=1)
 
 
-def write_pictures(out: Path, trained: dict, split, renders: dict, device) -> list[Path]:
-    """views_{i}.png (ground truth | before | after); normals_{i}.png and grad_normals_{i}.png
-    (before | after)."""
+def write_pictures(out: Path, trained: dict, split, renders: dict, device,
+                   size: int = RENDER_SIZE) -> list[Path]:
+    """views_{i}.png (ground truth | before | after, the fields rendered at ``size``);
+    normals_{i}.png and grad_normals_{i}.png (before | after)."""
     written = []
+    samplers = {w: trained[w].sampler(device) for w in WHICH}
     for i in range(len(renders["after"])):
-        panels = [split.images[i].numpy(), *(renders[w][i].color.cpu().numpy() for w in WHICH)]
+        views = [render_view(trained[w], split, i, device, samplers[w], size).color.cpu().numpy()
+                 for w in WHICH]
+        panels = [images.resize_nearest(split.images[i].numpy(), *views[0].shape[:2]), *views]
         written.append(out / f"views_{i}.png")
-        images.write_png(written[-1], images.side_by_side(*map(enlarge, panels)))
+        images.write_png(written[-1], images.side_by_side(*panels))
         for name, normal_map in (("normals", depth_normal_map), ("grad_normals", gradient_normal_map)):
             normals = [normal_map(trained[w], split, i, renders[w][i], device) for w in WHICH]
             written.append(out / f"{name}_{i}.png")
@@ -271,6 +334,7 @@ def _extract(trained, res, normalization, device, progress, desc):
 
 def write_report(run, before=None, after=None, reference=None, *, res: int = 128, out=None,
                  views: int = 0, pictures: int = 3, turntable_frames: int = 24,
+                 render_size: int = RENDER_SIZE, strip: bool = True,
                  samples: int = metrics.DEFAULT_SAMPLES, device="auto", overwrite: bool = False,
                  progress: bool = True) -> dict:
     """Write the report of checkpoint ``before`` vs ``after`` of ``run`` (module docstring).
@@ -308,11 +372,24 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
                      "geometry": geometry_summary(extractions[w]), "appearance": look,
                      "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
     report["after_vs_before"] = compare_shapes(extractions["after"].mesh, extractions["before"].mesh, samples)
-    written += write_pictures(out, trained, split, renders, device)
+    written += write_pictures(out, trained, split, renders, device, render_size)
     if turntable_frames:
+        frames = field_turntable([trained[w] for w in WHICH], split, turntable_frames, device,
+                                 render_size, progress)
         written.append(out / "turntable.gif")
+        images.write_gif(written[-1], frames)
+        if images.write_mp4(out / "turntable.mp4", frames):
+            written.append(out / "turntable.mp4")
+        written.append(out / "mesh_turntable.gif")
         images.write_gif(written[-1], turntable([extractions[w].scene_mesh for w in WHICH], split,
                                                  turntable_frames, device))
+    if strip:
+        panel = lambda_strip(trained["before"], trained["after"], split, device, render_size,
+                             progress=progress)
+        if panel is not None:
+            written.append(out / "lambda_strip.png")
+            images.write_png(written[-1], panel)
+            report["lambda_strip"] = list(STRIP_LAMBDAS)
     written += [out / "metrics.json", out / "metrics.md"]
     report["files"] = [str(f) for f in written]
     report["seconds"] = time.perf_counter() - t0

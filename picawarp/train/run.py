@@ -1,5 +1,7 @@
 """A training run, start to end: the dataset, stage 1 (vanilla NeRF, started again should the
-field become empty), stage 2 (the stylization), the test renders, metrics.json and the report."""
+field become empty), stage 2 (the stylization: a method of ``picawarp.stylize`` on the frozen
+field, or the original method's regularizer handed to the trainer), the test renders,
+metrics.json and the report."""
 
 from __future__ import annotations
 
@@ -16,9 +18,13 @@ from tqdm import tqdm
 from picawarp import checks, files
 from picawarp.data import images, nerf_synthetic, scenes
 from picawarp.geometry.metrics import psnr_from_mse
-from picawarp.nerf.render import background_color
+from picawarp.nerf.render import background_color, render_image
+from picawarp.stylize.deformed import deformation_state, deformed_from_state
+from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
+from picawarp.stylize.learned import StylizeConfig, run_stage2
+from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
 from picawarp.train import config
-from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, resolve_device
+from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, TrainedField, resolve_device
 from picawarp.train.report import write_report
 from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
 
@@ -83,6 +89,13 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise checks.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
     if not cfg.adam_beta2 < 1:
         raise checks.UserError(f"adam_beta2 {cfg.adam_beta2}: must be below 1")
+    for region in cfg.lambda_regions:
+        if any(a >= b for a, b in zip(region[:3], region[3:6])) or not region[6] >= 0:
+            raise checks.UserError(f"--lambda-region {' '.join(f'{v:g}' for v in region)}: each lo "
+                                   "must be below its hi, and lambda >= 0")
+    for pin in cfg.pins:
+        if any(a >= b for a, b in zip(pin[:3], pin[3:6])):
+            raise checks.UserError(f"--pin {' '.join(f'{v:g}' for v in pin)}: each lo must be below its hi")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
         raise checks.UserError("grid_cells occupied needs the occupancy grid of --sampler occupancy")
 
@@ -91,6 +104,8 @@ UNCAPPED_ITERS = 10**9  # --iters of a run given --max-seconds alone
 
 
 def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None = None) -> dict:
+    """The whole run: stage 1 (unless ``init`` gives it), stage 2 (cfg.stage2), the test
+    renders, metrics.json and, after two stages, the report. ``state``: a checkpoint to resume."""
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
@@ -98,28 +113,34 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     box = dataset_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     test_views, _ = load_views(root, "test", cfg, device)
+    two_stages = trainer.cfg.stage2 != "off"
     if state is not None:
         trainer.load(state)
     elif init is not None:
         trainer.load(init)
+        trainer.stylization = None
         trainer.stage_metrics = {"stage1": dict(init.get("stage_metrics", {}).get("stage1", {}),
                                                 checkpoint=str(Path(cfg.init).resolve()))}
         trainer.begin_stage2()
     if trainer.stage == 1:
         trainer = optimize_stage1(trainer, run, train_views, box, device)
         trainer.save(run / CHECKPOINT)
-        if cfg.stage2_iters > 0:
+        if two_stages:
             end_stage(trainer, "stage1", test_views, cfg)
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
-    if trainer.stage == 2 and cfg.stage2_method in ("deform", "guided"):
-        if trainer.deformation is None:  # (a resumed run may have finished it already)
-            deform_stage(trainer, run)
-    elif trainer.stage == 2:
+
+    stylized = None  # the stylized field of a guided or deform stage 2 (a TrainedField)
+    if trainer.stage == 2 and trainer.cfg.stage2 in ("guided", "deform"):
+        if trainer.stylization is None:  # (a resumed run may have finished it already)
+            stylize_stage(trainer, run)
+        stylized = stylized_field(trainer)
+    elif trainer.stage == 2:  # original: stage 1's training goes on with the regularizer
+        trainer.regularizer = pica_regularizer(trainer.cfg, box)
         optimize(trainer, run)
         trainer.save(run / CHECKPOINT)
 
-    metrics = evaluate(trainer, test_views, run, cfg)
+    metrics = evaluate(view_renderer(trainer, stylized), test_views, run, trainer.cfg)
     if trainer.stage == 2:
         end_stage(trainer, "stage2", test_views, cfg, psnrs=metrics["test_psnr_per_view"])
         trainer.save(run / CHECKPOINT)
@@ -142,10 +163,12 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
         before = Path(cfg.init)
     if trainer.stage == 2 and before.exists() and cfg.report:
-        write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True)
+        write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True,
+                     turntable_frames=min(cfg.turntable_frames, REPORT_TURNTABLE_FRAMES))
     return metrics
 
 
+REPORT_TURNTABLE_FRAMES = 24  # the report's turntable: at most this many frames (256 px, two fields)
 MAX_RESTARTS = 2  # fresh starts of stage 1 after it settled into the empty field
 
 
@@ -176,21 +199,57 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
             trainer.stage_metrics["restarts"] = list(restarts)
 
 
-def deform_stage(trainer: Trainer, run: Path) -> None:
-    """Stage 2 by deformation: the stage-1 field stays frozen; RUN/checkpoint.pt gains D."""
-    method = trainer.cfg.stage2_method
-    what = "Liu & Jacobson on the stage-1 mesh" if method == "guided" else "deform"
-    bar = tqdm(total=trainer.cfg.stage2_iters, desc=f"stage 2 ({what})", dynamic_ncols=True,
-               disable=None)
+def guided_config(cfg: config.TrainConfig) -> GuidedConfig:
+    return GuidedConfig(lam=cfg.guided_lambda, regions=[list(r) for r in cfg.lambda_regions],
+                        pins=[list(p) for p in cfg.pins],
+                        rotation=None if cfg.cube_rotation is None else list(cfg.cube_rotation),
+                        res=cfg.stylize_res, max_cubify_iters=max(1, cfg.stage2_iters),
+                        denoise_iters=cfg.denoise_iters)
 
-    def progress(done, total):
-        bar.total = total
+
+def deform_config(cfg: config.TrainConfig) -> StylizeConfig:
+    return StylizeConfig(lam=cfg.stylize_lambda, iters=max(1, cfg.stage2_iters),
+                         res=cfg.stylize_res, seed=cfg.seed)
+
+
+def pica_regularizer(cfg: config.TrainConfig, box) -> CubenessRegularizer:
+    """The original method's L_n over the jittered G^3 grid; W defaults to the scene box's
+    largest extent; auto and occupied skip empty space where there is an occupancy grid."""
+    width = cfg.grid_width or 2.0 * max(abs(v) for corner in box for v in corner)
+    grid = CubenessConfig(grid=cfg.grid, width=width, threshold=cfg.grad_threshold,
+                          mode=cfg.grad_mode, fd_step=cfg.fd_step or None, chunk=cfg.grid_chunk,
+                          seed=cfg.seed)
+    return CubenessRegularizer(grid, cfg.pica_weight, cfg.pica_every,
+                               use_occupancy=cfg.grid_cells != "all")
+
+
+def stylize_stage(trainer: Trainer, run: Path) -> None:
+    """Stage 2 by a stylization of the frozen stage-1 field (guided or deform); the trainer keeps
+    its state, so RUN/checkpoint.pt holds it from now on."""
+    method = trainer.cfg.stage2
+    what = "Liu & Jacobson on the stage-1 surface" if method == "guided" else "deform"
+    total = trainer.cfg.stage2_iters
+    bar = tqdm(total=total, desc=f"stage 2 ({what})", dynamic_ncols=True, disable=None)
+
+    def progress(done, _total):
         bar.update(done - bar.n)
 
+    trained = trainer.trained_field()
+    trained.field.eval()
     try:
-        summary = trainer.stylize_by_deformation(progress)
+        if method == "guided":
+            scfg = guided_config(trainer.cfg)
+            field, summary = run_guided_stage2(trained, scfg, progress=progress)
+            steps = summary["cubify_iterations"]
+        else:
+            scfg = deform_config(trainer.cfg)
+            field, summary = run_stage2(trained, scfg, callback=lambda step, _: progress(step, total))
+            steps = scfg.iters
     finally:
         bar.close()
+        trainer.field.train()
+    trainer.step = trainer.stage_start + steps
+    trainer.stylization = deformation_state(field, scfg)
     history = summary.pop("history", None)
     trainer.stage_metrics["stage2_method"] = method
     trainer.stage_metrics[method] = {k: v for k, v in summary.items() if isinstance(v, (int, float))}
@@ -199,14 +258,22 @@ def deform_stage(trainer: Trainer, run: Path) -> None:
     trainer.save(run / CHECKPOINT)
 
 
+def stylized_field(trainer: Trainer) -> TrainedField:
+    """The trainer's stylization as a field to render (on the trainer's device)."""
+    field = deformed_from_state(trainer.stylization, trainer.field).to(trainer.device).eval()
+    base = trainer.trained_field()
+    return TrainedField(field, base.box, trainer.cfg, trainer.step,
+                        stylize_config=dict(trainer.stylization["stylize_config"]))
+
+
 def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig, psnrs=None):
     """Record a stage's end in the run's metrics: test PSNR, L_n, steps, seconds."""
-    psnrs = psnrs if psnrs is not None else test_psnrs(trainer, views, cfg)
+    psnrs = psnrs if psnrs is not None else test_psnrs(trainer.render, views, cfg)
     record = {"test_psnr": sum(psnrs) / len(psnrs), "iterations": trainer.step,
               "train_seconds": trainer.train_seconds}
-    if trainer.last_cubeness is not None:
-        record["cubeness_loss"] = float(trainer.last_cubeness)
-        record["cubeness_loss_start"] = trainer.stage_metrics.get("cubeness_loss_start")
+    if trainer.last_regularizer is not None:
+        record["cubeness_loss"] = float(trainer.last_regularizer)
+        record["cubeness_loss_start"] = trainer.stage_metrics.get("regularizer_start")
     trainer.stage_metrics[name] = record
 
 
@@ -220,7 +287,7 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
     bar = tqdm(total=round(cfg.max_seconds) if by_time else stage_steps,
                initial=round(trainer.train_seconds) if by_time else trainer.step - trainer.stage_start,
                unit="s" if by_time else "it",
-               desc=f"stage {trainer.stage}" if cfg.stage2_iters else "train", dynamic_ncols=True,
+               desc=f"stage {trainer.stage}" if cfg.stage2 != "off" else "train", dynamic_ncols=True,
                disable=None)
     try:
         while not trainer.stage_done():
@@ -246,8 +313,8 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                            samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
             if trainer.grid is not None:
                 postfix["occupied"] = f"{trainer.grid.occupied_fraction():.1%}"
-            if trainer.stage == 2 and trainer.last_cubeness is not None:
-                cubeness = float(trainer.last_cubeness)
+            if trainer.stage == 2 and trainer.last_regularizer is not None:
+                cubeness = float(trainer.last_regularizer)
                 postfix["L_n"] = f"{cubeness:.4g}"
                 trainer.stage_metrics.setdefault("cubeness_curve", []).append([trainer.step, cubeness])
             bar.set_postfix(postfix)
@@ -269,13 +336,30 @@ def _device_name(device: torch.device) -> str:
     return "cpu"
 
 
-def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Path = None) -> list:
-    """PSNR of each test view (the first --test-views, or all). With ``run``, each render goes to
-    run/test/ and the first three also to run/compare_i.png (ground truth | render | depth)."""
+def view_renderer(trainer: Trainer, stylized: TrainedField | None = None):
+    """``render(views, i, c2w=None)`` of the run's final field: the trainer's, or the stylized
+    one with its own sampler (``TrainedField.sampler``)."""
+    if stylized is None:
+        return trainer.render
+    sampler = stylized.sampler(trainer.device)
+
+    def render(views: Views, i: int = None, c2w=None):
+        c2w = views.c2w[i] if c2w is None else c2w
+        return render_image(stylized.field, c2w, views.intrinsics[0 if i is None else i],
+                            views.height, views.width, trainer.box, sampler, trainer.background,
+                            device=trainer.device)
+
+    return render
+
+
+def test_psnrs(render, views: Views, cfg: config.TrainConfig, run: Path = None) -> list:
+    """PSNR of each test view (the first --test-views, or all) rendered by ``render`` (see
+    :func:`view_renderer`). With ``run``, each render goes to run/test/ and the first three also
+    to run/compare_i.png (ground truth | render | depth)."""
     n = len(views) if cfg.test_views == 0 else min(cfg.test_views, len(views))
     psnrs = []
     for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None, leave=False):
-        out = trainer.render(views, i)
+        out = render(views, i)
         psnrs.append(psnr_from_mse(torch.mean((out.color - views.images[i]) ** 2).item()))
         if run is not None:
             images.write_png(run / "test" / f"r_{i}.png", out.color.cpu().numpy())
@@ -286,12 +370,13 @@ def test_psnrs(trainer: Trainer, views: Views, cfg: config.TrainConfig, run: Pat
     return psnrs
 
 
-def evaluate(trainer: Trainer, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
+def evaluate(render, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
     """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
-    psnrs = test_psnrs(trainer, views, cfg, run)
+    psnrs = test_psnrs(render, views, cfg, run)
     if cfg.turntable_frames:
-        cams = images.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(trainer.device)
-        frames = [trainer.render(views, 0, c2w=c).color.cpu().numpy()
+        device = views.c2w.device
+        cams = images.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(device)
+        frames = [render(views, 0, c2w=c).color.cpu().numpy()
                   for c in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None)]
         images.write_gif(run / "turntable.gif", frames)
     return {"test_psnr": sum(psnrs) / len(psnrs), "test_psnr_per_view": psnrs}

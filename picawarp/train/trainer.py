@@ -1,5 +1,10 @@
 """Vanilla NeRF training, read top to bottom: data on the device, batches of rays from all
 training images, the Warp renderer, Adam with a decaying learning rate, atomic checkpoints.
+
+Stage 2 of a regularizer method (the original PicaNeRF loss) goes on training the same field
+with a ``regularizer(field, step, grid)`` the caller passes in: the trainer knows no
+stylization method. A stylization made outside the loop (guided, deform) is only kept with the
+trainer's checkpoints (``stylization``, an opaque state dict).
 """
 
 from __future__ import annotations
@@ -17,10 +22,6 @@ from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
                                   render_image, render_rays)
-from picawarp.stylize.deformed import deformation_state, deformed_from_state
-from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
-from picawarp.stylize.learned import StylizeConfig, run_stage2
-from picawarp.stylize.pica import CubenessConfig, cubeness_loss_backward
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
@@ -103,25 +104,20 @@ def make_planner(cfg: TrainConfig, device: torch.device) -> BatchPlanner:
                         density_pass=cfg.early_stop_from == "field", **buffers)
 
 
-def cubeness_config(cfg: TrainConfig, box) -> CubenessConfig:
-    """The grid pass of stage 2; W defaults to the scene box's largest extent."""
-    width = cfg.grid_width or 2.0 * max(abs(v) for corner in box for v in corner)
-    return CubenessConfig(grid=cfg.grid, width=width, threshold=cfg.grad_threshold,
-                          mode=cfg.grad_mode, fd_step=cfg.fd_step or None, chunk=cfg.grid_chunk,
-                          seed=cfg.seed)
-
-
 class Trainer:
-    def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device):
+    def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device, regularizer=None):
         """``cfg``'s device- and data-dependent defaults are resolved here (``self.cfg`` holds
-        the values, which checkpoints record)."""
+        the values, which checkpoints record). ``regularizer(field, step, grid)``, if given,
+        runs after the photometric loss's backward in every stage-2 step: it adds its own
+        gradient and returns its value (a 0-dim tensor) or None where it skipped the step."""
         cfg = resolve(cfg, torch.device(device), max(train.height, train.width))
         self.cfg, self.train, self.device = cfg, train, device
         self.box = torch.tensor(box, dtype=torch.float32, device=device)
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
-        self.deformation = None  # the deform method's DeformedField, once stage 2 has made it
+        self.regularizer = regularizer
+        self.stylization = None  # the state of a stylization made outside the loop, kept with it
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15,
                                           betas=(0.9, cfg.adam_beta2),
                                           fused=True)  # one kernel for all weights (CPU too)
@@ -129,9 +125,8 @@ class Trainer:
         self.step = 0
         self.stage = 1
         self.stage_start = 0  # the step the current stage began at
-        self.last_cubeness = None  # L_n of the last stage-2 step that applied it (a 0-dim tensor)
+        self.last_regularizer = None  # the regularizer's value at the last step it ran (0-dim)
         self.stage_metrics = {}  # "stage1" / "stage2": test PSNR, L_n, steps, seconds at its end
-        self.cubeness = cubeness_config(cfg, box)
         self.train_seconds = 0.0  # of optimization, kept across --resume
         self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
@@ -147,7 +142,7 @@ class Trainer:
             self.grid = make_grid(cfg, box, device)
             stop = cfg.early_stop
             self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
-            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)
+            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)  # no graphs
             self.planner = make_planner(cfg, device)
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
@@ -269,41 +264,37 @@ class Trainer:
         return learning_rate(self.cfg, self.step, self.progress(), start=self.cfg.lr)  # stage 1's
 
     def train_step(self) -> torch.Tensor:
-        """One Adam step: L_NeRF, plus lambda L_n (chunked over the grid) in stage 2."""
+        """One Adam step: L_NeRF, plus the regularizer's gradient in stage 2."""
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
-        # stage 2 (the original method's derivatives of sigma) stays in float32
+        # stage 2 (a regularizer's derivatives of sigma) stays in float32
         with compute_precision(self.device, self.cfg.precision if self.stage == 1 else "fp32"):
             if self.grid is not None:
                 self.grid.maybe_update(self.training_field.sigma, self.step, self.generator)
             loss = self.photometric_loss()
         loss.backward()
-        if self.stage == 2 and (self.step - self.stage_start) % self.cfg.pica_every == 0:
-            # auto and occupied skip empty space where there is an occupancy grid (never stratified)
-            empty_space = self.grid if self.cfg.grid_cells != "all" else None
-            self.last_cubeness = cubeness_loss_backward(self.field, self.cubeness, self.step,
-                                                        weight=self.cfg.pica_weight,
-                                                        occupancy=empty_space)
-            if self.step == self.stage_start:  # L_n of the stage-1 field
-                self.stage_metrics["cubeness_loss_start"] = float(self.last_cubeness)
+        if self.stage == 2 and self.regularizer is not None:
+            value = self.regularizer(self.field, self.step - self.stage_start, self.grid)
+            if value is not None:
+                self.last_regularizer = value
+                if self.step == self.stage_start:  # its value on the stage-1 field
+                    self.stage_metrics["regularizer_start"] = float(value)
         self.optimizer.step()
         self.step += 1
         return loss.detach()
 
     # ---- checkpoints --------------------------------------------------------------------
     def state(self) -> dict:
-        stylization = (deformation_state(self.deformation, self.stylize_config)
-                       if self.deformation is not None else {})
-        return {**stylization,  # first: the trainer's own "box" below is the one that counts
-                "config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
+        return {"config": self.cfg.to_dict(), "step": self.step, "box": self.box.tolist(),
                 "field_config": self.field.config.to_dict(),
                 "field": self.field.state_dict(), "optimizer": self.optimizer.state_dict(),
                 "generator": self.generator.get_state(), "train_seconds": self.train_seconds,
                 "samples_seen": self.samples_seen, "rays_seen": self.rays_seen,
                 "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
-                "occupancy": self.grid.state_dict() if self.grid is not None else None}
+                "occupancy": self.grid.state_dict() if self.grid is not None else None,
+                "stylization": self.stylization}
 
     def save(self, path: Path) -> None:
         with files.atomic_path(path) as tmp:
@@ -323,21 +314,16 @@ class Trainer:
         self.rays_seen = int(state.get("rays_seen", 0))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
-        if "deformation" in state:  # a finished deform stage 2
-            self.deformation = deformed_from_state(state, self.field).to(self.device)
-            self.stylize_config = dict(state["stylize_config"])
+        self.stylization = state.get("stylization")
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
-        """Render a view of the field (the deformed one after a deform stage 2)."""
+        """Render a view of the field being trained (its own sampler: the live occupancy grid)."""
         c2w = views.c2w[i] if c2w is None else c2w
-        field = self.field if self.deformation is None else self.deformation
-        # the occupancy grid knows the stage-1 shape only: a deformed field is sampled in bins
-        sampler = self.render_sampler if self.deformation is None else StratifiedSampler(self.cfg.samples)
-        field.eval()
+        self.field.eval()
         try:
-            return render_image(field, c2w, views.intrinsics[0 if i is None else i],
-                                views.height, views.width, self.box, sampler,
+            return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
+                                views.height, views.width, self.box, self.render_sampler,
                                 self.background, device=self.device)
         finally:
             self.field.train()
@@ -346,26 +332,3 @@ class Trainer:
         occupancy = self.grid.state_dict() if self.grid is not None else None
         return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step,
                             occupancy=occupancy)
-
-    def stylize_by_deformation(self, progress=None) -> dict:
-        """Stage 2 of the deform or guided method: x -> x + D(x) on the frozen field (learnt, or
-        carried over from Liu & Jacobson on the extracted surface); its summary.
-        ``progress(done, total)`` follows the steps (deform) or L&J's iterations (guided)."""
-        self.field.eval()
-        if self.cfg.stage2_method == "guided":
-            scfg = GuidedConfig(lam=self.cfg.guided_lambda, res=self.cfg.stylize_res,
-                                max_cubify_iters=max(1, self.cfg.stage2_iters))
-            self.deformation, summary = run_guided_stage2(self.trained_field(), scfg,
-                                                          progress=progress)
-            iters = summary["cubify_iterations"]
-        else:
-            scfg = StylizeConfig(lam=self.cfg.stylize_lambda, iters=max(1, self.cfg.stage2_iters),
-                                 res=self.cfg.stylize_res, seed=self.cfg.seed)
-            callback = None if progress is None else (lambda step, _: progress(step, scfg.iters))
-            self.deformation, summary = run_stage2(self.trained_field(), scfg, callback=callback)
-            iters = scfg.iters
-        self.stylize_config = scfg
-        self.step = self.stage_start + iters
-        return summary
-
-
