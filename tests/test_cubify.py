@@ -350,4 +350,4 @@ def test_cli_error_through_python_m(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "picawarp.cubify_mesh", str(tmp_path / "nope.ply"),
                            str(tmp_path / "o.ply")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
-    assert proc.stderr.strip().splitlines() == [f"error: can't read {tmp_path / 'nope.ply'}: no such file"]
+    assert proc.stderr.strip().splitlines() == [f"error: mesh file {tmp_path / 'nope.ply'} does not exist"]

@@ -84,6 +84,24 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert scenes.load_mesh(out / "before.ply").visual.kind == "vertex"  # field colours
 
 
+def test_stylize_command_restylizes_a_run_and_the_report_reads_it(tiny_run):
+    """`python -m picawarp.stylize RUN --lambda 1`: RUN/stylized/ holds a checkpoint of the
+    stylized field, its mesh and metrics; the report compares it with stage 1 and draws the
+    lambda strip (a guided stylization)."""
+    r = run_module("picawarp.stylize", tiny_run, "--lambda", "1", "--res", "32", "--iters", "30")
+    assert r.returncode == 0, r.stderr
+    out = tiny_run / "stylized"
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["method"] == "guided" and m["config"]["lam"] == 1.0 and (out / "mesh.ply").is_file()
+    r = run_module("picawarp.stylize", tiny_run, "--lambda", "1")
+    assert r.returncode == 2 and "already holds" in r.stderr and "Traceback" not in r.stderr
+    rep = report.write_report(tiny_run, after=out / "checkpoint.pt", out=tiny_run / "rep2", res=24,
+                              views=1, pictures=1, turntable_frames=0, render_size=32,
+                              samples=2000, progress=False)
+    assert any(f.endswith("lambda_strip.png") for f in rep["files"])
+    assert iio.imread(tiny_run / "rep2" / "lambda_strip.png").shape[1] == 5 * 32 + 4 * 2
+
+
 def test_report_refuses_to_overwrite_and_needs_both_checkpoints(tiny_run, tmp_path):
     out = tmp_path / "rep"
     (out).mkdir()

@@ -24,6 +24,7 @@ import numpy as np
 from picawarp import checks, files
 from picawarp.checks import UserError
 from picawarp.cli import common
+from picawarp.data import scenes
 
 FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
 
@@ -102,22 +103,6 @@ def check_outputs(args) -> Path:
         if path.exists() and not args.overwrite:
             raise UserError(f"{path} exists; choose another OUT or pass --overwrite")
     return metrics_path
-
-
-def load_mesh(path: Path):
-    """The mesh at ``path`` as read (no merging or reordering: per-vertex data stays aligned)."""
-    import trimesh
-
-    if not path.is_file():
-        raise UserError(f"can't read {path}: no such file")
-    try:
-        mesh = trimesh.load(path, process=False, force="mesh")
-    except Exception as e:  # trimesh raises many kinds for malformed files
-        raise UserError(f"can't read {path} as a mesh: {_one_line(e)}") from None
-    faces = getattr(mesh, "faces", None)
-    if faces is None or len(faces) == 0:
-        raise UserError(f"{path} has no faces (a point cloud or an empty mesh?)")
-    return mesh
 
 
 def _lambda_from_file(path: Path) -> np.ndarray:
@@ -260,7 +245,7 @@ def write_mesh(path: Path, vertices, faces, visual=None) -> None:
 def main(argv=None):
     args = parse_args(argv)
     metrics_path = check_outputs(args)
-    mesh = load_mesh(args.input)
+    mesh = scenes.load_mesh(args.input)
     lam = per_vertex_lambda(args, mesh)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)

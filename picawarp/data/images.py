@@ -1,5 +1,5 @@
-"""Pictures people look at: depth colour maps, side-by-side panels, turntable cameras, GIFs and
-MP4s."""
+"""Pictures people look at: depth colour maps, side-by-side panels, cameras (look-at, orbits),
+PNGs, GIFs and MP4s."""
 
 from __future__ import annotations
 
@@ -13,9 +13,10 @@ from picawarp import files
 
 
 def to_uint8(image) -> np.ndarray:
+    """Float images in [0, 1] (tensor or array) to uint8, rounded to nearest."""
     if isinstance(image, torch.Tensor):
         image = image.detach().float().cpu().numpy()
-    return (np.clip(image, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    return np.round(np.clip(np.asarray(image), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def colorize_depth(depth: torch.Tensor, opacity: torch.Tensor) -> torch.Tensor:
@@ -91,11 +92,24 @@ def write_mp4(path, frames, fps: int = 24) -> bool:
     return True
 
 
+def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """4x4 camera-to-world of an OpenGL camera at ``eye`` looking at ``target`` (+Y of the image
+    towards ``up``; straight up or down, the image's up falls back to +Y)."""
+    eye = np.asarray(eye, np.float64)
+    forward = np.asarray(target, np.float64) - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    if np.linalg.norm(right) < 1e-9:
+        right = np.cross(forward, (0.0, 1.0, 0.0))
+    right /= np.linalg.norm(right)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, np.cross(right, forward), -forward, eye
+    return m
+
+
 def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:
     """Camera-to-world matrices on a circle about +Z (Blender's up) at the cameras' mean radius
     and elevation (clamped to 10-60 degrees above the horizon), looking at the origin."""
-    from picawarp.data.scenes import look_at
-
     eyes = c2w[:, :3, 3].double()
     radius = eyes.norm(dim=-1).mean().item()
     elevation = torch.asin((eyes[:, 2] / eyes.norm(dim=-1)).clamp(-1, 1)).mean().item()

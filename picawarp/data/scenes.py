@@ -31,6 +31,7 @@ import torch
 import warp as wp
 
 from picawarp.checks import UserError
+from picawarp.data.images import look_at, to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
 from picawarp.files import prepare_output_dir
 from picawarp.kernels import raycast as raycast_kernels
@@ -97,21 +98,6 @@ def fibonacci_directions(n: int, hemisphere: bool = False, phase: float = 0.0) -
     r = np.sqrt(np.clip(1.0 - z * z, 0.0, 1.0))
     phi = i * GOLDEN_ANGLE + phase
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
-
-
-def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """4x4 camera-to-world of an OpenGL camera at ``eye`` looking at ``target`` (+Y of the image
-    towards ``up``; straight up or down, the image's up falls back to +Y)."""
-    eye = np.asarray(eye, np.float64)
-    forward = np.asarray(target, np.float64) - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, (0.0, 1.0, 0.0))
-    right /= np.linalg.norm(right)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, np.cross(right, forward), -forward, eye
-    return m
 
 
 def sphere_cameras(n: int, radius: float, hemisphere: bool = False, seed: int = 0) -> np.ndarray:
@@ -279,23 +265,20 @@ def render_mesh(mesh, c2w, intrinsics, H: int, W: int, supersample: int = 3, see
     return rgba, depth
 
 
-def to_uint8(rgba) -> np.ndarray:
-    """Float images in [0, 1] (tensor or array) to uint8, rounded."""
-    rgba = rgba.cpu().numpy() if isinstance(rgba, torch.Tensor) else np.asarray(rgba)
-    return np.round(np.clip(rgba, 0.0, 1.0) * 255.0).astype(np.uint8)
-
-
 # ---- datasets ------------------------------------------------------------------------------
 
 def load_mesh(path):
-    """A trimesh from any file trimesh reads (a scene's meshes are concatenated); UserError otherwise."""
+    """A trimesh from any file trimesh reads (a scene's meshes are concatenated), as stored: no
+    vertex merging or reordering, so per-vertex data stays aligned with the file's vertices
+    and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance);
+    UserError otherwise."""
     import trimesh
 
     path = Path(path)
     if not path.is_file():
         raise UserError(f"mesh file {path} does not exist" if not path.exists() else f"{path} is not a file")
     try:
-        loaded = trimesh.load(path)
+        loaded = trimesh.load(path, process=False)
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None

@@ -39,6 +39,7 @@ import scipy.sparse.csgraph
 import scipy.sparse.linalg
 import warp as wp
 
+from picawarp.geometry.extraction import vertex_normals
 from picawarp.kernels import cubify as kernels
 from picawarp.warp_ops import bridge
 
@@ -136,15 +137,6 @@ def barycentric_areas(vertices, faces):
     """(V,): a third of the area of every face around the vertex."""
     area = 0.5 * np.linalg.norm(_cross(vertices, faces), axis=1)
     return np.bincount(faces.reshape(-1), weights=np.repeat(area / 3, 3), minlength=len(vertices))
-
-
-def vertex_normals(vertices, faces):
-    """(V, 3): unit sum of the incident faces' normals weighted by their areas."""
-    cross = _cross(vertices, faces)  # 2 A_f n_f
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], cross)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
 
 
 def rotation_from_degrees(rx: float, ry: float, rz: float) -> np.ndarray:

@@ -205,11 +205,3 @@ def deformed_from_state(state: dict, base: nn.Module) -> DeformedField:
         profile = SurfaceProfile(*(float(surface[k]) for k in ("sigma_inside", "threshold", "width")))
         return StylizedField(base, d, surface["distance"], state["box"], profile)
     return DeformedField(base, d, state.get("box"))
-
-
-def save_deformation(path, deformed: DeformedField, cfg, extra: dict | None = None):
-    torch.save({**deformation_state(deformed, cfg), **(extra or {})}, path)
-
-
-def load_deformed(path, base: nn.Module) -> DeformedField:
-    return deformed_from_state(torch.load(path, map_location="cpu", weights_only=True), base).eval()
