@@ -22,7 +22,8 @@ surface):
   opacity against stage 1's (bar: within 10%);
 - the stage-2 wall time.
 
-``--variants`` adds ablations: ``no-denoise`` (the stage-1 surface stylized as extracted).
+``--variants`` adds ablations, at the first lambda: ``no-denoise`` (the stage-1 surface
+stylized as extracted).
 Meshes of the CGAL data set (bunny00, cow, fandisk) are fetched in the setup (apt-get download
 libcgal-demo) and cached under ~/.cache/picawarp/meshes; nothing is committed.
 """
@@ -189,7 +190,7 @@ def measure(scene: Scene, cfg: guided.GuidedConfig, reference: trimesh.Trimesh, 
     return record, styl
 
 
-def picture(scene: Scene, fields, ref_renders, path: Path) -> None:
+def picture(scene: Scene, fields, reference: trimesh.Trimesh, path: Path) -> None:
     """[ground truth | stage 1 | stylized fields... | reference] of test view 0, 256 px each."""
     size = 256
     k = size / scene.test.W
@@ -199,9 +200,9 @@ def picture(scene: Scene, fields, ref_renders, path: Path) -> None:
     for f in fields:
         out = render_image(f.field, scene.test.c2w[0], K, size, size, torch.tensor(scene.box), f.sampler(), bg)
         panels.append(out.color.clamp(0, 1).numpy())
-    ref = ref_renders
-    rgb = ref[..., :3] * ref[..., 3:] + (1 - ref[..., 3:])
-    panels.append(rgb.numpy())
+    rgba, _ = scenes.MeshRenderer(reference, "cpu").render(scene.test.c2w[0].numpy(), K.numpy(), size, size)
+    rgba = rgba[0] if rgba.dim() == 4 else rgba
+    panels.append((rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])).numpy())
     images.write_png(path, images.side_by_side(*panels))
 
 
@@ -250,7 +251,7 @@ def main(argv=None):
             ref_renders = scene.render_mesh(reference)
             ref_chamfer = metrics.chamfer_distance(scene.source, reference)
             variants = {"guided": guided.GuidedConfig(lam=lam, res=args.res)}
-            if "no-denoise" in args.variants:
+            if "no-denoise" in args.variants and lam == args.lambdas[0]:
                 variants["guided (no denoise)"] = guided.GuidedConfig(lam=lam, res=args.res, denoise_iters=0)
             for variant, cfg in variants.items():
                 record, styl = measure(scene, cfg, reference, ref_renders)
@@ -263,13 +264,13 @@ def main(argv=None):
                 print(f"  {variant} lambda {lam:g}: " + " ".join(
                     f"{k}={v:.4g}" for k, v in record.items() if isinstance(v, float)), flush=True)
                 if variant == "guided":
-                    pictures.append((styl, ref_renders[0]))
-        if args.img_dir:
-            args.img_dir.mkdir(parents=True, exist_ok=True)
-            for (styl, ref), lam in zip(pictures, args.lambdas):
-                picture(scene, [scene.trained, styl], ref, args.img_dir / f"{name}_lambda_{lam:g}.png")
+                    pictures.append((styl, reference))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1, default=float))
+        if args.img_dir:
+            args.img_dir.mkdir(parents=True, exist_ok=True)
+            for (styl, reference), lam in zip(pictures, args.lambdas):
+                picture(scene, [scene.trained, styl], reference, args.img_dir / f"{name}_lambda_{lam:g}.png")
     print_table(results)
 
 
