@@ -22,10 +22,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
 from picawarp.train import config  # noqa: E402
-from picawarp.train.run import load_views, dataset_box  # noqa: E402
+from picawarp.train.run import dataset_box, load_views  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
 
 MARKS = (1, 2, 5, 20, 50, 100)  # steps after which the wall time is read (with a sync)
 

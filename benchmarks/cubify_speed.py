@@ -24,12 +24,11 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from picawarp.warp_ops import bridge
-from picawarp import checks
-from picawarp import files
+from picawarp import checks, files
 from picawarp.cli import common
-from picawarp.stylize import cubify
 from picawarp.geometry import metrics  # noqa: E402
+from picawarp.stylize import cubify
+from picawarp.warp_ops import bridge
 
 
 def geodesic_sphere(frequency: int):

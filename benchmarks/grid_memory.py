@@ -132,9 +132,9 @@ def run_one(args) -> dict:
     import torch
 
     torch.set_num_threads(args.threads)
-    from picawarp.warp_ops import bridge
-    from picawarp.stylize import pica
     from picawarp.nerf.field import FieldConfig, RadianceField
+    from picawarp.stylize import pica
+    from picawarp.warp_ops import bridge
 
     bridge.init_warp()
     import warp as wp

@@ -23,10 +23,10 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
-from picawarp.stylize import pica  # noqa: E402
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid  # noqa: E402
+from picawarp.stylize import pica  # noqa: E402
 from picawarp.train.checkpoint import field_from_state, load_checkpoint  # noqa: E402
+from picawarp.warp_ops import bridge
 
 
 def occupancy_of(state: dict, box, device) -> OccupancyGrid:

@@ -49,9 +49,9 @@ import torch.nn.functional as F
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge  # noqa: E402
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision  # noqa: E402
 from picawarp.nerf.graphs import GraphedField  # noqa: E402
+from picawarp.warp_ops import bridge  # noqa: E402
 
 
 def make_variant(name: str) -> RadianceField:

@@ -27,14 +27,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
-from picawarp.train import config
-from picawarp.nerf import render, planner
-from picawarp.data import scenes  # noqa: E402
-from picawarp.train.run import load_views, dataset_box  # noqa: E402
-from picawarp.train.trainer import Trainer  # noqa: E402
-
 import field_paths  # beside this script
+
+from picawarp.data import scenes  # noqa: E402
+from picawarp.nerf import planner, render
+from picawarp.train import config
+from picawarp.train.run import dataset_box, load_views  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge
 
 
 class PhaseClock:

@@ -23,16 +23,17 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
+from train_speed import sync  # noqa: E402 (beside this script)
+
 from picawarp import checks
 from picawarp.cli import common
-from picawarp.train import config
 from picawarp.geometry import metrics  # noqa: E402
-from picawarp.train.checkpoint import CHECKPOINT
-from picawarp.train.run import dataset_root, load_views, dataset_box  # noqa: E402
-from picawarp.train.trainer import Trainer
+from picawarp.train import config
 from picawarp.train.checkpoint import load_checkpoint  # noqa: E402
-from train_speed import sync  # noqa: E402 (beside this script)
+from picawarp.train.checkpoint import CHECKPOINT
+from picawarp.train.run import dataset_box, dataset_root, load_views  # noqa: E402
+from picawarp.train.trainer import Trainer
+from picawarp.warp_ops import bridge
 
 
 def load_trainer(run: Path, data: str | None, device: torch.device):

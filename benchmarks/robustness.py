@@ -27,13 +27,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
-from picawarp.train import config
+from train_speed import SeedTrainer  # noqa: E402  (beside this script)
+
 from picawarp.data import nerf_synthetic
 from picawarp.geometry import metrics  # noqa: E402
-from picawarp.train.run import load_views, dataset_box  # noqa: E402
-
-from train_speed import SeedTrainer  # noqa: E402  (beside this script)
+from picawarp.train import config
+from picawarp.train.run import dataset_box, load_views  # noqa: E402
+from picawarp.warp_ops import bridge
 
 SCENES = ["suzanne", "cubes", "small", "large", "offcentre", "mixed"]
 # (label, extra options) of the cases beyond each scene's defaults, run on the scenes named

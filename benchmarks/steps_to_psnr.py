@@ -27,14 +27,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
-from picawarp.train import config
 from picawarp.geometry import metrics
-from picawarp.warp_ops import ops
 from picawarp.nerf import render  # noqa: E402
 from picawarp.nerf.planner import EARLY_STOP_PREFIX  # noqa: E402
-from picawarp.train.run import load_views, dataset_box  # noqa: E402
+from picawarp.train import config
+from picawarp.train.run import dataset_box, load_views  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import bridge, ops
 
 
 def test_pixels(test, n_pixels: int, seed: int = 123, n_views: int = 5):

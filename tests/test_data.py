@@ -179,6 +179,12 @@ BAD_JSON = {
                       "not a matrix"),
     "bad last row": (lambda p: _edit_json(p, lambda m: _frames(m)[0]["transform_matrix"][3].__setitem__(0, 2.0)),
                      "last row"),
+    "zero rotation": (lambda p: _edit_json(p, lambda m: _frames(m)[0].update(
+        transform_matrix=[[0, 0, 0, 1], [0, 0, 0, 2], [0, 0, 0, 3], [0, 0, 0, 1]])), "rotation is singular"),
+    "flat rotation": (lambda p: _edit_json(p, lambda m: _frames(m)[0].update(
+        transform_matrix=[[1, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 4], [0, 0, 0, 1]])), "rotation is singular"),
+    "float32 overflow": (lambda p: _edit_json(p, lambda m: _frames(m)[0]["transform_matrix"][0].__setitem__(3, 1e39)),
+                         "float32"),
     "missing image": (lambda p: _edit_json(p, lambda m: _frames(m)[1].update(file_path="./train/nope")),
                       "image .*nope not found"),
     "bad box": (lambda p: _edit_json(p, lambda m: m.update(picawarp_box=[[0, 0, 0], [0, 1, 1]])), "picawarp_box"),

@@ -2,6 +2,8 @@
 
 import dataclasses
 import math
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -606,3 +608,23 @@ def test_planner_buckets_give_few_distinct_buffer_sizes():
     assert [p._round(n) for n in (1, 8192, 8193, 300_000, 410_112)] == [8192, 8192, 16384, 327_680, 458_752]
     sizes = {p._round(n) for n in range(8192, 1 << 22, 997)}
     assert len(sizes) <= 4 * 10 and all(p._round(n) >= n for n in range(1, 1 << 20, 1009))
+
+
+def test_marching_a_ray_with_an_infinite_interval_ends():
+    """A degenerate camera's ray (interval -inf..inf, or one at 1e30 where t + dt == t) once
+    marched forever; every ray now stops after the box diagonal's steps. In a subprocess with a
+    timeout, so that the old endless loop fails the test instead of hanging the suite."""
+    code = """
+import math, torch
+from picawarp.warp_ops import ops
+inf = float("inf")
+rays = ops.Rays(origins=torch.zeros(3, 3), dirs=torch.tensor([[1.0, 0, 0]] * 3),
+                near=torch.tensor([-inf, 1e30, 0.0]), far=torch.tensor([inf, inf, 2.0]),
+                hit=torch.ones(3, dtype=torch.bool))
+s = ops.march_rays(rays, torch.ones(8, dtype=torch.uint8), (-1.0,) * 3, (1.0,) * 3, (2, 2, 2), 0.1)
+counts = s.offsets.diff()
+assert int(counts.max()) <= math.ceil(math.sqrt(12) / 0.1) + 2, counts
+print("ok", counts.tolist())
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr

@@ -116,3 +116,42 @@ def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "non-finite" in err and "no checkpoint was written before it" in err
     assert not (tmp_path / "run" / "checkpoint.pt").exists()
+
+
+@pytest.fixture(scope="module")
+def good_checkpoint(tmp_path_factory):
+    """A real (tiny) run's checkpoint to spoil."""
+    from picawarp.cli import train
+    from picawarp.data import scenes
+
+    root = tmp_path_factory.mktemp("ckpt")
+    scenes.builtin_dataset(root / "data", res=8, n_train=3, n_val=1, n_test=1, progress=False)
+    train.main(["--data", str(root / "data"), "--out", str(root / "run"), "--iters", "2",
+                "--width", "16", "--depth", "2", "--device", "cpu", "--turntable-frames", "0",
+                "--test-views", "1", "--stage2", "off"])
+    return torch.load(root / "run" / "checkpoint.pt", weights_only=True)
+
+
+MALFORMED = {
+    "no config": lambda s: s.pop("config"),
+    "width mismatch": lambda s: s["field_config"].update(width=32),
+    "unknown field setting": lambda s: s["field_config"].update(wings=2),
+    "no step": lambda s: s.pop("step"),
+}
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+@pytest.mark.parametrize("command", [["picawarp.extract", "{run}"], ["picawarp.train", "--resume", "--out", "{run}"]])
+def test_malformed_checkpoints_are_one_line_errors(good_checkpoint, case, command, tmp_path):
+    import copy
+
+    state = copy.deepcopy(good_checkpoint)
+    MALFORMED[case](state)
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save(state, run / "checkpoint.pt")
+    r = subprocess.run([sys.executable, "-m", *[a.format(run=run) for a in command]],
+                       capture_output=True, text=True, timeout=120)
+    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert "checkpoint" in lines[0]

@@ -93,6 +93,11 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
     ([], {"box": [1, 2]}, "box: expected a list of 6 values"),
     ([], {"sampler": "cones"}, "sampler: 'cones' is not one of stratified, occupancy"),
     (["--data", "/nonexistent/folder"], None, "no such folder"),
+    (["--box", "50", "50", "50", "51", "51", "51", "--res", "8"], None, "no training pixel's ray meets the scene box"),
+    (["--lambda-region", "1", "0", "0", "0", "1", "1", "0.5"], None, "--lambda-region 1 0 0 0 1 1 0.5: each lo"),
+    (["--pin", "0", "0", "0", "1", "1"], None, "--pin: expected 6 arguments"),
+    ([], {"lambda_regions": [[0, 0, 0, 1, 1, 1]]}, "lambda_regions: expected a list of 7 values"),
+    (["--lambda", "-1"], None, "--lambda"),
 ])
 def test_bad_options_give_one_line_errors(bad, values, message, tmp_path, settings):
     r = run_cli("--out", str(tmp_path / "run"), *bad, *(settings(**values) if values else []))

@@ -26,12 +26,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))  # this checkout's picawarp
 
-from picawarp.warp_ops import bridge
-from picawarp.warp_ops import ops
-from picawarp.nerf import planner, render  # noqa: E402
 from picawarp.data.nerf_synthetic import load_split  # noqa: E402
+from picawarp.nerf import planner, render  # noqa: E402
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid  # noqa: E402
 from picawarp.train.checkpoint import load_field  # noqa: E402
+from picawarp.warp_ops import bridge, ops
 
 
 def box_rays(split, box, n: int, generator) -> ops.Rays:

@@ -25,6 +25,7 @@ from picawarp import checks, files
 from picawarp.checks import UserError
 from picawarp.cli import common
 from picawarp.data import scenes
+from picawarp.progress import bar as progress_bar
 
 FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
 
@@ -168,8 +169,6 @@ def clean(vertices, faces, lam):
 
 def cubify_mesh(args, vertices, faces, lam):
     """Run the stylization with a progress bar; MeshError becomes a one-line UserError."""
-    from tqdm import tqdm
-
     from picawarp.stylize.cubify import MeshError, check_mesh, cubify
     from picawarp.warp_ops import bridge
 
@@ -183,7 +182,7 @@ def cubify_mesh(args, vertices, faces, lam):
         if not torch.cuda.is_available() or not bridge.cuda_available():
             raise UserError(f"--device {args.device}: CUDA is not available here")
     bridge.init_warp()  # before the bar: Warp's own start-up notes would break its line
-    bar = tqdm(total=args.iters, desc="cubify", unit="it", file=sys.stderr, dynamic_ncols=True)
+    bar = progress_bar(total=args.iters, desc="cubify", unit="it")
 
     def progress(it, energy, displacement, admm):
         bar.update(1)

@@ -12,11 +12,10 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from tqdm import tqdm
-
 from picawarp import checks
 from picawarp.cli import common
 from picawarp.geometry import extraction
+from picawarp.progress import bar as progress_bar
 from picawarp.train.checkpoint import CHECKPOINT, load_field, resolve_device, run_normalization
 from picawarp.warp_ops import bridge
 
@@ -65,8 +64,8 @@ def extract_run(args) -> tuple[extraction.Extraction, Path, dict | None]:
     device = resolve_device(args.device)
     trained = load_field(Path(args.checkpoint) if args.checkpoint else run / CHECKPOINT, device)
     normalization = run_normalization(run, trained.config)
-    with tqdm(total=extraction.lattice_chunks(args.res, args.chunk), desc="density", unit="chunk",
-              dynamic_ncols=True, disable=None) as bar:
+    with progress_bar(total=extraction.lattice_chunks(args.res, args.chunk), desc="density",
+                      unit="chunk") as bar:
         result = extraction.extract_trained(trained, args.res, args.threshold, colors=args.colors,
                                           largest=args.largest, normalization=normalization,
                                           chunk=args.chunk, device=device, progress=bar.update)

@@ -14,7 +14,8 @@ from picawarp.geometry import extraction
 from picawarp.stylize.deformed import deformation_state
 from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
-from picawarp.train.checkpoint import STAGE1_CHECKPOINT, field_from_state, load_checkpoint, run_normalization
+from picawarp.train.checkpoint import (STAGE1_CHECKPOINT, field_from_state, load_checkpoint,
+                                       run_normalization)
 from picawarp.warp_ops import bridge
 
 OUT = "stylized"

@@ -17,7 +17,7 @@ from pathlib import Path
 from picawarp import checks, files
 from picawarp.cli import common
 from picawarp.train import config
-from picawarp.train.checkpoint import CHECKPOINT, load_checkpoint
+from picawarp.train.checkpoint import CHECKPOINT, field_from_state, load_checkpoint
 from picawarp.train.run import UNCAPPED_ITERS, check_config, train
 from picawarp.warp_ops import bridge
 
@@ -83,6 +83,7 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
     run = Path(cfg.out)
     if args.resume:
         state = load_checkpoint(run / CHECKPOINT)
+        field_from_state(state, source=run / CHECKPOINT)  # a malformed one: a one-line error
         saved = config.TrainConfig.from_dict(state["config"])
         if _given(argv, "--iters", "--stage1-iters"):
             saved.iters = cfg.iters
@@ -93,6 +94,7 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
     init = None
     if cfg.init:
         init = load_checkpoint(Path(cfg.init))
+        field_from_state(init, source=cfg.init)
         stage1 = config.TrainConfig.from_dict(init["config"])
         for name in INHERITED:
             setattr(cfg, name, getattr(stage1, name))

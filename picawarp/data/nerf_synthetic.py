@@ -200,7 +200,18 @@ def _matrix(frame: dict, where: str) -> np.ndarray:
         raise UserError(f"{where}: transform_matrix has non-finite entries")
     if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-6):
         raise UserError(f"{where}: transform_matrix's last row is {m[3].tolist()}, expected [0, 0, 0, 1]")
+    if np.abs(m).max() > FLOAT32_MAX:
+        raise UserError(f"{where}: transform_matrix has an entry beyond float32's range "
+                        f"({np.abs(m).max():.3g})")
+    axes = np.linalg.norm(m[:3, :3], axis=0)
+    det = float(np.linalg.det(m[:3, :3]))
+    if axes.min() <= 0 or abs(det) < 1e-6 * float(np.prod(axes)):
+        raise UserError(f"{where}: transform_matrix's rotation is singular (determinant {det:.3g}): "
+                        "a camera needs three independent axes")
     return m
+
+
+FLOAT32_MAX = 3.4e38
 
 
 def _image_path(folder: Path, frame: dict, where: str) -> Path:

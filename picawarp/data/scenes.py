@@ -35,6 +35,7 @@ from picawarp.data.images import look_at, to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
 from picawarp.files import prepare_output_dir
 from picawarp.kernels import raycast as raycast_kernels
+from picawarp.progress import bar as progress_bar
 from picawarp.warp_ops import bridge, ops
 
 CLAY = (0.72, 0.70, 0.66)  # albedo of a mesh without colours
@@ -361,9 +362,7 @@ def _prepare_dataset_dir(out_dir, overwrite: bool) -> Path:
 
 
 def _progress_bar(total: int, enabled: bool):
-    from tqdm import tqdm
-
-    return tqdm(total=total, unit="view", disable=not enabled, dynamic_ncols=True)
+    return progress_bar(total=total, unit="view", enabled=enabled)
 
 
 # ---- the built-in scene --------------------------------------------------------------------

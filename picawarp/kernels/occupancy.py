@@ -4,10 +4,12 @@ The grid has res_x * res_y * res_z cells over the scene box [lo, hi]; ``occupied
 cell that may hold density. A ray marches from its near to its far distance with a fixed step
 dt, the first sample at near + u dt (u ~ U[0, 1) per ray, seeded: stratified across steps):
 
-    t_k = near + (u + k) dt,   k = 0, 1, ...  while t_k < far
+    t_k = near + (u + k) dt,   k = 0, 1, ... < max_steps  while t_k < far
     a sample is emitted at t_k iff occupied[cell(o + t_k d)];   its interval is delta_k = dt
 
-(t_k is the midpoint of [t_k - dt/2, t_k + dt/2]). ``march`` runs twice with the same t_k: it
+(t_k is the midpoint of [t_k - dt/2, t_k + dt/2]; ``max_steps`` = the box diagonal / dt + 2
+bounds every ray, whatever its near and far: a degenerate camera's infinite or NaN interval
+ends there instead of never). ``march`` runs twice with the same t_k: it
 first counts each ray's samples, a prefix sum gives the offsets, then it writes them packed
 (ray r owns offsets[r]:offsets[r+1]), as compositing expects. The packed buffer has a fixed
 ``capacity``: samples past it are not written (a training step then needs no host sync to
@@ -84,6 +86,7 @@ def march(
     opacity: wp.array(dtype=float),  # (cells,) with grid_stop: sigma dt estimated per cell
     stop_depth: float,  # with grid_stop: -ln(threshold)
     margin: int,  # with grid_stop: samples kept past the grid's stop
+    max_steps: int,  # the most steps of any ray (a chord of the box is at most its diagonal)
     counts: wp.array(dtype=wp.int32),  # out (R,) when counting
     offsets: wp.array(dtype=wp.int32),  # (R + 1,), the counts' prefix sum, when emitting
     t_out: wp.array(dtype=float),  # out (S,) when emitting
@@ -99,7 +102,9 @@ def march(
         i = offsets[r]
     optical_depth = float(0.0)  # sum of the grid's opacity over the samples emitted so far
     past_stop = int(0)  # samples emitted after the grid's transmittance fell below the threshold
-    while t < far[r]:
+    for _k in range(max_steps):
+        if not (t < far[r]):
+            break
         c = cell_index(o + t * d, lo, inv_cell, res)
         if c >= 0:
             if occupied[c] != wp.uint8(0):

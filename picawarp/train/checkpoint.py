@@ -91,9 +91,18 @@ def load_field(path, device="cpu") -> TrainedField:
 
 
 def field_from_state(state: dict, device="cpu", source="the checkpoint") -> TrainedField:
-    """:func:`load_field` of a checkpoint already read (``source`` names it in errors)."""
-    if "field" not in state or "field_config" not in state:
+    """:func:`load_field` of a checkpoint already read (``source`` names it in errors): a
+    malformed one (keys missing, sizes or settings that don't fit) is a one-line UserError."""
+    if not isinstance(state, dict) or "field" not in state or "field_config" not in state:
         raise checks.UserError(f"{source} is not a picawarp checkpoint (no field in it)")
+    try:
+        return _field_from_state(state, device)
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError) as e:
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise checks.UserError(f"{source} is a malformed checkpoint: {type(e).__name__}: {first[:200]}") from None
+
+
+def _field_from_state(state: dict, device) -> TrainedField:
     field = RadianceField(FieldConfig(**state["field_config"]))
     field.load_state_dict(state["field"])
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])

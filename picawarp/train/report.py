@@ -41,12 +41,12 @@ from pathlib import Path
 import numpy as np
 import torch
 import trimesh
-from tqdm import tqdm
 
 from picawarp import checks, files
 from picawarp.data import images, nerf_synthetic, scenes
 from picawarp.geometry import extraction, metrics
 from picawarp.nerf.render import background_color, render_image
+from picawarp.progress import bar as progress_bar
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, load_field, resolve_device,
                                        run_dataset, run_normalization)
 from picawarp.warp_ops import ops
@@ -189,7 +189,7 @@ def field_turntable(fields, split: nerf_synthetic.Split, n_frames: int, device,
     samplers = [f.sampler(device) for f in fields]
     frames = []
     cams = images.orbit_cameras(split.c2w, n_frames)
-    for c2w in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None if progress else True):
+    for c2w in progress_bar(cams, desc="turntable", unit="frame", enabled=progress):
         frames.append(images.side_by_side(*(render_view(f, split, 0, device, s, size, c2w).color.cpu().numpy()
                                             for f, s in zip(fields, samplers))))
     return frames
@@ -212,7 +212,7 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
     cfg = dataclasses.replace(cfg, res=min(cfg.res, STRIP_RES))
     lattice = extraction.density_lattice(before.field.sigma, before.box, cfg.res, device=device)
     panels = []
-    for lam in tqdm(lambdas, desc="lambda strip", dynamic_ncols=True, disable=None if progress else True):
+    for lam in progress_bar(lambdas, desc="lambda strip", unit="lambda", enabled=progress):
         field = before
         if lam == after.stylize_config.get("lam"):
             field = after
@@ -323,7 +323,7 @@ def markdown(report: dict) -> str:
 # ---- the report --------------------------------------------------------------------------
 
 def _bar(total: int, desc: str, progress: bool):
-    return tqdm(total=total, desc=desc, unit="chunk", dynamic_ncols=True, disable=None if progress else True)
+    return progress_bar(total=total, desc=desc, unit="chunk", enabled=progress)
 
 
 def _extract(trained, res, normalization, device, progress, desc):

@@ -13,12 +13,12 @@ import time
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
 from picawarp import checks, files
 from picawarp.data import images, nerf_synthetic, scenes
 from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.render import background_color, render_image
+from picawarp.progress import bar as progress_bar
 from picawarp.stylize.deformed import deformation_state, deformed_from_state
 from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
@@ -229,7 +229,7 @@ def stylize_stage(trainer: Trainer, run: Path) -> None:
     method = trainer.cfg.stage2
     what = "Liu & Jacobson on the stage-1 surface" if method == "guided" else "deform"
     total = trainer.cfg.stage2_iters
-    bar = tqdm(total=total, desc=f"stage 2 ({what})", dynamic_ncols=True, disable=None)
+    bar = progress_bar(total=total, desc=f"stage 2 ({what})")
 
     def progress(done, _total):
         bar.update(done - bar.n)
@@ -284,11 +284,10 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
     cfg = trainer.cfg
     stage_steps = cfg.iters if trainer.stage == 1 else cfg.stage2_iters
     by_time = trainer.stage == 1 and cfg.max_seconds > 0 and cfg.iters >= UNCAPPED_ITERS
-    bar = tqdm(total=round(cfg.max_seconds) if by_time else stage_steps,
-               initial=round(trainer.train_seconds) if by_time else trainer.step - trainer.stage_start,
-               unit="s" if by_time else "it",
-               desc=f"stage {trainer.stage}" if cfg.stage2 != "off" else "train", dynamic_ncols=True,
-               disable=None)
+    bar = progress_bar(total=round(cfg.max_seconds) if by_time else stage_steps,
+                       initial=round(trainer.train_seconds) if by_time else trainer.step - trainer.stage_start,
+                       unit="s" if by_time else "it",
+                       desc=f"stage {trainer.stage}" if cfg.stage2 != "off" else "train")
     try:
         while not trainer.stage_done():
             left = trainer.stage_start + stage_steps - trainer.step
@@ -358,7 +357,7 @@ def test_psnrs(render, views: Views, cfg: config.TrainConfig, run: Path = None) 
     to run/compare_i.png (ground truth | render | depth)."""
     n = len(views) if cfg.test_views == 0 else min(cfg.test_views, len(views))
     psnrs = []
-    for i in tqdm(range(n), desc="test views", dynamic_ncols=True, disable=None, leave=False):
+    for i in progress_bar(range(n), desc="test views", unit="view", leave=False):
         out = render(views, i)
         psnrs.append(psnr_from_mse(torch.mean((out.color - views.images[i]) ** 2).item()))
         if run is not None:
@@ -377,6 +376,6 @@ def evaluate(render, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
         device = views.c2w.device
         cams = images.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(device)
         frames = [render(views, 0, c2w=c).color.cpu().numpy()
-                  for c in tqdm(cams, desc="turntable", dynamic_ncols=True, disable=None)]
+                  for c in progress_bar(cams, desc="turntable", unit="frame")]
         images.write_gif(run / "turntable.gif", frames)
     return {"test_psnr": sum(psnrs) / len(psnrs), "test_psnr_per_view": psnrs}

@@ -147,6 +147,10 @@ class Trainer:
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
         self.hit_pixels = self._pixels_that_see_the_box()
+        if self.hit_pixels.numel() == 0:
+            lo, hi = (", ".join(f"{v:g}" for v in c) for c in box)
+            raise checks.UserError(f"no training pixel's ray meets the scene box [{lo}] - [{hi}]: "
+                                   "set --box around the object the cameras look at")
         self.foreground_pixels = self._foreground(self.hit_pixels)
         # the share of a batch drawn from them, so that with the rest (uniform) FOREGROUND_SHARE
         # of the rays show the object: f = share + (1 - share) c, c the object's share of pixels

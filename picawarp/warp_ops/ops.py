@@ -141,6 +141,8 @@ def march_rays(rays: Rays, occupied, lo, hi, res, step_size: float, seed: int = 
     grid_stop = opacity is not None and min_transmittance > 0
     stop = [1, view(opacity.to(torch.float32)), -math.log(min_transmittance), int(margin)] if grid_stop \
         else [0, view(none_f), 3.0e38, 0]  # (grid_stop, opacity, stop_depth, margin)
+    diagonal = math.sqrt(sum((float(h) - float(l)) ** 2 for l, h in zip(lo, hi)))
+    stop.append(int(math.ceil(diagonal / float(step_size))) + 2)  # max_steps
     common = [view(rays.origins, wp.vec3), view(rays.dirs, wp.vec3), view(rays.near),
               view(rays.far), occ, lo_v, inv_cell, res_v, float(step_size),
               int(seed) & 0x7FFFFFFF, int(bool(jitter))]
