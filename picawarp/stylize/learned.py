@@ -115,7 +115,6 @@ class StylizeConfig:
     pin: float = 10.0  # weight of |mean D|^2
     fd_step: float = 1e-2  # h of the Jacobian of D
     normal_step: float = 0.02  # h of the rest normals g0 (scene units; see smoothed_gradients)
-    normals: str = "rotation"  # moved normals: R(J)^T g0 ("rotation") or J^T g0 ("jacobian")
     res: int = 128  # lattice of the stage-1 extraction (the rest surface)
     threshold: float | None = None  # level of the rest surface; None: geometry's default
     freqs: int = 3  # D's encoding frequencies
@@ -172,12 +171,11 @@ def rest_samples(base_sigma, box, threshold: float, cfg: StylizeConfig) -> RestS
     return RestSamples(surface, g, volume)
 
 
-def surface_cubeness(J: torch.Tensor, g0: torch.Tensor, normals: str = "rotation") -> torch.Tensor:
-    """(S,) |n'|_1 of the moved normals: n' = normalize(R(J)^T g0) (``rotation``, Liu & Jacobson's
-    R_i n_i) or normalize(J^T g0) (``jacobian``: the deformed field's exact normal, which an
-    anisotropic stretch also makes axis-aligned: it inflates the shape, see docs/stylization.md)."""
-    M = polar_rotation(J) if normals == "rotation" else J
-    n = torch.einsum("nik,ni->nk", M, g0)
+def surface_cubeness(J: torch.Tensor, g0: torch.Tensor) -> torch.Tensor:
+    """(S,) |n'|_1 of the rotated normals n' = normalize(R(J)^T g0), Liu & Jacobson's R_i n_i (not
+    the deformed field's exact normal normalize(J^T g0), which an anisotropic stretch also makes
+    axis-aligned: with it the shape inflated, docs/stylization.md)."""
+    n = torch.einsum("nik,ni->nk", polar_rotation(J), g0)
     return n.abs().sum(-1) / n.norm(dim=-1).clamp_min(1e-12)
 
 
@@ -216,7 +214,7 @@ def stylize(base: nn.Module, box, cfg: StylizeConfig = StylizeConfig(), *, thres
         x_volume[vi] = inverse_warp(deformation, rest.volume[vi], x_volume[vi])
         Js = warp_jacobian(deformation, x_surface[si], cfg.fd_step)
         Jv = warp_jacobian(deformation, x_volume[vi], cfg.fd_step)
-        cube = surface_cubeness(Js, rest.gradient[si], cfg.normals).mean()
+        cube = surface_cubeness(Js, rest.gradient[si]).mean()
         arap = arap_energy(torch.cat([Js, Jv]))
         pin = deformation(x_surface[si]).mean(0).pow(2).sum()
         energy = cfg.lam * cube + arap + cfg.pin * pin
