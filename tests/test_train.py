@@ -199,6 +199,16 @@ def test_the_default_run_stylizes_and_writes_the_report(tmp_path, settings):
     assert (report / "turntable.mp4").stat().st_size > 1000
 
 
+def test_progress_is_plain_lines_when_stderr_is_not_a_terminal(tiny_dataset, tmp_path, settings):
+    """Under `> log` (here: a pipe) the bars are lines ending in newlines: the last says 100%."""
+    r = run_cli("--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--iters", "30",
+                "--stage2", "off", "--test-views", "1", "--turntable-frames", "0", *TINY,
+                *settings(**TINY_SETTINGS))
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert any(line.strip().startswith("train: 30/30 it (100%)") for line in lines), r.stderr
+
+
 def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path, tiny):
     """--max-seconds without --iters: the budget, not the default step count, ends the run."""
     out = tmp_path / "run"

@@ -186,7 +186,7 @@ def cubify_mesh(args, vertices, faces, lam):
 
     def progress(it, energy, displacement, admm):
         bar.update(1)
-        bar.set_postfix(energy=f"{energy:.6g}", disp=f"{displacement:.2e}", admm=f"{admm:.1f}")
+        bar.set_postfix(energy=f"{energy:.6g}", disp=f"{displacement:.2e}", admm=f"{admm:.1f}", refresh=False)
 
     try:
         return cubify(vertices, faces, lam, max_iters=args.iters, tol=args.tol,

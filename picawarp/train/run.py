@@ -316,7 +316,7 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                 cubeness = float(trainer.last_regularizer)
                 postfix["L_n"] = f"{cubeness:.4g}"
                 trainer.stage_metrics.setdefault("cubeness_curve", []).append([trainer.step, cubeness])
-            bar.set_postfix(postfix)
+            bar.set_postfix(postfix, refresh=False)
             if trainer.step % cfg.ckpt_every == 0:
                 trainer.save(run / CHECKPOINT)
     except NonFiniteLoss as e:
