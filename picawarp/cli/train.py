@@ -117,8 +117,19 @@ def main(argv=None):
     bridge.init_warp()
     cfg, run, state, init = open_run(args, argv)
     metrics = train(cfg, run, state, init)
-    print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
-          f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
+    stages = metrics["stages"]
+    method = stages.get("stage2_method")
+    if method in stages:  # guided or deform: a stylization of the stage-1 field
+        s, first = stages[method], stages.get("stage1", {})
+        before = (f"stage 1: test PSNR {first['test_psnr']:.2f} dB after {first['iterations']} "
+                  f"steps ({metrics['train_seconds']:.0f} s on {metrics['device']}); "
+                  if "test_psnr" in first else "")
+        print(f"{before}stylized ({method}): mesh cubeness {s['cubeness_before']:.3f} -> "
+              f"{s['cubeness_after']:.3f}, test PSNR against the unstylized views "
+              f"{metrics['test_psnr']:.2f} dB; run in {run}")
+    else:
+        print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
+              f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
     return 0
 
 

@@ -69,7 +69,7 @@ def write_gif(path, frames, fps: int = 12) -> None:
                     extension=".gif", duration=1000 / fps, loop=0)
 
 
-def write_mp4(path, frames, fps: int = 24) -> bool:
+def write_mp4(path, frames, fps: int = 12) -> bool:
     """An H.264 MP4 (yuv420p, the format every player reads) through imageio-ffmpeg; returns
     False, writing nothing, where no ffmpeg is installed. Frames are padded to even sizes."""
     try:
