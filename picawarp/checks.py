@@ -47,3 +47,25 @@ def yes_no(text: str) -> bool:
     if text.lower() in ("0", "false", "no", "off"):
         return False
     raise argparse.ArgumentTypeError(f"{text!r} is not yes or no")
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory in bytes (0 where the system does not say)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 0
+
+
+MEMORY_SHARE = 0.75  # the most of the machine's memory one array's estimate may take
+
+
+def check_memory(needed: float, what: str, option: str) -> None:
+    """UserError, before any allocation, when ``what`` would need more than
+    :data:`MEMORY_SHARE` of the machine's memory: says how much and which option to lower."""
+    total = memory_bytes()
+    if total and needed > MEMORY_SHARE * total:
+        raise UserError(f"{what} would need about {needed / 2**30:,.1f} GiB, more than this "
+                        f"machine's {total / 2**30:,.1f} GiB of memory allows: lower {option}")

@@ -35,12 +35,30 @@ def atomic_path(path):
 
 
 def prepare_output_dir(path, overwrite: bool, what: str = "run") -> Path:
-    """Create ``path``; an existing non-empty folder is refused unless ``overwrite``."""
+    """Create ``path``; an existing non-empty folder is refused unless ``overwrite``, and so is
+    one this process cannot write into (checked before any work)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise UserError(f"output {path} exists and is not a folder")
     if path.is_dir() and any(path.iterdir()) and not overwrite:
         raise UserError(f"output folder {path} already holds a {what}; choose another --out, "
                         f"or pass --overwrite (or --resume to continue it)")
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise UserError(f"cannot create the output folder {path}: {e.strerror or e}") from None
+    check_writable(path / ".picawarp_write_test")
     return path
+
+
+def check_writable(path) -> None:
+    """UserError unless a file can be written at ``path`` (its folder created if need be): so
+    that a command fails before its work, not after. Leaves nothing behind."""
+    path = Path(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as e:
+        raise UserError(f"cannot write {path}: {e.strerror or e}") from None

@@ -155,3 +155,57 @@ def test_malformed_checkpoints_are_one_line_errors(good_checkpoint, case, comman
     lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert "checkpoint" in lines[0]
+
+
+def _transforms(root, file_path):
+    frame = {"file_path": file_path,
+             "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]}
+    for split in ("train", "test"):
+        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.7, "frames": [frame]}))
+
+
+HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
+    "file_path outside the dataset": (
+        lambda t: (_transforms(t, "../outside"), ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[1],
+        "leaves the dataset folder"),
+    "absolute file_path": (
+        lambda t: (_transforms(t, "/etc/passwd"), ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[1],
+        "leaves the dataset folder"),
+    "deeply nested config": (
+        lambda t: ((t / "c.json").write_text("[" * 100000), ["picawarp.train", "--config", str(t / "c.json"),
+                                                             "--out", str(t / "r")])[1],
+        "nested too deeply"),
+    "garbage obj": (
+        lambda t: ((t / "g.obj").write_bytes(os.urandom(300)), ["picawarp.cubify_mesh", str(t / "g.obj"),
+                                                                str(t / "o.obj")])[1],
+        "cannot read mesh"),
+    "huge make_dataset": (lambda t: ["picawarp.make_dataset", "builtin", str(t / "d"), "--res", "100000"],
+                          "lower --res"),
+    "unwritable run folder": (lambda t: ["picawarp.train", "--out", "/proc/picawarp_run"], "cannot create"),
+    "run folder under a file": (
+        lambda t: ((t / "f").write_text("x"), ["picawarp.train", "--out", str(t / "f" / "run")])[1],
+        "cannot create the output folder"),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_hostile_input_is_a_one_line_error(case, tmp_path):
+    setup, words = HOSTILE[case]
+    argv = setup(tmp_path)
+    r = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=120)
+    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(lines) == 1 and words in lines[0], r.stderr
+
+
+def test_extract_refuses_a_huge_lattice_and_an_unwritable_output_before_any_work(good_checkpoint, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save(good_checkpoint, run / "checkpoint.pt")
+    for argv, words in ((["--res", "100000"], "lower --res"),
+                        (["--out", str(tmp_path / "file" / "mesh.ply")], "cannot write")):
+        (tmp_path / "file").write_text("x")
+        r = subprocess.run([sys.executable, "-m", "picawarp.extract", str(run), *argv],
+                           capture_output=True, text=True, timeout=120)
+        lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+        assert r.returncode == 2 and len(lines) == 1 and words in lines[-1], r.stderr

@@ -103,6 +103,7 @@ def check_outputs(args) -> Path:
     for path in (args.output, metrics_path):
         if path.exists() and not args.overwrite:
             raise UserError(f"{path} exists; choose another OUT or pass --overwrite")
+        files.check_writable(path)  # before the stylization, not after it
     return metrics_path
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from picawarp import checks
+from picawarp import checks, files
 from picawarp.cli import common
 from picawarp.geometry import extraction
 from picawarp.progress import bar as progress_bar
@@ -51,6 +51,7 @@ def output_path(args) -> Path:
         raise checks.UserError(f"{out} exists; choose another --out or pass --overwrite")
     if out.is_dir():
         raise checks.UserError(f"--out {out} is a folder")
+    files.check_writable(out)  # before the work, not after it
     return out
 
 
@@ -60,6 +61,7 @@ def extract_run(args) -> tuple[extraction.Extraction, Path, dict | None]:
         raise checks.UserError(f"run folder {run} does not exist")
     if args.res < 2:
         raise checks.UserError(f"--res {args.res}: need at least 2 nodes per axis")
+    extraction.check_lattice_res(args.res)  # its memory, before any work
     out = output_path(args)
     device = resolve_device(args.device)
     trained = load_field(Path(args.checkpoint) if args.checkpoint else run / CHECKPOINT, device)

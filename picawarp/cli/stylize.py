@@ -65,6 +65,7 @@ def main(argv=None):
         args = build_parser().parse_args(argv)
         run = Path(args.run)
         ckpt = stage1_checkpoint(run, args.checkpoint)
+        extraction.check_lattice_res(args.res)  # its memory, before any work
         bridge.init_warp()
         state = load_checkpoint(ckpt)
         trained = field_from_state({**state, "stylization": None}, source=ckpt)

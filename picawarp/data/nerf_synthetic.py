@@ -177,6 +177,8 @@ def _read_json(path: Path) -> dict:
             meta = json.load(f)
     except json.JSONDecodeError as e:
         raise UserError(f"{path}: malformed JSON ({e.msg} at line {e.lineno} column {e.colno})") from None
+    except RecursionError:
+        raise UserError(f"{path}: JSON nested too deeply to be a transforms file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"{path}: cannot read ({e})") from None
     if not isinstance(meta, dict):
@@ -220,6 +222,10 @@ def _image_path(folder: Path, frame: dict, where: str) -> Path:
     if not isinstance(name, str) or not name:
         raise UserError(f"{where}: missing key 'file_path'")
     base = folder / name
+    root = folder.resolve()
+    if Path(name).is_absolute() or root not in (root / name).resolve().parents:
+        raise UserError(f"{where}: file_path {name!r} leaves the dataset folder {folder} (images "
+                        "must lie inside it)")
     if base.is_file():
         return base
     for ext in IMAGE_EXTENSIONS:

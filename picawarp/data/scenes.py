@@ -30,7 +30,7 @@ import numpy as np
 import torch
 import warp as wp
 
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_memory
 from picawarp.data.images import look_at, to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
 from picawarp.files import prepare_output_dir
@@ -45,6 +45,7 @@ LIGHTS = (((0.35, -0.55, 0.76), 0.62), ((-0.55, 0.70, -0.20), 0.28))
 AMBIENT = 0.30
 MAX_RAYS_PER_LAUNCH = 1 << 21
 SCENE_MESH_FILE = "scene_mesh.ply"
+IMAGE_BYTES_PER_PIXEL = 48  # a view in memory: RGBA and depth in float32, the PNG, ray buffers
 
 
 # ---- normalization -------------------------------------------------------------------------
@@ -280,6 +281,8 @@ def load_mesh(path):
         raise UserError(f"mesh file {path} does not exist" if not path.exists() else f"{path} is not a file")
     try:
         loaded = trimesh.load(path, process=False)
+    except ImportError:  # a loader trimesh lacks the module of: the file is not what it says
+        raise UserError(f"cannot read mesh {path}: not a mesh file trimesh can read") from None
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None
@@ -316,6 +319,7 @@ def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10
     """
     start = time.perf_counter()
     mesh = load_mesh(mesh_or_path) if isinstance(mesh_or_path, (str, Path)) else as_mesh(mesh_or_path)
+    check_memory(float(H) * float(W) * IMAGE_BYTES_PER_PIXEL, f"a {W}x{H} image", "--res")
     out = _prepare_dataset_dir(out_dir, overwrite)
     mesh, normalization = normalize_mesh(mesh, box_half, margin)
     box = scene_box(mesh, margin)

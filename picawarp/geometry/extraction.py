@@ -42,7 +42,7 @@ import numpy as np
 import torch
 import trimesh
 
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_memory
 from picawarp.data import scenes
 from picawarp.files import atomic_path
 from picawarp.geometry import metrics
@@ -85,9 +85,13 @@ def nearest_node(points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, res: 
     return ((points - lo) / (hi - lo) * (res - 1)).round().long().clamp(0, res - 1)
 
 
-def _check_res(res) -> int:
+LATTICE_BYTES_PER_NODE = 24  # the lattice (float32), its closed copy, marching cubes' own arrays
+
+
+def check_lattice_res(res) -> int:
     if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 2:
         raise UserError(f"lattice resolution must be an integer >= 2, not {res!r}")
+    check_memory(float(res) ** 3 * LATTICE_BYTES_PER_NODE, f"a {res}^3 lattice", "--res")
     return int(res)
 
 
@@ -99,7 +103,7 @@ def density_lattice(field_sigma_fn, box, res: int, chunk: int = DEFAULT_CHUNK, d
     ``field_sigma_fn``: (N, 3) float32 -> (N,) densities (e.g. ``RadianceField.sigma``);
     evaluated ``chunk`` nodes at a time, with no gradient; ``progress(k)`` after each chunk.
     """
-    res = _check_res(res)
+    res = check_lattice_res(res)
     if chunk < 1:
         raise UserError(f"chunk must be positive, not {chunk}")
     n = res ** 3
@@ -293,7 +297,7 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
     Cubeness of the mesh and of the field (its density gradient at the face centroids).
     """
     t0 = time.perf_counter()
-    res = _check_res(res)
+    res = check_lattice_res(res)
     lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
     vertices, faces = marching_cubes(lattice, box, float(threshold), inplace=True)
     del lattice

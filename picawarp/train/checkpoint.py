@@ -129,6 +129,6 @@ def run_normalization(run, config) -> dict | None:
     path = root / "transforms_train.json"
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, RecursionError) as e:
         raise checks.UserError(f"{path}: cannot read ({e})") from None
     return nerf_synthetic.read_normalization(meta if isinstance(meta, dict) else {}, path)

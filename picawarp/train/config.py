@@ -265,6 +265,8 @@ def from_file(path, cls=TrainConfig) -> dict:
         raise checks.UserError(f"--config {path}: cannot read it ({e.strerror})") from None
     except ValueError as e:
         raise checks.UserError(f"--config {path}: not JSON ({e})") from None
+    except RecursionError:
+        raise checks.UserError(f"--config {path}: JSON nested too deeply to be settings") from None
     if not isinstance(values, dict):
         raise checks.UserError(f"--config {path}: expected a JSON object of settings")
     fields = {f.name: f for f in dataclasses.fields(cls)}

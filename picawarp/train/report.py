@@ -344,6 +344,7 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     the metrics (what metrics.json holds) with ``files``, the paths written.
     """
     t0 = time.perf_counter()
+    extraction.check_lattice_res(res)  # its memory, before any work
     run = Path(run)
     paths = {"before": Path(before) if before else run / STAGE1_CHECKPOINT, "after": Path(after) if after else run / CHECKPOINT}
     for w, p in paths.items():
