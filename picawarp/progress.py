@@ -24,7 +24,8 @@ def bar(iterable=None, *, total=None, desc: str = None, unit: str = "it", enable
     if sys.stderr.isatty():
         return tqdm(iterable, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=leave,
                     initial=initial, file=sys.stderr)
-    return tqdm(iterable, total=total, desc=desc, unit=unit, leave=True, initial=initial,
+    # (tqdm's set_description appends ": " to a description; the one given here gets it too)
+    return tqdm(iterable, total=total, desc=f"{desc}: " if desc else None, unit=unit, leave=True, initial=initial,
                 file=sys.stderr, mininterval=LOG_EVERY, maxinterval=LOG_EVERY, ascii=True,
-                bar_format="{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f}%), "
+                bar_format="{desc}{n_fmt}/{total_fmt} {unit} ({percentage:.0f}%), "
                            "{elapsed} elapsed, {remaining} left{postfix}\n")

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 import trimesh
 from reference import look_at, pinhole_dirs
@@ -245,3 +246,20 @@ def _main(capsys, *args):
         rc = e.code
     captured = capsys.readouterr()
     return subprocess.CompletedProcess(args, rc, captured.out, captured.err)
+
+
+@pytest.mark.parametrize("scale, offset", [(1e-9, 0.0), (1e30, 0.0), (1e6, 1e12)])
+def test_meshes_of_any_scale_and_place_make_a_dataset(tmp_path, scale, offset):
+    """trimesh's vertex merging (an absolute tolerance) once collapsed tiny meshes and meshes
+    far from the origin to a point ("zero extent"); they are normalized into the box like any."""
+    import trimesh
+
+    from picawarp.data import scenes
+
+    m = trimesh.creation.icosphere(subdivisions=2)
+    m.vertices = m.vertices * scale + offset
+    m.export(tmp_path / "m.ply")
+    info = scenes.make_mesh_dataset(tmp_path / "m.ply", tmp_path / "d", n_train=2, n_val=1, n_test=1,
+                                    H=8, W=8, progress=False)
+    assert (tmp_path / "d" / "transforms_train.json").is_file() and info["radius"] > 0
+    assert len(scenes.load_mesh(tmp_path / "d" / scenes.SCENE_MESH_FILE).vertices) == len(m.vertices)
