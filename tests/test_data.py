@@ -185,6 +185,8 @@ BAD_JSON = {
         transform_matrix=[[1, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 4], [0, 0, 0, 1]])), "rotation is singular"),
     "float32 overflow": (lambda p: _edit_json(p, lambda m: _frames(m)[0]["transform_matrix"][0].__setitem__(3, 1e39)),
                          "float32"),
+    "zero width": (lambda p: _edit_json(p, lambda m: m.update(w=0)), "'w' = 0 must be positive"),
+    "negative focal": (lambda p: _edit_json(p, lambda m: _frames(m)[0].update(fl_x=-100.0)), "'fl_x' = -100 must be positive"),
     "missing image": (lambda p: _edit_json(p, lambda m: _frames(m)[1].update(file_path="./train/nope")),
                       "image .*nope not found"),
     "bad box": (lambda p: _edit_json(p, lambda m: m.update(picawarp_box=[[0, 0, 0], [0, 1, 1]])), "picawarp_box"),

@@ -179,6 +179,14 @@ HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
         lambda t: ((t / "g.obj").write_bytes(os.urandom(300)), ["picawarp.cubify_mesh", str(t / "g.obj"),
                                                                 str(t / "o.obj")])[1],
         "cannot read mesh"),
+    "NaN vertex": (
+        lambda t: ((t / "n.obj").write_text("v 0 0 0\nv 1 0 0\nv nan 1 0\nv 0 0 1\nf 1 2 3\nf 1 2 4\nf 1 3 4\nf 2 3 4\n"),
+                   ["picawarp.make_dataset", str(t / "n.obj"), str(t / "d"), "--res", "8"])[1],
+        "non-finite vertex"),
+    "only zero-area faces": (
+        lambda t: ((t / "z.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n"),
+                   ["picawarp.make_dataset", str(t / "z.obj"), str(t / "d"), "--res", "8"])[1],
+        "no area"),
     "huge make_dataset": (lambda t: ["picawarp.make_dataset", "builtin", str(t / "d"), "--res", "100000"],
                           "lower --res"),
     "unwritable run folder": (lambda t: ["picawarp.train", "--out", "/proc/picawarp_run"], "cannot create"),

@@ -80,7 +80,10 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
     r = run_cli(*args, "--iters", "20")
     assert r.returncode == 2 and "already holds a run" in r.stderr and "Traceback" not in r.stderr
     assert (out / "checkpoint.pt").read_bytes() == first  # nothing overwritten
-    train.main(["--out", str(out), "--resume", "--iters", "30"])
+    r = run_cli("--out", str(out), "--resume", "--lr", "1e-3", "--iters", "40")
+    assert r.returncode == 2 and "--lr 0.001 (the run has 0.003)" in r.stderr, r.stderr
+    assert (out / "checkpoint.pt").read_bytes() == first
+    train.main(["--out", str(out), "--resume", "--iters", "30", "--lr", "3e-3"])  # the same: fine
     assert torch.load(out / "checkpoint.pt", weights_only=True)["step"] == 30
 
 

@@ -75,6 +75,23 @@ def _given(argv: list[str], *flags: str) -> bool:
     return any(a == f or a.startswith(f + "=") for a in argv for f in flags)
 
 
+RESUME_MAY_CHANGE = ("out", "iters", "stage2_iters")  # what --resume takes from the command line
+
+
+def check_resume_options(cfg: config.TrainConfig, saved: config.TrainConfig, argv: list[str]) -> None:
+    """--resume continues a run with the configuration it recorded: an option given beside it
+    with another value would be ignored, so it is refused (one line, naming the options)."""
+    conflicts = []
+    for name in sorted(config.COMMAND_LINE - set(RESUME_MAY_CHANGE)):
+        if _given(argv, *_option_flags(name)) and getattr(cfg, name) != getattr(saved, name):
+            conflicts.append(f"{_option_flags(name)[0]} {getattr(cfg, name)!r} (the run has "
+                             f"{getattr(saved, name)!r})")
+    if conflicts:
+        raise checks.UserError("--resume continues the run with its own configuration; these "
+                               "options differ from it: " + "; ".join(conflicts) +
+                               " (start a new run with --out, or --overwrite this one)")
+
+
 def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
     """The configuration, run folder, --resume state and --init state of this invocation."""
     cfg = config.from_namespace(args)
@@ -85,6 +102,7 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
         state = load_checkpoint(run / CHECKPOINT)
         field_from_state(state, source=run / CHECKPOINT)  # a malformed one: a one-line error
         saved = config.TrainConfig.from_dict(state["config"])
+        check_resume_options(cfg, saved, argv)
         if _given(argv, "--iters", "--stage1-iters"):
             saved.iters = cfg.iters
         if _given(argv, "--stage2-iters"):

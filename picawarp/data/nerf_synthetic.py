@@ -275,6 +275,9 @@ def _intrinsics(meta: dict, frame: dict, size, where: str):
     """(fx, fy, cx, cy) in pixels of an image of ``size`` (H, W) (see the module docstring)."""
     H, W = size
     get = lambda key: _number(meta, frame, key, where)  # noqa: E731
+    for key in ("w", "h", "fl_x", "fl_y"):
+        if get(key) is not None and not get(key) > 0:
+            raise UserError(f"{where}: '{key}' = {get(key):g} must be positive")
     sx = W / get("w") if get("w") else 1.0
     sy = H / get("h") if get("h") else 1.0
 

@@ -301,6 +301,8 @@ def as_mesh(obj, name: str = "the mesh"):
         raise UserError(f"{name} has no faces")
     if not np.all(np.isfinite(obj.vertices)):
         raise UserError(f"{name} has non-finite vertex coordinates")
+    if not obj.area > 0:
+        raise UserError(f"{name} has no area: all its faces are degenerate (zero-area)")
     return obj
 
 
