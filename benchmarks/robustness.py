@@ -1,7 +1,7 @@
 """Robustness of the default run on NeRF-synthetic data that picawarp did not make: Blender
 (Cycles) renders of several scenes (benchmarks/blender/make_scenes.py), seeds, scene boxes and
-backgrounds. Each case trains the default run (``python -m picawarp.train`` with every default,
-in its own process) and the seed's pure-torch pipeline for the same wall-clock budget, and
+backgrounds. Each case trains the default run's stage 1 (``python -m picawarp.train --stage2
+off``, every other option its default, in its own process) and the seed's pure-torch pipeline for the same wall-clock budget, and
 compares their test PSNR with the empty field's (the background at every pixel).
 
     python benchmarks/blender/make_scenes.py --res 100 --out DATA      # the scenes, once
@@ -65,7 +65,7 @@ def run_default(root: Path, seed: int, budget: float, opts: list[str], work: Pat
     out = work / "run"
     cmd = [sys.executable, "-m", "picawarp.train", "--data", str(root), "--out", str(out),
            "--max-seconds", str(budget), "--seed", str(seed), "--device", "cpu",
-           "--turntable-frames", "0", *opts]
+           "--turntable-frames", "0", "--stage2", "off", *opts]  # stage 1: what is measured
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
