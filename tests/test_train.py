@@ -68,8 +68,14 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     assert len(m["test_psnr_per_view"]) == 3 and all(math.isfinite(p) for p in m["test_psnr_per_view"])
     assert m["iterations"] == 250 and m["train_seconds"] > 0 and m["rays_per_second"] > 0
     assert m["device"] == "cpu" and m["config"]["iters"] == 250
-    for name in ("compare_0.png", "turntable.gif", "test/r_0.png", "test/r_2.png"):
+    for name in ("compare_0.png", "turntable.gif", "test/r_0.png", "test/r_2.png", "log.csv"):
         assert (out / name).is_file(), name
+    import csv
+
+    rows = list(csv.DictReader(open(out / "log.csv")))
+    assert [int(r["step"]) for r in rows] == list(range(25, 251, 25))  # every 25 steps, to the end
+    assert float(rows[-1]["psnr"]) > float(rows[0]["psnr"]) and float(rows[-1]["seconds"]) > 0
+    assert all(r["stage"] == "1" and 0 < float(r["lr"]) <= 3e-3 for r in rows)
 
 
 def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, settings):

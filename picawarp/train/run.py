@@ -312,11 +312,20 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                            samples_s=f"{(trainer.samples_seen - seen) / dt:,.0f}")
             if trainer.grid is not None:
                 postfix["occupied"] = f"{trainer.grid.occupied_fraction():.1%}"
+            cubeness = None
             if trainer.stage == 2 and trainer.last_regularizer is not None:
                 cubeness = float(trainer.last_regularizer)
                 postfix["L_n"] = f"{cubeness:.4g}"
                 trainer.stage_metrics.setdefault("cubeness_curve", []).append([trainer.step, cubeness])
             bar.set_postfix(postfix, refresh=False)
+            append_log(run, {
+                "stage": trainer.stage, "step": trainer.step, "seconds": f"{trainer.train_seconds:.3f}",
+                "loss": f"{losses.mean():.6g}", "psnr": f"{psnr_from_mse(losses.mean().item()):.4f}",
+                "lr": f"{trainer.learning_rate():.6g}",
+                "rays_per_second": f"{(trainer.rays_seen - rays) / dt:.0f}",
+                "samples_per_second": f"{(trainer.samples_seen - seen) / dt:.0f}",
+                "occupied": "" if trainer.grid is None else f"{trainer.grid.occupied_fraction():.5f}",
+                "cubeness_loss": "" if cubeness is None else f"{cubeness:.6g}"})
             if trainer.step % cfg.ckpt_every == 0:
                 trainer.save(run / CHECKPOINT)
     except NonFiniteLoss as e:
@@ -327,6 +336,22 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
         raise SystemExit(1) from None
     finally:
         bar.close()
+
+
+LOG = "log.csv"  # in RUN: a row per logging window of training, appended (--resume goes on)
+LOG_COLUMNS = ("stage", "step", "seconds", "loss", "psnr", "lr", "rays_per_second",
+               "samples_per_second", "occupied", "cubeness_loss")
+
+
+def append_log(run: Path, row: dict) -> None:
+    """One row of RUN/log.csv (the header first, in a new file), flushed: a log to plot or tail
+    while the run goes on. loss and psnr are the window's mean training loss and its PSNR."""
+    path = run / LOG
+    new = not path.exists()
+    with open(path, "a", encoding="utf-8") as f:
+        if new:
+            f.write(",".join(LOG_COLUMNS) + "\n")
+        f.write(",".join(str(row[c]) for c in LOG_COLUMNS) + "\n")
 
 
 def _device_name(device: torch.device) -> str:
