@@ -99,18 +99,21 @@ def test_bilateral_normal_filter_smooths_a_noisy_sphere():
 
 def test_bilateral_normal_filter_keeps_a_noisy_cube_s_edges():
     """A finely tessellated cube with noise: the filter flattens the faces (cubeness back near
-    1) and leaves the corners where they were; Taubin smoothing, for contrast, rounds them."""
+    1) and leaves the corners where they were (their mean error, over the 8 corners, well under
+    the noise's 0.0087); Taubin smoothing, for contrast, rounds them (about 0.017)."""
     rng = np.random.default_rng()
     cube = trimesh.creation.box(extents=(1, 1, 1))
     cube = trimesh.Trimesh(*trimesh.remesh.subdivide_to_size(cube.vertices, cube.faces, 0.05), process=True)
-    corner = np.argmax(cube.vertices.sum(1))  # the (0.5, 0.5, 0.5) corner
+    corners = np.nonzero(np.all(np.isclose(np.abs(cube.vertices), 0.5), axis=1))[0]
+    assert len(corners) == 8
     noisy = cube.vertices + 0.005 * rng.normal(size=cube.vertices.shape)  # 14% of an edge
     clean = denoise.bilateral_normal_filter(noisy, cube.faces, normal_iters=20, vertex_iters=20)
     assert metrics.mesh_cubeness(trimesh.Trimesh(noisy, cube.faces)) > 1.05
     assert metrics.mesh_cubeness(trimesh.Trimesh(clean, cube.faces)) < 1.02
-    assert np.linalg.norm(clean[corner] - 0.5) < 0.01
+    error = lambda v: np.linalg.norm(v[corners] - cube.vertices[corners], axis=1).mean()  # noqa: E731
+    assert error(clean) < 0.008
     taubin = trimesh.smoothing.filter_taubin(trimesh.Trimesh(noisy, cube.faces, process=False), iterations=20)
-    assert np.linalg.norm(taubin.vertices[corner] - 0.5) > np.linalg.norm(clean[corner] - 0.5)
+    assert error(taubin.vertices) > 1.5 * error(clean)
 
 
 # ---- the stylized field ---------------------------------------------------------------------------
