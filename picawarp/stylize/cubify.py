@@ -196,10 +196,10 @@ def component_labels(faces, n_vertices) -> np.ndarray:
     return scipy.sparse.csgraph.connected_components(graph, directed=False)[1]
 
 
-def component_pins(faces, n_vertices, pinned=()):
+def component_pins(faces, n_vertices, pinned=(), label=None):
     """The vertices to pin: ``pinned``, and the lowest-index vertex of each connected component
-    that has none of them."""
-    label = component_labels(faces, n_vertices)
+    that has none of them (``label``: the vertices' :func:`component_labels`, if known)."""
+    label = component_labels(faces, n_vertices) if label is None else label
     pinned = np.unique(np.asarray(pinned, dtype=np.int64))
     _, first = np.unique(label, return_index=True)
     unpinned = first[~np.isin(label[first], label[pinned])]
@@ -266,8 +266,8 @@ class CubicStylizer:
         self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
         # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
         self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
-        self.pins = component_pins(faces, V, self.user_pins)
         self.labels = component_labels(faces, V)
+        self.pins = component_pins(faces, V, self.user_pins, self.labels)
         self.areas = barycentric_areas(self.rest, faces)
         self.free = np.setdiff1d(np.arange(V), self.pins)
         self.L_fp = L[self.free][:, self.pins]
