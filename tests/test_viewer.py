@@ -280,7 +280,8 @@ def free_port() -> int:
 @pytest.mark.skipif(browser_missing() is not None, reason=str(browser_missing()))
 def test_the_page_loads_shows_frames_and_the_toggle_changes_them(tiny_run):
     """The viewer on the tiny run, opened in headless chromium: a frame arrives at rest
-    resolution and shows on the page; unticking "stylized" in the page shows stage 1."""
+    resolution and shows on the page; unticking "stylized" in the page shows stage 1; Apply
+    lambda stylizes stage 1 again and shows the result, the box ticked again."""
     from playwright.sync_api import sync_playwright
 
     viewer = view.start_viewer(tiny_run, port=free_port(), res=128, move_res=32, device="cpu")
@@ -300,6 +301,12 @@ def test_the_page_loads_shows_frames_and_the_toggle_changes_them(tiny_run):
             wait_for(lambda: viewer.which == viewing.STAGE1 and loop.rest_frames >= 2, timeout=30)
             time.sleep(0.5)
             stage1 = page.screenshot()
+            # Apply lambda: stage 1 stylized again in the background, then shown, ticked, said
+            viewer.apply_lambda(2.0, wait=True)
+            assert viewer.which == viewing.STYLIZED
+            assert viewer.fields.field(viewing.STYLIZED).stylize_config["lam"] == 2.0
+            page.get_by_text("lambda 2 applied").wait_for(timeout=10_000)
+            assert page.get_by_role("checkbox").is_checked()
             browser.close()
     finally:
         viewer.stop()
