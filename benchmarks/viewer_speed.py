@@ -72,6 +72,7 @@ def main(argv=None):
                    help="pixels across the long side (the viewer's --move-res and --res)")
     p.add_argument("--aspect", type=float, default=16 / 9, help="viewport width / height")
     p.add_argument("--frames", type=int, default=5, help="timed frames, around the orbit")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--out", default="benchmarks/results/viewer_speed.json")
     args = p.parse_args(argv)
     if args.frames < 1 or min(args.res) < 1:
@@ -79,6 +80,8 @@ def main(argv=None):
     device = torch.device(args.device)
     if device.type == "cuda" and not torch.cuda.is_available():
         raise checks.UserError("--device cuda: no CUDA device here")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     bridge.init_warp()
     fields = viewing.RunFields.from_run(args.run, device=device)
     cams = orbit(fields, args.frames, args.aspect)

@@ -6,7 +6,6 @@ import math
 import shutil
 import socket
 import sys
-import threading
 import time
 
 import numpy as np

@@ -13,6 +13,7 @@ import math
 import sys
 import threading
 import time
+from pathlib import Path
 
 from picawarp import checks
 from picawarp.cli import common
@@ -201,7 +202,9 @@ class Viewer:
 def start_viewer(run, *, stylized=None, host="127.0.0.1", port=8080, res=None, move_res=None,
                  stylize_res=None, up="+z", device="auto", verbose=False) -> Viewer:
     """Load the run's fields and serve them (the server runs on threads of its own)."""
-    import_viser()  # before the fields load: a missing extra is the first thing said
+    if not Path(run).is_dir():
+        raise checks.UserError(f"run folder {run} does not exist")
+    import_viser()  # before the fields load: a missing extra is said at once
     device = resolve_device(device)
     bridge.init_warp()
     fields = viewing.RunFields.from_run(run, stylized, device, stylize_res)
