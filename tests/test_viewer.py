@@ -2,6 +2,7 @@
 bands, the moving/resting resolutions, the lambda applied again, the command's errors, and the
 page in a real headless browser (Debian's chromium driven by playwright)."""
 
+import dataclasses
 import math
 import shutil
 import socket
@@ -252,6 +253,27 @@ def test_a_moving_camera_gets_low_frames_and_a_resting_one_a_full_frame():
         assert fields.calls[-2:] == [(viewing.STYLIZED, 20), (viewing.STYLIZED, 200)]
         time.sleep(0.2)
         assert loop.frames == 7  # nothing more once at rest
+    finally:
+        loop.stop()
+
+
+def test_a_failed_frame_is_said_and_the_next_camera_renders_again(capsys):
+    class Failing(SlowFields):
+        def render(self, which, camera, res, cancelled=None):
+            if camera.fov_y > 3:
+                raise ValueError("bad field of view")
+            return super().render(which, camera, res, cancelled)
+
+    fields, sent = Failing(), []
+    loop = viewing.FrameLoop(fields, lambda frame, rest: sent.append(rest), move_res=20, rest_res=40,
+                             rest_seconds=0.05)
+    try:
+        loop.update(dataclasses.replace(front_camera(), fov_y=3.5))
+        wait_for(lambda: loop.error is not None)
+        assert "bad field of view" in capsys.readouterr().err
+        loop.update(front_camera())
+        wait_for(lambda: loop.rest_frames == 1)
+        assert sent == [False, True]
     finally:
         loop.stop()
 

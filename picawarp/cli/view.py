@@ -185,8 +185,8 @@ class Viewer:
 
         @client.camera.on_update
         def _(camera):
-            loop.update(viewing.Camera.from_opencv(camera.wxyz, camera.position, camera.fov,
-                                                   camera.aspect))
+            aspect = camera.image_width / camera.image_height if camera.image_height else 1.0
+            loop.update(viewing.Camera.from_opencv(camera.wxyz, camera.position, camera.fov, aspect))
 
     def _disconnect(self, client):
         loop = self.loops.pop(client.client_id, None)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import sys
 import threading
 import time
 from pathlib import Path
@@ -280,6 +281,7 @@ class FrameLoop:
         self.move_res, self.rest_res, self.rest_seconds = move_res, rest_res, rest_seconds
         self.which = which
         self.frames = self.rest_frames = 0
+        self.error = None  # the latest failed frame's error
         self.last_seconds = {"move": None, "rest": None}  # the latest frame's render time of each
         self._render_lock = render_lock or threading.Lock()  # one frame at a time on the device
         self._cond = threading.Condition()
@@ -334,15 +336,21 @@ class FrameLoop:
         shown = rested = -1
         while (task := self._next(shown, rested)) is not None:
             camera, which, version, rest = task
-            with self._render_lock:
-                t0 = time.perf_counter()
-                frame = self.fields.render(which, camera, self.rest_res if rest else self.move_res,
-                                           cancelled=lambda: self._stale(version))
-                seconds = time.perf_counter() - t0
-            if frame is None:
+            try:
+                with self._render_lock:
+                    t0 = time.perf_counter()
+                    frame = self.fields.render(which, camera, self.rest_res if rest else self.move_res,
+                                               cancelled=lambda: self._stale(version))
+                    seconds = time.perf_counter() - t0
+                if frame is None:
+                    continue
+                self.last_seconds["rest" if rest else "move"] = seconds
+                self.send(frame, rest)
+            except Exception as e:  # this camera's frame failed: said once, the next change retried
+                self.error = f"{type(e).__name__}: {e}"
+                print(f"viewer: a frame failed: {self.error}", file=sys.stderr)
+                shown = rested = version
                 continue
-            self.last_seconds["rest" if rest else "move"] = seconds
-            self.send(frame, rest)
             self.frames += 1
             shown = version
             if rest:
