@@ -5,6 +5,10 @@ an orbit around the scene at a 16:9 viewport.
 
     python benchmarks/viewer_speed.py --run RUN
     python benchmarks/viewer_speed.py --run RUN --device cuda --res 256 1024
+    python benchmarks/viewer_speed.py --run RUN --restylize 0.5 1.0
+
+``--restylize`` also times Apply lambda: the guided stylization of stage 1 redone at each lambda
+(the run's other settings; stage 1's density lattice evaluated for the first only, then kept).
 
 The first frame of each field and resolution warms up (Warp kernels, allocator) and is not
 timed; then ``--frames`` cameras around the orbit are rendered and the median is kept. Prints a
@@ -72,6 +76,8 @@ def main(argv=None):
                    help="pixels across the long side (the viewer's --move-res and --res)")
     p.add_argument("--aspect", type=float, default=16 / 9, help="viewport width / height")
     p.add_argument("--frames", type=int, default=5, help="timed frames, around the orbit")
+    p.add_argument("--restylize", type=float, nargs="*", default=[], metavar="LAMBDA",
+                   help="also time Apply lambda (the guided stylization of stage 1 again) at these")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--out", default="benchmarks/results/viewer_speed.json")
     args = p.parse_args(argv)
@@ -93,11 +99,20 @@ def main(argv=None):
             rows.append(row)
             print(f"{which:>9s} {res:5d} {row['width']:4d}x{row['height']:<4d} {row['seconds']:7.3f} "
                   f"{row['fps']:6.2f} {row['pixels_per_s']:10,.0f}", flush=True)
+    restyled = []
+    for lam in args.restylize:
+        t0 = time.perf_counter()
+        summary = fields.restylize(lam)
+        restyled.append({"lambda": lam, "seconds": time.perf_counter() - t0,
+                         "res": fields.guided_config(lam).res,
+                         "cubify_iterations": summary["cubify_iterations"]})
+        print(f"Apply lambda {lam:g}: {restyled[-1]['seconds']:.1f} s ({restyled[-1]['res']}^3 lattice, "
+              f"{summary['cubify_iterations']} Liu & Jacobson iterations)", flush=True)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"config": vars(args), "torch": torch.__version__,
                                "threads": torch.get_num_threads(), "device": str(device),
-                               "frames": rows}, indent=1))
+                               "frames": rows, "restylize": restyled}, indent=1))
     print(f"wrote {out}")
 
 

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import torch
 
+from picawarp import checks
 from picawarp.cli import view
 from picawarp.geometry import extraction
 from picawarp.nerf.field import FieldConfig, RadianceField
@@ -171,6 +172,10 @@ def test_a_stage_1_run_has_no_stylized_field_and_a_bad_folder_is_one_line(tiny_r
     lone.mkdir()
     shutil.copy(tiny_run / "stage1.pt", lone / "checkpoint.pt")
     assert viewing.RunFields.from_run(lone).names == [viewing.STAGE1]
+    with pytest.raises(checks.UserError, match="stage-1 checkpoint"):
+        viewing.RunFields.from_run(tiny_run, stylized=lone / "checkpoint.pt")
+    shown = viewing.RunFields.from_run(lone, stylized=tiny_run / "checkpoint.pt")
+    assert shown.names == [viewing.STAGE1, viewing.STYLIZED]
     with pytest.raises(SystemExit) as e:
         view.main([str(tmp_path / "nowhere"), "--port", "0"])
     assert e.value.code == 2

@@ -15,6 +15,8 @@ import threading
 import time
 from pathlib import Path
 
+import torch
+
 from picawarp import checks
 from picawarp.cli import common
 from picawarp.stylize.guided import GuidedConfig
@@ -62,6 +64,9 @@ def build_parser():
                    help="lattice of a new stylization (Apply lambda); default: the run's (128)")
     p.add_argument("--up", choices=sorted(UP), default="+z", help="the scene's up axis for orbiting")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--threads", type=checks.positive_int, default=None,
+                   help="torch threads on the CPU (default: torch's; 1 renders faster on a CPU "
+                        "busy with other work)")
     return p
 
 
@@ -217,6 +222,8 @@ def main(argv=None):
     @common.main_wrapper
     def _main(argv):
         args = build_parser().parse_args(argv)
+        if args.threads:
+            torch.set_num_threads(args.threads)
         viewer = start_viewer(args.run, stylized=args.stylized, host=args.host, port=args.port,
                               res=args.res, move_res=args.move_res, stylize_res=args.stylize_res,
                               up=args.up, device=args.device)

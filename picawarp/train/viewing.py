@@ -142,17 +142,6 @@ def home_camera(box, up=(0.0, 0.0, 1.0), fov_y: float = math.radians(40)) -> tup
 
 # ---- the fields --------------------------------------------------------------------------
 
-def stylized_checkpoint(run: Path, given=None) -> Path | None:
-    """The stylized field to show: ``given``, else RUN/checkpoint.pt when a stylization is in it
-    (a two-stage run: then RUN/stage1.pt is its stage 1), else None."""
-    if given:
-        return Path(given)
-    path = run / CHECKPOINT
-    if (run / STAGE1_CHECKPOINT).is_file() and path.is_file():
-        return path if load_checkpoint(path).get("stylization") is not None else None
-    return None
-
-
 class RunFields:
     """A run's stage-1 field and, where there is one, its stylized field, each with the run's
     own sampler (``TrainedField.sampler``, built once), rendered to 8-bit frames; the guided
@@ -173,8 +162,10 @@ class RunFields:
 
     @classmethod
     def from_run(cls, run, stylized=None, device="cpu", stylize_res: int | None = None) -> "RunFields":
-        """The fields of a run folder: stage 1 from RUN/stage1.pt (else RUN/checkpoint.pt,
-        a stage-1 run), the stylized field from :func:`stylized_checkpoint`."""
+        """The fields of a run folder: stage 1 from RUN/stage1.pt (else RUN/checkpoint.pt, a
+        stage-1 run); the stylized field from ``stylized``, else from RUN/checkpoint.pt when
+        that is a stage-2 checkpoint beside RUN/stage1.pt (a stylization, or the field itself
+        fine-tuned by ``--stage2 original``)."""
         run = Path(run)
         if not run.is_dir():
             raise checks.UserError(f"run folder {run} does not exist")
@@ -185,13 +176,16 @@ class RunFields:
             raise checks.UserError(f"{run} has no {STAGE1_CHECKPOINT} or {CHECKPOINT}: not a run folder")
         state = load_checkpoint(path)
         stage1 = field_from_state({**state, "stylization": None}, device, source=path)
-        styl_path = stylized_checkpoint(run, stylized) if path.name == STAGE1_CHECKPOINT or stylized else None
         styl = None
-        if styl_path is not None:
-            styl_state = load_checkpoint(styl_path)
-            if styl_state.get("stylization") is None:
-                raise checks.UserError(f"{styl_path} holds no stylization (a stage-1 checkpoint)")
-            styl = field_from_state(styl_state, device, source=styl_path)
+        if stylized:
+            styl_state = load_checkpoint(Path(stylized))
+            if styl_state.get("stylization") is None and int(styl_state.get("stage", 1)) < 2:
+                raise checks.UserError(f"{stylized} is a stage-1 checkpoint: no stylization in it")
+            styl = field_from_state(styl_state, device, source=stylized)
+        elif path.name == STAGE1_CHECKPOINT and (run / CHECKPOINT).is_file():
+            styl_state = load_checkpoint(run / CHECKPOINT)
+            if styl_state.get("stylization") is not None or int(styl_state.get("stage", 1)) >= 2:
+                styl = field_from_state(styl_state, device, source=run / CHECKPOINT)
         return cls(stage1, styl, device, stylize_res)
 
     def _set_stylized(self, trained: TrainedField):
