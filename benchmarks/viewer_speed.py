@@ -72,7 +72,7 @@ def main(argv=None):
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--run", required=True, help="a picawarp.train output folder")
     p.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    p.add_argument("--res", type=int, nargs="+", default=[96, 320],
+    p.add_argument("--res", type=int, nargs="+", default=[96, 256],
                    help="pixels across the long side (the viewer's --move-res and --res)")
     p.add_argument("--aspect", type=float, default=16 / 9, help="viewport width / height")
     p.add_argument("--frames", type=int, default=5, help="timed frames, around the orbit")

@@ -217,9 +217,13 @@ class SlowFields:
 
     def __init__(self, seconds=0.01):
         self.seconds, self.calls = seconds, []
+        self.hold = False  # while True (up to 5 s), a frame waits to be cancelled
 
     def render(self, which, camera, res, cancelled=None):
         self.calls.append((which, res))
+        deadline = time.monotonic() + 5
+        while self.hold and not (cancelled and cancelled()) and time.monotonic() < deadline:
+            time.sleep(0.002)
         for _ in range(max(1, res // 10)):
             if cancelled is not None and cancelled():
                 return None
@@ -243,11 +247,13 @@ def test_a_moving_camera_gets_low_frames_and_a_resting_one_a_full_frame():
         loop.update(front_camera())
         wait_for(lambda: loop.rest_frames == 1)
         assert sent == [(20, False), (200, True)]
-        # moving again during the full frame (20 bands of 10 ms) abandons it
+        # moving again during the full frame abandons it
         loop.update(front_camera())
-        wait_for(lambda: len(fields.calls) == 4)  # the full frame has begun
-        time.sleep(0.03)
+        wait_for(lambda: len(fields.calls) == 3)
+        fields.hold = True  # the full frame (the 4th call) waits to be cancelled
+        wait_for(lambda: len(fields.calls) == 4)
         loop.update(front_camera())
+        fields.hold = False
         wait_for(lambda: loop.rest_frames == 2)
         assert sent[2:] == [(20, False), (20, False), (200, True)]
         assert fields.calls[2:] == [(viewing.STAGE1, 20), (viewing.STAGE1, 200), (viewing.STAGE1, 20),

@@ -26,7 +26,7 @@ from picawarp.warp_ops import bridge
 
 INSTALL_HINT = 'pip install -e ".[viewer]"'
 # pixels across a frame's long side: (while moving, at rest) on each device
-DEFAULT_RES = {"cpu": (96, 320), "cuda": (256, 1024)}
+DEFAULT_RES = {"cpu": (96, 256), "cuda": (256, 1024)}
 UP = {"+x": (1, 0, 0), "-x": (-1, 0, 0), "+y": (0, 1, 0), "-y": (0, -1, 0), "+z": (0, 0, 1), "-z": (0, 0, -1)}
 LAMBDA_MAX = 2.0
 
@@ -74,13 +74,14 @@ class Viewer:
     """The page: a viser server, its controls, and a :class:`viewing.FrameLoop` per browser tab."""
 
     def __init__(self, fields: viewing.RunFields, host: str = "127.0.0.1", port: int = 8080,
-                 move_res: int = 96, rest_res: int = 320, up=(0, 0, 1), verbose: bool = False):
+                 move_res: int = 96, rest_res: int = 256, up=(0, 0, 1), verbose: bool = False):
         viser = import_viser()
         self.fields, self.move_res, self.rest_res = fields, move_res, rest_res
         self.loops: dict[int, viewing.FrameLoop] = {}
         self.which = viewing.STYLIZED if viewing.STYLIZED in fields.names else viewing.STAGE1
         self._render_lock = threading.Lock()  # one frame at a time, whichever tab it is for
         self._stylizing = threading.Lock()
+        self._status_extra = ""  # the status line's second part: the latest stylization's news
         self.server = viser.ViserServer(host=host, port=port, label="picawarp", verbose=verbose)
         self.server.scene.set_up_direction(tuple(float(v) for v in up))
         eye, target = viewing.home_camera(fields.box, up)
@@ -106,7 +107,7 @@ class Viewer:
                                              hint="on: the stylized field (stage 2); off: stage 1")
         self.stylized_box.on_update(
             lambda event: self.show(viewing.STYLIZED if event.target.value else viewing.STAGE1))
-        lam = self.fields.guided_config(GuidedConfig.lam).lam
+        lam = GuidedConfig.lam
         styl = self.fields.field(viewing.STYLIZED) if have else None
         if styl is not None and styl.stylize_config and "lam" in styl.stylize_config:
             lam = float(styl.stylize_config["lam"])
@@ -138,7 +139,7 @@ class Viewer:
         self.which = which
         for loop in list(self.loops.values()):
             loop.update(which=which)
-        self._set_status(getattr(self, "_status_extra", ""))
+        self._set_status(self._status_extra)
 
     def apply_lambda(self, lam: float, wait: bool = False):
         """Stylize stage 1 again at ``lam`` on a thread of its own (``wait``: join it)."""
@@ -182,7 +183,7 @@ class Viewer:
         def send(frame, rest):
             client.scene.set_background_image(frame, format="jpeg", jpeg_quality=90 if rest else 60)
             if rest:
-                self.status.content = self._status_text(getattr(self, "_status_extra", ""))
+                self.status.content = self._status_text(self._status_extra)
 
         loop = viewing.FrameLoop(self.fields, send, self.move_res, self.rest_res, which=self.which,
                                  render_lock=self._render_lock)

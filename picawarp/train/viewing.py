@@ -341,8 +341,9 @@ class FrameLoop:
                 self.last_seconds["rest" if rest else "move"] = seconds
                 self.send(frame, rest)
             except Exception as e:  # this camera's frame failed: said once, the next change retried
-                self.error = f"{type(e).__name__}: {e}"
-                print(f"viewer: a frame failed: {self.error}", file=sys.stderr)
+                message = f"{type(e).__name__}: {e}"
+                print(f"viewer: a frame failed: {message}", file=sys.stderr)
+                self.error = message
                 shown = rested = version
                 continue
             self.frames += 1
