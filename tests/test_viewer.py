@@ -325,12 +325,13 @@ def test_the_page_loads_shows_frames_and_the_toggle_changes_them(tiny_run):
                                               "--enable-unsafe-swiftshader"])
             page = browser.new_page(viewport={"width": 640, "height": 480})
             page.goto(viewer.url)
-            wait_for(lambda: any(loop.rest_frames for loop in viewer.loops.values()), timeout=30)
+            wait_for(lambda: viewer.loops, timeout=30)
             (loop,) = viewer.loops.values()
+            wait_for(lambda: loop.shown == (viewing.STYLIZED, True), timeout=30)
             time.sleep(0.5)  # the frame's way to the canvas
             stylized = page.screenshot()
             page.get_by_role("checkbox").click()
-            wait_for(lambda: viewer.which == viewing.STAGE1 and loop.rest_frames >= 2, timeout=30)
+            wait_for(lambda: loop.shown == (viewing.STAGE1, True), timeout=30)
             time.sleep(0.5)
             stage1 = page.screenshot()
             # Apply lambda: stage 1 stylized again in the background, then shown, ticked, said

@@ -276,6 +276,7 @@ class FrameLoop:
         self.which = which
         self.frames = self.rest_frames = 0
         self.error = None  # the latest failed frame's error
+        self.shown = None  # (field, at rest) of the latest frame delivered
         self.last_seconds = {"move": None, "rest": None}  # the latest frame's render time of each
         self._render_lock = render_lock or threading.Lock()  # one frame at a time on the device
         self._cond = threading.Condition()
@@ -306,9 +307,9 @@ class FrameLoop:
     def _stale(self, version: int) -> bool:
         return not self._running or self._version != version
 
-    def _next(self, shown: int, rested: int):
+    def _next(self, sent: int, rested: int):
         """(camera, field, version, at rest) of the next frame, once there is one to render;
-        None once stopped. ``shown``/``rested``: the versions last sent at all / at rest."""
+        None once stopped. ``sent``/``rested``: the versions last sent at all / at rest."""
         with self._cond:
             while True:
                 if not self._running:
@@ -316,7 +317,7 @@ class FrameLoop:
                 if self._camera is None or rested == self._version:
                     self._cond.wait()
                     continue
-                if shown != self._version:
+                if sent != self._version:
                     rest = self.move_res >= self.rest_res
                     break
                 remaining = self._changed_at + self.rest_seconds - time.monotonic()
@@ -327,8 +328,8 @@ class FrameLoop:
             return self._camera, self.which, self._version, rest
 
     def _run(self):
-        shown = rested = -1
-        while (task := self._next(shown, rested)) is not None:
+        sent = rested = -1
+        while (task := self._next(sent, rested)) is not None:
             camera, which, version, rest = task
             try:
                 with self._render_lock:
@@ -340,14 +341,15 @@ class FrameLoop:
                     continue
                 self.last_seconds["rest" if rest else "move"] = seconds
                 self.send(frame, rest)
+                self.shown = (which, rest)
             except Exception as e:  # this camera's frame failed: said once, the next change retried
                 message = f"{type(e).__name__}: {e}"
                 print(f"viewer: a frame failed: {message}", file=sys.stderr)
                 self.error = message
-                shown = rested = version
+                sent = rested = version
                 continue
             self.frames += 1
-            shown = version
+            sent = version
             if rest:
                 rested = version
                 self.rest_frames += 1
