@@ -2,7 +2,9 @@
 
     python benchmarks/grid_memory.py --device cpu --grid 16 32 64 128 --max-mem 8000 --out benchmarks/results/grid_memory_cpu
 
-Methods, all on the same MLP (FieldConfig with softplus density) and the same cell samples p_c:
+Methods, all on the same field (``--field mlp``: the MLP, FieldConfig with softplus density;
+``--field hash``: the hash field, softplus density, where only ``fd`` applies: the hash
+encoding's derivatives are first order) and the same cell samples p_c:
 - ``seed``: the original listing's way, in pure torch after the samples: the whole grid in one
   batch, grad sigma by autograd with create_graph=True, threshold / normalize / L1 in torch,
   one backward. Memory grows like G^3.
@@ -133,6 +135,7 @@ def run_one(args) -> dict:
 
     torch.set_num_threads(args.threads)
     from picawarp.nerf.field import FieldConfig, RadianceField
+    from picawarp.nerf.hash_field import HashField, HashFieldConfig
     from picawarp.stylize import pica
     from picawarp.warp_ops import bridge
 
@@ -147,7 +150,14 @@ def run_one(args) -> dict:
     for module in (grid, cubeness):
         wp.load_module(module, device=bridge.warp_device(torch.empty(0, device=device)))
     torch.manual_seed(0)
-    field = RadianceField(FieldConfig(width=args.width, depth=args.depth, density_activation="softplus")).to(device)
+    if args.field == "hash":  # instant-NGP's defaults at the device's table size
+        log2 = args.hash_log2_table or (19 if device.type == "cuda" else 17)
+        field = HashField(HashFieldConfig(log2_table=log2, density_activation="softplus",
+                                          box=[[-1.5] * 3, [1.5] * 3])).to(device)
+        torch.nn.init.normal_(field.table, std=0.1)  # a field with structure, not the ~0 start
+    else:
+        field = RadianceField(FieldConfig(width=args.width, depth=args.depth,
+                                          density_activation="softplus")).to(device)
 
     def make(g):
         mode = "autograd" if args.method == "seed" else args.method
@@ -198,7 +208,8 @@ def available_mib() -> float:
 
 def spawn(args, method: str, G: int) -> dict:
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", "--method", method, "--G", str(G)]
-    for name in ("device", "chunk", "width", "depth", "threads", "grid_width", "max_mem", "threshold"):
+    for name in ("device", "chunk", "width", "depth", "threads", "grid_width", "max_mem", "threshold",
+                 "field", "hash_log2_table"):
         cmd += [f"--{name.replace('_', '-')}", str(getattr(args, name))]
     try:
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=args.timeout)
@@ -222,7 +233,9 @@ def sweep(args) -> list[dict]:
             rec = {"method": method, "G": G, "cells": G**3, "device": args.device,
                    "chunk": None if method == "seed" else args.chunk,
                    "peak_mib": None, "seconds": None, "L_n": None}
-            if failed is not None:
+            if args.field == "hash" and method != "fd":
+                rec.update(status="n/a", note="needs a double backward; the hash encoding is first order")
+            elif failed is not None:
                 rec.update(status=failed[0], note=f"not run: {failed[0]} at G={failed[1]}")
             elif last_ok is not None and predicted_mib(method, last_ok, G) > args.max_mem:
                 rec.update(status="oom", note=f"not run: predicted {predicted_mib(method, last_ok, G):.0f} MiB")
@@ -230,7 +243,7 @@ def sweep(args) -> list[dict]:
                 rec.update(spawn(args, method, G))
             if rec["status"] == "ok":
                 last_ok = rec
-            elif failed is None:
+            elif rec["status"] != "n/a" and failed is None:
                 failed = (rec["status"], G)
             records.append(rec)
             print(_row(rec), flush=True)
@@ -251,7 +264,8 @@ def _row(r):
 
 def write_outputs(records, out: Path, args):
     out.mkdir(parents=True, exist_ok=True)
-    meta = {"device": args.device, "chunk": args.chunk, "mlp": f"{args.depth}x{args.width} softplus",
+    meta = {"device": args.device, "chunk": args.chunk, "field": args.field,
+            "mlp": f"{args.depth}x{args.width} softplus" if args.field == "mlp" else "hash field, softplus",
             "grid_width": args.grid_width, "threshold": args.threshold, "threads": args.threads,
             "max_mem_mib": args.max_mem}
     (out / "results.json").write_text(json.dumps({"meta": meta, "records": records}, indent=1))
@@ -260,11 +274,15 @@ def write_outputs(records, out: Path, args):
         w = csv.DictWriter(f, fieldnames=keys, extrasaction="ignore")
         w.writeheader()
         w.writerows(records)
-    plot(records, out / "grid_memory.png", meta)
+    return plot(records, out / "grid_memory.png", meta)
 
 
-def plot(records, path: Path, meta):
-    import matplotlib
+def plot(records, path: Path, meta) -> bool:
+    """grid_memory.png, where matplotlib is installed (the `plot` extra); False where it is not."""
+    try:
+        import matplotlib
+    except ImportError:
+        return False
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -292,6 +310,7 @@ def plot(records, path: Path, meta):
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+    return True
 
 
 def parse_args(argv=None):
@@ -302,6 +321,10 @@ def parse_args(argv=None):
     ap.add_argument("--methods", nargs="+", choices=METHODS, default=list(METHODS))
     ap.add_argument("--chunk", type=int, default=8192, help="cells per chunk (ours)")
     ap.add_argument("--max-mem", type=float, default=8000, help="MiB; over it a method is 'oom'")
+    ap.add_argument("--field", choices=("mlp", "hash"), default="mlp",
+                    help="the field: NeRF's MLP (--width, --depth) or the hash field")
+    ap.add_argument("--hash-log2-table", type=int, default=0,
+                    help="hash field: log2 rows per level (0: 17 on the CPU, 19 on CUDA)")
     ap.add_argument("--width", type=int, default=128, help="MLP width")
     ap.add_argument("--depth", type=int, default=8, help="MLP depth")
     ap.add_argument("--grid-width", type=float, default=3.0, help="W of [-W/2, W/2]^3")
@@ -331,13 +354,16 @@ def main(argv=None):
         if args.max_mem > room:
             print(f"--max-mem {args.max_mem:.0f} MiB lowered to {room:.0f} MiB (80% of available memory)")
             args.max_mem = room
-    print(f"cubeness pass on {args.device}: MLP {args.depth}x{args.width} softplus, W={args.grid_width}, "
+    field = f"MLP {args.depth}x{args.width}" if args.field == "mlp" else "hash field"
+    print(f"cubeness pass on {args.device}: {field} softplus, W={args.grid_width}, "
           f"threshold {args.threshold}, chunk {args.chunk} cells, max {args.max_mem:.0f} MiB")
     print(HEADER, flush=True)
     records = sweep(args)
     if args.out:
-        write_outputs(records, args.out, args)
-        print(f"wrote {args.out}/results.json, results.csv, grid_memory.png")
+        plotted = write_outputs(records, args.out, args)
+        print(f"wrote {args.out}/results.json, results.csv"
+              + (", grid_memory.png" if plotted else " (no grid_memory.png: matplotlib is not "
+                 "installed; pip install -e '.[plot]')"))
 
 
 if __name__ == "__main__":

@@ -1,9 +1,10 @@
 """Training speed of picawarp against the seed's pure-torch pipeline, side by side in one run.
 
-Pipelines (same MLP, same data, same rays and samples per batch):
-  torch        the seed's way: torch stratified sampling, torch cumprod compositing
+Pipelines (same data, same rays and samples per batch):
+  torch        the seed's way: torch stratified sampling, torch cumprod compositing, the MLP
   stratified   picawarp: Warp rays, stratified sampling and compositing (closed-form backward)
-  occupancy    picawarp: Warp occupancy-grid marching with early termination
+  occupancy    picawarp: Warp occupancy-grid marching with early termination, the MLP field
+  hash         the same with the hash field (Warp hash encoding, small MLPs)
 
     python benchmarks/train_speed.py --device cpu                      # ms/step table
     python benchmarks/train_speed.py --device cuda --psnr 30 --budget 180 --res 400
@@ -51,9 +52,10 @@ class SeedTrainer(Trainer):
         return torch.mean((color - target) ** 2)
 
 
-PIPELINES = {"torch": (SeedTrainer, {"sampler": "stratified"}),
-             "stratified": (Trainer, {"sampler": "stratified"}),
-             "occupancy": (Trainer, {"sampler": "occupancy"})}
+PIPELINES = {"torch": (SeedTrainer, {"sampler": "stratified", "field": "mlp"}),
+             "stratified": (Trainer, {"sampler": "stratified", "field": "mlp"}),
+             "occupancy": (Trainer, {"sampler": "occupancy", "field": "mlp"}),
+             "hash": (Trainer, {"sampler": "occupancy", "field": "hash"})}
 
 
 def sync(device):

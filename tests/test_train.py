@@ -134,7 +134,7 @@ def test_missing_transforms_is_a_one_line_error(tmp_path):
 def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path, settings):
     out = tmp_path / "run"
     train.main(["--data", str(tiny_dataset), "--out", str(out), "--iters", "120", "--stage2-iters", "40",
-                "--stage2", "original", "--density-activation", "softplus",
+                "--stage2", "original", "--density-activation", "softplus", "--field", "mlp",
                 "--test-views", "1", "--report", "no", *TINY,
                 *settings(**TINY_SETTINGS, grid=12, pica_weight=0.05)])
     m = json.loads((out / "metrics.json").read_text())

@@ -18,6 +18,7 @@ import torch
 from picawarp import checks, files
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
+from picawarp.nerf.hash_field import HashField, HashFieldConfig
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
@@ -49,6 +50,9 @@ EMPTY_OPACITY = 1e-5
 FOREGROUND_SHARE = 0.25
 FOREGROUND_STEPS = 256
 
+# The hash field's opacity, at initialization, of a ray across the whole scene box (make_field).
+HASH_INITIAL_OPACITY = 0.7
+
 
 @dataclass
 class Views:
@@ -65,11 +69,26 @@ class Views:
         return self.images.shape[0]
 
 
-def make_field(cfg: TrainConfig, box) -> RadianceField:
+def make_field(cfg: TrainConfig, box) -> torch.nn.Module:
+    """The field ``cfg`` names (``cfg`` resolved), starting nearly transparent over ``box``."""
+    if cfg.field == "hash":
+        # opaque enough that the first batches' colour gradients carry the images: a nearly
+        # transparent start renders every ray as the background, and while it is, every
+        # batch pushes all colours alike; the colour MLP, whose input hardly varies while the
+        # table is near 0, follows in lockstep into the sigmoid's flat end (the MLP field's
+        # positional encoding varies from the start). trunc_exp never stops the gradient of
+        # a density that must fall, so this start has no empty-field trap.
+        sigma0 = initial_density(math.dist(box[0], box[1]), HASH_INITIAL_OPACITY)
+        return HashField(HashFieldConfig(
+            levels=cfg.hash_levels, features=cfg.hash_features, log2_table=cfg.hash_log2_table,
+            min_res=cfg.hash_min_res, max_res=cfg.hash_max_res, hidden=cfg.hash_hidden,
+            density_activation=cfg.density_activation, box=[list(map(float, c)) for c in box],
+            initial_sigma=sigma0))
+    sigma0 = initial_density(math.dist(box[0], box[1]))
     scale = float(max(abs(v) for corner in box for v in corner))
     fc = FieldConfig(width=cfg.width, depth=cfg.depth, pos_freqs=cfg.pos_freqs,
                      dir_freqs=cfg.dir_freqs, density_activation=cfg.density_activation,
-                     scene_scale=scale, initial_sigma=initial_density(math.dist(box[0], box[1])))
+                     scene_scale=scale, initial_sigma=sigma0)
     return RadianceField(fc)
 
 
@@ -208,7 +227,14 @@ class Trainer:
             k = round(n * self.foreground_draw)
             flat = torch.cat([self._draw(self.foreground_pixels, k), flat[k:]])
         target = self.train.images.reshape(-1, 3)[flat]
-        return self._rays(flat), target
+        background = self.background
+        if self.cfg.train_background == "random" and self.train.alpha is not None:
+            # each ray its own background colour b': the target recomposited on it, from the
+            # image composited on b: c' = a rgb + (1 - a) b' = c + (1 - a)(b' - b)
+            background = torch.rand(len(flat), 3, device=self.device, generator=self.generator)
+            alpha = self.train.alpha.reshape(-1)[flat]
+            target = target + (1.0 - alpha)[:, None] * (background - self.background)
+        return self._rays(flat), target, background
 
     def _draw(self, pixels: torch.Tensor, n: int) -> torch.Tensor:
         """n of ``pixels``, uniformly with replacement."""
@@ -218,9 +244,9 @@ class Trainer:
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
         """Mean squared error of a batch's colours (over the rays that had all their samples)."""
-        rays, target = self._batch()
+        rays, target, background = self._batch()
         budget = None if self.planner is None else self.planner.budget()
-        out = render_rays(self.training_field, rays, self.sampler, self.background,
+        out = render_rays(self.training_field, rays, self.sampler, background,
                           seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
