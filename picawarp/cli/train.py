@@ -31,7 +31,8 @@ def build_parser() -> common.ArgumentParser:
     out = groups["output"]
     out.add_argument("--resume", action="store_true",
                      help="continue the run in --out from its checkpoint (its configuration is "
-                          "kept; --iters may raise the step count)")
+                          "kept; --iters may raise the step count); on the CPU, a run bounded "
+                          "by steps ends exactly as it would have uninterrupted")
     out.add_argument("--overwrite", action="store_true", help="replace an existing run in --out")
     more = p.add_argument_group("advanced settings")
     more.add_argument("--config", metavar="FILE",

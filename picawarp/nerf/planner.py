@@ -90,6 +90,27 @@ class BatchPlanner:
         self.totals = None
         self.recorded = 0
 
+    # what :meth:`adapt` has learnt and the counts since its last reading: a resumed run plans
+    # its batches exactly as the uninterrupted one would
+    STATE = ("n_rays", "marched", "prefix", "density_buffer", "early_stop", "windows_without",
+             "totals", "recorded")
+
+    def state_dict(self) -> dict:
+        state = {name: getattr(self, name) for name in self.STATE}
+        if state["totals"] is not None:
+            state["totals"] = state["totals"].cpu()
+        return state
+
+    def load_state_dict(self, state: dict, device="cpu") -> None:
+        """The state :meth:`state_dict` returned; the counts go to ``device`` (the batches')."""
+        missing = [name for name in self.STATE if name not in state]
+        if missing:
+            raise KeyError(f"planner state without {', '.join(missing)}")
+        for name in self.STATE:
+            setattr(self, name, state[name])
+        if self.totals is not None:
+            self.totals = self.totals.to(device)
+
     def _round(self, n: float) -> int:
         step = self.multiple
         if self.buckets and n > self.multiple:

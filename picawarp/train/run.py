@@ -116,6 +116,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     two_stages = trainer.cfg.stage2 != "off"
     if state is not None:
         trainer.load(state)
+        trim_log(run, trainer.step)
     elif init is not None:
         trainer.load(init)
         trainer.stylization = None
@@ -352,6 +353,27 @@ def append_log(run: Path, row: dict) -> None:
         if new:
             f.write(",".join(LOG_COLUMNS) + "\n")
         f.write(",".join(str(row[c]) for c in LOG_COLUMNS) + "\n")
+
+
+def trim_log(run: Path, step: int) -> None:
+    """Drop the rows of RUN/log.csv past ``step``, and a last row cut short: a run resumed from
+    its checkpoint at that step logs those steps again (a killed run may have logged some after
+    its last checkpoint)."""
+    path = run / LOG
+    if not path.exists():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    column = LOG_COLUMNS.index("step")
+
+    def keep(line):  # a whole row (a kill may have cut the last one short) up to ``step``
+        row = line.rstrip("\n").split(",")
+        return (line.endswith("\n") and len(row) == len(LOG_COLUMNS) and row[column].isdigit()
+                and int(row[column]) <= step)
+
+    kept = lines[:1] + [line for line in lines[1:] if keep(line)]
+    if kept != lines:
+        with files.atomic_path(path) as tmp:
+            tmp.write_text("".join(kept), encoding="utf-8")
 
 
 def _device_name(device: torch.device) -> str:

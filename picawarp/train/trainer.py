@@ -298,7 +298,18 @@ class Trainer:
                 "stage": self.stage,
                 "stage_start": self.stage_start, "stage_metrics": self.stage_metrics,
                 "occupancy": self.grid.state_dict() if self.grid is not None else None,
+                "planner": self.planner.state_dict() if self.planner is not None else None,
+                "rng": self._rng_state(),
+                "last_regularizer": None if self.last_regularizer is None else float(self.last_regularizer),
                 "stylization": self.stylization}
+
+    def _rng_state(self) -> dict:
+        """torch's global generators (the trainer draws from its own, ``generator``; these are
+        kept so that nothing drawn from them either differs after --resume)."""
+        state = {"torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            state["cuda"] = torch.cuda.get_rng_state(self.device)
+        return state
 
     def save(self, path: Path) -> None:
         with files.atomic_path(path) as tmp:
@@ -318,6 +329,15 @@ class Trainer:
         self.rays_seen = int(state.get("rays_seen", 0))
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
+        if self.planner is not None and state.get("planner") is not None:
+            self.planner.load_state_dict(state["planner"], self.device)
+        rng = state.get("rng") or {}
+        if "torch" in rng:
+            torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
+        if state.get("last_regularizer") is not None:
+            self.last_regularizer = torch.tensor(float(state["last_regularizer"]))
         self.stylization = state.get("stylization")
 
     # ---- evaluation ---------------------------------------------------------------------
