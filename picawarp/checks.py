@@ -62,10 +62,11 @@ def memory_bytes() -> int:
 MEMORY_SHARE = 0.75  # the most of the machine's memory one array's estimate may take
 
 
-def check_memory(needed: float, what: str, option: str) -> None:
+def check_memory(needed: float, what: str, option: str, change: str = "lower") -> None:
     """UserError, before any allocation, when ``what`` would need more than
-    :data:`MEMORY_SHARE` of the machine's memory: says how much and which option to lower."""
+    :data:`MEMORY_SHARE` of the machine's memory: says how much and which option to
+    ``change`` ("lower --res", "raise --downscale")."""
     total = memory_bytes()
     if total and needed > MEMORY_SHARE * total:
         raise UserError(f"{what} would need about {needed / 2**30:,.1f} GiB, more than this "
-                        f"machine's {total / 2**30:,.1f} GiB of memory allows: lower {option}")
+                        f"machine's {total / 2**30:,.1f} GiB of memory allows: {change} {option}")

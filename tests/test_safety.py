@@ -164,6 +164,50 @@ def _transforms(root, file_path):
         (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.7, "frames": [frame]}))
 
 
+def png_bomb(path, width: int, height: int, level: int = 6) -> None:
+    """A grey 8-bit PNG of zeros, written a few rows at a time: a small file (140 KB for 12000 x
+    12000 at zlib level 6, 0.6 MB at the faster level 1) of a huge image."""
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    z = zlib.compressobj(level)
+    rows = bytes(width + 1) * 100  # each row: filter byte 0, then the pixels
+    idat = b"".join(z.compress(rows) for _ in range(height // 100)) + z.compress(
+        bytes(width + 1) * (height % 100)) + z.flush()
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0))
+                     + chunk(b"IDAT", idat) + chunk(b"IEND", b""))
+
+
+def _views_of(root, image, n):
+    """A dataset of n frames that all show ``image`` (a PNG in ``root``)."""
+    frames = [{"file_path": image, "transform_matrix": [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 4], [0, 0, 0, 1]]}] * n
+    for split in ("train", "test"):
+        (root / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": 0.7, "frames": frames}))
+
+
+def test_a_small_png_of_a_huge_image_is_refused_before_decoding(tmp_path, monkeypatch):
+    from PIL import Image
+
+    from picawarp.checks import UserError
+    from picawarp.data import nerf_synthetic
+
+    png_bomb(tmp_path / "bomb.png", 12000, 12000)
+    assert (tmp_path / "bomb.png").stat().st_size < 200_000
+    with pytest.warns(Image.DecompressionBombWarning):  # Pillow itself only warns at this size
+        assert Image.open(tmp_path / "bomb.png").size == (12000, 12000)
+    _views_of(tmp_path, "bomb.png", 1)
+    decoded = []
+    load = Image.Image.load
+    monkeypatch.setattr(Image.Image, "load", lambda self: decoded.append(self) or load(self))
+    with pytest.raises(UserError) as e:
+        nerf_synthetic.load_split(tmp_path, "train")
+    assert "image is 12000x12000 (144,000,000 pixels), more than the 89,478,485" in str(e.value)
+    assert "refused before decoding" in str(e.value) and decoded == []
+
+
 HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
     "file_path outside the dataset": (
         lambda t: (_transforms(t, "../outside"), ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[1],
@@ -189,6 +233,18 @@ HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
         "no area"),
     "huge make_dataset": (lambda t: ["picawarp.make_dataset", "builtin", str(t / "d"), "--res", "100000"],
                           "lower --res"),
+    "PNG bomb": (
+        lambda t: (png_bomb(t / "b.png", 12000, 12000), _views_of(t, "b.png", 3),
+                   ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[-1],
+        "image is 12000x12000 (144,000,000 pixels), more than the 89,478,485"),
+    "PNG bomb past Pillow's own limit": (
+        lambda t: (png_bomb(t / "b.png", 20000, 20000, level=1), _views_of(t, "b.png", 3),
+                   ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[-1],
+        "image of 400,000,000 pixels, more than the 89,478,485"),
+    "views too many for memory": (  # 8000 x 8000 (under the pixel limit) 400 times: 400 GB
+        lambda t: (png_bomb(t / "b.png", 8000, 8000, level=1), _views_of(t, "b.png", 400),
+                   ["picawarp.train", "--data", str(t), "--out", str(t / "r")])[-1],
+        "400 images of 8000x8000 would need about 384.8 GiB"),
     "unwritable run folder": (lambda t: ["picawarp.train", "--out", "/proc/picawarp_run"], "cannot create"),
     "run folder under a file": (
         lambda t: ((t / "f").write_text("x"), ["picawarp.train", "--out", str(t / "f" / "run")])[1],
@@ -204,6 +260,19 @@ def test_hostile_input_is_a_one_line_error(case, tmp_path):
     lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert len(lines) == 1 and words in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("command", ["picawarp.report", "picawarp.stylize"])
+def test_report_and_stylize_refuse_a_huge_lattice_before_any_work(good_checkpoint, command, tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    torch.save(good_checkpoint, run / "checkpoint.pt")
+    torch.save(good_checkpoint, run / "stage1.pt")
+    r = subprocess.run([sys.executable, "-m", command, str(run), "--res", "100000"],
+                       capture_output=True, text=True, timeout=120)
+    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    assert len(lines) == 1 and "a 100000^3 lattice would need" in lines[0] and "lower --res" in lines[0]
 
 
 def test_extract_refuses_a_huge_lattice_and_an_unwritable_output_before_any_work(good_checkpoint, tmp_path):

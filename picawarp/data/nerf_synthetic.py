@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_memory
 from picawarp.files import atomic_path
 
 SPLITS = ("train", "val", "test")
@@ -105,17 +105,24 @@ def load_split(root, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1)
             raise UserError(f"{where} is not an object")
         c2w[i] = _matrix(frame, where)
         image_path = _image_path(path.parent, frame, where)
-        rgb, a = _read_image(image_path)
+        width, height = image_size(image_path)  # from the header: nothing decoded yet
         if size is None:
-            size = rgb.shape[:2]
+            size = (height, width)
             h, w = size[0] // downscale, size[1] // downscale
             if h == 0 or w == 0:
                 raise UserError(f"{image_path}: {size[1]}x{size[0]} image is smaller than downscale {downscale}")
+            check_memory(len(frames) * h * w * LOADED_BYTES_PER_PIXEL + height * width * DECODE_BYTES_PER_PIXEL,
+                         f"{path.name}'s {len(frames)} images of {width}x{height}"
+                         + (f" downscaled by {downscale}" if downscale > 1 else ""), "--downscale", "raise")
             images = np.empty((len(frames), h, w, 3), np.float32)
             alpha = np.empty((len(frames), h, w), np.float32)
-        elif rgb.shape[:2] != size:
-            raise UserError(f"{image_path}: image is {rgb.shape[1]}x{rgb.shape[0]}, "
+        if (height, width) != size:
+            raise UserError(f"{image_path}: image is {width}x{height}, "
                             f"but {names[0]} is {size[1]}x{size[0]}")
+        rgb, a = _read_image(image_path)
+        if rgb.shape[:2] != size:  # a header that does not tell the decoded size
+            raise UserError(f"{image_path}: image decodes to {rgb.shape[1]}x{rgb.shape[0]}, but its "
+                            f"header says {width}x{height}")
         images[i], alpha[i] = composite_downscaled(rgb, a, bg, downscale)
         intrinsics[i] = np.asarray(_intrinsics(meta, frame, size, where), np.float32) / downscale
         names.append(str(image_path))
@@ -233,6 +240,45 @@ def _image_path(folder: Path, frame: dict, where: str) -> Path:
         if candidate.is_file():
             return candidate
     raise UserError(f"{where}: image {base} not found (nor with {', '.join(IMAGE_EXTENSIONS[:3])}, ...)")
+
+
+# Memory a split takes as it loads: each view's colour and alpha in float32 (16 bytes a pixel
+# of the loaded size) and, one image at a time, the decoded file in its working copies (its
+# 8- or 16-bit pixels, them as float32, the straight colour, alpha and premultiplied colour).
+LOADED_BYTES_PER_PIXEL = 16
+DECODE_BYTES_PER_PIXEL = 56
+
+# The most pixels one dataset image may have: Pillow's decompression-bomb limit (a 9459 x 9459
+# image; Pillow itself warns above it and refuses twice it). A small file can decode to a huge
+# image (a 140 KB PNG to 12000 x 12000, 0.6 GB as 8-bit RGBA, 2.3 GB as float32 colour and
+# alpha), so the size is read from the file's header and checked before anything is decoded.
+MAX_IMAGE_PIXELS = 89_478_485
+
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) of an image from its header alone (Pillow opens files lazily). An image
+    of more than :data:`MAX_IMAGE_PIXELS` pixels is refused here, before any decoding."""
+    import re
+    import warnings
+
+    from PIL import Image
+
+    try:
+        with warnings.catch_warnings():  # the size is checked here, against the same limit
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                width, height = im.size
+    except Image.DecompressionBombError as e:  # over twice the limit: no size object comes back
+        found = re.search(r"\((\d+) pixels\)", str(e))
+        pixels = f"{int(found.group(1)):,} pixels" if found else f"over {2 * MAX_IMAGE_PIXELS:,} pixels"
+        raise UserError(f"{path}: image of {pixels}, more than the {MAX_IMAGE_PIXELS:,} a dataset "
+                        "image may have: refused before decoding (a decompression bomb?)") from None
+    except Exception as e:  # Pillow raises many kinds for unreadable files
+        raise UserError(f"{path}: cannot read image ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
+    if width * height > MAX_IMAGE_PIXELS:
+        raise UserError(f"{path}: image is {width}x{height} ({width * height:,} pixels), more than the "
+                        f"{MAX_IMAGE_PIXELS:,} a dataset image may have: refused before decoding")
+    return width, height
 
 
 def _read_image(path: Path):
