@@ -351,3 +351,82 @@ def test_cli_error_through_python_m(tmp_path):
                            str(tmp_path / "o.ply")], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines() == [f"error: mesh file {tmp_path / 'nope.ply'} does not exist"]
+
+
+# ---- face winding ---------------------------------------------------------------------------
+
+def _two_components():
+    """A sphere and a box beside it: two closed components, outward faces."""
+    box = trimesh.creation.box(extents=(1.0, 0.7, 0.5))
+    box.vertices = box.vertices + [2.0, 0.0, 0.0]
+    return trimesh.util.concatenate([trimesh.creation.icosphere(subdivisions=2), box])
+
+
+def test_orient_faces_makes_every_component_consistent_and_outward():
+    from picawarp.data.orientation import orient_faces
+    from picawarp.geometry.metrics import signed_volume
+
+    mesh = _two_components()
+    rng = np.random.default_rng(3)
+    flipped = mesh.faces.copy()
+    some = rng.random(len(flipped)) < 0.3
+    flipped[some] = flipped[some][:, ::-1]
+    assert np.array_equal(orient_faces(mesh.vertices, flipped), mesh.faces)
+    assert np.array_equal(orient_faces(mesh.vertices, mesh.faces[:, ::-1]), mesh.faces)  # outward
+    half = len(mesh.faces) - 12  # the box alone turned inside out
+    inverted_box = np.r_[mesh.faces[:half], mesh.faces[half:, ::-1]]
+    assert np.array_equal(orient_faces(mesh.vertices, inverted_box), mesh.faces)
+    assert signed_volume(trimesh.Trimesh(mesh.vertices, inverted_box, process=False)) < signed_volume(mesh)
+    # an open surface: its few flipped faces follow the winding most of it has, either way
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    cap = trimesh.Trimesh(sphere.vertices, sphere.faces[sphere.triangles_center[:, 2] > 0.2], process=False)
+    for faces in (cap.faces, cap.faces[:, ::-1]):
+        spoiled = faces.copy()
+        few = rng.random(len(faces)) < 0.2
+        spoiled[few] = spoiled[few][:, ::-1]
+        assert np.array_equal(orient_faces(cap.vertices, spoiled), faces)
+
+
+@pytest.mark.parametrize("reverse", ["rows", "corners 1 and 2"])
+def test_cli_result_does_not_depend_on_the_face_winding(tmp_path, capsys, reverse):
+    """The same geometry with a third of its faces wound the other way stylizes the same: the
+    area-weighted normals of the cubeness term come from consistently wound faces."""
+    mesh = _two_components()
+    flipped = mesh.faces.copy()
+    some = np.random.default_rng(0).random(len(flipped)) < 0.3
+    flipped[some] = flipped[some][:, ::-1] if reverse == "rows" else flipped[some][:, [0, 2, 1]]
+    assert not trimesh.Trimesh(mesh.vertices, flipped, process=False).is_winding_consistent
+    results = []
+    for name, faces in (("clean", mesh.faces), ("flipped", flipped)):
+        trimesh.Trimesh(mesh.vertices, faces, process=False).export(tmp_path / f"{name}.ply")
+        code, _, err = run_cli(capsys, tmp_path / f"{name}.ply", tmp_path / f"{name}_cubic.ply", "--iters", "20")
+        assert code == 0, err
+        results.append(trimesh.load(tmp_path / f"{name}_cubic.ply", process=False))
+        results[-1].metrics = json.loads((tmp_path / f"{name}_cubic.json").read_text())
+    clean, spoiled = results
+    assert np.allclose(spoiled.vertices, clean.vertices, rtol=0, atol=1e-9)
+    assert spoiled.is_winding_consistent and spoiled.metrics["volume_ratio"] > 0
+    for key in ("cubeness_after", "volume_ratio", "iterations"):
+        assert spoiled.metrics[key] == pytest.approx(clean.metrics[key], rel=1e-9, abs=1e-12), key
+    # (the Chamfer distance samples points on each face from its corners, in their order)
+    assert spoiled.metrics["chamfer"] == pytest.approx(clean.metrics["chamfer"], rel=0.02)
+
+
+def test_loaded_meshes_are_consistently_wound_with_their_vertices_and_colours_kept(tmp_path):
+    """scenes.load_mesh (cubify_mesh, make_dataset, the report's reference mesh) reverses faces
+    wound against their neighbours; vertices, face order and face colours stay as stored."""
+    from picawarp.data import scenes
+    from picawarp.geometry.metrics import signed_volume
+
+    mesh = _two_components()
+    faces = mesh.faces.copy()
+    some = np.random.default_rng(1).random(len(faces)) < 0.3
+    faces[some] = faces[some][:, ::-1]
+    colours = np.random.default_rng(2).integers(0, 255, (len(faces), 4), dtype=np.uint8)
+    spoiled = trimesh.Trimesh(mesh.vertices, faces, face_colors=colours, process=False)
+    spoiled.export(tmp_path / "spoiled.ply")
+    loaded = scenes.load_mesh(tmp_path / "spoiled.ply")
+    assert np.allclose(loaded.vertices, mesh.vertices, atol=1e-6)  # (PLY stores float32)
+    assert np.array_equal(loaded.faces, mesh.faces)
+    assert loaded.is_winding_consistent and signed_volume(loaded) == pytest.approx(signed_volume(mesh))
+    assert np.array_equal(loaded.visual.face_colors, colours)

@@ -25,6 +25,7 @@ from picawarp import checks, files
 from picawarp.checks import UserError
 from picawarp.cli import common
 from picawarp.data import scenes
+from picawarp.data.orientation import orient_faces
 from picawarp.progress import bar as progress_bar
 
 FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
@@ -250,10 +251,15 @@ def main(argv=None):
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
     vertices, faces, lam, notes = clean(vertices, faces, lam)
+    same_vertices = not notes  # the file's vertex (and face) colours still fit
+    oriented = orient_faces(vertices, faces)
+    if (flipped := int(np.sum(np.any(oriented != faces, axis=1)))):
+        notes.append(f"reversed {flipped} faces wound against their neighbours (or inward)")
+    faces = oriented
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
     result = cubify_mesh(args, vertices, faces, lam)
-    write_mesh(args.output, result.vertices, result.faces, None if notes else mesh.visual)
+    write_mesh(args.output, result.vertices, result.faces, mesh.visual if same_vertices else None)
     table = report(args, (vertices, faces), result)
     with files.atomic_path(metrics_path) as tmp:
         tmp.write_text(json.dumps(table, indent=2) + "\n")

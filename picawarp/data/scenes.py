@@ -31,6 +31,7 @@ import torch
 import warp as wp
 
 from picawarp.checks import UserError, check_memory
+from picawarp.data.orientation import orient_faces
 from picawarp.data.images import look_at, to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
 from picawarp.files import prepare_output_dir
@@ -272,7 +273,9 @@ def render_mesh(mesh, c2w, intrinsics, H: int, W: int, supersample: int = 3, see
 def load_mesh(path):
     """A trimesh from any file trimesh reads (a scene's meshes are concatenated), as stored: no
     vertex merging or reordering, so per-vertex data stays aligned with the file's vertices
-    and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance);
+    and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance); only
+    faces wound against their neighbours, or closed parts wound inward, are reversed
+    (:func:`picawarp.data.orientation.orient_faces`: normals and volumes need one winding).
     UserError otherwise."""
     import trimesh
 
@@ -286,7 +289,11 @@ def load_mesh(path):
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None
-    return as_mesh(loaded, f"mesh {path}")
+    mesh = as_mesh(loaded, f"mesh {path}")
+    faces = orient_faces(mesh.vertices, mesh.faces)
+    if np.any(faces != mesh.faces):
+        mesh.faces = faces
+    return mesh
 
 
 def as_mesh(obj, name: str = "the mesh"):

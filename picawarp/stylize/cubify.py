@@ -39,6 +39,7 @@ import scipy.sparse.csgraph
 import scipy.sparse.linalg
 import warp as wp
 
+from picawarp.data.orientation import orient_faces
 from picawarp.geometry.extraction import vertex_normals
 from picawarp.kernels import cubify as kernels
 from picawarp.warp_ops import bridge
@@ -68,7 +69,7 @@ class MeshError(ValueError):
 @dataclass
 class CubifyResult:
     vertices: np.ndarray  # (V, 3) stylized, in the input's coordinates
-    faces: np.ndarray  # (F, 3), as given
+    faces: np.ndarray  # (F, 3), as given, each component wound one way (outward where closed)
     iterations: int
     converged: bool
     initial_energy: float  # E(V, I)
@@ -234,6 +235,7 @@ class CubicStylizer:
         vertices = np.asarray(vertices, dtype=np.float64)
         faces = np.asarray(faces, dtype=np.int64)
         check_mesh(vertices, faces)
+        faces = orient_faces(vertices, faces)  # vertex normals need one winding per component
         lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (len(vertices),)).copy()
         if not np.all(np.isfinite(lam)) or lam.min() < 0:
             raise ValueError("lambda must be finite and >= 0")

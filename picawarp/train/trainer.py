@@ -330,7 +330,10 @@ class Trainer:
         if self.grid is not None and state.get("occupancy") is not None:
             self.grid.load_state_dict(state["occupancy"])
         if self.planner is not None and state.get("planner") is not None:
-            self.planner.load_state_dict(state["planner"], self.device)
+            try:
+                self.planner.load_state_dict(state["planner"], self.device)
+            except (KeyError, TypeError, AttributeError) as e:
+                raise checks.UserError(f"the checkpoint's batch planner state is malformed ({e})") from None
         rng = state.get("rng") or {}
         if "torch" in rng:
             torch.set_rng_state(rng["torch"])
