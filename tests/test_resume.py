@@ -95,7 +95,7 @@ def test_a_run_stopped_after_a_checkpoint_resumes_bit_exactly(tiny, uninterrupte
     train.main(["--out", str(out), "--resume"])
     assert_same_run(uninterrupted, torch.load(out / "checkpoint.pt", weights_only=True))
     steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
-    assert steps == [20, 40, 60]  # each window logged once (a window ends at each checkpoint)
+    assert steps == list(range(20, ITERS + 1, 20))  # each window logged once (a window ends at each checkpoint)
 
 
 def test_a_run_killed_by_sigkill_resumes_bit_exactly(tiny, uninterrupted):
@@ -121,4 +121,4 @@ def test_a_run_killed_by_sigkill_resumes_bit_exactly(tiny, uninterrupted):
     train.main(["--out", str(out), "--resume"])
     assert_same_run(uninterrupted, torch.load(out / "checkpoint.pt", weights_only=True))
     steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
-    assert steps == [20, 40, 60]  # each window logged once, whole rows only
+    assert steps == list(range(20, ITERS + 1, 20))  # each window logged once, whole rows only
