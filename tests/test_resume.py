@@ -122,3 +122,41 @@ def test_a_run_killed_by_sigkill_resumes_bit_exactly(tiny, uninterrupted):
     assert_same_run(uninterrupted, torch.load(out / "checkpoint.pt", weights_only=True))
     steps = [int(r["step"]) for r in csv.DictReader(open(out / "log.csv"))]
     assert steps == list(range(20, ITERS + 1, 20))  # each window logged once, whole rows only
+
+
+def test_a_run_resumed_after_a_fresh_start_counts_it(tiny, monkeypatch):
+    """Stage 1 starts again (a fresh seed) when the field becomes empty, at most twice: a run
+    resumed from a checkpoint the second initialization wrote still counts the first start, so
+    it makes the same second start, and ends as the uninterrupted run does."""
+    from picawarp.train.trainer import EmptyField
+
+    root, args = tiny
+    empty_at = {(0, 20), (1, 40)}  # (seed, step) at which the field is declared empty
+
+    def check(self):
+        self._opacity_sum = self._opacity_steps = 0
+        if (self.cfg.seed, self.step) in empty_at:
+            raise EmptyField(f"the field became empty by step {self.step}")
+
+    monkeypatch.setattr(Trainer, "check_not_empty", check)
+    train.main([*args, "--iters", str(ITERS), "--out", str(root / "restarted")])
+    save = Trainer.save
+
+    def save_then_stop(self, path):
+        save(self, path)
+        if self.cfg.seed == 1 and self.step == 20:
+            raise Stopped
+
+    monkeypatch.setattr(Trainer, "save", save_then_stop)
+    out = root / "restarted_stopped"
+    with pytest.raises(Stopped):
+        train.main([*args, "--iters", str(ITERS), "--out", str(out)])
+    monkeypatch.setattr(Trainer, "save", save)
+    train.main(["--out", str(out), "--resume"])
+    whole = json.loads((root / "restarted" / "metrics.json").read_text())
+    resumed = json.loads((out / "metrics.json").read_text())
+    assert [r["step"] for r in whole["stages"]["restarts"]] == [20, 40]
+    assert resumed["stages"]["restarts"] == whole["stages"]["restarts"]
+    assert resumed["config"]["seed"] == whole["config"]["seed"] == 2
+    assert_same_run(torch.load(root / "restarted" / "checkpoint.pt", weights_only=True),
+                    torch.load(out / "checkpoint.pt", weights_only=True))

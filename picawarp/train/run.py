@@ -177,8 +177,9 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
     """Stage 1 to its end. Should the field become empty (every ray the background, no gradient
     left to bring density back), stage 1 starts again from a fresh initialization at half the
     learning rate, at most :data:`MAX_RESTARTS` times; the configuration the run records is the
-    one that trained it, and ``stages.restarts`` says why it changed."""
-    restarts = []
+    one that trained it, and ``stages.restarts`` says why it changed (a resumed run counts
+    those made before its checkpoint)."""
+    restarts = list(trainer.stage_metrics.get("restarts", []))
     while True:
         try:
             optimize(trainer, run)
