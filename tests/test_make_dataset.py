@@ -215,7 +215,7 @@ def test_cli_bad_meshes_exit_2_with_one_line(tmp_path, capsys):
     _assert_one_line_error(_main(capsys, tmp_path / "junk.glb", out), "cannot read mesh")
     (tmp_path / "points.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
                                          "property float y\nproperty float z\nend_header\n0 0 0\n1 0 0\n")
-    _assert_one_line_error(_main(capsys, tmp_path / "points.ply", out), "has no faces")
+    _assert_one_line_error(_main(capsys, tmp_path / "points.ply", out), "no faces in it")
     bad_args = _main(capsys, "builtin", out, "--res", 1, 2, 3)  # argparse's way: usage, then the error
     assert bad_args.returncode == 2 and bad_args.stderr.splitlines()[-1] == "error: --res takes W or W H, not 3 numbers"
     assert not out.exists()

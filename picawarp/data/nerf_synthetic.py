@@ -250,8 +250,8 @@ DECODE_BYTES_PER_PIXEL = 56
 
 # The most pixels one dataset image may have: Pillow's decompression-bomb limit (a 9459 x 9459
 # image; Pillow itself warns above it and refuses twice it). A small file can decode to a huge
-# image (a 140 KB PNG to 12000 x 12000, 0.6 GB as 8-bit RGBA, 2.3 GB as float32 colour and
-# alpha), so the size is read from the file's header and checked before anything is decoded.
+# image (a 140 KB grey PNG to 12000 x 12000: 2.3 GB as float32 colour and alpha), so the size
+# is read from the file's header and checked before anything is decoded.
 MAX_IMAGE_PIXELS = 89_478_485
 
 

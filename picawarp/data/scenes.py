@@ -289,23 +289,24 @@ def load_mesh(path):
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None
-    mesh = as_mesh(loaded, f"mesh {path}")
+    mesh = as_mesh(loaded, f"mesh {path}",  # bytes trimesh's parsers skip leave no face
+                   empty=f"cannot read mesh {path}: no faces in it (not a mesh file, or an empty one)")
     faces = orient_faces(mesh.vertices, mesh.faces)
     if np.any(faces != mesh.faces):
         mesh.faces = faces
     return mesh
 
 
-def as_mesh(obj, name: str = "the mesh"):
+def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
     """A Trimesh with faces and finite vertices from a Trimesh or a Scene (its meshes joined, in
-    world placement); UserError otherwise."""
+    world placement); UserError otherwise (``empty``: its message where there is no face)."""
     import trimesh
 
     if isinstance(obj, trimesh.Scene):
         meshes = [g for g in obj.dump() if isinstance(g, trimesh.Trimesh)] if obj.geometry else []
         obj = trimesh.util.concatenate(meshes) if meshes else None
     if not isinstance(obj, trimesh.Trimesh) or len(obj.faces) == 0:
-        raise UserError(f"{name} has no faces")
+        raise UserError(empty or f"{name} has no faces")
     if not np.all(np.isfinite(obj.vertices)):
         raise UserError(f"{name} has non-finite vertex coordinates")
     if not obj.area > 0:
