@@ -33,6 +33,7 @@ import warp as wp
 from picawarp.checks import UserError, check_memory
 from picawarp.data.images import look_at, to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
+from picawarp.data.orientation import orient_faces
 from picawarp.files import prepare_output_dir
 from picawarp.kernels import raycast as raycast_kernels
 from picawarp.progress import bar as progress_bar
@@ -272,7 +273,9 @@ def render_mesh(mesh, c2w, intrinsics, H: int, W: int, supersample: int = 3, see
 def load_mesh(path):
     """A trimesh from any file trimesh reads (a scene's meshes are concatenated), as stored: no
     vertex merging or reordering, so per-vertex data stays aligned with the file's vertices
-    and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance);
+    and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance); only
+    faces wound against their neighbours, or closed parts wound inward, are reversed
+    (:func:`picawarp.data.orientation.orient_faces`: normals and volumes need one winding).
     UserError otherwise."""
     import trimesh
 
@@ -286,19 +289,24 @@ def load_mesh(path):
     except Exception as e:  # trimesh raises many kinds for unreadable files
         detail = str(e).splitlines()[0] if str(e) else type(e).__name__
         raise UserError(f"cannot read mesh {path}: {detail}") from None
-    return as_mesh(loaded, f"mesh {path}")
+    mesh = as_mesh(loaded, f"mesh {path}",  # bytes trimesh's parsers skip leave no face
+                   empty=f"cannot read mesh {path}: no faces in it (not a mesh file, or an empty one)")
+    faces = orient_faces(mesh.vertices, mesh.faces)
+    if np.any(faces != mesh.faces):
+        mesh.faces = faces
+    return mesh
 
 
-def as_mesh(obj, name: str = "the mesh"):
+def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
     """A Trimesh with faces and finite vertices from a Trimesh or a Scene (its meshes joined, in
-    world placement); UserError otherwise."""
+    world placement); UserError otherwise (``empty``: its message where there is no face)."""
     import trimesh
 
     if isinstance(obj, trimesh.Scene):
         meshes = [g for g in obj.dump() if isinstance(g, trimesh.Trimesh)] if obj.geometry else []
         obj = trimesh.util.concatenate(meshes) if meshes else None
     if not isinstance(obj, trimesh.Trimesh) or len(obj.faces) == 0:
-        raise UserError(f"{name} has no faces")
+        raise UserError(empty or f"{name} has no faces")
     if not np.all(np.isfinite(obj.vertices)):
         raise UserError(f"{name} has non-finite vertex coordinates")
     if not obj.area > 0:

@@ -122,6 +122,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     two_stages = trainer.cfg.stage2 != "off"
     if state is not None:
         trainer.load(state)
+        trim_log(run, trainer.step)
     elif init is not None:
         trainer.load(init)
         trainer.stylization = None
@@ -182,8 +183,9 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
     """Stage 1 to its end. Should the field become empty (every ray the background, no gradient
     left to bring density back), stage 1 starts again from a fresh initialization at half the
     learning rate, at most :data:`MAX_RESTARTS` times; the configuration the run records is the
-    one that trained it, and ``stages.restarts`` says why it changed."""
-    restarts = []
+    one that trained it, and ``stages.restarts`` says why it changed (a resumed run counts
+    those made before its checkpoint)."""
+    restarts = list(trainer.stage_metrics.get("restarts", []))
     while True:
         try:
             optimize(trainer, run)
@@ -358,6 +360,27 @@ def append_log(run: Path, row: dict) -> None:
         if new:
             f.write(",".join(LOG_COLUMNS) + "\n")
         f.write(",".join(str(row[c]) for c in LOG_COLUMNS) + "\n")
+
+
+def trim_log(run: Path, step: int) -> None:
+    """Drop the rows of RUN/log.csv past ``step``, and a last row cut short: a run resumed from
+    its checkpoint at that step logs those steps again (a killed run may have logged some after
+    its last checkpoint)."""
+    path = run / LOG
+    if not path.exists():
+        return
+    lines = path.read_text(encoding="utf-8").splitlines(keepends=True)
+    column = LOG_COLUMNS.index("step")
+
+    def keep(line):  # a whole row (a kill may have cut the last one short) up to ``step``
+        row = line.rstrip("\n").split(",")
+        return (line.endswith("\n") and len(row) == len(LOG_COLUMNS) and row[column].isdigit()
+                and int(row[column]) <= step)
+
+    kept = lines[:1] + [line for line in lines[1:] if keep(line)]
+    if kept != lines:
+        with files.atomic_path(path) as tmp:
+            tmp.write_text("".join(kept), encoding="utf-8")
 
 
 def _device_name(device: torch.device) -> str:
