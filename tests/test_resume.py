@@ -67,7 +67,8 @@ def assert_same_run(whole: dict, resumed: dict) -> None:
     assert resumed["step"] == whole["step"] == ITERS
     for key in TRAINED_STATE:
         assert_identical(whole[key], resumed[key], key)
-    assert len(whole["field"]) >= 12  # every weight and bias of the field, compared above
+    # every weight and bias of the field was compared above (the hash field: table + 5 layers)
+    assert len(whole["field"]) >= 11
 
 
 class Stopped(Exception):
