@@ -1,9 +1,9 @@
-"""Pictures people look at: depth colour maps, side-by-side panels, cameras (look-at, orbits),
-PNGs, GIFs and MP4s."""
+"""Pictures people look at: depth colour maps, side-by-side panels, PNGs, GIFs and MP4s
+(cameras and their paths: :mod:`picawarp.data.cameras`)."""
 
 from __future__ import annotations
 
-import math
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -69,56 +69,65 @@ def write_gif(path, frames, fps: int = 12) -> None:
                     extension=".gif", duration=1000 / fps, loop=0)
 
 
-def write_mp4(path, frames, fps: int = 12) -> bool:
-    """An H.264 MP4 (yuv420p, the format every player reads) through imageio-ffmpeg; returns
-    False, writing nothing, where no ffmpeg is installed. Frames are padded to even sizes."""
+def mp4_available() -> bool:
+    """Whether :func:`write_mp4` can write (imageio-ffmpeg and its ffmpeg are installed)."""
     try:
         import imageio_ffmpeg
         imageio_ffmpeg.get_ffmpeg_exe()
     except (ImportError, RuntimeError):
         return False
-    frames = [to_uint8(f) if f.dtype != np.uint8 else f for f in frames]
-    h, w = frames[0].shape[:2]
-    pad = ((0, h % 2), (0, w % 2), (0, 0))
-    with files.atomic_path(path) as tmp:
-        writer = imageio_ffmpeg.write_frames(str(tmp), (w + w % 2, h + h % 2), fps=fps, codec="libx264",
-                                             pix_fmt_out="yuv420p", quality=8, macro_block_size=1,
-                                             ffmpeg_log_level="error",
-                                             output_params=["-f", "mp4"])  # (the temp name's suffix is .tmp)
-        writer.send(None)
-        for frame in frames:
-            writer.send(np.ascontiguousarray(np.pad(frame, pad, mode="edge")))
-        writer.close()
     return True
 
 
-def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """4x4 camera-to-world of an OpenGL camera at ``eye`` looking at ``target`` (+Y of the image
-    towards ``up``; straight up or down, the image's up falls back to +Y)."""
-    eye = np.asarray(eye, np.float64)
-    forward = np.asarray(target, np.float64) - eye
-    forward /= np.linalg.norm(forward)
-    right = np.cross(forward, up)
-    if np.linalg.norm(right) < 1e-9:
-        right = np.cross(forward, (0.0, 1.0, 0.0))
-    right /= np.linalg.norm(right)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, np.cross(right, forward), -forward, eye
-    return m
+def write_mp4(path, frames, fps: float = 12) -> bool:
+    """An H.264 MP4 (yuv420p, the format every player reads) through imageio-ffmpeg of
+    ``frames`` (any iterable: they are encoded as they come); returns False, writing nothing,
+    where no ffmpeg is installed. Frames are padded to even sizes."""
+    if not mp4_available():
+        return False
+    import imageio_ffmpeg
+
+    writer = None
+    with files.atomic_path(path) as tmp:
+        try:
+            for frame in frames:
+                frame = to_uint8(frame) if frame.dtype != np.uint8 else frame
+                h, w = frame.shape[:2]
+                if writer is None:
+                    size = (w + w % 2, h + h % 2)
+                    writer = imageio_ffmpeg.write_frames(
+                        str(tmp), size, fps=fps, codec="libx264", pix_fmt_out="yuv420p", quality=8,
+                        macro_block_size=1, ffmpeg_log_level="error",
+                        output_params=["-f", "mp4"])  # (the temp name's suffix is .tmp)
+                    writer.send(None)
+                pad = ((0, size[1] - h), (0, size[0] - w), (0, 0))
+                writer.send(np.ascontiguousarray(np.pad(frame, pad, mode="edge")))
+        finally:
+            if writer is not None:
+                writer.close()
+        if writer is None:
+            raise ValueError("write_mp4: no frames")
+    return True
 
 
-def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:
-    """Camera-to-world matrices on a circle about +Z (Blender's up) at the cameras' mean radius
-    and elevation (clamped to 10-60 degrees above the horizon), looking at the origin."""
-    eyes = c2w[:, :3, 3].double()
-    radius = eyes.norm(dim=-1).mean().item()
-    elevation = torch.asin((eyes[:, 2] / eyes.norm(dim=-1)).clamp(-1, 1)).mean().item()
-    if elevation > 0:
-        elevation = min(max(elevation, math.radians(10)), math.radians(60))
-    frames = []
-    for k in range(n_frames):
-        phi = 2 * math.pi * k / n_frames
-        eye = radius * np.array([math.cos(elevation) * math.cos(phi),
-                                 math.cos(elevation) * math.sin(phi), math.sin(elevation)])
-        frames.append(look_at(eye))
-    return torch.as_tensor(np.stack(frames), dtype=c2w.dtype)
+VIDEO_FORMATS = (".mp4", ".gif")
+
+
+def video_path(path):
+    """The file :func:`write_video` writes for ``path``: itself, or for an MP4 where no ffmpeg
+    is installed, the GIF beside it."""
+    path = Path(path)
+    if path.suffix.lower() == ".mp4" and not mp4_available():
+        return path.with_suffix(".gif")
+    return path
+
+
+def write_video(path, frames, fps: float = 30):
+    """``frames`` as an MP4 or a GIF by ``path``'s extension (an MP4 where no ffmpeg is
+    installed: the GIF :func:`video_path` names); returns the path written."""
+    path = video_path(path)
+    if path.suffix.lower() == ".mp4":
+        write_mp4(path, frames, fps)
+    else:
+        write_gif(path, list(frames), fps)
+    return path

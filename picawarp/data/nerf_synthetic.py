@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from picawarp.checks import UserError
+from picawarp.data.cameras import CameraPath
 from picawarp.files import atomic_path
 
 SPLITS = ("train", "val", "test")
@@ -127,6 +128,36 @@ def load_split(root, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1)
         transforms_path=path, background=bg, box=_box(meta, path),
         normalization=read_normalization(meta, path),
     )
+
+
+def load_cameras(root, split: str, downscale: int = 1):
+    """The cameras of split ``split`` (a :class:`picawarp.data.cameras.CameraPath`) without
+    reading its images: poses and intrinsics as :func:`load_split` gives them, the image size
+    from the first image's header."""
+    from PIL import Image
+
+    path = transforms_path(root, split)
+    meta = _read_json(path)
+    frames = meta.get("frames")
+    if not isinstance(frames, list) or not frames:
+        raise UserError(f"{path}: missing key 'frames' (a non-empty list of frames)")
+    c2w = np.zeros((len(frames), 4, 4))
+    intrinsics = np.zeros((len(frames), 4))
+    size = None
+    for i, frame in enumerate(frames):
+        where = f"{path}: frames[{i}]"
+        if not isinstance(frame, dict):
+            raise UserError(f"{where} is not an object")
+        c2w[i] = _matrix(frame, where)
+        if size is None:
+            image_path = _image_path(path.parent, frame, where)
+            try:
+                with Image.open(image_path) as image:
+                    size = image.size[::-1]
+            except Exception as e:  # Pillow raises many kinds for unreadable files
+                raise UserError(f"{image_path}: cannot read image ({type(e).__name__})") from None
+        intrinsics[i] = np.asarray(_intrinsics(meta, frame, size, where)) / downscale
+    return CameraPath(c2w, intrinsics, size[0] // downscale, size[1] // downscale)
 
 
 def transforms_path(root, split: str) -> Path:

@@ -31,7 +31,8 @@ import torch
 import warp as wp
 
 from picawarp.checks import UserError, check_memory
-from picawarp.data.images import look_at, to_uint8
+from picawarp.data.cameras import look_at
+from picawarp.data.images import to_uint8
 from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
 from picawarp.files import prepare_output_dir
 from picawarp.kernels import raycast as raycast_kernels

@@ -15,7 +15,8 @@ from picawarp import checks
 from picawarp.data import nerf_synthetic
 from picawarp.nerf.field import FieldConfig, RadianceField
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.nerf.render import OccupancySampler, StratifiedSampler
+from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler, background_color,
+                                  render_image)
 from picawarp.stylize.deformed import DeformedField, StylizedField, deformed_from_state
 from picawarp.train.config import TrainConfig
 from picawarp.warp_ops import bridge
@@ -83,6 +84,18 @@ class TrainedField:
         grid = OccupancyGrid(self.box, OccupancyConfig(resolution=resolution), step, device)
         grid.load_state_dict(self.occupancy)
         return OccupancySampler(grid, self.field.sigma, cfg.early_stop)
+
+
+    def render(self, c2w, intrinsics, height: int, width: int, sampler=None,
+               device="cpu") -> RenderOutput:
+        """The image (height, width) of the camera ``c2w`` (4, 4) with ``intrinsics`` (fx, fy,
+        cx, cy) in pixels, rendered with ``sampler`` (default: :meth:`sampler`, built anew: pass
+        it in to render many images) on the run's background."""
+        sampler = sampler if sampler is not None else self.sampler(device)
+        return render_image(self.field, torch.as_tensor(c2w, dtype=torch.float32),
+                            torch.as_tensor(intrinsics, dtype=torch.float32), height, width,
+                            self.box, sampler, background_color(self.config.background),
+                            device=device)
 
 
 def load_field(path, device="cpu") -> TrainedField:

@@ -43,9 +43,9 @@ import torch
 import trimesh
 
 from picawarp import checks, files
-from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.data import cameras, images, nerf_synthetic, scenes
 from picawarp.geometry import extraction, metrics
-from picawarp.nerf.render import background_color, render_image
+from picawarp.nerf.render import background_color
 from picawarp.progress import bar as progress_bar
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, load_field, resolve_device,
                                        run_dataset, run_normalization)
@@ -98,9 +98,7 @@ def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler, s
     if size:
         scale = size / W
         H, W, K = max(1, round(H * scale)), size, K * scale
-    return render_image(trained.field, split.c2w[i] if c2w is None else c2w, K, H, W,
-                        trained.box, sampler, background_color(trained.config.background),
-                        device=device)
+    return trained.render(split.c2w[i] if c2w is None else c2w, K, H, W, sampler, device)
 
 
 def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):
@@ -188,7 +186,7 @@ def field_turntable(fields, split: nerf_synthetic.Split, n_frames: int, device,
     """Frames of the radiance fields side by side, each with its own sampler, orbiting."""
     samplers = [f.sampler(device) for f in fields]
     frames = []
-    cams = images.orbit_cameras(split.c2w, n_frames)
+    cams = cameras.orbit_cameras(split.c2w, n_frames)
     for c2w in progress_bar(cams, desc="turntable", unit="frame", enabled=progress):
         frames.append(images.side_by_side(*(render_view(f, split, 0, device, s, size, c2w).color.cpu().numpy()
                                             for f, s in zip(fields, samplers))))
@@ -232,7 +230,7 @@ def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width:
     renderers = [scenes.MeshRenderer(trimesh.Trimesh(m.vertices, m.faces, process=False), device)
                  for m in meshes]
     frames = []
-    for c2w in images.orbit_cameras(split.c2w, n_frames):
+    for c2w in cameras.orbit_cameras(split.c2w, n_frames):
         panels = []
         for r in renderers:
             rgba, _ = r.render(c2w, K, H, W, supersample=2)

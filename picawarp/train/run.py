@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from picawarp import checks, files
-from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.data import cameras, images, nerf_synthetic, scenes
 from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.render import background_color, render_image
 from picawarp.progress import bar as progress_bar
@@ -399,7 +399,7 @@ def evaluate(render, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
     psnrs = test_psnrs(render, views, cfg, run)
     if cfg.turntable_frames:
         device = views.c2w.device
-        cams = images.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(device)
+        cams = cameras.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(device)
         frames = [render(views, 0, c2w=c).color.cpu().numpy()
                   for c in progress_bar(cams, desc="turntable", unit="frame")]
         images.write_gif(run / "turntable.gif", frames)
