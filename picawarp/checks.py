@@ -14,6 +14,11 @@ class UserError(Exception):
     """Bad input from the user: reported in one line, exit code 2."""
 
 
+class TrainingError(Exception):
+    """A run that cannot go on (its loss became non-finite, its field empty for good): reported
+    in one line, exit code 1."""
+
+
 # ---- argparse types: each rejects a bad value with a message that names it -----------------
 
 def _number(kind, name, ok, what):

@@ -9,11 +9,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from picawarp.checks import UserError
+from picawarp.checks import TrainingError, UserError
 
 
 def main_wrapper(main):
-    """Run ``main(argv)``; a UserError (or a file the user named that can't be read) exits 2."""
+    """Run ``main(argv)``; a UserError (or a file the user named that can't be read) exits 2,
+    a TrainingError 1."""
 
     def wrapped(argv=None):
         try:
@@ -21,6 +22,9 @@ def main_wrapper(main):
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
             raise SystemExit(2) from None
+        except TrainingError as e:
+            print(f"error: {e}", file=sys.stderr)
+            raise SystemExit(1) from None
         except KeyboardInterrupt:
             print("interrupted", file=sys.stderr)
             raise SystemExit(130) from None

@@ -14,11 +14,11 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from picawarp import checks, files
+from picawarp import checks
 from picawarp.cli import common
 from picawarp.train import config
 from picawarp.train.checkpoint import CHECKPOINT, field_from_state, load_checkpoint
-from picawarp.train.run import UNCAPPED_ITERS, check_config, train
+from picawarp.train.run import new_run, resume_run, train
 from picawarp.warp_ops import bridge
 
 
@@ -65,17 +65,11 @@ def apply_config_file(cfg: config.TrainConfig, path, argv: list[str]) -> None:
         setattr(cfg, name, value)
 
 
-# Options a stage-2 run started with --init takes from its stage-1 checkpoint.
-INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
-             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
-             "early_stop", "seed")
-
-
 def _given(argv: list[str], *flags: str) -> bool:
     return any(a == f or a.startswith(f + "=") for a in argv for f in flags)
 
 
-RESUME_MAY_CHANGE = ("out", "iters", "stage2_iters")  # what --resume takes from the command line
+RESUME_MAY_CHANGE = ("out", "iters", "stage2_iters", "tensorboard")  # what --resume takes from the command line
 
 
 def check_resume_options(cfg: config.TrainConfig, saved: config.TrainConfig, argv: list[str]) -> None:
@@ -97,34 +91,17 @@ def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | No
     cfg = config.from_namespace(args)
     if args.config and not args.resume:
         apply_config_file(cfg, args.config, argv)
-    run = Path(cfg.out)
     if args.resume:
-        state = load_checkpoint(run / CHECKPOINT)
-        field_from_state(state, source=run / CHECKPOINT)  # a malformed one: a one-line error
-        saved = config.TrainConfig.from_dict(state["config"])
-        check_resume_options(cfg, saved, argv)
-        if _given(argv, "--iters", "--stage1-iters"):
-            saved.iters = cfg.iters
-        if _given(argv, "--stage2-iters"):
-            saved.stage2_iters = cfg.stage2_iters
-        saved.out = cfg.out
+        state = load_checkpoint(Path(cfg.out) / CHECKPOINT)
+        field_from_state(state, source=Path(cfg.out) / CHECKPOINT)  # a malformed one: a one-line error
+        check_resume_options(cfg, config.TrainConfig.from_dict(state["config"]), argv)
+        saved, run, state = resume_run(
+            cfg.out, iters=cfg.iters if _given(argv, "--iters", "--stage1-iters") else None,
+            stage2_iters=cfg.stage2_iters if _given(argv, "--stage2-iters") else None,
+            tensorboard=cfg.tensorboard if _given(argv, "--tensorboard") else None, state=state)
         return saved, run, state, None
-    init = None
-    if cfg.init:
-        init = load_checkpoint(Path(cfg.init))
-        field_from_state(init, source=cfg.init)
-        stage1 = config.TrainConfig.from_dict(init["config"])
-        for name in INHERITED:
-            setattr(cfg, name, getattr(stage1, name))
-        if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
-            cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
-        cfg.iters = int(init["step"])
-        if cfg.stage2 == "off":
-            raise checks.UserError("--init starts stage 2: it can't be --stage2 off")
-    if cfg.max_seconds > 0 and not init and not _given(argv, "--iters", "--stage1-iters"):
-        cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
-    check_config(cfg)
-    files.prepare_output_dir(run, overwrite=args.overwrite)
+    run, init = new_run(cfg, overwrite=args.overwrite,
+                        iters_given=_given(argv, "--iters", "--stage1-iters"))
     return cfg, run, None, init
 
 

@@ -15,15 +15,15 @@ from picawarp import checks
 
 
 def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None,
-           repeat=False):
+           repeat=False, const=None):
     """A field with its command-line option; ``repeat``: the option may be given several times
-    (a list of its values, each ``nargs`` numbers)."""
+    (a list of its values, each ``nargs`` numbers); ``const``: the value of the option given
+    alone (``--tensorboard`` for ``--tensorboard yes``)."""
+    metadata = dict(help=help, type=type, choices=choices, nargs=nargs, flag=flag,
+                    metavar=metavar, repeat=repeat, const=const)
     if isinstance(default, list):
-        return field(default_factory=lambda: list(default),
-                     metadata=dict(help=help, type=type, choices=choices, nargs=nargs, flag=flag,
-                                   metavar=metavar, repeat=repeat))
-    return field(default=default, metadata=dict(help=help, type=type, choices=choices, nargs=nargs,
-                                                flag=flag, metavar=metavar, repeat=repeat))
+        return field(default_factory=lambda: list(default), metadata=metadata)
+    return field(default=default, metadata=metadata)
 
 
 def threshold_arg(text: str) -> float | str:
@@ -203,6 +203,18 @@ class TrainConfig:
                              type=checks.nonnegative_int)
     turntable_frames: int = option(36, "frames of the turntable GIF (0: none)",
                                    type=checks.nonnegative_int)
+    tensorboard: bool = option(False, "also log the training curves to TensorBoard in "
+                                      "OUT/tensorboard (needs the tensorboard package)",
+                               type=checks.yes_no, const=True)
+    val_every: int = option(250, "steps between two validation PSNRs (log.csv's val_psnr, "
+                                 "curves.png): the first val_views views of the val split "
+                                 "rendered at most val_size pixels across (0: none)",
+                            type=checks.nonnegative_int)
+    val_views: int = option(2, "views of the val split each validation renders",
+                            type=checks.positive_int)
+    val_size: int = option(64, "validation renders: the val images downscaled by the smallest "
+                               "integer factor that makes them at most this many pixels across",
+                           type=checks.positive_int)
     report: bool = option(True, "after a two-stage run, write OUT/report/ (meshes, metrics and "
                                 "pictures before | after)", type=checks.yes_no)
 
@@ -224,7 +236,7 @@ GROUPS = {
     "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
     "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",
                               "stage2_iters", "init"],
-    "output": ["out", "test_views", "turntable_frames", "report"],
+    "output": ["out", "test_views", "turntable_frames", "report", "tensorboard"],
 }
 COMMAND_LINE = {name for names in GROUPS.values() for name in names}
 
@@ -331,6 +343,8 @@ def _add_field(parser: argparse.ArgumentParser, f: dataclasses.Field, **override
         kw["default"] = None  # argparse appends to a given default list; None -> the field's
     if m.get("metavar"):
         kw["metavar"] = m["metavar"]
+    if m.get("const") is not None:
+        kw.update(nargs="?", const=m["const"], metavar="yes|no")
     parser.add_argument(*flags, **{**kw, **overrides})
 
 

@@ -24,7 +24,9 @@ from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
 from picawarp.train import config
-from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, TrainedField, resolve_device
+from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField, field_from_state,
+                                       load_checkpoint, resolve_device)
+from picawarp.train.log import RunLog, check_tensorboard, write_curves
 from picawarp.train.report import write_report
 from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
 
@@ -98,9 +100,60 @@ def check_config(cfg: config.TrainConfig) -> None:
             raise checks.UserError(f"--pin {' '.join(f'{v:g}' for v in pin)}: each lo must be below its hi")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
         raise checks.UserError("grid_cells occupied needs the occupancy grid of --sampler occupancy")
+    if cfg.tensorboard:
+        check_tensorboard()
 
 
 UNCAPPED_ITERS = 10**9  # --iters of a run given --max-seconds alone
+
+# Options a stage-2 run started with --init takes from its stage-1 checkpoint.
+INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
+             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
+             "early_stop", "seed")
+
+
+def new_run(cfg: config.TrainConfig, overwrite: bool = False,
+            iters_given: bool = True) -> tuple[Path, dict | None]:
+    """Check a new run's configuration ``cfg`` (changed in place) and make its folder
+    ``cfg.out`` (refused where it holds a run, unless ``overwrite``). With ``cfg.init`` its
+    stage-1 checkpoint is read, and its data and model options taken over; a --max-seconds
+    budget with ``iters_given`` False trains for the budget. Returns (the run folder, the
+    --init checkpoint's state or None)."""
+    init = None
+    if cfg.init:
+        init = load_checkpoint(Path(cfg.init))
+        field_from_state(init, source=cfg.init)
+        stage1 = config.TrainConfig.from_dict(init["config"])
+        for name in INHERITED:
+            setattr(cfg, name, getattr(stage1, name))
+        if not stage1.data:  # the built-in scene or a mesh: the stage-1 run's rendered dataset
+            cfg.data, cfg.mesh = str(Path(cfg.init).parent / "dataset"), None
+        cfg.iters = int(init["step"])
+        if cfg.stage2 == "off":
+            raise checks.UserError("--init starts stage 2: it can't be --stage2 off")
+    if cfg.max_seconds > 0 and not init and not iters_given:
+        cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
+    check_config(cfg)
+    return files.prepare_output_dir(Path(cfg.out), overwrite=overwrite), init
+
+
+def resume_run(out, iters: int = None, stage2_iters: int = None, tensorboard: bool = None,
+               state: dict = None) -> tuple[config.TrainConfig, Path, dict]:
+    """(the configuration, folder and checkpoint state) to continue the run in ``out`` with:
+    its own configuration, with more ``iters`` or ``stage2_iters`` where given. ``state``: its
+    checkpoint, if already read."""
+    run = Path(out)
+    if state is None:
+        state = load_checkpoint(run / CHECKPOINT)
+        field_from_state(state, source=run / CHECKPOINT)  # a malformed one: a one-line error
+    saved = config.TrainConfig.from_dict(state["config"])
+    saved.iters = saved.iters if iters is None else iters
+    saved.stage2_iters = saved.stage2_iters if stage2_iters is None else stage2_iters
+    saved.tensorboard = saved.tensorboard if tensorboard is None else tensorboard
+    saved.out = str(out)
+    if saved.tensorboard:
+        check_tensorboard()
+    return saved, run, state
 
 
 def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None = None) -> dict:
@@ -113,6 +166,18 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     box = dataset_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     test_views, _ = load_views(root, "test", cfg, device)
+    val_views = validation_views(root, trainer.cfg, device)
+    log = RunLog(run, cfg.tensorboard)
+    try:
+        return _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box,
+                      root, device, log)
+    finally:
+        log.close()
+        write_curves(run)
+
+
+def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box, root, device,
+           log) -> dict:
     two_stages = trainer.cfg.stage2 != "off"
     if state is not None:
         trainer.load(state)
@@ -123,7 +188,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
                                                 checkpoint=str(Path(cfg.init).resolve()))}
         trainer.begin_stage2()
     if trainer.stage == 1:
-        trainer = optimize_stage1(trainer, run, train_views, box, device)
+        trainer = optimize_stage1(trainer, run, train_views, box, device, val_views, log)
         trainer.save(run / CHECKPOINT)
         if two_stages:
             end_stage(trainer, "stage1", test_views, cfg)
@@ -132,12 +197,17 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
 
     stylized = None  # the stylized field of a guided or deform stage 2 (a TrainedField)
     if trainer.stage == 2 and trainer.cfg.stage2 in ("guided", "deform"):
-        if trainer.stylization is None:  # (a resumed run may have finished it already)
+        fresh = trainer.stylization is None  # (a resumed run may have finished it already)
+        if fresh:
             stylize_stage(trainer, run)
         stylized = stylized_field(trainer)
+        if fresh and val_views is not None:  # the stylized field against the val views
+            psnr = validation_psnr(view_renderer(trainer, stylized), val_views)
+            log.append({"stage": 2, "step": trainer.step, "seconds": f"{trainer.train_seconds:.3f}",
+                        "val_psnr": f"{psnr:.4f}"})
     elif trainer.stage == 2:  # original: stage 1's training goes on with the regularizer
         trainer.regularizer = pica_regularizer(trainer.cfg, box)
-        optimize(trainer, run)
+        optimize(trainer, run, val=val_views, log=log)
         trainer.save(run / CHECKPOINT)
 
     metrics = evaluate(view_renderer(trainer, stylized), test_views, run, trainer.cfg)
@@ -172,7 +242,8 @@ REPORT_TURNTABLE_FRAMES = 24  # the report's turntable: at most this many frames
 MAX_RESTARTS = 2  # fresh starts of stage 1 after it settled into the empty field
 
 
-def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device) -> Trainer:
+def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device,
+                    val: Views = None, log: RunLog = None) -> Trainer:
     """Stage 1 to its end. Should the field become empty (every ray the background, no gradient
     left to bring density back), stage 1 starts again from a fresh initialization at half the
     learning rate, at most :data:`MAX_RESTARTS` times; the configuration the run records is the
@@ -180,15 +251,15 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
     restarts = []
     while True:
         try:
-            optimize(trainer, run)
+            optimize(trainer, run, val=val, log=log)
             return trainer
         except EmptyField as e:
             cfg = trainer.cfg
             if len(restarts) == MAX_RESTARTS:
-                print(f"error: {e}, after {MAX_RESTARTS} fresh starts at lower learning rates; "
-                      "the scene box may be far larger than the object (set --box around it) or "
-                      "the background wrong (--background)", file=sys.stderr)
-                raise SystemExit(1) from None
+                raise checks.TrainingError(
+                    f"{e}, after {MAX_RESTARTS} fresh starts at lower learning rates; the scene "
+                    "box may be far larger than the object (set --box around it) or the "
+                    "background wrong (--background)") from None
             lr = trainer.cfg.lr / 2
             restarts.append({"step": trainer.step, "reason": str(e), "new_lr": lr})
             print(f"warning: {e}; starting stage 1 again with --lr {lr:g} "
@@ -277,11 +348,15 @@ def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig
     trainer.stage_metrics[name] = record
 
 
-def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
+def optimize(trainer: Trainer, run: Path, log_every: int = 25, val: Views = None,
+             log: RunLog = None) -> None:
     """Train the current stage to its end (steps or --max-seconds); check the loss and report
-    every ``log_every`` steps (one host sync), checkpoint every --ckpt-every steps. A non-finite
-    loss stops the run with the last good checkpoint kept."""
+    every ``log_every`` steps (one host sync) into ``log`` (default: RUN/log.csv), with the
+    validation PSNR on ``val`` every --val-every steps and at the stage's end; checkpoint (and
+    draw curves.png) every --ckpt-every steps. A non-finite loss stops the run
+    (:class:`picawarp.checks.TrainingError`) with the last good checkpoint kept."""
     cfg = trainer.cfg
+    log = log if log is not None else RunLog(run)
     stage_steps = cfg.iters if trainer.stage == 1 else cfg.stage2_iters
     by_time = trainer.stage == 1 and cfg.max_seconds > 0 and cfg.iters >= UNCAPPED_ITERS
     bar = progress_bar(total=round(cfg.max_seconds) if by_time else stage_steps,
@@ -305,7 +380,6 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                 raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")
             if trainer.stage == 1:
                 trainer.check_not_empty()
-            bar.update(round(trainer.train_seconds) - bar.n if by_time else len(losses))
             postfix = dict(step=trainer.step) if by_time else {}
             postfix.update(loss=f"{losses.mean():.5f}", psnr=f"{psnr_from_mse(losses.mean().item()):.2f}",
                            rays_s=f"{(trainer.rays_seen - rays) / dt:,.0f}",
@@ -317,47 +391,61 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25) -> None:
                 cubeness = float(trainer.last_regularizer)
                 postfix["L_n"] = f"{cubeness:.4g}"
                 trainer.stage_metrics.setdefault("cubeness_curve", []).append([trainer.step, cubeness])
-            bar.set_postfix(postfix, refresh=False)
-            append_log(run, {
+            val_psnr = ""
+            if val is not None and cfg.val_every and (
+                    trainer.step // cfg.val_every > (trainer.step - len(losses)) // cfg.val_every
+                    or trainer.stage_done()):
+                val_psnr = f"{validation_psnr(trainer.render, val):.4f}"
+                postfix["val_psnr"] = val_psnr[:-2]
+            bar.set_postfix(postfix, refresh=False)  # (then the update: a line says this window)
+            bar.update(round(trainer.train_seconds) - bar.n if by_time else len(losses))
+            log.append({
                 "stage": trainer.stage, "step": trainer.step, "seconds": f"{trainer.train_seconds:.3f}",
                 "loss": f"{losses.mean():.6g}", "psnr": f"{psnr_from_mse(losses.mean().item()):.4f}",
                 "lr": f"{trainer.learning_rate():.6g}",
                 "rays_per_second": f"{(trainer.rays_seen - rays) / dt:.0f}",
                 "samples_per_second": f"{(trainer.samples_seen - seen) / dt:.0f}",
                 "occupied": "" if trainer.grid is None else f"{trainer.grid.occupied_fraction():.5f}",
-                "cubeness_loss": "" if cubeness is None else f"{cubeness:.6g}"})
+                "cubeness_loss": "" if cubeness is None else f"{cubeness:.6g}",
+                "val_psnr": val_psnr})
             if trainer.step % cfg.ckpt_every == 0:
                 trainer.save(run / CHECKPOINT)
+                write_curves(run)
     except NonFiniteLoss as e:
         bar.close()
         kept = (f"the last good checkpoint is {run / CHECKPOINT}" if (run / CHECKPOINT).exists()
                 else "no checkpoint was written before it")
-        print(f"error: {e}; stopped, {kept}", file=sys.stderr)
-        raise SystemExit(1) from None
+        raise checks.TrainingError(f"{e}; stopped, {kept}") from None
     finally:
         bar.close()
-
-
-LOG = "log.csv"  # in RUN: a row per logging window of training, appended (--resume goes on)
-LOG_COLUMNS = ("stage", "step", "seconds", "loss", "psnr", "lr", "rays_per_second",
-               "samples_per_second", "occupied", "cubeness_loss")
-
-
-def append_log(run: Path, row: dict) -> None:
-    """One row of RUN/log.csv (the header first, in a new file), flushed: a log to plot or tail
-    while the run goes on. loss and psnr are the window's mean training loss and its PSNR."""
-    path = run / LOG
-    new = not path.exists()
-    with open(path, "a", encoding="utf-8") as f:
-        if new:
-            f.write(",".join(LOG_COLUMNS) + "\n")
-        f.write(",".join(str(row[c]) for c in LOG_COLUMNS) + "\n")
 
 
 def _device_name(device: torch.device) -> str:
     if device.type == "cuda":
         return f"cuda ({torch.cuda.get_device_name(device)})"
     return "cpu"
+
+
+def validation_views(root: Path, cfg: config.TrainConfig, device) -> Views | None:
+    """The first --val-views views of the val split (its test split where it has none),
+    downscaled by the smallest integer factor that makes them at most --val-size pixels
+    across (on top of --downscale); None with --val-every 0."""
+    if not cfg.val_every:
+        return None
+    cams = nerf_synthetic.load_cameras(root, "val", cfg.downscale)
+    k = cfg.downscale * max(1, -(-max(cams.height, cams.width) // cfg.val_size))
+    s = nerf_synthetic.load_split(root, "val", background=background_color(cfg.background).tolist(),
+                                  downscale=k)
+    n = min(cfg.val_views, len(s))
+    return Views(s.images[:n].to(device), s.c2w[:n].to(device), s.intrinsics[:n].to(device),
+                 s.H, s.W, s.alpha[:n].to(device))
+
+
+def validation_psnr(render, views: Views) -> float:
+    """The mean PSNR of ``views`` rendered by ``render`` (see :func:`view_renderer`)."""
+    psnrs = [psnr_from_mse(torch.mean((render(views, i).color - views.images[i]) ** 2).item())
+             for i in range(len(views))]
+    return sum(psnrs) / len(psnrs)
 
 
 def view_renderer(trainer: Trainer, stylized: TrainedField | None = None):
