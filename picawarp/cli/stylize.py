@@ -1,24 +1,13 @@
 """python -m picawarp.stylize RUN: stylize a trained run again (another lambda, regions, pins,
-the cube's orientation) without training it again."""
+the cube's orientation) without training it again (``picawarp.train.restylize``)."""
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-import torch
-
-from picawarp import checks, files
+from picawarp import checks
 from picawarp.cli import common
-from picawarp.geometry import extraction
-from picawarp.stylize.deformed import deformation_state
-from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
-from picawarp.stylize.learned import StylizeConfig, run_stage2
-from picawarp.train.checkpoint import (STAGE1_CHECKPOINT, field_from_state, load_checkpoint,
-                                       run_normalization)
+from picawarp.stylize.guided import GuidedConfig
+from picawarp.train.restylize import stylize_run
 from picawarp.warp_ops import bridge
-
-OUT = "stylized"
 
 
 def build_parser():
@@ -50,52 +39,14 @@ def build_parser():
     return p
 
 
-def stage1_checkpoint(run: Path, given: str | None) -> Path:
-    if given:
-        return Path(given)
-    for name in (STAGE1_CHECKPOINT, "checkpoint.pt"):
-        if (run / name).exists():
-            return run / name
-    raise checks.UserError(f"{run} has no {STAGE1_CHECKPOINT} or checkpoint.pt: not a run folder")
-
-
 def main(argv=None):
     @common.main_wrapper
     def _main(argv):
         args = build_parser().parse_args(argv)
-        run = Path(args.run)
-        ckpt = stage1_checkpoint(run, args.checkpoint)
-        extraction.check_lattice_res(args.res)  # its memory, before any work
         bridge.init_warp()
-        state = load_checkpoint(ckpt)
-        trained = field_from_state({**state, "stylization": None}, source=ckpt)
-        out = run / OUT
-        files.prepare_output_dir(out, overwrite=args.overwrite, what="stylization")
-        if args.method == "guided":
-            for box in [*args.regions, *args.pins]:
-                if any(a >= b for a, b in zip(box[:3], box[3:6])):
-                    raise checks.UserError(f"box {' '.join(f'{v:g}' for v in box[:6])}: each lo must be below its hi")
-            cfg = GuidedConfig(lam=args.lam, regions=args.regions, pins=args.pins,
-                               rotation=args.cube_rotation, res=args.res,
-                               max_cubify_iters=args.iters or GuidedConfig.max_cubify_iters)
-            field, summary = run_guided_stage2(trained, cfg)
-        else:
-            cfg = StylizeConfig(lam=args.lam, iters=args.iters or StylizeConfig.iters, res=args.res)
-            field, summary = run_stage2(trained, cfg)
-        summary.pop("history", None)
-        stylized = {**state, "stylization": deformation_state(field, cfg), "stage": 2,
-                    "stage_metrics": {**state.get("stage_metrics", {}), "stage2_method": args.method,
-                                      args.method: {k: v for k, v in summary.items()
-                                                    if isinstance(v, (int, float))}}}
-        with files.atomic_path(out / "checkpoint.pt") as tmp:
-            torch.save(stylized, tmp)
-        norm = run_normalization(run, trained.config)
-        ext = extraction.extract_mesh(field.sigma, trained.box, summary["threshold"], args.res,
-                                      field_fn=field, normalization=norm)
-        extraction.export_mesh(ext.mesh, out / "mesh.ply")
-        with files.atomic_path(out / "metrics.json") as tmp:
-            tmp.write_text(json.dumps({"checkpoint": str(ckpt.resolve()), "method": args.method,
-                                       "config": cfg.to_dict(), **summary}, indent=1, default=float))
+        out, summary = stylize_run(args.run, args.checkpoint, args.method, args.lam, args.regions,
+                                   args.pins, args.cube_rotation, args.res, args.iters,
+                                   overwrite=args.overwrite)
         print(f"cubeness {summary['cubeness_before']:.3f} -> {summary['cubeness_after']:.3f}, "
               f"Chamfer {summary['chamfer']:.4f}; written to {out}")
         return 0

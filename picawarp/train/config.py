@@ -281,15 +281,21 @@ def from_file(path, cls=TrainConfig) -> dict:
         raise checks.UserError(f"--config {path}: JSON nested too deeply to be settings") from None
     if not isinstance(values, dict):
         raise checks.UserError(f"--config {path}: expected a JSON object of settings")
+    return checked_settings(values, f"--config {path}", cls)
+
+
+def checked_settings(values: dict, source: str = "settings", cls=TrainConfig) -> dict:
+    """``values`` (field name -> value), each checked as its command-line option would be; an
+    unknown name or a bad value raises a one-line UserError beginning with ``source``."""
     fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for name, value in values.items():
         if name not in fields:
-            raise checks.UserError(f"--config {path}: unknown setting {name!r}")
+            raise checks.UserError(f"{source}: unknown setting {name!r}")
         try:
             out[name] = _checked(fields[name], value)
         except (argparse.ArgumentTypeError, ValueError, TypeError) as e:
-            raise checks.UserError(f"--config {path}: {name}: {e}") from None
+            raise checks.UserError(f"{source}: {name}: {e}") from None
     return out
 
 

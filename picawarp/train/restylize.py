@@ -1,0 +1,81 @@
+"""A trained run's stage-1 field stylized again (another lambda, regions, pins, the cube's
+orientation) without training: ``python -m picawarp.stylize`` and :meth:`picawarp.Run.stylize`.
+
+Writes OUT (default RUN/stylized/): ``checkpoint.pt`` (the stage-1 checkpoint with the
+stylization, a stage-2 checkpoint every command reads), ``mesh.ply`` (the stylized surface in
+the dataset's world coordinates) and ``metrics.json`` (the settings, cubeness before and after,
+Chamfer against the stage-1 surface).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from picawarp import checks, files
+from picawarp.geometry import extraction
+from picawarp.stylize.deformed import deformation_state
+from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
+from picawarp.stylize.learned import StylizeConfig, run_stage2
+from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, field_from_state,
+                                       load_checkpoint, run_normalization)
+
+OUT = "stylized"
+METHODS = ("guided", "deform")
+
+
+def stage1_checkpoint(run: Path, given=None) -> Path:
+    """``given``, else RUN/stage1.pt, else RUN/checkpoint.pt (a stage-1 run's)."""
+    if given:
+        return Path(given)
+    for name in (STAGE1_CHECKPOINT, CHECKPOINT):
+        if (Path(run) / name).exists():
+            return Path(run) / name
+    raise checks.UserError(f"{run} has no {STAGE1_CHECKPOINT} or {CHECKPOINT}: not a run folder")
+
+
+def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = GuidedConfig.lam,
+                regions=(), pins=(), rotation=None, res: int = GuidedConfig.res, iters: int = None,
+                out=None, overwrite: bool = False, device="cpu") -> tuple[Path, dict]:
+    """Stylize ``run``'s stage-1 field (``checkpoint``: another one) by ``method`` into ``out``
+    (the module docstring); ``regions`` [x0 y0 z0 x1 y1 z1 lambda] and ``pins`` [x0 .. z1]
+    boxes and ``rotation`` (degrees about x, y, z) are the guided method's. Returns (the
+    folder written, the stylization's summary: cubeness before and after, Chamfer, ...)."""
+    run = Path(run)
+    if method not in METHODS:
+        raise checks.UserError(f"unknown stylization method {method!r}: {' or '.join(METHODS)}")
+    ckpt = stage1_checkpoint(run, checkpoint)
+    extraction.check_lattice_res(res)  # its memory, before any work
+    state = load_checkpoint(ckpt)
+    trained = field_from_state({**state, "stylization": None}, device, source=ckpt)
+    out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,
+                                   what="stylization")
+    regions, pins = [list(r) for r in regions], [list(p) for p in pins]
+    if method == "guided":
+        for box in [*regions, *pins]:
+            if len(box) not in (6, 7) or any(a >= b for a, b in zip(box[:3], box[3:6])):
+                raise checks.UserError(f"box {' '.join(f'{v:g}' for v in box[:6])}: each lo must be below its hi")
+        cfg = GuidedConfig(lam=lam, regions=regions, pins=pins,
+                           rotation=None if rotation is None else list(rotation), res=res,
+                           max_cubify_iters=iters or GuidedConfig.max_cubify_iters)
+        field, summary = run_guided_stage2(trained, cfg)
+    else:
+        cfg = StylizeConfig(lam=lam, iters=iters or StylizeConfig.iters, res=res)
+        field, summary = run_stage2(trained, cfg)
+    summary.pop("history", None)
+    stylized = {**state, "stylization": deformation_state(field, cfg), "stage": 2,
+                "stage_metrics": {**state.get("stage_metrics", {}), "stage2_method": method,
+                                  method: {k: v for k, v in summary.items()
+                                           if isinstance(v, (int, float))}}}
+    with files.atomic_path(out / CHECKPOINT) as tmp:
+        torch.save(stylized, tmp)
+    norm = run_normalization(run, trained.config)
+    ext = extraction.extract_mesh(field.sigma, trained.box, summary["threshold"], res,
+                                  field_fn=field, normalization=norm)
+    extraction.export_mesh(ext.mesh, out / "mesh.ply")
+    with files.atomic_path(out / "metrics.json") as tmp:
+        tmp.write_text(json.dumps({"checkpoint": str(ckpt.resolve()), "method": method,
+                                   "config": cfg.to_dict(), **summary}, indent=1, default=float))
+    return out, summary
