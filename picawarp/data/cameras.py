@@ -70,7 +70,8 @@ def _unit(v, name: str) -> np.ndarray:
     v = np.asarray(v, np.float64)
     n = float(np.linalg.norm(v))
     if v.shape != (3,) or not np.all(np.isfinite(v)) or n < 1e-12:
-        raise UserError(f"{name} {list(np.atleast_1d(v))} is not a direction (three numbers, not all 0)")
+        text = " ".join(f"{float(x):g}" for x in np.atleast_1d(v).ravel())
+        raise UserError(f"{name} {text} is not a direction (three numbers, not all 0)")
     return v / n
 
 

@@ -40,11 +40,11 @@ def run_fields(run, which=None, checkpoint=None, device="cpu") -> dict[str, Trai
     (None: the run's final field, under the name of what it is). The stylized field is
     ``checkpoint`` (default RUN/checkpoint.pt; e.g. RUN/stylized/checkpoint.pt of
     ``python -m picawarp.stylize``); stage 1 is RUN/stage1.pt, or RUN/checkpoint.pt of a run
-    that never left stage 1."""
+    that never left stage 1 (also when ``checkpoint`` is a stylization of it)."""
     run = check_run(run)
     final = Path(checkpoint) if checkpoint else run / CHECKPOINT
     state = load_checkpoint(final)
-    stylized = int(state.get("stage", 1)) == 2 if isinstance(state, dict) else False
+    stylized = _stage(state) == 2
     if which is None:
         which = [STYLIZED if stylized else STAGE1]
     out = {}
@@ -59,11 +59,17 @@ def run_fields(run, which=None, checkpoint=None, device="cpu") -> dict[str, Trai
                 out[name] = load_field(run / STAGE1_CHECKPOINT, device)
             elif not stylized:
                 out[name] = field_from_state(state, device, source=final)
+            elif final != run / CHECKPOINT and _stage(load_checkpoint(run / CHECKPOINT)) == 1:
+                out[name] = load_field(run / CHECKPOINT, device)  # a stage-1 run, stylized apart
             else:
                 raise checks.UserError(f"{run} has no {STAGE1_CHECKPOINT}: no stage-1 field to render")
         else:
             raise checks.UserError(f"unknown field {name!r}: {STAGE1} or {STYLIZED}")
     return out
+
+
+def _stage(state) -> int:
+    return int(state.get("stage", 1)) if isinstance(state, dict) else 1
 
 
 def run_cameras(run, trained: TrainedField, split: str) -> cameras.CameraPath:
