@@ -52,7 +52,8 @@ def test_piped_training_and_report_print_progress_lines_of_every_stage(piped_run
     lines = stderr.splitlines()
     assert any(line.startswith("stage 1: 100/100 it (100%)") and "val_psnr=" in line
                for line in lines), stderr
-    assert any(line.startswith("stage 2 (Liu & Jacobson on the stage-1 surface): ") for line in lines)
+    assert any(line.startswith("stage 2 (Liu & Jacobson on the stage-1 surface): ") and "(100%)" in line
+               for line in lines), stderr  # (it ends where Liu & Jacobson converged)
     assert any(line.startswith("test views: 2/2 view (100%)") for line in lines)
     assert "\r" not in stderr  # lines, not a bar redrawn in place
     # the report (what a two-stage run ends with), small
@@ -63,7 +64,9 @@ def test_piped_training_and_report_print_progress_lines_of_every_stage(piped_run
     lines = r.stderr.splitlines()
     for field in ("before", "after"):
         assert any(line.startswith(f"{field}: density: ") and "(100%)" in line for line in lines), r.stderr
-    assert any(line.startswith("turntable: 2/2 frame (100%)") for line in lines), r.stderr
+    for bar in ("before: test views: 1/1 view", "after: test views: 1/1 view", "turntable: 2/2 frame",
+                "mesh turntable: 2/2 frame"):
+        assert any(line.startswith(f"{bar} (100%)") for line in lines), (bar, r.stderr)
 
 
 def test_log_csv_has_validation_psnr_and_curves_png_is_drawn(piped_run):

@@ -15,8 +15,8 @@ from picawarp import checks
 from picawarp.data import nerf_synthetic
 from picawarp.nerf.field import FieldConfig, RadianceField
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler, background_color,
-                                  render_image)
+from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler,
+                                  background_color, render_image)
 from picawarp.stylize.deformed import DeformedField, StylizedField, deformed_from_state
 from picawarp.train.config import TrainConfig
 from picawarp.warp_ops import bridge

@@ -101,11 +101,12 @@ def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler, s
     return trained.render(split.c2w[i] if c2w is None else c2w, K, H, W, sampler, device)
 
 
-def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):
+def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int,
+               desc: str = "test views", progress: bool = True):
     """({psnr, ssim, opacity: means and per view}, the first ``keep`` renders)."""
     psnrs, ssims, opacities, kept = [], [], [], []
     sampler = trained.sampler(device)  # its occupancy grid is rebuilt once, not once a view
-    for i in range(n_views):
+    for i in progress_bar(range(n_views), desc=desc, unit="view", enabled=progress):
         out = render_view(trained, split, i, device, sampler)
         color, gt = out.color.cpu(), split.images[i]
         psnrs.append(metrics.psnr(color, gt))
@@ -222,7 +223,8 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
     return images.side_by_side(*panels)
 
 
-def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width: int = TURNTABLE_WIDTH) -> list:
+def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width: int = TURNTABLE_WIDTH,
+              progress: bool = True) -> list:
     """Frames of the scene-space meshes side by side, clay, on white, orbiting the scene."""
     scale = width / split.W
     H, W = max(1, round(split.H * scale)), width
@@ -230,7 +232,8 @@ def turntable(meshes, split: nerf_synthetic.Split, n_frames: int, device, width:
     renderers = [scenes.MeshRenderer(trimesh.Trimesh(m.vertices, m.faces, process=False), device)
                  for m in meshes]
     frames = []
-    for c2w in cameras.orbit_cameras(split.c2w, n_frames):
+    for c2w in progress_bar(cameras.orbit_cameras(split.c2w, n_frames), desc="mesh turntable",
+                            unit="frame", enabled=progress):
         panels = []
         for r in renderers:
             rgba, _ = r.render(c2w, K, H, W, supersample=2)
@@ -366,7 +369,8 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
         extractions[w] = _extract(trained[w], res, normalization, device, progress, f"{w}: density")
         written.append(out / f"{w}.ply")
         extraction.export_mesh(extractions[w].mesh, written[-1])
-        look, renders[w] = appearance(trained[w], split, n_views, device, keep)
+        look, renders[w] = appearance(trained[w], split, n_views, device, keep,
+                                      desc=f"{w}: test views", progress=progress)
         report[w] = {"checkpoint": str(paths[w]), "step": trained[w].step,
                      "geometry": geometry_summary(extractions[w]), "appearance": look,
                      "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
@@ -381,7 +385,7 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
             written.append(out / "turntable.mp4")
         written.append(out / "mesh_turntable.gif")
         images.write_gif(written[-1], turntable([extractions[w].scene_mesh for w in WHICH], split,
-                                                 turntable_frames, device))
+                                                 turntable_frames, device, progress=progress))
     if strip:
         panel = lambda_strip(trained["before"], trained["after"], split, device, render_size,
                              progress=progress)

@@ -24,8 +24,8 @@ from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
 from picawarp.train import config
-from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField, field_from_state,
-                                       load_checkpoint, resolve_device)
+from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
+                                       field_from_state, load_checkpoint, resolve_device)
 from picawarp.train.log import RunLog, check_tensorboard, write_curves
 from picawarp.train.report import write_report
 from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
@@ -316,6 +316,7 @@ def stylize_stage(trainer: Trainer, run: Path) -> None:
             scfg = deform_config(trainer.cfg)
             field, summary = run_stage2(trained, scfg, callback=lambda step, _: progress(step, total))
             steps = scfg.iters
+        bar.total = max(bar.n, 1)  # converged before the iteration cap: that is the end
     finally:
         bar.close()
         trainer.field.train()
