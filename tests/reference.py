@@ -56,3 +56,30 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)):
 
 
 __all__ = ["composite_reference", "pinhole_dirs", "box_interval", "random_rotation", "look_at", "math"]
+
+
+def hash_encoding_reference(u, table, resolutions, offsets, sizes, dense):
+    """Instant-NGP's multiresolution hash encoding in float64 torch, written from the paper's
+    formulas: per level, the trilinear interpolation of the 8 cell corners' features, corners
+    indexed densely (coarse levels) or by the spatial hash XOR of v * (1, 2654435761, 805459861)
+    mod 2^32, mod T_l. Differentiable in u (away from cell faces) and in table."""
+    u = u.clamp(0.0, 1.0)
+    columns = []
+    for res, off, size, is_dense in zip(resolutions, offsets, sizes, dense):
+        p = u * res
+        cell = p.detach().floor().clamp(0, res - 1).long()
+        r = p - cell
+        level = 0.0
+        for bits in range(8):
+            b = torch.tensor([(bits >> a) & 1 for a in range(3)])
+            v = cell + b
+            if is_dense:
+                idx = v[:, 0] + (res + 1) * (v[:, 1] + (res + 1) * v[:, 2])
+            else:
+                h = (v[:, 0] ^ ((v[:, 1] * 2654435761) & 0xFFFFFFFF)
+                     ^ ((v[:, 2] * 805459861) & 0xFFFFFFFF)) & 0xFFFFFFFF
+                idx = h % size
+            w = torch.where(b.bool(), r, 1.0 - r).prod(-1)
+            level = level + w[:, None] * table[off + idx]
+        columns.append(level)
+    return torch.cat(columns, -1)

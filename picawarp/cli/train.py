@@ -66,8 +66,9 @@ def apply_config_file(cfg: config.TrainConfig, path, argv: list[str]) -> None:
 
 
 # Options a stage-2 run started with --init takes from its stage-1 checkpoint.
-INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
-             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
+INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "field", "hash_levels",
+             "hash_features", "hash_log2_table", "hash_min_res", "hash_max_res", "hash_hidden",
+             "width", "depth", "pos_freqs", "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
              "early_stop", "seed")
 
 

@@ -13,7 +13,7 @@ import torch
 
 from picawarp import checks
 from picawarp.data import nerf_synthetic
-from picawarp.nerf.field import FieldConfig, RadianceField
+from picawarp.nerf.fields import build_field
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.render import OccupancySampler, StratifiedSampler
 from picawarp.stylize.deformed import DeformedField, StylizedField, deformed_from_state
@@ -55,7 +55,7 @@ STYLIZED_GRID = 128  # occupancy cells per axis of a stylized field's sampler
 class TrainedField:
     """A trained field with what is needed to use it: its scene box and its run's configuration."""
 
-    field: RadianceField  # or a DeformedField (same calls: .sigma(x), field(x, d))
+    field: torch.nn.Module  # a field of nerf.fields, or a DeformedField (same calls: .sigma(x), field(x, d))
     box: tuple  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z))
     config: TrainConfig
     step: int
@@ -103,7 +103,7 @@ def field_from_state(state: dict, device="cpu", source="the checkpoint") -> Trai
 
 
 def _field_from_state(state: dict, device) -> TrainedField:
-    field = RadianceField(FieldConfig(**state["field_config"]))
+    field = build_field(state["field_config"])
     field.load_state_dict(state["field"])
     box = tuple(tuple(float(v) for v in corner) for corner in state["box"])
     stylization = state.get("stylization")

@@ -56,15 +56,33 @@ class TrainConfig:
     box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
                              "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
     # --- model -------------------------------------------------------------------------------
-    width: int = option(128, "hidden units per MLP layer", type=checks.positive_int)
-    depth: int = option(8, "layers of the position branch (skip of the encoded x after half)",
+    field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
+                                "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
+                                "positional encoding and 8-layer MLP; --width, --depth), or "
+                                "auto (the faster to a given quality on the device: "
+                                "docs/benchmarks.md)", choices=["auto", "hash", "mlp"])
+    hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
+    hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)
+    hash_log2_table: int = option(0, "hash field: log2 of the rows T of each hashed level "
+                                     "(0: 19 on CUDA, instant-NGP's; 17 on the CPU)",
+                                  type=checks.nonnegative_int)
+    hash_min_res: int = option(16, "hash field: the coarsest level's cells per axis",
+                               type=checks.positive_int)
+    hash_max_res: int = option(1024, "hash field: the finest level's cells per axis, over the "
+                                     "scene box", type=checks.positive_int)
+    hash_hidden: int = option(64, "hash field: hidden units of its density and colour MLPs",
+                              type=checks.positive_int)
+    width: int = option(128, "mlp field: hidden units per layer", type=checks.positive_int)
+    depth: int = option(8, "mlp field: layers of the position branch (skip of the encoded x after half)",
                         type=checks.positive_int)
     pos_freqs: int = option(10, "positional-encoding frequencies of x", type=checks.nonnegative_int)
     dir_freqs: int = option(4, "positional-encoding frequencies of the view direction",
                             type=checks.nonnegative_int)
-    density_activation: str = option("relu", "activation of sigma: relu (NeRF) or softplus "
-                                             "(smooth, for the cubeness term)",
-                                     choices=["relu", "softplus"])
+    density_activation: str = option("auto", "activation of sigma: relu (NeRF), softplus "
+                                             "(smooth), trunc_exp (instant-NGP's; hash field "
+                                             "only), or auto (relu for the mlp field, trunc_exp "
+                                             "for the hash field)",
+                                     choices=["auto", "relu", "softplus", "trunc_exp"])
     # --- optimization ------------------------------------------------------------------------
     iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=checks.positive_int,
                         flag=("--iters", "--stage1-iters"))
@@ -220,7 +238,7 @@ class TrainConfig:
 # its meaning and default by --help-advanced.
 GROUPS = {
     "data": ["data", "mesh", "res", "downscale", "background", "box"],
-    "model": ["width", "depth", "density_activation"],
+    "model": ["field", "width", "depth", "density_activation"],
     "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
     "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",
                               "stage2_iters", "init"],

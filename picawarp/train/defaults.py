@@ -7,8 +7,11 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
+| field (auto) | hash | hash |
+| density_activation (auto) | relu (mlp field), trunc_exp (hash field) | the same |
+| hash_log2_table (0) | 17 | 19 (instant-ngp) |
 | precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
-| lr (0) | 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
+| lr (0) | hash field 1e-2 (instant-ngp); mlp field 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
 | march_steps (0) | the image size within 128..1024 (a step about a pixel's footprint) | the same |
 | occ_res (0) | 48 | 128 |
 | occ_update_every (0) | 16 (instant-ngp) | 16 |
@@ -38,11 +41,23 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
     ``device`` for images of ``image_size`` pixels (the larger side). Resolving a resolved
     configuration changes nothing."""
     cuda = device.type == "cuda"
+    field = "hash" if cfg.field == "auto" else cfg.field
+    if cfg.density_activation != "auto":
+        activation = cfg.density_activation
+    else:
+        activation = "trunc_exp" if field == "hash" else "relu"
+    if field == "hash":
+        lr = 1e-2
+    else:
+        lr = 6e-3 if cfg.sampler == "occupancy" else 2e-3
     return dataclasses.replace(
         cfg,
         device=device.type,
+        field=field,
+        density_activation=activation,
+        hash_log2_table=cfg.hash_log2_table or (19 if cuda else 17),
         precision=resolve_precision(cfg.precision, device),
-        lr=cfg.lr or (6e-3 if cfg.sampler == "occupancy" else 2e-3),
+        lr=cfg.lr or lr,
         march_steps=cfg.march_steps or min(max(int(image_size), 128), 1024),
         occ_res=cfg.occ_res or (128 if cuda else 48),
         occ_update_every=cfg.occ_update_every or OccupancyConfig.update_every,

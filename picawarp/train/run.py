@@ -96,6 +96,12 @@ def check_config(cfg: config.TrainConfig) -> None:
     for pin in cfg.pins:
         if any(a >= b for a, b in zip(pin[:3], pin[3:6])):
             raise checks.UserError(f"--pin {' '.join(f'{v:g}' for v in pin)}: each lo must be below its hi")
+    if cfg.density_activation == "trunc_exp" and cfg.field == "mlp":
+        raise checks.UserError("--density-activation trunc_exp is the hash field's: use relu or "
+                               "softplus with --field mlp")
+    if cfg.stage2 == "original" and cfg.grad_mode == "autograd" and cfg.field != "mlp":
+        raise checks.UserError("grad_mode autograd (a double backward) needs --field mlp: the hash "
+                               "encoding's derivatives are first order; use grad_mode fd")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
         raise checks.UserError("grid_cells occupied needs the occupancy grid of --sampler occupancy")
 

@@ -18,6 +18,7 @@ import torch
 from picawarp import checks, files
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
+from picawarp.nerf.hash_field import HashField, HashFieldConfig
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
@@ -65,11 +66,19 @@ class Views:
         return self.images.shape[0]
 
 
-def make_field(cfg: TrainConfig, box) -> RadianceField:
+def make_field(cfg: TrainConfig, box) -> torch.nn.Module:
+    """The field ``cfg`` names (``cfg`` resolved), starting nearly transparent over ``box``."""
+    sigma0 = initial_density(math.dist(box[0], box[1]))
+    if cfg.field == "hash":
+        return HashField(HashFieldConfig(
+            levels=cfg.hash_levels, features=cfg.hash_features, log2_table=cfg.hash_log2_table,
+            min_res=cfg.hash_min_res, max_res=cfg.hash_max_res, hidden=cfg.hash_hidden,
+            density_activation=cfg.density_activation, box=[list(map(float, c)) for c in box],
+            initial_sigma=sigma0))
     scale = float(max(abs(v) for corner in box for v in corner))
     fc = FieldConfig(width=cfg.width, depth=cfg.depth, pos_freqs=cfg.pos_freqs,
                      dir_freqs=cfg.dir_freqs, density_activation=cfg.density_activation,
-                     scene_scale=scale, initial_sigma=initial_density(math.dist(box[0], box[1])))
+                     scene_scale=scale, initial_sigma=sigma0)
     return RadianceField(fc)
 
 
