@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
 TINY = ["--res", "16", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "2",
         "--turntable-frames", "0"]
-TINY_SETTINGS = {"pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5,
+TINY_SETTINGS = {"field": "mlp", "pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5,
                  "stylize_res": 32, "val_every": 40, "val_views": 2}
 
 
