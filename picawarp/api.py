@@ -66,7 +66,7 @@ def train(config=None, *, out=None, overwrite: bool = False, resume: bool = Fals
     ``resume``: continue the run in ``out`` (``iters`` / ``stage2_iters`` may raise its steps)."""
     cfg, given = _configuration(config)
     if settings:
-        extra = config_settings(settings)
+        extra = _settings(settings)
         cfg, given = dataclasses.replace(cfg, **extra), given | set(extra)
     if out is not None:
         cfg.out = str(out)
@@ -84,7 +84,8 @@ def train(config=None, *, out=None, overwrite: bool = False, resume: bool = Fals
     return Run(folder)
 
 
-def config_settings(settings: dict) -> dict:
+def _settings(settings: dict) -> dict:
+    """Keyword settings, checked as the command line's."""
     return config.checked_settings({k: _lists(v) for k, v in settings.items()}, "settings")
 
 

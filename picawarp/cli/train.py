@@ -26,7 +26,9 @@ def build_parser() -> common.ArgumentParser:
     p = common.ArgumentParser(prog="python -m picawarp.train", description=__doc__.split("\n\n")[0],
                            formatter_class=common.formatter,
                            epilog="Outputs in OUT: checkpoint.pt, metrics.json, test/ (renders), "
-                                  "compare_*.png (ground truth | render | depth), turntable.gif.")
+                                  "compare_*.png (ground truth | render | depth), turntable.gif, "
+                                  "log.csv (a row every 25 steps, val_psnr every val_every), "
+                                  "curves.png. Videos: python -m picawarp.render OUT.")
     groups = config.add_arguments(p)
     out = groups["output"]
     out.add_argument("--resume", action="store_true",
