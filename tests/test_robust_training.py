@@ -74,11 +74,19 @@ def test_foreground_pixels_are_those_with_alpha(suzanne_views):
     assert fg.shape[0] == int(((alpha > 0) & torch.isin(torch.arange(alpha.shape[0]), trainer.hit_pixels)).sum())
 
 
+def make_empty(field) -> None:
+    """No density anywhere and no gradient back: the raw density's bias at -1e3 (either kind)."""
+    with torch.no_grad():
+        if hasattr(field, "sigma_head"):  # the MLP field
+            field.sigma_head.bias.fill_(-1e3)
+        else:  # the hash field: the density MLP's first output
+            field.density_mlp[-1].bias[0] = -1e3
+
+
 def test_a_field_that_becomes_empty_is_detected(suzanne_views):
     cfg, views, box = suzanne_views
     trainer = Trainer(cfg, views, box, torch.device("cpu"))
-    with torch.no_grad():
-        trainer.field.sigma_head.bias.fill_(-1e3)  # no density anywhere, no gradient back
+    make_empty(trainer.field)
     for _ in range(3):
         trainer.train_step()
     with pytest.raises(EmptyField, match="empty"):
@@ -98,8 +106,7 @@ def test_the_run_starts_again_when_the_field_becomes_empty(tmp_path, monkeypatch
     def init(self, *args, **kwargs):
         original(self, *args, **kwargs)
         if not made:
-            with torch.no_grad():
-                self.field.sigma_head.bias.fill_(-1e3)
+            make_empty(self.field)
         made.append(self.cfg.lr)
 
     monkeypatch.setattr(Trainer, "__init__", init)
