@@ -5,8 +5,9 @@
 #   [OPTS_<name>="..."] benchmarks/gpu_time_to_psnr.sh MESH OUT_DIR JOB...
 #
 # Each JOB runs in its own process, in the order given:
-#   occ_S       picawarp occupancy, the trainer's defaults, seed S (budget 15 s; evaluated every
-#               0.1 s from 1.2 s of training on)
+#   occ_S       picawarp occupancy, the trainer's defaults (the MLP field), seed S (budget 15 s;
+#               evaluated every 0.1 s from 1.2 s of training on)
+#   hash_S      the same with the hash field (budget 15 s; evaluated every 0.05 s from 0.2 s on)
 #   <name>_S    the same with the options in the environment variable OPTS_<name>, e.g.
 #               OPTS_p0="--early-stop-prefix 0" ... p0_0 p0_1 (later options win, so
 #               OPTS_b4="--budget 4" shortens the budget and the schedule that follows it;
@@ -38,6 +39,7 @@ data=${TMPDIR:-/tmp}/picawarp_${name}_400
 mkdir -p "$out"
 speed="python3 benchmarks/train_speed.py --device cuda --data $data --psnr 30 --eval-views 5 --steps 10"
 occupancy="--pipelines occupancy --budget 15 --eval-every 0.1 --eval-after 1.2"
+hash="--pipelines hash --budget 15 --eval-every 0.05 --eval-after 0.2"
 seed_torch="--pipelines torch --rays 1024 --samples 64 --budget 40 --eval-every 0.25 --eval-after 12"
 
 job() {  # NAME LIMIT_S COMMAND...: its output kept, a line in jobs.txt, the pack refreshed
@@ -45,7 +47,7 @@ job() {  # NAME LIMIT_S COMMAND...: its output kept, a line in jobs.txt, the pac
     shift 2
     timeout "$limit" "$@" > "$out/$job_name.txt" 2>&1
     local rc=$?
-    echo "$job_name rc=$rc $((SECONDS - start)) s: $(grep -E '^(occupancy|torch) |passed|failed' "$out/$job_name.txt" | tail -1)" | tee -a "$out/jobs.txt"
+    echo "$job_name rc=$rc $((SECONDS - start)) s: $(grep -E '^(occupancy|hash|torch) |passed|failed' "$out/$job_name.txt" | tail -1)" | tee -a "$out/jobs.txt"
     tar -czf "$out.tgz" -C "$(dirname "$out")" "$(basename "$out")"
 }
 
@@ -67,6 +69,7 @@ for j in "$@"; do
         tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py tests/test_occupancy.py \
                    tests/test_field.py tests/test_cubify.py -k "cuda or graphed or field" ;;
         occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;
+        hash_[0-9]*) job "$j" 150 $speed $hash --seed "$seed" --out "$out/$j.json" ;;
         torch_[0-9]*) job "$j" 200 $speed $seed_torch --seed "$seed" --out "$out/$j.json" ;;
         *_*) var=OPTS_${j%_*}
              if [ -z "${!var+set}" ]; then echo "$j: $var is not set" | tee -a "$out/jobs.txt"; continue; fi

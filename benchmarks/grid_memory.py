@@ -151,7 +151,7 @@ def run_one(args) -> dict:
         wp.load_module(module, device=bridge.warp_device(torch.empty(0, device=device)))
     torch.manual_seed(0)
     if args.field == "hash":  # instant-NGP's defaults at the device's table size
-        log2 = args.hash_log2_table or (19 if device.type == "cuda" else 17)
+        log2 = args.hash_log2_table or (19 if device.type == "cuda" else 15)
         field = HashField(HashFieldConfig(log2_table=log2, density_activation="softplus",
                                           box=[[-1.5] * 3, [1.5] * 3])).to(device)
         torch.nn.init.normal_(field.table, std=0.1)  # a field with structure, not the ~0 start
@@ -324,7 +324,7 @@ def parse_args(argv=None):
     ap.add_argument("--field", choices=("mlp", "hash"), default="mlp",
                     help="the field: NeRF's MLP (--width, --depth) or the hash field")
     ap.add_argument("--hash-log2-table", type=int, default=0,
-                    help="hash field: log2 rows per level (0: 17 on the CPU, 19 on CUDA)")
+                    help="hash field: log2 rows per level (0: 15 on the CPU, 19 on CUDA)")
     ap.add_argument("--width", type=int, default=128, help="MLP width")
     ap.add_argument("--depth", type=int, default=8, help="MLP depth")
     ap.add_argument("--grid-width", type=float, default=3.0, help="W of [-W/2, W/2]^3")

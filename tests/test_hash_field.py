@@ -101,3 +101,15 @@ def test_short_hash_training_lowers_the_loss_and_round_trips(tmp_path, settings)
     assert m["test_psnr"] > 12.0  # the blank (white) field: 8.0-8.3 dB on these views
     trained = load_field(out / "checkpoint.pt")
     assert isinstance(trained.field, HashField) and trained.field.levels.resolutions[-1] == 128
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"field": "mlp", "density_activation": "trunc_exp"}, "trunc_exp is the hash field's"),
+    ({"field": "hash", "stage2": "original", "grad_mode": "autograd"}, "needs --field mlp"),
+])
+def test_settings_the_hash_field_cannot_take_are_refused(values, message):
+    from picawarp.checks import UserError
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.run import check_config
+    with pytest.raises(UserError, match=message):
+        check_config(TrainConfig(**values))

@@ -21,8 +21,11 @@ The encoding is y(u) = (y_0, ..., y_{L-1}), L F columns, level-major. Its deriva
                                                          many points share rows, collisions too)
     d y_l / d u_a = N_l sum_b (d w_b / d r_a) theta_l[idx_l(c + b)]   (0 where u_a was clamped)
 
-One thread per (point, level) for the forward and the table gradient; one per point (all
-levels) for the point gradient, so that it needs no atomics. A row of F features is one Warp
+One thread per (level, point) for the forward and the table gradient, level-major, so that
+neighbouring threads (neighbouring samples of a ray) read neighbouring rows of one level's
+table, which the cache keeps (point-major threads jump between all L tables: on one CPU core
+the forward took 2.x longer); one per point (all levels) for the point gradient, so that it
+needs no atomics. A row of F features is one Warp
 vector (F in :data:`FEATURE_COUNTS`), so that a corner's features are read, weighted and summed
 in registers; every kernel is declared for each F and for float32 and float64.
 """
@@ -66,7 +69,7 @@ def hash_encode(
     table: wp.array(dtype=Any),  # (rows,) of F-vectors: theta
     out: wp.array2d(dtype=Any),  # out (N, L) of F-vectors
 ):
-    i, l = wp.tid()
+    l, i = wp.tid()  # level-major: neighbouring threads, neighbouring points of one level
     res = resolutions[l]
     one = u.dtype(1.0)
     zero = u.dtype(0.0)
@@ -105,7 +108,7 @@ def hash_encode_table_grad(
     grad_out: wp.array2d(dtype=Any),  # (N, L) of F-vectors: dLoss / dy
     grad_table: wp.array(dtype=Any),  # in/out (rows,) of F-vectors: += w_b dLoss / dy_l
 ):
-    i, l = wp.tid()
+    l, i = wp.tid()  # level-major: neighbouring threads, neighbouring points of one level
     res = resolutions[l]
     one = u.dtype(1.0)
     zero = u.dtype(0.0)

@@ -70,7 +70,8 @@ class TrainConfig:
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)
     hash_log2_table: int = option(0, "hash field: log2 of the rows T of each hashed level "
-                                     "(0: 19 on CUDA, instant-NGP's; 17 on the CPU)",
+                                     "(0: 19 on CUDA, instant-NGP's; 15 on the CPU, where a "
+                                     "level's table then fits a core's cache)",
                                   type=checks.nonnegative_int)
     hash_min_res: int = option(16, "hash field: the coarsest level's cells per axis",
                                type=checks.positive_int)

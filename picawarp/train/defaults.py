@@ -10,7 +10,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | field (auto) | hash | hash |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), trunc_exp (hash field) | the same |
-| hash_log2_table (0) | 17 | 19 (instant-ngp) |
+| hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
 | precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
 | lr (0) | hash field 1e-2 (instant-ngp); mlp field 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
 | march_steps (0) | the image size within 128..1024 (a step about a pixel's footprint) | the same |
@@ -58,7 +58,7 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
         train_background=(("random" if field == "hash" else "fixed")
                           if cfg.train_background == "auto" else cfg.train_background),
         density_activation=activation,
-        hash_log2_table=cfg.hash_log2_table or (19 if cuda else 17),
+        hash_log2_table=cfg.hash_log2_table or (19 if cuda else 15),
         precision=resolve_precision(cfg.precision, device),
         lr=cfg.lr or lr,
         march_steps=cfg.march_steps or min(max(int(image_size), 128), 1024),

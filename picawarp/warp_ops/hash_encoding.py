@@ -95,7 +95,7 @@ class _HashEncode(torch.autograd.Function):
         layout = levels.tensors(u.device)
         out = torch.empty(u.shape[0], len(levels) * n_features, dtype=table.dtype,
                           device=u.device)
-        bridge.launch(_kernel(kernels.hash_encode, table), (u.shape[0], len(levels)),
+        bridge.launch(_kernel(kernels.hash_encode, table), (len(levels), u.shape[0]),
                       [view(u), *map(view, layout), _rows(table, n_features),
                        _rows(out, n_features)], table)
         ctx.levels = levels
@@ -113,7 +113,7 @@ class _HashEncode(torch.autograd.Function):
         if ctx.needs_input_grad[1]:
             grad_table = torch.zeros_like(table)
             bridge.launch(_kernel(kernels.hash_encode_table_grad, table),
-                          (u.shape[0], len(levels)),
+                          (len(levels), u.shape[0]),
                           [view(u), *map(view, layout), _rows(grad_out, n_features),
                            _rows(grad_table, n_features)], table)
         if ctx.needs_input_grad[0]:
