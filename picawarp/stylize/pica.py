@@ -80,7 +80,7 @@ class CubenessConfig:
     threshold: float | str = "mean"  # s: a number >= 0, or "mean" (mean |grad sigma| this step)
     mode: str = "fd"  # "fd" (central differences) or "autograd" (double backward)
     fd_step: float | None = None  # h; None: FD_STEP_CELLS * W / G
-    chunk: int = 8192  # cells per forward/backward chunk (fd evaluates 6x as many points)
+    chunk: int = 8192  # cells per forward/backward chunk (fd: a third of them, pass_chunk)
     seed: int = 0  # with the step, seeds the jitter of the samples
 
     def __post_init__(self):
@@ -102,6 +102,15 @@ class CubenessConfig:
             _check_positive("fd step", self.fd_step)
         _check_int("grid chunk", self.chunk, 1, None)
         _check_int("seed", self.seed, None, None)
+
+    @property
+    def pass_chunk(self) -> int:
+        """Cells a chunk of a pass evaluates: ``chunk``, or in fd mode a third of it. fd's graph
+        holds the activations of 6 stencil points a cell, autograd's the double-backward graph
+        of one point: at 8192 cells the fd pass peaked at 559 MiB against autograd's 215 on
+        the CPU (benchmarks/grid_memory.py), so a third of the cells keeps fd within autograd's
+        memory."""
+        return max(1, self.chunk // FD_CHUNK_DIVISOR) if self.mode == "fd" else self.chunk
 
     @property
     def cells(self) -> int:
@@ -300,25 +309,27 @@ def density_gradients(field, p: torch.Tensor, config: CubenessConfig, create_gra
     return g if create_graph else g.detach()
 
 
+FD_CHUNK_DIVISOR = 3  # CubenessConfig.pass_chunk
 SCAN_CHUNKS = 16  # cells tested against the occupancy grid at a time, in chunks
 
 
 def _cell_chunks(config: CubenessConfig, device, occupancy=None):
-    """The cells a pass evaluates, as int32 index tensors of at most ``config.chunk`` cells:
+    """The cells a pass evaluates, as int32 index tensors of at most ``config.pass_chunk`` cells:
     all of them, or (``occupancy``: an ``OccupancyGrid``) those near its occupied cells, found
     ``SCAN_CHUNKS`` chunks at a time (memory stays bounded by the chunk, not by G)."""
+    chunk = config.pass_chunk
     if occupancy is None:
-        for start in range(0, config.cells, config.chunk):
-            n = min(config.chunk, config.cells - start)
+        for start in range(0, config.cells, chunk):
+            n = min(chunk, config.cells - start)
             yield torch.arange(start, start + n, device=device, dtype=torch.int32)
         return
     counts = _occupied_counts(occupancy)
-    block = SCAN_CHUNKS * config.chunk
+    block = SCAN_CHUNKS * chunk
     for start in range(0, config.cells, block):
         near = cells_near_occupied(config, occupancy, start, min(block, config.cells - start), counts)
         cells = (torch.nonzero(near).flatten() + start).to(device=device, dtype=torch.int32)
-        for i in range(0, cells.shape[0], config.chunk):
-            yield cells[i:i + config.chunk]
+        for i in range(0, cells.shape[0], chunk):
+            yield cells[i:i + chunk]
 
 
 def _dtype_device(field, dtype, device):
@@ -377,7 +388,7 @@ def cubeness_loss_backward(field, config: CubenessConfig, step: int = 0, weight:
                            dtype=None, device=None, occupancy=None) -> torch.Tensor:
     """Add weight * dL_n/dtheta to the ``.grad`` of the field's parameters; return L_n.
 
-    The grid is processed ``config.chunk`` cells at a time, each chunk's forward followed at once
+    The grid is processed ``config.pass_chunk`` cells at a time, each chunk's forward followed at once
     by the backward of weight * L_chunk, so peak memory is set by the chunk, not by G. Gradients
     ACCUMULATE into ``.grad`` like any ``.backward()``: the caller zeroes them before the step
     (``optimizer.zero_grad()``), may add other losses' backward before or after, then calls
