@@ -154,7 +154,8 @@ def run_one(args) -> dict:
         log2 = args.hash_log2_table or (19 if device.type == "cuda" else 15)
         field = HashField(HashFieldConfig(log2_table=log2, density_activation="softplus",
                                           box=[[-1.5] * 3, [1.5] * 3])).to(device)
-        torch.nn.init.normal_(field.table, std=0.1)  # a field with structure, not the ~0 start
+        torch.nn.init.normal_(field.table, std=0.1)  # a field with structure, not the start's
+        torch.nn.init.normal_(field.density_mlp[-1].weight, std=0.1)  # constant density
     else:
         field = RadianceField(FieldConfig(width=args.width, depth=args.depth,
                                           density_activation="softplus")).to(device)
