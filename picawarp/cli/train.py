@@ -3,8 +3,10 @@
 With no arguments it trains on the built-in scene on the best device available, stylizes it
 (stage 2, guided: Liu & Jacobson's cubic stylization; --stage2 off for stage 1 alone) and
 writes the run to runs/latest: checkpoints, test renders, side-by-side pictures, a turntable,
-metrics.json and report/ (stage 1 | stylized, a strip over lambda). ``--data DIR`` trains on a NeRF-synthetic folder, ``--mesh FILE`` on renders of a
-mesh. A run folder is never overwritten unless asked (``--overwrite``); ``--resume`` goes on.
+metrics.json and report/ (stage 1 | stylized, a strip over lambda). ``--data PATH`` trains on
+a NeRF-synthetic folder or a capture (nerfstudio / instant-NGP transforms.json, a COLMAP
+model), ``--mesh FILE`` on renders of a mesh. A run folder is never overwritten unless asked
+(``--overwrite``); ``--resume`` goes on.
 """
 
 from __future__ import annotations
@@ -66,8 +68,8 @@ def apply_config_file(cfg: config.TrainConfig, path, argv: list[str]) -> None:
 
 
 # Options a stage-2 run started with --init takes from its stage-1 checkpoint.
-INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "width", "depth", "pos_freqs",
-             "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
+INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "capture_box", "width",
+             "depth", "pos_freqs", "dir_freqs", "density_activation", "samples", "sampler", "occ_res", "march_steps",
              "early_stop", "seed")
 
 

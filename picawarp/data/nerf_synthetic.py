@@ -66,6 +66,8 @@ class Split:
     background: tuple[float, float, float]
     box: torch.Tensor = field(default_factory=lambda: torch.tensor(DEFAULT_BOX))  # (2, 3) lo, hi
     normalization: dict | None = None  # {"scale": s, "offset": [3]} or None
+    distortion: torch.Tensor | None = None  # (N, 5) k1 k2 p1 p2 k3 (picawarp.data.cameras), or None
+    capture: dict | None = None  # a capture's format and what bounded it (picawarp.data.captures)
 
     def __len__(self) -> int:
         return self.images.shape[0]

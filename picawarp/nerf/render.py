@@ -173,17 +173,21 @@ def render_rays(field_fn, rays: ops.Rays, sampler, background: torch.Tensor,
 
 @torch.no_grad()
 def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, background,
-                 chunk: int = None, device="cpu") -> RenderOutput:
+                 chunk: int = None, device="cpu", pixels=None) -> RenderOutput:
     """Render one full image (H, W) of the camera ``c2w`` (4, 4), ``chunk`` rays at a time
     (default: 4096 on the CPU, 65536 on a GPU, where small launches would dominate).
+    ``pixels``: (H W, 2) the pinhole pixels to cast the rays through, row by row (a distorted
+    camera's, ``picawarp.data.cameras.ray_pixels``); default the pixel centres.
 
     Samples are not jittered (bin centres, or steps from near + dt/2), so a render is
     deterministic.
     """
     chunk = chunk or (1 << 16 if torch.device(device).type == "cuda" else 4096)
-    v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device),
-                          indexing="ij")
-    pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+    if pixels is None:
+        v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device),
+                              indexing="ij")
+        pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+    pixels = pixels.to(device)
     c2w = c2w.reshape(1, 4, 4).to(device)
     intrinsics = intrinsics.reshape(1, 4).to(device)
     background = background.to(device)

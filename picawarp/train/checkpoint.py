@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from picawarp import checks
-from picawarp.data import nerf_synthetic
+from picawarp.data import captures, nerf_synthetic
 from picawarp.nerf.field import FieldConfig, RadianceField
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.render import OccupancySampler, StratifiedSampler
@@ -116,16 +116,38 @@ def _field_from_state(state: dict, device) -> TrainedField:
 
 
 def run_dataset(run, config) -> Path | None:
-    """The dataset a run trained on: its --data folder, else RUN/dataset; None if absent."""
+    """The dataset a run trained on: its --data (a NeRF-synthetic folder or a capture), else
+    RUN/dataset; None if absent."""
     root = Path(config.data) if config.data else Path(run) / "dataset"
-    return root if (root / "transforms_train.json").is_file() else None
+    if not config.data:
+        return root if (root / "transforms_train.json").is_file() else None
+    try:
+        captures.dataset_format(root)
+    except checks.UserError:
+        return None
+    return root
+
+
+CAPTURE_RECORD = "capture.json"  # written by the run (picawarp.train.run.record_capture)
 
 
 def run_normalization(run, config) -> dict | None:
-    """The run's ``picawarp_normalization`` ({"scale", "offset"}), None for a dataset without one."""
+    """The run's ``picawarp_normalization`` ({"scale", "offset"}: x_scene = s (x - offset)),
+    None for a dataset without one: a capture's (RUN/capture.json, else worked out again from
+    the capture), or a NeRF-synthetic folder's own record."""
+    record = Path(run) / CAPTURE_RECORD
+    if record.is_file():
+        try:
+            meta = json.loads(record.read_text(encoding="utf-8"))
+        except (OSError, ValueError, RecursionError) as e:
+            raise checks.UserError(f"{record}: cannot read ({e})") from None
+        return nerf_synthetic.read_normalization(meta if isinstance(meta, dict) else {}, record)
     root = run_dataset(run, config)
     if root is None:
         return None
+    if captures.is_capture(root):
+        capture = captures.read_capture(root, config.downscale)
+        return captures.capture_normalization(capture, config.capture_box)[0]
     path = root / "transforms_train.json"
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))

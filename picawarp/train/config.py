@@ -44,8 +44,10 @@ def threshold_arg(text: str) -> float | str:
 @dataclass
 class TrainConfig:
     # --- data --------------------------------------------------------------------------------
-    data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json + images); "
-                             "default: the built-in scene", type=str, metavar="DIR")
+    data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json), a "
+                             "capture: nerfstudio or instant-NGP transforms.json (the file or its "
+                             "folder), or a COLMAP folder (sparse/0/ + images/); default: the "
+                             "built-in scene", type=str, metavar="PATH")
     mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
     res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
                       type=checks.positive_int)
@@ -55,6 +57,10 @@ class TrainConfig:
                                       "renderer shows behind the scene", choices=["white", "black"])
     box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
                              "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
+    capture_box: list = option(None, "a capture's object bound lo_x lo_y lo_z hi_x hi_y hi_z in the "
+                                     "capture's own coordinates (the scene box is fitted around it "
+                                     "and nothing outside is modelled); default: from the masks, "
+                                     "the sparse points or the cameras", type=float, nargs=6)
     # --- model -------------------------------------------------------------------------------
     width: int = option(128, "hidden units per MLP layer", type=checks.positive_int)
     depth: int = option(8, "layers of the position branch (skip of the encoded x after half)",
@@ -219,7 +225,7 @@ class TrainConfig:
 # setting (an experiment's knob): it is given in a JSON file with --config, and listed with
 # its meaning and default by --help-advanced.
 GROUPS = {
-    "data": ["data", "mesh", "res", "downscale", "background", "box"],
+    "data": ["data", "mesh", "res", "downscale", "background", "box", "capture_box"],
     "model": ["width", "depth", "density_activation"],
     "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
     "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",

@@ -43,7 +43,8 @@ import torch
 import trimesh
 
 from picawarp import checks, files
-from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.data import captures, images, nerf_synthetic, scenes
+from picawarp.data.cameras import ray_pixels
 from picawarp.geometry import extraction, metrics
 from picawarp.nerf.render import background_color, render_image
 from picawarp.progress import bar as progress_bar
@@ -83,8 +84,8 @@ def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
     if root is None:
         raise checks.UserError(f"run {run} has no dataset ({run / 'dataset'} or its --data folder): "
                             f"the report needs its test views")
-    return nerf_synthetic.load_split(root, "test", background=background_color(config.background).tolist(),
-                           downscale=config.downscale)
+    return captures.load_split(root, "test", background=background_color(config.background).tolist(),
+                               downscale=config.downscale, object_box=config.capture_box)
 
 
 # ---- appearance --------------------------------------------------------------------------
@@ -100,7 +101,15 @@ def render_view(trained, split: nerf_synthetic.Split, i: int, device, sampler, s
         H, W, K = max(1, round(H * scale)), size, K * scale
     return render_image(trained.field, split.c2w[i] if c2w is None else c2w, K, H, W,
                         trained.box, sampler, background_color(trained.config.background),
-                        device=device)
+                        device=device, pixels=_view_pixels(split, i, H, W, K, c2w, device))
+
+
+def _view_pixels(split, i, H, W, K, c2w, device):
+    """The pixels of test view i's rays: its photo's (lens distortion undone), or None (pixel
+    centres) for a pinhole camera or another pose."""
+    if c2w is not None or split.distortion is None:
+        return None
+    return ray_pixels(H, W, K, split.distortion[i], device=device)
 
 
 def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int):
@@ -125,8 +134,8 @@ def surface_points(trained, split: nerf_synthetic.Split, i: int, rendered, devic
     """(points (H W, 3), ray directions (H W, 3), opacity (H W,)): each pixel's expected
     termination point x = o + (depth / opacity) d."""
     H, W = split.H, split.W
-    v, u = torch.meshgrid(torch.arange(H, device=device), torch.arange(W, device=device), indexing="ij")
-    pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+    pixels = ray_pixels(H, W, split.intrinsics[i], None if split.distortion is None
+                        else split.distortion[i], device=device)
     cam = torch.zeros(pixels.shape[0], dtype=torch.int32, device=device)
     rays = ops.camera_rays(split.c2w[i:i + 1].to(device), split.intrinsics[i:i + 1].to(device), cam,
                            pixels, trained.box)

@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 
 from picawarp import checks, files
-from picawarp.data import images, nerf_synthetic, scenes
+from picawarp.data import captures, images, nerf_synthetic, scenes
 from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.render import background_color, render_image
 from picawarp.progress import bar as progress_bar
@@ -24,13 +24,15 @@ from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
 from picawarp.train import config
-from picawarp.train.checkpoint import CHECKPOINT, STAGE1_CHECKPOINT, TrainedField, resolve_device
+from picawarp.train.checkpoint import (CAPTURE_RECORD, CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
+                                       resolve_device)
 from picawarp.train.report import write_report
 from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
 
 
 def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
-    """The NeRF-synthetic folder to train on; a mesh or the built-in scene is rendered first."""
+    """The dataset to train on (a NeRF-synthetic folder or a capture, ``picawarp.data.captures``);
+    a mesh or the built-in scene is rendered first."""
     if cfg.data:
         return Path(cfg.data)
     root = run / "dataset"
@@ -61,10 +63,23 @@ def dataset_source(cfg: config.TrainConfig) -> dict:
 
 
 def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, nerf_synthetic.Split]:
-    s = nerf_synthetic.load_split(root, split, background=background_color(cfg.background).tolist(),
-                        downscale=cfg.downscale)
+    s = captures.load_split(root, split, background=background_color(cfg.background).tolist(),
+                            downscale=cfg.downscale, object_box=cfg.capture_box)
     return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W,
-                 s.alpha.to(device)), s
+                 s.alpha.to(device), None if s.distortion is None else s.distortion.to(device)), s
+
+
+def record_capture(run: Path, split: nerf_synthetic.Split) -> None:
+    """RUN/capture.json for a run on a capture: the format, what bounded the object, the scene
+    box and ``picawarp_normalization`` (x_scene = s (x_capture - offset)), which extraction and
+    the report undo so that their meshes are in the capture's coordinates."""
+    if split.capture is None:
+        return
+    record = {"source": str(split.transforms_path), **split.capture,
+              nerf_synthetic.BOX_KEY: split.box.tolist(),
+              nerf_synthetic.NORMALIZATION_KEY: split.normalization}
+    with files.atomic_path(run / CAPTURE_RECORD) as tmp:
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
 
 
 def dataset_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
@@ -81,8 +96,13 @@ def dataset_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
 def check_config(cfg: config.TrainConfig) -> None:
     if cfg.data and cfg.mesh:
         raise checks.UserError("give --data or --mesh, not both")
-    if cfg.data and not Path(cfg.data).is_dir():
-        raise checks.UserError(f"--data {cfg.data}: no such folder")
+    if cfg.data:
+        kind, _ = captures.dataset_format(cfg.data)  # a one-line error if it is no dataset
+        if cfg.capture_box and kind == "nerf-synthetic":
+            raise checks.UserError("--capture-box is for captures (transforms.json, COLMAP); a "
+                                   "NeRF-synthetic folder's scene box is --box")
+    if cfg.capture_box and not cfg.data:
+        raise checks.UserError("--capture-box needs --data (a capture)")
     if cfg.mesh and not Path(cfg.mesh).is_file():
         raise checks.UserError(f"--mesh {cfg.mesh}: no such file")
     if cfg.lr and cfg.lr_final > cfg.lr:
@@ -110,6 +130,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
     train_views, train_split = load_views(root, "train", cfg, device)
+    record_capture(run, train_split)
     box = dataset_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     test_views, _ = load_views(root, "test", cfg, device)
@@ -368,10 +389,11 @@ def view_renderer(trainer: Trainer, stylized: TrainedField | None = None):
     sampler = stylized.sampler(trainer.device)
 
     def render(views: Views, i: int = None, c2w=None):
+        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
         c2w = views.c2w[i] if c2w is None else c2w
         return render_image(stylized.field, c2w, views.intrinsics[0 if i is None else i],
                             views.height, views.width, trainer.box, sampler, trainer.background,
-                            device=trainer.device)
+                            device=trainer.device, pixels=pixels)
 
     return render
 

@@ -22,6 +22,7 @@ from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
                                   render_image, render_rays)
+from picawarp.data.cameras import ray_pixels, undistort_pixels
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
@@ -60,6 +61,15 @@ class Views:
     height: int
     width: int
     alpha: torch.Tensor = None  # (N, H, W) the images' opacity, where they have one
+    distortion: torch.Tensor = None  # (N, 5) lens distortion (picawarp.data.cameras), or None
+
+    def ray_pixels(self, i: int):
+        """(H W, 2) the pixels to cast view i's rays through (its distortion undone), or None
+        for the pixel centres of a pinhole camera."""
+        if self.distortion is None:
+            return None
+        return ray_pixels(self.height, self.width, self.intrinsics[i], self.distortion[i],
+                          device=self.images.device)
 
     def __len__(self):
         return self.images.shape[0]
@@ -185,6 +195,9 @@ class Trainer:
         cam = (flat_index // (h * w)).to(torch.int32)
         rest = flat_index % (h * w)
         pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
+        if self.train.distortion is not None:  # the photo's pixel -> the pinhole pixel of its ray
+            pixels = undistort_pixels(pixels, self.train.intrinsics[cam.long()],
+                                      self.train.distortion[cam.long()])
         return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
 
     @property
@@ -322,13 +335,17 @@ class Trainer:
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
-        """Render a view of the field being trained (its own sampler: the live occupancy grid)."""
+        """Render a view of the field being trained (its own sampler: the live occupancy grid);
+        view i as its photo was taken (lens distortion too), or, with ``c2w``, a pinhole camera
+        of view i's intrinsics at another pose."""
+        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
         c2w = views.c2w[i] if c2w is None else c2w
         self.field.eval()
         try:
             return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
                                 views.height, views.width, self.box, self.render_sampler,
-                                self.background, device=self.device)
+                                self.background, device=self.device,
+                                pixels=pixels)
         finally:
             self.field.train()
 

@@ -1,0 +1,478 @@
+"""Captures in (picawarp.data.captures, colmap, cameras): nerfstudio and instant-NGP
+transforms.json, COLMAP models (text and binary), lens distortion, the normalization into the
+scene box and back, and a one-line error for every field picawarp cannot use."""
+
+import json
+import math
+import struct
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from picawarp.checks import UserError
+from picawarp.data import cameras, captures, colmap, scenes
+from picawarp.data.images import look_at
+from picawarp.warp_ops import ops
+
+BIG_BOX = torch.tensor([[-1e3] * 3, [1e3] * 3])
+
+
+# ---- an independent float64 reference of OpenCV's model --------------------------------------
+
+def opencv_distort(x, y, k1, k2, p1, p2, k3=0.0):
+    """cv::projectPoints' distortion of normalized coordinates (x right, y down), numpy float64."""
+    r2 = x * x + y * y
+    radial = 1 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+    return (x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x),
+            y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y)
+
+
+def test_undistorted_ray_distorts_back_to_its_photo_pixel():
+    K = np.array([50.0, 46.0, 33.0, 22.0])  # fx, fy, cx, cy of a 64 x 48 photo
+    coeffs = (-0.21, 0.06, 0.004, -0.003, 0.01)
+    rng = np.random.default_rng(3)
+    photo = np.stack([rng.uniform(0, 64, 500), rng.uniform(0, 48, 500)], -1)
+    pinhole = cameras.undistort_pixels(torch.tensor(photo, dtype=torch.float32),
+                                       torch.tensor(K, dtype=torch.float32), torch.tensor(coeffs))
+    # the ray picawarp's kernel casts through that pinhole pixel, in camera axes (identity pose)
+    cam = torch.zeros(len(photo), dtype=torch.int32)
+    rays = ops.camera_rays(torch.eye(4)[None], torch.tensor(K, dtype=torch.float32)[None], cam,
+                           pinhole, BIG_BOX)
+    d = rays.dirs.double().numpy()
+    x, y = d[:, 0] / -d[:, 2], -d[:, 1] / -d[:, 2]  # OpenCV's normalized coordinates (y down)
+    xd, yd = opencv_distort(x, y, *coeffs)
+    back = np.stack([K[0] * xd + K[2], K[1] * yd + K[3]], -1)
+    np.testing.assert_allclose(back, photo, atol=2e-3)
+    # and the distortion is not nothing: the pinhole pixels moved by pixels at the border
+    assert np.abs(pinhole.numpy() - photo).max() > 2.0
+
+
+def test_distort_pixels_inverts_undistort_pixels():
+    K = torch.tensor([80.0, 80.0, 40.0, 30.0], dtype=torch.float64)
+    coeffs = torch.tensor([0.12, -0.05, -0.002, 0.003, 0.0], dtype=torch.float64)
+    px = torch.rand(200, 2, dtype=torch.float64) * torch.tensor([80.0, 60.0])
+    back = cameras.distort_pixels(cameras.undistort_pixels(px, K, coeffs), K, coeffs)
+    torch.testing.assert_close(back, px, atol=1e-8, rtol=0)
+
+
+# ---- hand-made captures ----------------------------------------------------------------------
+
+def ring_cameras(n, radius, centre=(0.0, 0.0, 0.0), height=0.6):
+    out = []
+    for i in range(n):
+        phi = 2 * math.pi * i / n
+        eye = np.array(centre) + radius * np.array([math.cos(phi), math.sin(phi), height])
+        out.append(look_at(eye, centre))
+    return np.stack(out)
+
+
+def sphere_masks(c2w, K, H, W, centre, r):
+    """(N, H, W) bool: the pixels (centres, pinhole) whose rays hit the sphere."""
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    d_cam = np.stack([(u - K[2]) / K[0], -(v - K[3]) / K[1], -np.ones_like(u)], -1)
+    masks = []
+    for m in c2w:
+        d = d_cam @ m[:3, :3].T
+        d /= np.linalg.norm(d, axis=-1, keepdims=True)
+        oc = m[:3, 3] - centre
+        b = d @ oc
+        masks.append(b * b - (oc @ oc - r * r) > 0)
+    return np.stack(masks)
+
+
+def write_png(path, array):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    iio.imwrite(path, array, extension=".png")
+
+
+def nerfstudio_capture(root, n=9, H=12, W=16, masks=True, **top):
+    """A capture of a sphere (radius 0.5 at (2, -1, 3)) seen by a ring of n cameras, frames
+    written in reverse name order, per-frame focal lengths, masks; returns (json path, c2w,
+    focal lengths by frame name)."""
+    centre = np.array([2.0, -1.0, 3.0])
+    c2w = ring_cameras(n, 4.0, centre)
+    frames, focal = [], {}
+    for i in reversed(range(n)):
+        fl = 14.0 + i  # per frame
+        K = (fl, fl * 1.1, W / 2 + 0.3, H / 2 - 0.2)
+        mask = sphere_masks(c2w[i:i + 1], K, H, W, centre, 0.5)[0]
+        rgb = np.zeros((H, W, 3), np.uint8)
+        rgb[..., 0] = 200
+        rgb[..., 2] = 40 + 10 * i
+        write_png(root / "images" / f"frame_{i:03d}.png", rgb)
+        frame = {"file_path": f"images/frame_{i:03d}.png", "transform_matrix": c2w[i].tolist(),
+                 "fl_x": K[0], "fl_y": K[1]}
+        if masks:
+            write_png(root / "masks" / f"frame_{i:03d}.png", (mask * 255).astype(np.uint8))
+            frame["mask_path"] = f"masks/frame_{i:03d}.png"
+        frames.append(frame)
+        focal[f"frame_{i:03d}"] = K
+    meta = {"camera_model": "PINHOLE", "cx": W / 2 + 0.3, "cy": H / 2 - 0.2, "w": W, "h": H,
+            **top, "frames": frames}
+    path = root / "transforms.json"
+    path.write_text(json.dumps(meta))
+    return path, c2w, focal
+
+
+def test_nerfstudio_split_intrinsics_masks_and_normalization(tmp_path):
+    path, c2w, focal = nerfstudio_capture(tmp_path)
+    train = captures.load_split(tmp_path, "train", background=(0.0, 1.0, 0.0))
+    test = captures.load_split(path, "test", background=(0.0, 1.0, 0.0))
+    # nerfstudio's interval split on the frames sorted by name: 0 and 8 held out
+    names = lambda s: [p.rsplit("/", 1)[-1][:-4] for p in s.file_names]  # noqa: E731
+    assert names(test) == ["frame_000", "frame_008"]
+    assert names(train) == [f"frame_{i:03d}" for i in range(1, 8)]
+    assert captures.load_split(path, "val").file_names == test.file_names
+    # per-frame intrinsics win over the top level's
+    for name, K in zip(names(train), train.intrinsics.tolist()):
+        np.testing.assert_allclose(K, focal[name], rtol=1e-6)
+    # the mask is the alpha: outside it the background (green), inside the photo's colour
+    a = train.alpha[0]
+    assert 0 < float(a.mean()) < 1
+    np.testing.assert_allclose(train.images[0][a == 0].numpy(), [[0.0, 1.0, 0.0]] * int((a == 0).sum()))
+    np.testing.assert_allclose(train.images[0][a == 1][:, 0].numpy(), 200 / 255, rtol=1e-6)
+    # normalization: from the masks' visual hull of the sphere (radius 0.5 at (2, -1, 3))
+    norm = train.normalization
+    assert train.capture["normalized_by"] == "the masks' visual hull"
+    np.testing.assert_allclose(norm["offset"], [2.0, -1.0, 3.0], atol=0.12)
+    assert 1.0 / norm["scale"] == pytest.approx(0.5, rel=0.35)  # the hull of 9 low-res views
+    s, o = norm["scale"], np.array(norm["offset"])
+    order = [int(n[-3:]) for n in names(train)]
+    np.testing.assert_allclose(train.c2w[:, :3, 3].numpy(), s * (c2w[order, :3, 3] - o), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(train.c2w[:, :3, :3].numpy(), c2w[order, :3, :3], atol=1e-6)
+    assert train.distortion is None and torch.equal(train.box, test.box)
+    # the sphere, in scene units, lies inside the scene box
+    lo, hi = train.box.numpy()
+    assert np.all(lo < s * (np.array([2, -1, 3]) - o) - s * 0.5) and np.all(hi > s * (np.array([2, -1, 3]) - o) + s * 0.5)
+
+
+def test_explicit_split_lists(tmp_path):
+    path, _, _ = nerfstudio_capture(tmp_path, masks=False, train_filenames=[
+        "images/frame_002.png", "./images/frame_004.png"], test_filenames=["images/frame_006.png"])
+    assert [p[-13:] for p in captures.load_split(path, "train").file_names] == \
+        ["frame_002.png", "frame_004.png"]
+    for split in ("val", "test"):  # no val list: the test list serves both
+        assert captures.load_split(path, split).file_names[0].endswith("frame_006.png")
+
+
+def test_downscaled_images_from_their_folder(tmp_path):
+    path, _, focal = nerfstudio_capture(tmp_path, masks=False)
+    for p in (tmp_path / "images").iterdir():
+        write_png(tmp_path / "images_2" / p.name, np.full((6, 8, 3), 90, np.uint8))
+    s = captures.load_split(path, "test", downscale=2)
+    assert (s.H, s.W) == (6, 8) and all("images_2" in f for f in s.file_names)
+    np.testing.assert_allclose(s.intrinsics[0].numpy(), np.array(focal["frame_000"]) / 2, rtol=1e-6)
+    np.testing.assert_allclose(s.images.numpy(), 90 / 255, rtol=1e-6)
+    s3 = captures.load_split(path, "test", downscale=4)  # no images_4: averaged in memory
+    assert (s3.H, s3.W) == (3, 4)
+
+
+def test_opencv_capture_casts_rays_through_the_distorted_pixels(tmp_path):
+    path, _, _ = nerfstudio_capture(tmp_path, masks=False, camera_model="OPENCV", k1=-0.1, k2=0.02,
+                                    p1=0.001, p2=-0.002)
+    s = captures.load_split(path, "train")
+    np.testing.assert_allclose(s.distortion[0].numpy(), [-0.1, 0.02, 0.001, -0.002, 0.0], rtol=1e-6)
+    # without masks or points the bound is what the cameras look at: centred on the ring's centre
+    assert s.capture["normalized_by"] == "the cameras' common view"
+    np.testing.assert_allclose(s.normalization["offset"], [2.0, -1.0, 3.0], atol=1e-6)
+
+
+def test_ply_points_bound_the_object(tmp_path):
+    pts = trimesh.creation.icosphere(2, radius=0.5).vertices + [2.0, -1.0, 3.0]
+    trimesh.PointCloud(pts).export(tmp_path / "sparse_pc.ply")
+    path, _, _ = nerfstudio_capture(tmp_path, masks=False, ply_file_path="sparse_pc.ply")
+    s = captures.load_split(path, "train")
+    assert s.capture["normalized_by"] == "the sparse points"
+    np.testing.assert_allclose(s.normalization["offset"], [2.0, -1.0, 3.0], atol=0.02)
+    assert 1.0 / s.normalization["scale"] == pytest.approx(0.5 * 1.1, rel=0.06)  # grown by 5% a side
+
+
+def test_capture_box_wins(tmp_path):
+    path, _, _ = nerfstudio_capture(tmp_path)
+    s = captures.load_split(path, "train", object_box=[0, -2, 2, 4, 0, 3])
+    assert s.normalization == {"scale": 0.5, "offset": [2.0, -1.0, 2.5]}
+    np.testing.assert_allclose(s.box.numpy(), [[-1.25, -0.75, -0.5], [1.25, 0.75, 0.5]])
+
+
+def test_instant_ngp_unit_cube_is_the_bound(tmp_path):
+    c2w = ring_cameras(9, 4.0)
+    write_png(tmp_path / "a.png", np.zeros((4, 4, 3), np.uint8))
+    meta = {"camera_angle_x": 0.8, "aabb_scale": 4, "scale": 0.25, "offset": [0.5, 0.3, 0.7],
+            "frames": [{"file_path": "a.png", "transform_matrix": m.tolist()} for m in c2w]}
+    (tmp_path / "transforms.json").write_text(json.dumps(meta))
+    s = captures.load_split(tmp_path, "train")
+    assert s.capture["format"] == "instant-ngp" and s.capture["aabb_scale"] == 4
+    # x_ngp = 0.25 (y, z, x) + offset in [0, 1]^3: x in [-0.7, 0.3]/0.25, y in [-0.5, 0.5]/0.25, ...
+    lo = np.array([-0.7, -0.5, -0.3]) / 0.25
+    hi = np.array([0.3, 0.5, 0.7]) / 0.25
+    np.testing.assert_allclose(s.normalization["offset"], (lo + hi) / 2, atol=1e-9)
+    assert s.normalization["scale"] == pytest.approx(0.25 * 2)
+    assert s.intrinsics[0, 0] == pytest.approx(2.0 / math.tan(0.4))
+
+
+# ---- COLMAP ---------------------------------------------------------------------------------
+
+def rotation_to_qvec(R):
+    w = math.sqrt(max(0.0, 1 + R[0, 0] + R[1, 1] + R[2, 2])) / 2
+    return np.array([w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w),
+                     (R[1, 0] - R[0, 1]) / (4 * w)])
+
+
+COLMAP_CAMERAS = [(1, "PINHOLE", 16, 12, [14.0, 15.0, 8.2, 5.9]),
+                  (2, "OPENCV", 16, 12, [13.0, 13.5, 7.7, 6.1, -0.05, 0.01, 0.001, 0.002])]
+
+
+def colmap_world_to_camera(n=9):
+    """(R, t) of n cameras: OpenCV axes, looking at the point (1, 2, -3) from a tilted ring."""
+    out = []
+    for i in range(n):
+        phi = 2 * math.pi * i / n
+        eye = np.array([1.0, 2.0, -3.0]) + 5 * np.array([math.cos(phi), 0.5, math.sin(phi)])
+        z = np.array([1.0, 2.0, -3.0]) - eye
+        z /= np.linalg.norm(z)
+        x = np.cross(z, [0.0, -1.0, 0.0])
+        x /= np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])  # rows: camera axes in world
+        out.append((R, -R @ eye))
+    return out
+
+
+def num(values):
+    return " ".join(f"{float(v):.17g}" for v in values)
+
+
+def write_colmap_text(folder, poses, points):
+    folder.mkdir(parents=True)
+    lines = ["# Camera list", *(f"{c} {m} {w} {h} " + num(p) for c, m, w, h, p in COLMAP_CAMERAS)]
+    (folder / "cameras.txt").write_text("\n".join(lines) + "\n")
+    lines = ["# Image list with two lines of data per image:", "#   IMAGE_ID, QW, ..."]
+    for i, (R, t) in enumerate(poses):
+        q = rotation_to_qvec(R)
+        lines.append(f"{i + 1} " + num([*q, *t]) + f" {1 + i % 2} img_{i}.png")
+        lines.append("" if i % 2 else "1.5 2.5 -1 3.0 4.0 7")  # empty 2-D points lines too
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    lines = [f"{k + 1} {num(p)} 10 20 30 0.5 1 0 2 1" for k, p in enumerate(points)]
+    (folder / "points3D.txt").write_text("# 3D point list\n" + "\n".join(lines) + "\n")
+
+
+MODEL_IDS = {"PINHOLE": 1, "OPENCV": 4, "FULL_OPENCV": 6}
+
+
+def write_colmap_binary(folder, poses, points, cameras_=COLMAP_CAMERAS):
+    folder.mkdir(parents=True)
+    b = struct.pack("<Q", len(cameras_))
+    for c, m, w, h, p in cameras_:
+        b += struct.pack("<iiQQ", c, MODEL_IDS[m], w, h) + struct.pack(f"<{len(p)}d", *p)
+    (folder / "cameras.bin").write_bytes(b)
+    b = struct.pack("<Q", len(poses))
+    for i, (R, t) in enumerate(poses):
+        b += struct.pack("<i7di", i + 1, *rotation_to_qvec(R), *t, 1 + i % 2)
+        b += f"img_{i}.png".encode() + b"\0" + struct.pack("<Q", 2) + struct.pack("<ddqddq", 1, 2, -1, 3, 4, 5)
+    (folder / "images.bin").write_bytes(b)
+    b = struct.pack("<Q", len(points))
+    for k, p in enumerate(points):
+        b += struct.pack("<Q3d3Bd", k + 1, *p, 10, 20, 30, 0.5) + struct.pack("<Q", 2) + struct.pack("<iiii", 1, 0, 2, 1)
+    (folder / "points3D.bin").write_bytes(b)
+
+
+@pytest.mark.parametrize("fmt", ["txt", "bin"])
+def test_colmap_model_poses_project_like_colmap(tmp_path, fmt):
+    poses = colmap_world_to_camera()
+    points = np.random.default_rng(0).normal([1.0, 2.0, -3.0], 0.4, (40, 3))
+    model = tmp_path / "sparse" / "0"
+    (write_colmap_text if fmt == "txt" else write_colmap_binary)(model, poses, points)
+    for i in range(len(poses)):
+        write_png(tmp_path / "images" / f"img_{i}.png", np.full((12, 16, 3), 128, np.uint8))
+    s = captures.load_split(tmp_path, "train")
+    assert s.capture["format"] == "colmap" and s.capture["normalized_by"] == "the sparse points"
+    norm = s.normalization
+    # a world point seen by COLMAP's camera at pixel (u, v) lies on picawarp's ray of (u, v)
+    X = points[:5]
+    frames = [int(f.rsplit("_", 1)[1][:-4]) for f in s.file_names]
+    for j, i in enumerate(frames):
+        R, t = poses[i]
+        cid, model_name, w, h, p = COLMAP_CAMERAS[i % 2]
+        xc = X @ R.T + t
+        x, y = xc[:, 0] / xc[:, 2], xc[:, 1] / xc[:, 2]
+        if model_name == "OPENCV":
+            x, y = opencv_distort(x, y, *p[4:])
+        uv = np.stack([p[0] * x + p[2], p[1] * y + p[3]], -1)
+        px = torch.tensor(uv, dtype=torch.float32)
+        if s.distortion is not None:
+            px = cameras.undistort_pixels(px, s.intrinsics[j], s.distortion[j])
+        rays = ops.camera_rays(s.c2w[j:j + 1], s.intrinsics[j:j + 1], torch.zeros(5, dtype=torch.int32),
+                               px, BIG_BOX)
+        Xs = norm["scale"] * (X - np.array(norm["offset"]))
+        o, d = rays.origins.double().numpy(), rays.dirs.double().numpy()
+        off_ray = (Xs - o) - ((Xs - o) * d).sum(-1, keepdims=True) * d
+        np.testing.assert_allclose(np.linalg.norm(off_ray, axis=-1), 0, atol=2e-4)
+    assert s.distortion is not None and float(s.distortion.abs().sum()) > 0
+
+
+def test_colmap_text_and_binary_agree(tmp_path):
+    poses = colmap_world_to_camera(5)
+    points = np.random.default_rng(1).normal(size=(7, 3))
+    write_colmap_text(tmp_path / "t", poses, points)
+    write_colmap_binary(tmp_path / "b", poses, points)
+    a, b = colmap.read_model(tmp_path / "t"), colmap.read_model(tmp_path / "b")
+    np.testing.assert_allclose(a.points, b.points)
+    np.testing.assert_allclose(a.points, points)
+    for i in a.images:
+        np.testing.assert_allclose(colmap.camera_to_world(a.images[i]), colmap.camera_to_world(b.images[i]))
+        assert a.images[i].name == b.images[i].name
+    assert [c.params.tolist() for c in a.cameras.values()] == [c.params.tolist() for c in b.cameras.values()]
+
+
+# ---- normalization round trip ---------------------------------------------------------------
+
+def test_mesh_moved_by_a_similarity_comes_back_in_its_frame(tmp_path):
+    """A capture of a mesh under x' = 3.7 R x + t: the scene-space mesh (the field's frame)
+    denormalized by the run's record is the moved mesh, and the unmoved capture's scene-space
+    mesh is the same up to the rotation (the normalization takes out scale and position)."""
+    mesh = trimesh.creation.box(extents=(1.0, 0.6, 0.4))
+    angle = 0.7
+    R = trimesh.transformations.rotation_matrix(angle, [1, 2, 3])[:3, :3]
+    t = np.array([10.0, -4.0, 7.0])
+    moved = mesh.copy()
+    moved.vertices = 3.7 * mesh.vertices @ R.T + t
+    root = tmp_path / "cap"
+    for name, m, transform in (("plain", mesh, lambda x: x), ("moved", moved, lambda x: 3.7 * x @ R.T + t)):
+        folder = root / name
+        folder.mkdir(parents=True)
+        trimesh.PointCloud(m.vertices).export(folder / "points.ply")
+        c2w = ring_cameras(9, 3.0)
+        frames = []
+        for i, c in enumerate(c2w):
+            c = c.copy()
+            c[:3, :3] = (R if name == "moved" else np.eye(3)) @ c[:3, :3]
+            c[:3, 3] = transform(c[None, :3, 3])[0]
+            write_png(folder / f"{i}.png", np.zeros((4, 4, 3), np.uint8))
+            frames.append({"file_path": f"{i}.png", "transform_matrix": c.tolist()})
+        (folder / "transforms.json").write_text(json.dumps({"fl_x": 4.0, "w": 4, "h": 4, "ply_file_path":
+                                                            "points.ply", "frames": frames}))
+    plain = captures.load_split(root / "plain", "train")
+    split = captures.load_split(root / "moved", "train")
+    norm = split.normalization
+    scene = moved.copy()
+    scene.vertices = norm["scale"] * (moved.vertices - np.array(norm["offset"]))
+    # the field sees the object inside its box ...
+    assert np.all(scene.vertices > split.box[0].numpy()) and np.all(scene.vertices < split.box[1].numpy())
+    # ... with the cameras where they were relative to it: ray geometry is scale-free, so a
+    # scene point projects to the same pixel whichever capture it came from
+    j = 0
+    Xp = plain.normalization["scale"] * (mesh.vertices - np.array(plain.normalization["offset"]))
+    cam_plain = (Xp - plain.c2w[j, :3, 3].double().numpy()) @ plain.c2w[j, :3, :3].double().numpy()
+    cam_moved = (scene.vertices - split.c2w[j, :3, 3].double().numpy()) @ split.c2w[j, :3, :3].double().numpy()
+    proj = lambda c: c[:, :2] / c[:, 2:]  # noqa: E731
+    np.testing.assert_allclose(proj(cam_moved), proj(cam_plain), atol=1e-4)
+    # and the record a run keeps brings the scene-space mesh back to the capture's coordinates
+    from picawarp.train import config, run
+    from picawarp.train.checkpoint import run_normalization
+    out = tmp_path / "run"
+    out.mkdir()
+    run.record_capture(out, split)
+    cfg = config.TrainConfig(data=str(root / "moved"))
+    back = scenes.denormalize_mesh(scene, run_normalization(out, cfg))
+    np.testing.assert_allclose(back.vertices, moved.vertices, atol=1e-6 * 3.7)
+    # without the record it is worked out again from the capture, the same
+    assert run_normalization(tmp_path / "elsewhere", cfg) == norm
+
+
+# ---- refusals: one line each ----------------------------------------------------------------
+
+def one_line_error(fn, *match):
+    with pytest.raises(UserError) as e:
+        fn()
+    msg = str(e.value)
+    assert "\n" not in msg, msg
+    for m in match:
+        assert m in msg, msg
+    return msg
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"camera_model": "OPENCV_FISHEYE"}, ["camera_model 'OPENCV_FISHEYE' is not supported"]),
+    ({"camera_model": "EQUIRECTANGULAR"}, ["EQUIRECTANGULAR"]),
+    ({"camera_model": "OPENCV", "k4": 0.1}, ["'k4'"]),
+    ({"k1": "big"}, ["'k1' must be a finite number"]),
+    ({"w": -3}, ["'w' = -3 must be positive"]),
+    ({"train_filenames": ["images/nope.png"], "val_filenames": ["images/frame_000.png"]},
+     ["train_filenames[0]", "no frame's file_path"]),
+    ({"train_filenames": "images/frame_001.png", "val_filenames": []}, ["'train_filenames' must be a list"]),
+    ({"train_filenames": ["images/frame_001.png"]}, ["neither 'val_filenames'"]),
+    ({"test_filenames": ["images/frame_001.png"]}, ["'train_filenames' is not"]),
+    ({"ply_file_path": "missing.ply"}, ["ply_file_path", "not found"]),
+    ({"frames": []}, ["'frames' is empty"]),
+])
+def test_nerfstudio_refusals(tmp_path, change, match):
+    path, _, _ = nerfstudio_capture(tmp_path)
+    meta = json.loads(path.read_text())
+    meta.update(change)
+    path.write_text(json.dumps(meta))
+    captures._CACHE.clear()
+    one_line_error(lambda: captures.load_split(path, "train"), *match)
+
+
+def test_frame_level_refusals(tmp_path):
+    path, _, _ = nerfstudio_capture(tmp_path)
+    meta = json.loads(path.read_text())
+    meta["frames"][3]["mask_path"] = "masks/absent.png"
+    path.write_text(json.dumps(meta))
+    one_line_error(lambda: captures.load_split(path, "train"), "frames[3] mask_path", "not found")
+    meta["frames"][3]["mask_path"] = "masks/small.png"
+    write_png(tmp_path / "masks" / "small.png", np.zeros((3, 3), np.uint8))
+    path.write_text(json.dumps(meta))
+    one_line_error(lambda: captures.load_split(path, "train"), "mask is 3x3", "is 16x12")
+    del meta["frames"][3]["mask_path"]
+    meta["frames"][2]["transform_matrix"] = [[1, 0], [0, 1]]
+    path.write_text(json.dumps(meta))
+    one_line_error(lambda: captures.load_split(path, "train"), "frames[", "transform_matrix has shape")
+
+
+def test_instant_ngp_refusals(tmp_path):
+    write_png(tmp_path / "a.png", np.zeros((4, 4, 3), np.uint8))
+    base = {"camera_angle_x": 0.8, "aabb_scale": 4,
+            "frames": [{"file_path": "a.png", "transform_matrix": m.tolist()} for m in ring_cameras(3, 4.0)]}
+    for change, match in (({"is_fisheye": True}, "'is_fisheye'"), ({"offset": [0.5, 0.5]}, "'offset'"),
+                          ({"scale": 0}, "'scale' must be a positive"), ({"aabb_scale": "x"}, "'aabb_scale'")):
+        (tmp_path / "transforms.json").write_text(json.dumps({**base, **change}))
+        captures._CACHE.clear()
+        one_line_error(lambda: captures.load_split(tmp_path, "train"), match)
+
+
+def test_colmap_refusals(tmp_path):
+    poses = colmap_world_to_camera(3)
+    full = [(c, "FULL_OPENCV", 16, 12, [14.0, 15.0, 8.0, 6.0] + [0.0] * 8) for c in (1, 2)]
+    write_colmap_binary(tmp_path / "m" / "sparse" / "0", poses, np.zeros((0, 3)), full)
+    (tmp_path / "m" / "images").mkdir()
+    for i in range(3):
+        write_png(tmp_path / "m" / "images" / f"img_{i}.png", np.zeros((12, 16, 3), np.uint8))
+    one_line_error(lambda: captures.load_split(tmp_path / "m", "train"), "FULL_OPENCV", "supported")
+    # truncated binaries, a camera the images name but cameras.bin lacks, text that is no model
+    write_colmap_binary(tmp_path / "t", poses, np.zeros((2, 3)))
+    data = (tmp_path / "t" / "images.bin").read_bytes()
+    (tmp_path / "t" / "images.bin").write_bytes(data[:-30])
+    one_line_error(lambda: colmap.read_model(tmp_path / "t"), "images.bin", "truncated")
+    (tmp_path / "t" / "images.bin").write_bytes(data)
+    (tmp_path / "t" / "points3D.bin").write_bytes(struct.pack("<Q", 10**9))
+    one_line_error(lambda: colmap.read_model(tmp_path / "t"), "points3D.bin", "more than the file holds")
+    write_colmap_text(tmp_path / "x", poses, np.zeros((0, 3)))
+    (tmp_path / "x" / "cameras.txt").write_text("1 PINHOLE 16 12 14 15 8\n")
+    one_line_error(lambda: colmap.read_model(tmp_path / "x"), "camera 1 (PINHOLE) has 3 parameters")
+    (tmp_path / "x" / "cameras.txt").write_text("7 PINHOLE 16 12 14 15 8 6\n")
+    one_line_error(lambda: colmap.read_model(tmp_path / "x"), "names camera 1")
+    (tmp_path / "x" / "cameras.txt").write_text("one PINHOLE\n")
+    one_line_error(lambda: colmap.read_model(tmp_path / "x"), "line 1 is not")
+
+
+def test_dataset_format_refusals(tmp_path):
+    one_line_error(lambda: captures.dataset_format(tmp_path / "absent"), "no such file")
+    one_line_error(lambda: captures.dataset_format(tmp_path), "found none of")
+    (tmp_path / "notes.txt").write_text("x")
+    one_line_error(lambda: captures.dataset_format(tmp_path / "notes.txt"), "not a transforms.json")
+    path, _, _ = nerfstudio_capture(tmp_path / "c")
+    one_line_error(lambda: captures.load_split(path, "train", object_box=[0, 0, 0, 1, -1, 1]),
+                   "--capture-box", "lo < hi")
