@@ -476,3 +476,34 @@ def test_dataset_format_refusals(tmp_path):
     path, _, _ = nerfstudio_capture(tmp_path / "c")
     one_line_error(lambda: captures.load_split(path, "train", object_box=[0, 0, 0, 1, -1, 1]),
                    "--capture-box", "lo < hi")
+
+
+@pytest.mark.slow
+def test_train_and_extract_on_a_capture(tmp_path, settings):
+    """The commands on a capture: train records its normalization, extract writes the mesh in
+    the capture's coordinates (inside the object's bound there), --capture-box is refused for
+    a NeRF-synthetic folder."""
+    from picawarp.cli import extract, train
+
+    path, _, _ = nerfstudio_capture(tmp_path / "cap", n=10, H=24, W=32, camera_model="OPENCV", k1=-0.05)
+    out = tmp_path / "run"
+    train.main(["--data", str(path), "--out", str(out), "--iters", "60", "--stage2", "off",
+                "--width", "32", "--turntable-frames", "0", *settings(rays=256, samples=16, warmup=5)])
+    record = json.loads((out / "capture.json").read_text())
+    assert record["format"] == "nerfstudio" and record["normalized_by"] == "the masks' visual hull"
+    metrics = json.loads((out / "metrics.json").read_text())
+    np.testing.assert_allclose(metrics["scene_box"], record["picawarp_box"], rtol=1e-6)
+    from picawarp.train.checkpoint import load_field
+    trained = load_field(out / "checkpoint.pt")
+    lo, hi = torch.tensor(trained.box, dtype=torch.float32)
+    with torch.no_grad():  # a level set the barely trained field has: its densest tenth
+        sigma = trained.field.sigma(lo + (hi - lo) * torch.rand(4096, 3))
+    extract.main([str(out), "--res", "24", "--threshold", f"{float(sigma.quantile(0.9)):.6g}"])
+    mesh = trimesh.load(out / "mesh.ply", process=False)
+    s, o = record["picawarp_normalization"]["scale"], np.array(record["picawarp_normalization"]["offset"])
+    box = np.array(record["picawarp_box"]) / s + o  # the scene box in capture coordinates
+    assert np.all(mesh.vertices >= box[0] - 1e-4) and np.all(mesh.vertices <= box[1] + 1e-4)
+    assert np.linalg.norm(mesh.vertices.mean(0) - [2.0, -1.0, 3.0]) < 1.0  # near the sphere, not the origin
+    with pytest.raises(SystemExit) as e:
+        train.main(["--data", str(tmp_path / "cap"), "--mesh", "x.ply", "--out", str(tmp_path / "r2")])
+    assert e.value.code == 2

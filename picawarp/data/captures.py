@@ -307,6 +307,8 @@ def _read_transforms(path: Path, kind: str, downscale: int) -> Capture:
         distortion = _camera_model(meta, frame, where, kind)
         mask = None
         if frame.get("mask_path") is not None:
+            if not isinstance(frame["mask_path"], str) or not frame["mask_path"]:
+                raise UserError(f"{where}: 'mask_path' must be a file name, not {frame['mask_path']!r}")
             mask = _image_path(folder, {"file_path": frame["mask_path"]}, where + " mask_path")
         small = _sibling(folder, os.path.relpath(image, folder), downscale)
         if small is not None:
