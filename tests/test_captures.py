@@ -58,6 +58,22 @@ def test_distort_pixels_inverts_undistort_pixels():
     torch.testing.assert_close(back, px, atol=1e-8, rtol=0)
 
 
+def test_training_views_gather_the_undistorted_pixels_of_their_lens():
+    from picawarp.train.trainer import Views
+
+    H, W = 5, 7
+    K = torch.tensor([[9.0, 9.5, 3.4, 2.6], [9.0, 9.5, 3.4, 2.6], [8.0, 8.0, 3.5, 2.5]])
+    dist = torch.tensor([[-0.2, 0.05, 0.01, 0.0, 0.0]] * 2 + [[0.1, 0.0, 0.0, -0.01, 0.0]])
+    views = Views(torch.zeros(3, H, W, 3), torch.eye(4).repeat(3, 1, 1), K, H, W, None, dist)
+    table, index = views.photo_pixels()
+    assert table.shape == (2, H * W, 2) and index[0] == index[1] != index[2]
+    v, u = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
+    photo = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+    for i in range(3):
+        torch.testing.assert_close(table[index[i]], cameras.undistort_pixels(photo, K[i], dist[i]))
+        torch.testing.assert_close(views.ray_pixels(i), table[index[i]])
+
+
 # ---- hand-made captures ----------------------------------------------------------------------
 
 def ring_cameras(n, radius, centre=(0.0, 0.0, 0.0), height=0.6):

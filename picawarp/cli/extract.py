@@ -4,7 +4,8 @@ Evaluates sigma on a res^3 lattice over the scene box, runs Warp's marching cube
 threshold (default ln 2 / delta, delta = box diagonal / training samples per ray: the density
 at which one training step is half opaque), and writes PLY, OBJ or GLB (by the extension) in
 the dataset's world coordinates: for a run made from a mesh (``--mesh``, or the built-in
-scene) the mesh's own coordinates, the normalization into the scene box undone.
+scene) the mesh's own coordinates, for a capture (transforms.json, COLMAP) the capture's, the
+normalization into the scene box undone.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ def main(argv=None):
     args = build_parser().parse_args(sys.argv[1:] if argv is None else list(argv))
     bridge.init_warp()
     result, out, normalization = extract_run(args)
-    frame = "source-mesh coordinates" if normalization else "scene coordinates"
+    frame = "the source's own coordinates" if normalization else "scene coordinates"
     how = "given" if args.threshold is not None else "default ln2/delta"
     print(f"{out}: {len(result.mesh.vertices)} vertices, {len(result.mesh.faces)} faces "
           f"({frame}); threshold {result.threshold:.4g} ({how}); cubeness mesh "

@@ -22,7 +22,7 @@ from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
                                   render_image, render_rays)
-from picawarp.data.cameras import ray_pixels, undistort_pixels
+from picawarp.data.cameras import ray_pixels
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
@@ -62,6 +62,20 @@ class Views:
     width: int
     alpha: torch.Tensor = None  # (N, H, W) the images' opacity, where they have one
     distortion: torch.Tensor = None  # (N, 5) lens distortion (picawarp.data.cameras), or None
+
+    def photo_pixels(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(table (M, H W, 2), index (N,)): for each of the M distinct lenses (intrinsics and
+        distortion) of these views, the pinhole pixel of every photo pixel's ray, and each
+        view's lens; None without distortion. Worked out once: a training batch gathers from it."""
+        if self.distortion is None:
+            return None
+        if getattr(self, "_photo_pixels", None) is None:
+            lenses, index = torch.unique(torch.cat([self.intrinsics, self.distortion], 1), dim=0,
+                                         return_inverse=True)
+            table = torch.stack([ray_pixels(self.height, self.width, lens[:4], lens[4:],
+                                            device=self.images.device) for lens in lenses])
+            self._photo_pixels = (table, index)
+        return self._photo_pixels
 
     def ray_pixels(self, i: int):
         """(H W, 2) the pixels to cast view i's rays through (its distortion undone), or None
@@ -194,10 +208,12 @@ class Trainer:
         h, w = self.train.height, self.train.width
         cam = (flat_index // (h * w)).to(torch.int32)
         rest = flat_index % (h * w)
-        pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
-        if self.train.distortion is not None:  # the photo's pixel -> the pinhole pixel of its ray
-            pixels = undistort_pixels(pixels, self.train.intrinsics[cam.long()],
-                                      self.train.distortion[cam.long()])
+        lens = self.train.photo_pixels()
+        if lens is None:
+            pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
+        else:  # the photo's pixel -> the pinhole pixel of its ray
+            table, index = lens
+            pixels = table[index[cam.long()], rest]
         return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
 
     @property
