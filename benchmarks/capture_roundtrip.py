@@ -43,7 +43,7 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from picawarp.data import cameras, captures, nerf_synthetic, scenes  # noqa: E402
+from picawarp.data import cameras, nerf_synthetic, scenes  # noqa: E402
 from picawarp.geometry import metrics  # noqa: E402
 from picawarp.nerf.render import render_image  # noqa: E402
 

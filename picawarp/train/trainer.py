@@ -16,13 +16,13 @@ from pathlib import Path
 import torch
 
 from picawarp import checks, files
+from picawarp.data.cameras import ray_pixels
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.planner import BatchPlanner
 from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
                                   render_image, render_rays)
-from picawarp.data.cameras import ray_pixels
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
