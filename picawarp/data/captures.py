@@ -28,8 +28,8 @@
 
 **Normalization.** A capture's poses may be in any frame and unit. The object's bound B
 (world units) is, by priority: ``object_box`` (``--capture-box``), instant-NGP's unit cube, the
-visual hull of the masks (voxels inside the mask of every view that sees them, on two 64^3
-grids, coarse then fine), the sparse points (1st to 99th percentile per axis, grown by 5%), or
+visual hull of the masks (voxels inside the mask, grown by a pixel, of every view that sees
+them, on two 64^3 grids, coarse then fine), the sparse points (1st to 99th percentile per axis, grown by 5%), or
 else what the cameras look at (the point nearest all optical axes, the view's half-width at
 the median distance). Then
 
@@ -505,7 +505,7 @@ def mask_hull_bounds(frames: list) -> np.ndarray:
         mask = _read_mask(f.mask, _image_size(f), f.image)
         step = max(1, mask.shape[1] // HULL_MASK_WIDTH)
         K = np.asarray(_intrinsics(f.camera, {}, mask.shape, f.where), np.float64)
-        views.append((mask[::step, ::step] >= 0.5, K / step, f.c2w, f.distortion))
+        views.append((_dilate(mask[::step, ::step] >= 0.5), K / step, f.c2w, f.distortion))
     c2w = np.stack([v[2] for v in views])
     centre = look_at_centre(c2w)
     radius = float(np.max(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
@@ -521,6 +521,17 @@ def mask_hull_bounds(frames: list) -> np.ndarray:
         kept = points[inside]
         lo, hi = kept.min(0) - cell, kept.max(0) + cell
     return np.stack([lo + 0.5 * cell, hi - 0.5 * cell])
+
+
+def _dilate(mask: np.ndarray) -> np.ndarray:
+    """The mask grown by one pixel (8-neighbourhood): a silhouette's rim pixels, below half
+    coverage, would otherwise carve the object's own boundary away in every view."""
+    padded = np.pad(mask, 1)
+    out = np.zeros_like(mask)
+    for dy in range(3):
+        for dx in range(3):
+            out |= padded[dy:dy + mask.shape[0], dx:dx + mask.shape[1]]
+    return out
 
 
 def _hull(points: np.ndarray, views: list) -> np.ndarray:
