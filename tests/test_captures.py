@@ -112,7 +112,7 @@ def nerfstudio_capture(root, n=9, H=12, W=16, masks=True, **top):
     c2w = ring_cameras(n, 4.0, centre)
     frames, focal = [], {}
     for i in reversed(range(n)):
-        fl = 14.0 + i  # per frame
+        fl = (14.0 + i) * W / 16  # per frame
         K = (fl, fl * 1.1, W / 2 + 0.3, H / 2 - 0.2)
         mask = sphere_masks(c2w[i:i + 1], K, H, W, centre, 0.5)[0]
         rgb = np.zeros((H, W, 3), np.uint8)
@@ -134,7 +134,7 @@ def nerfstudio_capture(root, n=9, H=12, W=16, masks=True, **top):
 
 
 def test_nerfstudio_split_intrinsics_masks_and_normalization(tmp_path):
-    path, c2w, focal = nerfstudio_capture(tmp_path)
+    path, c2w, focal = nerfstudio_capture(tmp_path, H=48, W=64)
     train = captures.load_split(tmp_path, "train", background=(0.0, 1.0, 0.0))
     test = captures.load_split(path, "test", background=(0.0, 1.0, 0.0))
     # nerfstudio's interval split on the frames sorted by name: 0 and 8 held out
@@ -150,11 +150,13 @@ def test_nerfstudio_split_intrinsics_masks_and_normalization(tmp_path):
     assert 0 < float(a.mean()) < 1
     np.testing.assert_allclose(train.images[0][a == 0].numpy(), [[0.0, 1.0, 0.0]] * int((a == 0).sum()))
     np.testing.assert_allclose(train.images[0][a == 1][:, 0].numpy(), 200 / 255, rtol=1e-6)
-    # normalization: from the masks' visual hull of the sphere (radius 0.5 at (2, -1, 3))
+    # normalization: from the masks' visual hull of the sphere (radius 0.5 at (2, -1, 3)): it
+    # holds the sphere, and exceeds it by little (9 views of 64 x 48, masks grown by a pixel)
     norm = train.normalization
     assert train.capture["normalized_by"] == "the masks' visual hull"
-    np.testing.assert_allclose(norm["offset"], [2.0, -1.0, 3.0], atol=0.12)
-    assert 1.0 / norm["scale"] == pytest.approx(0.5, rel=0.35)  # the hull of 9 low-res views
+    np.testing.assert_allclose(norm["offset"], [2.0, -1.0, 3.0], atol=0.1)
+    half = 1.0 / norm["scale"]
+    assert 0.5 <= half - np.abs(np.array(norm["offset"]) - [2.0, -1.0, 3.0]).max() and half < 0.5 * 1.3
     s, o = norm["scale"], np.array(norm["offset"])
     order = [int(n[-3:]) for n in names(train)]
     np.testing.assert_allclose(train.c2w[:, :3, 3].numpy(), s * (c2w[order, :3, 3] - o), rtol=1e-5, atol=1e-5)
