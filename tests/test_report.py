@@ -132,7 +132,7 @@ def test_extract_cli_writes_a_mesh_once(tiny_run):
     out = tiny_run / "m.obj"
     r = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out, "--largest", "--colors")
     assert r.returncode == 0, r.stderr
-    assert "vertices" in r.stdout and "cubeness" in r.stdout and "source-mesh coordinates" in r.stdout
+    assert "vertices" in r.stdout and "cubeness" in r.stdout and "the source's own coordinates" in r.stdout
     mesh = scenes.load_mesh(out)
     assert metrics.connected_components(mesh)[0] == 1
     again = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out)

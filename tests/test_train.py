@@ -101,7 +101,7 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
     ([], {"raise": 1}, "unknown setting 'raise'"),
     ([], {"box": [1, 2]}, "box: expected a list of 6 values"),
     ([], {"sampler": "cones"}, "sampler: 'cones' is not one of stratified, occupancy"),
-    (["--data", "/nonexistent/folder"], None, "no such folder"),
+    (["--data", "/nonexistent/folder"], None, "no such file or folder"),
     (["--box", "50", "50", "50", "51", "51", "51", "--res", "8"], None, "no training pixel's ray meets the scene box"),
     (["--lambda-region", "1", "0", "0", "0", "1", "1", "0.5"], None, "--lambda-region 1 0 0 0 1 1 0.5: each lo"),
     (["--pin", "0", "0", "0", "1", "1"], None, "--pin: expected 6 arguments"),
