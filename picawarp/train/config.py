@@ -44,8 +44,10 @@ def threshold_arg(text: str) -> float | str:
 @dataclass
 class TrainConfig:
     # --- data --------------------------------------------------------------------------------
-    data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json + images); "
-                             "default: the built-in scene", type=str, metavar="DIR")
+    data: str = option(None, "a NeRF-synthetic folder (transforms_{train,val,test}.json), a "
+                             "capture: nerfstudio or instant-NGP transforms.json (the file or its "
+                             "folder), or a COLMAP folder (sparse/0/ + images/); default: the "
+                             "built-in scene", type=str, metavar="PATH")
     mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
     res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
                       type=checks.positive_int)
@@ -61,6 +63,10 @@ class TrainConfig:
                                    choices=["auto", "fixed", "random"])
     box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
                              "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
+    capture_box: list = option(None, "a capture's object bound lo_x lo_y lo_z hi_x hi_y hi_z in the "
+                                     "capture's own coordinates (the scene box is fitted around it "
+                                     "and nothing outside is modelled); default: from the masks, "
+                                     "the sparse points or the cameras", type=float, nargs=6)
     # --- model -------------------------------------------------------------------------------
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
@@ -256,7 +262,7 @@ class TrainConfig:
 # setting (an experiment's knob): it is given in a JSON file with --config, and listed with
 # its meaning and default by --help-advanced.
 GROUPS = {
-    "data": ["data", "mesh", "res", "downscale", "background", "box"],
+    "data": ["data", "mesh", "res", "downscale", "background", "box", "capture_box"],
     "model": ["field", "width", "depth", "density_activation"],
     "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
     "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from picawarp import checks, files
+from picawarp.data.distortion import ray_pixels
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
 from picawarp.nerf.hash_field import HashField, HashFieldConfig
@@ -64,6 +65,29 @@ class Views:
     height: int
     width: int
     alpha: torch.Tensor = None  # (N, H, W) the images' opacity, where they have one
+    distortion: torch.Tensor = None  # (N, 5) lens distortion (picawarp.data.distortion), or None
+
+    def photo_pixels(self) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """(table (M, H W, 2), index (N,)): for each of the M distinct lenses (intrinsics and
+        distortion) of these views, the pinhole pixel of every photo pixel's ray, and each
+        view's lens; None without distortion. Worked out once: a training batch gathers from it."""
+        if self.distortion is None:
+            return None
+        if getattr(self, "_photo_pixels", None) is None:
+            lenses, index = torch.unique(torch.cat([self.intrinsics, self.distortion], 1), dim=0,
+                                         return_inverse=True)
+            table = torch.stack([ray_pixels(self.height, self.width, lens[:4], lens[4:],
+                                            device=self.images.device) for lens in lenses])
+            self._photo_pixels = (table, index)
+        return self._photo_pixels
+
+    def ray_pixels(self, i: int):
+        """(H W, 2) the pixels to cast view i's rays through (its distortion undone), or None
+        for the pixel centres of a pinhole camera."""
+        if self.distortion is None:
+            return None
+        return ray_pixels(self.height, self.width, self.intrinsics[i], self.distortion[i],
+                          device=self.images.device)
 
     def __len__(self):
         return self.images.shape[0]
@@ -203,7 +227,12 @@ class Trainer:
         h, w = self.train.height, self.train.width
         cam = (flat_index // (h * w)).to(torch.int32)
         rest = flat_index % (h * w)
-        pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
+        lens = self.train.photo_pixels()
+        if lens is None:
+            pixels = torch.stack([(rest % w).float(), (rest // w).float()], -1) + 0.5
+        else:  # the photo's pixel -> the pinhole pixel of its ray
+            table, index = lens
+            pixels = table[index[cam.long()], rest]
         return ops.camera_rays(self.train.c2w, self.train.intrinsics, cam, pixels, self.box)
 
     @property
@@ -371,13 +400,17 @@ class Trainer:
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
-        """Render a view of the field being trained (its own sampler: the live occupancy grid)."""
+        """Render a view of the field being trained (its own sampler: the live occupancy grid);
+        view i as its photo was taken (lens distortion too), or, with ``c2w``, a pinhole camera
+        of view i's intrinsics at another pose."""
+        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
         c2w = views.c2w[i] if c2w is None else c2w
         self.field.eval()
         try:
             return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
                                 views.height, views.width, self.box, self.render_sampler,
-                                self.background, device=self.device)
+                                self.background, device=self.device,
+                                pixels=pixels)
         finally:
             self.field.train()
 
