@@ -34,7 +34,7 @@ from train_speed import sync  # noqa: E402 (beside this script)
 
 from picawarp import checks  # noqa: E402
 from picawarp.cli import common  # noqa: E402
-from picawarp.data import images  # noqa: E402
+from picawarp.data import cameras  # noqa: E402
 from picawarp.train import viewing  # noqa: E402
 from picawarp.warp_ops import bridge  # noqa: E402
 
@@ -47,7 +47,7 @@ def orbit(fields: viewing.RunFields, n: int, aspect: float) -> list[viewing.Came
     for k in range(n):
         a = 2 * math.pi * k / n
         turn = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
-        cams.append(viewing.Camera(images.look_at(target + turn @ offset, target), math.radians(40), aspect))
+        cams.append(viewing.Camera(cameras.look_at(target + turn @ offset, target), math.radians(40), aspect))
     return cams
 
 

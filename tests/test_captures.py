@@ -14,7 +14,7 @@ import trimesh
 
 from picawarp.checks import UserError
 from picawarp.data import captures, colmap, distortion, scenes
-from picawarp.data.images import look_at
+from picawarp.data.cameras import look_at
 from picawarp.warp_ops import ops
 
 BIG_BOX = torch.tensor([[-1e3] * 3, [1e3] * 3])

@@ -17,7 +17,7 @@ TABLE = [
     ("device", "auto", CPU, 64, "cpu"),
     ("device", "auto", CUDA, 64, "cuda"),
     ("precision", "fp32", CUDA, 64, "fp32"),
-    ("lr", 0.0, CPU, 64, 1e-2),  # the hash field's (instant-ngp's)
+    ("lr", 0.0, CPU, 64, 6e-3),
     ("lr", 3e-3, CPU, 64, 3e-3),
     ("march_steps", 0, CPU, 64, 128),  # the image size within 128..1024
     ("march_steps", 0, CPU, 400, 400),
@@ -41,16 +41,16 @@ TABLE = [
     ("early_stop_from", None, CPU, 64, "grid"),
     ("early_stop_from", None, CUDA, 64, "field"),
     ("early_stop_from", "field", CPU, 64, "field"),
-    ("field", "auto", CPU, 64, "hash"),
-    ("field", "auto", CUDA, 64, "hash"),
-    ("field", "mlp", CUDA, 64, "mlp"),
+    ("field", "auto", CPU, 64, "mlp"),
+    ("field", "auto", CUDA, 64, "mlp"),
+    ("field", "hash", CUDA, 64, "hash"),
     ("hash_log2_table", 0, CPU, 64, 15),
     ("hash_log2_table", 0, CUDA, 64, 19),
     ("hash_log2_table", 12, CUDA, 64, 12),
-    ("density_activation", "auto", CPU, 64, "trunc_exp"),
+    ("density_activation", "auto", CPU, 64, "relu"),
     ("density_activation", "softplus", CPU, 64, "softplus"),
-    ("train_background", "auto", CPU, 64, "random"),
-    ("train_background", "fixed", CPU, 64, "fixed"),
+    ("train_background", "auto", CPU, 64, "fixed"),
+    ("train_background", "random", CPU, 64, "random"),
 ]
 
 
@@ -61,10 +61,12 @@ def test_resolved_defaults(name, given, device, size, expected):
     assert resolve(cfg, device, size) == cfg  # resolving again changes nothing
 
 
-def test_the_mlp_field_keeps_its_own_defaults():
+def test_each_field_has_its_own_defaults():
     mlp = resolve(TrainConfig(field="mlp"), CPU, 64)
     assert (mlp.lr, mlp.density_activation, mlp.train_background) == (6e-3, "relu", "fixed")
     assert resolve(TrainConfig(field="mlp", sampler="stratified"), CPU, 64).lr == 2e-3
+    hash_ = resolve(TrainConfig(field="hash"), CPU, 64)
+    assert (hash_.lr, hash_.density_activation, hash_.train_background) == (1e-2, "trunc_exp", "random")
 
 
 def test_the_trainers_parts_read_the_resolved_values():

@@ -71,7 +71,8 @@ class TrainConfig:
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
                                 "positional encoding and 8-layer MLP; --width, --depth), or "
-                                "auto (the faster to a given quality on the device: "
+                                "auto (mlp: its final PSNR and surface are the better; the hash "
+                                "field is 4-4.7x sooner to 28-31 dB on the CPU: "
                                 "docs/benchmarks.md)", choices=["auto", "hash", "mlp"])
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)

@@ -7,7 +7,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
-| field (auto) | hash | hash |
+| field (auto) | mlp (its final PSNR and surface are the better; hash is 4-4.7x sooner to 28-31 dB) | mlp (the hash field is not measured on a GPU) |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), trunc_exp (hash field) | the same |
 | hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
@@ -42,7 +42,7 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
     ``device`` for images of ``image_size`` pixels (the larger side). Resolving a resolved
     configuration changes nothing."""
     cuda = device.type == "cuda"
-    field = "hash" if cfg.field == "auto" else cfg.field
+    field = "mlp" if cfg.field == "auto" else cfg.field
     if cfg.density_activation != "auto":
         activation = cfg.density_activation
     else:

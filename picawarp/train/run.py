@@ -120,7 +120,7 @@ def check_config(cfg: config.TrainConfig) -> None:
     if cfg.density_activation == "trunc_exp" and cfg.field == "mlp":
         raise checks.UserError("--density-activation trunc_exp is the hash field's: use relu or "
                                "softplus with --field mlp")
-    if cfg.stage2 == "original" and cfg.grad_mode == "autograd" and cfg.field != "mlp":
+    if cfg.stage2 == "original" and cfg.grad_mode == "autograd" and cfg.field == "hash":
         raise checks.UserError("grad_mode autograd (a double backward) needs --field mlp: the hash "
                                "encoding's derivatives are first order; use grad_mode fd")
     if cfg.grid_cells == "occupied" and cfg.sampler != "occupancy":
