@@ -59,6 +59,29 @@ def corner_weight(bit: int, r: Any):
     return type(r)(1.0) - r
 
 
+@wp.func
+def axis_cell(x: Any, res: int):
+    """(c, r) along one axis at resolution N: c = clamp(floor(x N), 0, N - 1) of x clamped onto
+    [0, 1], and r = x N - c, the place in the cell."""
+    p = wp.clamp(x, type(x)(0.0), type(x)(1.0)) * type(x)(float(res))
+    c = wp.clamp(int(wp.floor(p)), 0, res - 1)
+    return c, p - type(x)(float(c))
+
+
+@wp.func
+def corner_row(b: int, cx: int, cy: int, cz: int, res: int, offset: int, size: int, dense: int):
+    """The table row of corner c + b of cell c, b's bits (x, y, z) = (b & 1, b >> 1 & 1, b >> 2)."""
+    return offset + corner_index(cx + (b & 1), cy + ((b >> 1) & 1), cz + ((b >> 2) & 1), res,
+                                 size, dense)
+
+
+@wp.func
+def corner_w(b: int, rx: Any, ry: Any, rz: Any):
+    """w_b(r) of corner b."""
+    wx = corner_weight(b & 1, rx)
+    return wx * corner_weight((b >> 1) & 1, ry) * corner_weight((b >> 2) & 1, rz)
+
+
 @wp.kernel
 def hash_encode(
     u: wp.array2d(dtype=Any),  # (N, 3) points in the unit cube
@@ -67,34 +90,17 @@ def hash_encode(
     sizes: wp.array(dtype=wp.int32),  # (L,) T_l
     dense: wp.array(dtype=wp.int32),  # (L,) 1: dense level, 0: hashed
     table: wp.array(dtype=Any),  # (rows,) of F-vectors: theta
-    out: wp.array2d(dtype=Any),  # out (N, L) of F-vectors
+    out: wp.array2d(dtype=Any),  # out (N, L) of F-vectors: y_l(u) = sum_b w_b theta_l[idx]
 ):
     l, i = wp.tid()  # level-major: neighbouring threads, neighbouring points of one level
     res = resolutions[l]
-    one = u.dtype(1.0)
-    zero = u.dtype(0.0)
-    cx = int(0)
-    cy = int(0)
-    cz = int(0)
-    r = wp.vector(zero, zero, zero)
-    for a in range(3):
-        p = wp.clamp(u[i, a], zero, one) * u.dtype(float(res))
-        c = wp.clamp(int(wp.floor(p)), 0, res - 1)
-        r[a] = p - u.dtype(float(c))
-        if a == 0:
-            cx = c
-        elif a == 1:
-            cy = c
-        else:
-            cz = c
+    cx, rx = axis_cell(u[i, 0], res)
+    cy, ry = axis_cell(u[i, 1], res)
+    cz, rz = axis_cell(u[i, 2], res)
     acc = out.dtype()
     for b in range(8):
-        bx = b & 1
-        by = (b >> 1) & 1
-        bz = (b >> 2) & 1
-        w = corner_weight(bx, r[0]) * corner_weight(by, r[1]) * corner_weight(bz, r[2])
-        row = offsets[l] + corner_index(cx + bx, cy + by, cz + bz, res, sizes[l], dense[l])
-        acc = acc + w * table[row]
+        row = corner_row(b, cx, cy, cz, res, offsets[l], sizes[l], dense[l])
+        acc = acc + corner_w(b, rx, ry, rz) * table[row]
     out[i, l] = acc
 
 
@@ -110,30 +116,13 @@ def hash_encode_table_grad(
 ):
     l, i = wp.tid()  # level-major: neighbouring threads, neighbouring points of one level
     res = resolutions[l]
-    one = u.dtype(1.0)
-    zero = u.dtype(0.0)
-    cx = int(0)
-    cy = int(0)
-    cz = int(0)
-    r = wp.vector(zero, zero, zero)
-    for a in range(3):
-        p = wp.clamp(u[i, a], zero, one) * u.dtype(float(res))
-        c = wp.clamp(int(wp.floor(p)), 0, res - 1)
-        r[a] = p - u.dtype(float(c))
-        if a == 0:
-            cx = c
-        elif a == 1:
-            cy = c
-        else:
-            cz = c
+    cx, rx = axis_cell(u[i, 0], res)
+    cy, ry = axis_cell(u[i, 1], res)
+    cz, rz = axis_cell(u[i, 2], res)
     g = grad_out[i, l]
     for b in range(8):
-        bx = b & 1
-        by = (b >> 1) & 1
-        bz = (b >> 2) & 1
-        w = corner_weight(bx, r[0]) * corner_weight(by, r[1]) * corner_weight(bz, r[2])
-        row = offsets[l] + corner_index(cx + bx, cy + by, cz + bz, res, sizes[l], dense[l])
-        wp.atomic_add(grad_table, row, w * g)
+        row = corner_row(b, cx, cy, cz, res, offsets[l], sizes[l], dense[l])
+        wp.atomic_add(grad_table, row, corner_w(b, rx, ry, rz) * g)
 
 
 @wp.kernel
@@ -154,29 +143,18 @@ def hash_encode_point_grad(
     for l in range(resolutions.shape[0]):
         res = resolutions[l]
         scale = u.dtype(float(res))
-        cx = int(0)
-        cy = int(0)
-        cz = int(0)
-        r = wp.vector(zero, zero, zero)
-        for a in range(3):
-            p = wp.clamp(u[i, a], zero, one) * scale
-            c = wp.clamp(int(wp.floor(p)), 0, res - 1)
-            r[a] = p - u.dtype(float(c))
-            if a == 0:
-                cx = c
-            elif a == 1:
-                cy = c
-            else:
-                cz = c
+        cx, rx = axis_cell(u[i, 0], res)
+        cy, ry = axis_cell(u[i, 1], res)
+        cz, rz = axis_cell(u[i, 2], res)
         go = grad_out[i, l]
         for b in range(8):
             bx = b & 1
             by = (b >> 1) & 1
             bz = (b >> 2) & 1
-            wx = corner_weight(bx, r[0])
-            wy = corner_weight(by, r[1])
-            wz = corner_weight(bz, r[2])
-            row = offsets[l] + corner_index(cx + bx, cy + by, cz + bz, res, sizes[l], dense[l])
+            wx = corner_weight(bx, rx)
+            wy = corner_weight(by, ry)
+            wz = corner_weight(bz, rz)
+            row = corner_row(b, cx, cy, cz, res, offsets[l], sizes[l], dense[l])
             value = wp.dot(go, table[row])  # sum_f dLoss/dy_lf theta[row, f]
             # d w_b / d r_a: the a-th factor replaced by +1 (bit 1) or -1 (bit 0)
             g[0] += scale * u.dtype(float(2 * bx - 1)) * wy * wz * value
