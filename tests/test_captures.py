@@ -522,6 +522,14 @@ def test_train_and_extract_on_a_capture(tmp_path, settings):
     box = np.array(record["picawarp_box"]) / s + o  # the scene box in capture coordinates
     assert np.all(mesh.vertices >= box[0] - 1e-4) and np.all(mesh.vertices <= box[1] + 1e-4)
     assert np.linalg.norm(mesh.vertices.mean(0) - [2.0, -1.0, 3.0]) < 1.0  # near the sphere, not the origin
+    # the run validated on the capture's val views, and its test cameras are those it trained
+    # with: in the scene box (normalized), not the capture's own frame
+    rows = (out / "log.csv").read_text().splitlines()
+    assert "val_psnr" in rows[0]
+    from picawarp.train.renders import run_cameras
+    test_cams = run_cameras(out, trained, "test")
+    eyes = test_cams.c2w[:, :3, 3]
+    assert len(test_cams) > 0 and np.abs(eyes).max() < 10 * np.abs(np.array(trained.box)).max()
     with pytest.raises(SystemExit) as e:
         train.main(["--data", str(tmp_path / "cap"), "--mesh", "x.ply", "--out", str(tmp_path / "r2")])
     assert e.value.code == 2

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from picawarp import checks, files
-from picawarp.data import cameras, images, nerf_synthetic
+from picawarp.data import cameras, captures, images, nerf_synthetic
 from picawarp.progress import bar as progress_bar
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
                                        field_from_state, load_checkpoint, load_field, run_dataset)
@@ -78,7 +78,11 @@ def run_cameras(run, trained: TrainedField, split: str) -> cameras.CameraPath:
     if root is None:
         raise checks.UserError(f"run {run} has no dataset ({Path(run) / 'dataset'} or its --data "
                                f"folder): its {split} cameras are unknown")
-    return nerf_synthetic.load_cameras(root, split, trained.config.downscale)
+    cfg = trained.config
+    if captures.is_capture(root):  # its poses normalized into the scene box, as it trained
+        s = captures.load_split(root, split, downscale=cfg.downscale, object_box=cfg.capture_box)
+        return cameras.CameraPath(s.c2w.double().numpy(), s.intrinsics.double().numpy(), s.H, s.W)
+    return nerf_synthetic.load_cameras(root, split, cfg.downscale)
 
 
 def box_center(trained: TrainedField) -> np.ndarray:

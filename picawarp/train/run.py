@@ -5,6 +5,7 @@ metrics.json and the report."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import shutil
@@ -194,7 +195,8 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     box = dataset_box(cfg, train_split)
     trainer = Trainer(cfg, train_views, box, device)
     test_views, _ = load_views(root, "test", cfg, device)
-    val_views = validation_views(root, trainer.cfg, device)
+    val_views = validation_views(root, trainer.cfg, device,
+                                 max(train_views.height, train_views.width))
     log = RunLog(run, cfg.tensorboard)
     try:
         return _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box,
@@ -457,19 +459,18 @@ def _device_name(device: torch.device) -> str:
     return "cpu"
 
 
-def validation_views(root: Path, cfg: config.TrainConfig, device) -> Views | None:
-    """The first --val-views views of the val split (its test split where it has none),
-    downscaled by the smallest integer factor that makes them at most --val-size pixels
-    across (on top of --downscale); None with --val-every 0."""
+def validation_views(root: Path, cfg: config.TrainConfig, device, size: int) -> Views | None:
+    """The first --val-views views of the val split (its test split where it has none), of any
+    dataset format, downscaled by the smallest integer factor that makes them at most
+    --val-size pixels across (on top of --downscale; ``size``: the larger side of the training
+    images at --downscale); None with --val-every 0."""
     if not cfg.val_every:
         return None
-    cams = nerf_synthetic.load_cameras(root, "val", cfg.downscale)
-    k = cfg.downscale * max(1, -(-max(cams.height, cams.width) // cfg.val_size))
-    s = nerf_synthetic.load_split(root, "val", background=background_color(cfg.background).tolist(),
-                                  downscale=k)
-    n = min(cfg.val_views, len(s))
-    return Views(s.images[:n].to(device), s.c2w[:n].to(device), s.intrinsics[:n].to(device),
-                 s.H, s.W, s.alpha[:n].to(device))
+    k = cfg.downscale * max(1, -(-size // cfg.val_size))
+    views, _ = load_views(root, "val", dataclasses.replace(cfg, downscale=k), device)
+    n = min(cfg.val_views, len(views))
+    return Views(views.images[:n], views.c2w[:n], views.intrinsics[:n], views.height, views.width,
+                 views.alpha[:n], None if views.distortion is None else views.distortion[:n])
 
 
 def validation_psnr(render, views: Views) -> float:
