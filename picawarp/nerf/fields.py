@@ -24,11 +24,10 @@ def build_field(config: dict) -> nn.Module:
     """The field described by ``config`` (a ``field_config`` dict), freshly initialized.
 
     Raises KeyError for an unknown kind, TypeError for a setting the kind does not have."""
-    config = dict(config)
-    kind = config.pop("kind", "mlp")
+    kind = field_kind(config)
     if kind not in KINDS:
         raise KeyError(f"unknown field kind {kind!r} (known: {', '.join(KINDS)})")
     module, config_type = KINDS[kind]
-    if kind != "mlp":
-        config["kind"] = kind
-    return module(config_type(**config))
+    # FieldConfig has no kind (MLP checkpoints never recorded one); the others keep theirs
+    settings = {k: v for k, v in config.items() if k != "kind" or kind != "mlp"}
+    return module(config_type(**settings))

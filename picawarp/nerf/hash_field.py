@@ -9,8 +9,8 @@
 
 sigma never depends on d; :meth:`HashField.sigma` evaluates the density branch alone. The table
 starts at U(-1e-4, 1e-4) (instant-NGP), the density's output weights at 0 and its bias at
-ln(initial_sigma), so that the field starts at initial_sigma everywhere: nearly transparent, as
-the MLP field does.
+the activation's inverse of initial_sigma, so that the field starts at initial_sigma everywhere
+(the trainer chooses it: ``train.trainer.HASH_INITIAL_OPACITY``).
 
 Same calls as :class:`picawarp.nerf.field.RadianceField`: ``field.sigma(x)``, ``field(x, d)``,
 ``field.config.to_dict()``. The point gradient of sigma is first order only (the encoding's
@@ -28,7 +28,6 @@ from torch import nn
 
 from picawarp.warp_ops.hash_encoding import HashLevels, hash_encode
 
-DENSITY_ACTIVATIONS = ("trunc_exp", "softplus", "relu")
 
 
 @dataclass
@@ -66,6 +65,12 @@ class _TruncExp(torch.autograd.Function):
 
 def trunc_exp(s: torch.Tensor) -> torch.Tensor:
     return _TruncExp.apply(s)
+
+
+# name -> (sigma = activation(raw), the raw value that gives a density s)
+DENSITY_ACTIVATIONS = {"trunc_exp": (trunc_exp, math.log),
+                       "softplus": (nn.functional.softplus, lambda s: math.log(math.expm1(s))),
+                       "relu": (torch.relu, float)}
 
 
 SH_DIM = 16  # degrees 0-3
@@ -111,23 +116,16 @@ class HashField(nn.Module):
         self.color_mlp = nn.Sequential(nn.Linear(c.geo_features + SH_DIM, c.hidden), nn.ReLU(),
                                        nn.Linear(c.hidden, c.hidden), nn.ReLU(),
                                        nn.Linear(c.hidden, 3))
-        raw = {"trunc_exp": math.log, "softplus": lambda s: math.log(math.expm1(s)),
-               "relu": float}[c.density_activation](c.initial_sigma)
+        self.activation, inverse = DENSITY_ACTIVATIONS[c.density_activation]
+        raw = inverse(c.initial_sigma)
         with torch.no_grad():  # sigma = initial_sigma wherever the table is still ~0
             self.density_mlp[-1].weight[0].zero_()
             self.density_mlp[-1].bias[0] = raw
 
-    def tables(self) -> list:
-        """The encoding's parameters (the optimizer gives them no weight decay)."""
-        return [self.table]
-
     def _density_branch(self, x: torch.Tensor):
         u = (x.reshape(-1, 3).to(self.table.dtype) - self.box_lo) / self.box_size
         h = self.density_mlp(hash_encode(u, self.table, self.levels))
-        raw = h[:, 0].float()
-        sigma = {"trunc_exp": trunc_exp, "softplus": nn.functional.softplus,
-                 "relu": torch.relu}[self.config.density_activation](raw)
-        return sigma, h[:, 1:]
+        return self.activation(h[:, 0].float()), h[:, 1:]
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """Density at points x (..., 3): the density branch only, never the colour MLP."""

@@ -94,7 +94,9 @@ class Views:
 
 
 def make_field(cfg: TrainConfig, box) -> torch.nn.Module:
-    """The field ``cfg`` names (``cfg`` resolved), starting nearly transparent over ``box``."""
+    """The field ``cfg`` names (``cfg`` resolved) over ``box``, starting at a uniform density:
+    the MLP field nearly transparent (``nerf.field.INITIAL_BOX_OPACITY``), the hash field
+    HASH_INITIAL_OPACITY opaque (a ray across the whole box)."""
     if cfg.field == "hash":
         # opaque enough that the first batches' colour gradients carry the images: a nearly
         # transparent start renders every ray as the background, and while it is, every

@@ -109,7 +109,7 @@ def torch_stream(tensor: torch.Tensor):
         yield
 
 
-_WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}
+WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}  # torch dtype -> Warp's
 
 
 def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
@@ -119,7 +119,7 @@ def launch(kernel, dim, inputs, like: torch.Tensor) -> None:
         return
     overloads = getattr(kernel, "float_overloads", None)
     if overloads is not None:
-        kernel = overloads[_WARP_FLOATS[like.dtype]]
+        kernel = overloads[WARP_FLOATS[like.dtype]]
     if like.device.type == "cuda":
         stream = _warp_stream(like)
         wp.launch(kernel, dim=dim, inputs=inputs, device=stream.device, stream=stream)

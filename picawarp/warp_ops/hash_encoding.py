@@ -3,8 +3,8 @@
 :class:`HashLevels` lays out instant-NGP's L levels in one table: resolutions
 N_l = floor(N_min b^l) with b = exp((ln N_max - ln N_min) / (L - 1)), each level T_l rows,
 T_l = min(2^log2_size, (N_l + 1)^3 rounded up to a multiple of 8), dense where the level's
-corners fit (so a hashed level's T_l is always the power of 2 the kernels' hash assumes). :func:`hash_encode` (points in [0, 1]^3, the table) -> (N, L F) features; its
-backward scatters into the table (atomic adds) and, where the points require it, gives the
+corners fit (so a hashed level's T_l is always the power of 2 the kernels' hash assumes).
+:func:`hash_encode` (points in [0, 1]^3, the table) -> (N, L F) features; its backward scatters into the table (atomic adds) and, where the points require it, gives the
 gradient with respect to the points (first order: the derivative of that gradient is not
 provided, so a double backward through the encoding raises).
 """
@@ -15,7 +15,6 @@ import math
 from dataclasses import dataclass
 
 import torch
-import warp as wp
 from torch.autograd.function import once_differentiable
 
 from picawarp.kernels import hash_encoding as kernels
@@ -74,16 +73,13 @@ class HashLevels:
         return cache[key]
 
 
-_WARP_FLOATS = {torch.float32: wp.float32, torch.float64: wp.float64}
-
-
 def _kernel(kernel, table: torch.Tensor):
-    return kernel.overloads_by[(_WARP_FLOATS[table.dtype], table.shape[1])]
+    return kernel.overloads_by[(bridge.WARP_FLOATS[table.dtype], table.shape[1])]
 
 
 def _rows(t: torch.Tensor, n_features: int):
     """A view of t (..., k F) as an array of (..., k) F-vectors."""
-    wp_type = kernels.feature_type(_WARP_FLOATS[t.dtype], n_features)
+    wp_type = kernels.feature_type(bridge.WARP_FLOATS[t.dtype], n_features)
     return view(t.reshape(*t.shape[:-1], -1, n_features), dtype=wp_type)
 
 
