@@ -66,7 +66,7 @@ def test_each_field_has_its_own_defaults():
     assert (mlp.lr, mlp.density_activation, mlp.train_background) == (6e-3, "relu", "fixed")
     assert resolve(TrainConfig(field="mlp", sampler="stratified"), CPU, 64).lr == 2e-3
     hash_ = resolve(TrainConfig(field="hash"), CPU, 64)
-    assert (hash_.lr, hash_.density_activation, hash_.train_background) == (1e-2, "trunc_exp", "random")
+    assert (hash_.lr, hash_.density_activation, hash_.train_background) == (1e-2, "softplus", "random")
 
 
 def test_the_trainers_parts_read_the_resolved_values():

@@ -111,3 +111,26 @@ def test_double_backward_raises():
     (g,) = torch.autograd.grad(hash_encode(u, table, levels).sum(), u, create_graph=True)
     with pytest.raises(RuntimeError):
         g.sum().backward()
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("n_features", [2, 4])
+def test_cuda_matches_reference_forward_and_backward(n_features):
+    # the same kernels compiled for CUDA: float32 tables as training uses them, against the
+    # float64 reference on the CPU (atomic adds reorder on the GPU: float32 tolerances)
+    gen = torch.Generator().manual_seed(torch.seed() % 2 ** 31)
+    levels = HashLevels.make(8, 12, 4, 200)
+    table = torch.randn(levels.rows, n_features, dtype=torch.float64, generator=gen)
+    u = torch.rand(4000, 3, dtype=torch.float64, generator=gen) * 1.2 - 0.1
+    weights = torch.randn(4000, len(levels) * n_features, dtype=torch.float64, generator=gen)
+    t = table.clone().requires_grad_(True)
+    p = u.clone().requires_grad_(True)
+    y_ref = _reference(p, t, levels)
+    (y_ref * weights).sum().backward()
+    tc = table.float().cuda().requires_grad_(True)
+    pc = u.float().cuda().requires_grad_(True)
+    y = hash_encode(pc, tc, levels)
+    (y * weights.float().cuda()).sum().backward()
+    torch.testing.assert_close(y.double().cpu(), y_ref.detach(), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(tc.grad.double().cpu(), t.grad, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(pc.grad.double().cpu(), p.grad, rtol=1e-3, atol=2e-3)

@@ -94,7 +94,7 @@ def test_short_hash_training_lowers_the_loss_and_round_trips(tmp_path, settings)
                 "--field", "hash", "--turntable-frames", "0",
                 *settings(hash_log2_table=12, hash_levels=8, hash_max_res=128, warmup=10)])
     m = json.loads((out / "metrics.json").read_text())
-    assert m["config"]["field"] == "hash" and m["config"]["density_activation"] == "trunc_exp"
+    assert m["config"]["field"] == "hash" and m["config"]["density_activation"] == "softplus"
     rows = [line.split(",") for line in (out / "log.csv").read_text().splitlines()]
     loss = [float(r[rows[0].index("loss")]) for r in rows[1:]]
     assert loss[-1] < 0.7 * loss[0]

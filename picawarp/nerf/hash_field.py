@@ -3,7 +3,8 @@
     u = (x - lo) / (hi - lo)                      the scene box onto the unit cube
     y = hash_encode(u)                            L levels x F features (warp_ops.hash_encoding)
     (s, g) = MLP_density(y)                       one hidden ReLU layer; s raw density, g features
-    sigma = trunc_exp(s)                          exp, its gradient's exponent clamped at 15
+    sigma = softplus(s)                           or trunc_exp (instant-NGP's: exp, its gradient's
+                                                  exponent clamped at 15), or relu
     rgb = sigmoid(MLP_color(g, SH_4(d)))          two hidden ReLU layers; d's real spherical
                                                   harmonics up to degree 3 (16 values)
 
@@ -40,7 +41,7 @@ class HashFieldConfig:
     max_res: int = 1024  # N_max, over the scene box
     hidden: int = 64  # units of the MLPs' hidden layers
     geo_features: int = 15  # features from the density MLP to the colour MLP
-    density_activation: str = "trunc_exp"
+    density_activation: str = "softplus"
     box: list = field(default_factory=lambda: [[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])  # lo, hi
     initial_sigma: float = 0.5  # the density everywhere at initialization
 

@@ -94,8 +94,9 @@ class TrainConfig:
                             type=checks.nonnegative_int)
     density_activation: str = option("auto", "activation of sigma: relu (NeRF), softplus "
                                              "(smooth), trunc_exp (instant-NGP's; hash field "
-                                             "only), or auto (relu for the mlp field, trunc_exp "
-                                             "for the hash field)",
+                                             "only), or auto (relu for the mlp field, softplus "
+                                             "for the hash field: trunc_exp's ever sharper "
+                                             "surfaces lose PSNR as training goes on)",
                                      choices=["auto", "relu", "softplus", "trunc_exp"])
     # --- optimization ------------------------------------------------------------------------
     iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=checks.positive_int,
@@ -154,8 +155,9 @@ class TrainConfig:
                                   "of the MLP passes (needs Triton; seconds of compiling in the "
                                   "first step)",
                            type=checks.yes_no)
-    lr: float = option(0.0, "Adam learning rate at the start (0: 6e-3 with the occupancy "
-                            "sampler, 2e-3 with stratified samples)",
+    lr: float = option(0.0, "Adam learning rate at the start (0: 1e-2 for the hash "
+                            "field; for the mlp field 6e-3 with the occupancy sampler, 2e-3 "
+                            "with stratified samples)",
                        type=checks.nonnegative_float)
     lr_final: float = option(1e-4, "learning rate at the last step (exponential decay)",
                              type=checks.positive_float)

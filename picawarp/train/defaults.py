@@ -9,7 +9,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | device | cpu | cuda |
 | field (auto) | mlp (its final PSNR and surface are the better; hash is 4-4.7x sooner to 28-31 dB) | mlp (the hash field is not measured on a GPU) |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
-| density_activation (auto) | relu (mlp field), trunc_exp (hash field) | the same |
+| density_activation (auto) | relu (mlp field), softplus (hash field: with trunc_exp its test PSNR falls as training goes on) | the same |
 | hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
 | precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
 | lr (0) | hash field 1e-2 (instant-ngp); mlp field 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
@@ -46,7 +46,7 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
     if cfg.density_activation != "auto":
         activation = cfg.density_activation
     else:
-        activation = "trunc_exp" if field == "hash" else "relu"
+        activation = "softplus" if field == "hash" else "relu"
     if field == "hash":
         lr = 1e-2
     else:

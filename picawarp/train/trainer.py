@@ -102,8 +102,8 @@ def make_field(cfg: TrainConfig, box) -> torch.nn.Module:
         # transparent start renders every ray as the background, and while it is, every
         # batch pushes all colours alike; the colour MLP, whose input hardly varies while the
         # table is near 0, follows in lockstep into the sigmoid's flat end (the MLP field's
-        # positional encoding varies from the start). trunc_exp never stops the gradient of
-        # a density that must fall, so this start has no empty-field trap.
+        # positional encoding varies from the start). softplus and trunc_exp never stop the
+        # gradient of a density that must fall, so this start has no empty-field trap.
         sigma0 = initial_density(math.dist(box[0], box[1]), HASH_INITIAL_OPACITY)
         return HashField(HashFieldConfig(
             levels=cfg.hash_levels, features=cfg.hash_features, log2_table=cfg.hash_log2_table,
