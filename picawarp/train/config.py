@@ -71,9 +71,9 @@ class TrainConfig:
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
                                 "positional encoding and 8-layer MLP; --width, --depth), or "
-                                "auto (mlp: its final PSNR and surface are the better; the hash "
-                                "field is 4-4.7x sooner to 28-31 dB on the CPU: "
-                                "docs/benchmarks.md)", choices=["auto", "hash", "mlp"])
+                                "auto (mlp: its surface, which stage 2 stylizes, is the better; "
+                                "the hash field renders better after 10 CPU minutes and is 4x "
+                                "sooner to 28-31 dB: docs/benchmarks.md)", choices=["auto", "hash", "mlp"])
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)
     hash_log2_table: int = option(0, "hash field: log2 of the rows T of each hashed level "

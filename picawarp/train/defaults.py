@@ -7,7 +7,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
-| field (auto) | mlp (its final PSNR and surface are the better; hash is 4-4.7x sooner to 28-31 dB) | mlp (the hash field is not measured on a GPU) |
+| field (auto) | mlp (its surface is the better: Chamfer 4x lower at equal time; hash renders +1.6 dB after 600 s on BUNNY100, 4x sooner to 28-31 dB on the built-in scene) | mlp (the hash field is not measured on a GPU) |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), softplus (hash field: with trunc_exp its test PSNR falls as training goes on) | the same |
 | hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
