@@ -121,7 +121,8 @@ def test_cuda_matches_reference_forward_and_backward(n_features):
     gen = torch.Generator().manual_seed(torch.seed() % 2 ** 31)
     levels = HashLevels.make(8, 12, 4, 200)
     table = torch.randn(levels.rows, n_features, dtype=torch.float64, generator=gen)
-    u = torch.rand(4000, 3, dtype=torch.float64, generator=gen) * 1.2 - 0.1
+    # points a float32 holds exactly, so both sides put them in the same cells
+    u = (torch.rand(4000, 3, dtype=torch.float64, generator=gen) * 1.2 - 0.1).float().double()
     weights = torch.randn(4000, len(levels) * n_features, dtype=torch.float64, generator=gen)
     t = table.clone().requires_grad_(True)
     p = u.clone().requires_grad_(True)
