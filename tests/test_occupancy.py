@@ -470,7 +470,9 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     field_stop = OccupancySampler(grid, _ball_field, 1e-3)
     grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3)
     o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
-    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.4 - o, dim=-1)
+    # aimed within 0.2 of the ball's centre, so that most rays meet it (at 0.4 about 40% did,
+    # and the share of marched samples the stop removes drifted to the bound below)
+    d = torch.nn.functional.normalize(torch.randn(300, 3, generator=rng) * 0.2 - o, dim=-1)
     rays = ops.Rays(o, d, torch.full((300,), 1.5), torch.full((300,), 4.5), torch.ones(300, dtype=torch.bool))
     bg = torch.ones(3)
     marched = grid.march(rays, seed=5)
