@@ -27,6 +27,7 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # this checkout's picawarp
 
+from picawarp import files  # noqa: E402
 from picawarp.train import report  # noqa: E402
 from picawarp.train.checkpoint import CHECKPOINT, load_field, run_dataset  # noqa: E402
 
@@ -45,8 +46,8 @@ def measure(run: Path) -> dict:
         solid = split.alpha[i].numpy() > 0.5
         grown, shrunk = ndimage.binary_dilation(solid), ndimage.binary_erosion(solid)
         ring = grown & ~shrunk
-        error = ((render - truth) ** 2).mean(-1)
-        signed = (render - truth).mean(-1)
+        diff = render - truth
+        error, signed = (diff ** 2).mean(-1), diff.mean(-1)
         squared += error.sum()
         ring_squared += error[ring].sum()
         pixels += error.size
@@ -79,9 +80,8 @@ def main(argv=None) -> None:
               f"{r['off_ring_error_per_pixel']:.3g} | {r['psnr_bound_with_this_ring']:.2f} | "
               f"{r['signed_error_inside']:+.4f} / {r['signed_error_outside']:+.4f} |")
     if args.out:
-        tmp = args.out.with_suffix(args.out.suffix + ".tmp")
-        tmp.write_text(json.dumps(rows, indent=1))
-        tmp.replace(args.out)
+        with files.atomic_path(args.out) as tmp:
+            tmp.write_text(json.dumps(rows, indent=1))
         print(f"wrote {args.out}")
 
 
