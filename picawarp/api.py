@@ -188,11 +188,12 @@ class Run:
 
     # ---- geometry -----------------------------------------------------------------------
     def extract(self, res: int = 256, threshold: float = None, *, colors: bool = False,
-                largest: bool = False, which: str = None, out=None, overwrite: bool = False,
-                progress: bool = False):
+                largest: bool = False, cavities: bool = False, which: str = None, out=None,
+                overwrite: bool = False, progress: bool = False):
         """The field's surface (marching cubes at ``threshold``, default ln 2 / delta) as a
         trimesh.Trimesh in the dataset's world coordinates, as ``python -m picawarp.extract``
-        makes it; ``out``: also written there (.ply, .obj, .glb)."""
+        makes it (``cavities``: keep the surfaces of the bubbles inside solids, which are
+        filled by default); ``out``: also written there (.ply, .obj, .glb)."""
         from picawarp.geometry import extraction
         from picawarp.progress import bar as progress_bar
 
@@ -210,7 +211,9 @@ class Run:
         with progress_bar(total=extraction.lattice_chunks(res), desc="density", unit="chunk",
                           enabled=progress) as bar:
             result = extraction.extract_trained(trained, res, threshold, colors=colors,
-                                                largest=largest, normalization=normalization,
+                                                largest=largest, cavities=cavities,
+                                                viewpoints=renders.run_viewpoints(self.path, trained),
+                                                normalization=normalization,
                                                 device=self.device, progress=bar.update)
         if out is not None:
             extraction.export_mesh(result.mesh, out)

@@ -111,6 +111,84 @@ def test_largest_component_keeps_the_bigger_sphere():
     assert metrics.is_watertight(one.mesh)
 
 
+# ---- cavities ------------------------------------------------------------------------------
+
+def hollow_ball(inner=0.3, outer=0.7, channel=0.0, scale=10.0):
+    """A shell inner < r < outer (density > 0), with a channel of radius ``channel`` about the
+    +x axis drilled from its cavity to the outside."""
+    def f(x):
+        r = x.norm(dim=-1)
+        shell = scale * torch.minimum(outer - r, r - inner)
+        if channel > 0:
+            drilled = (x[:, 0] > 0) & (x[:, 1:].norm(dim=-1) < channel)
+            shell = torch.where(drilled, torch.full_like(shell, -1.0), shell)
+        return shell
+    return f
+
+
+def ball_volume(r):
+    return 4 / 3 * math.pi * r ** 3
+
+
+def test_a_bubble_inside_a_solid_is_filled_unless_kept():
+    res = 32
+    raw = extraction.extract_mesh(hollow_ball(), BOX, 0.0, res, cavities=True)
+    solid = extraction.extract_mesh(hollow_ball(), BOX, 0.0, res)
+    assert metrics.connected_components(raw.mesh)[0] == 2  # the outer and the inner surface
+    assert raw.cavity_nodes_filled == 0
+    assert metrics.signed_volume(raw.mesh) == pytest.approx(ball_volume(0.7) - ball_volume(0.3), rel=0.05)
+    assert metrics.connected_components(solid.mesh)[0] == 1
+    assert metrics.is_watertight(solid.mesh)
+    assert metrics.signed_volume(solid.mesh) == pytest.approx(ball_volume(0.7), rel=0.03)
+    lattice = extraction.density_lattice(hollow_ball(), BOX, res)
+    nodes = (extraction.lattice_points(BOX, res, 0, res ** 3).norm(dim=-1) < 0.3).sum()
+    assert solid.cavity_nodes_filled == int(nodes) == int(extraction.cavity_mask(lattice, 0.0).sum())
+    # the cavity's nodes take the density of the nearest occupied node (the shell's inner
+    # layer: above the threshold, below the shell's peak); the others keep theirs
+    filled, count = extraction.fill_cavities(lattice, 0.0)
+    cavity = torch.from_numpy(extraction.cavity_mask(lattice, 0.0))
+    inner = (lattice > 0) & (extraction.lattice_points(BOX, res, 0, res ** 3).reshape(res, res, res, 3)
+                             .norm(dim=-1) < 0.3 + 2 * 2 / 31)
+    assert count == int(nodes)
+    assert float(filled[cavity].min()) >= float(lattice[inner].min()) > 0.0
+    assert float(filled[cavity].max()) <= float(lattice[inner].max())
+    assert torch.equal(filled[~cavity], lattice[~cavity])
+
+
+def test_a_bubble_holding_a_viewpoint_stays():
+    """A camera inside the cavity sees its inner surface: that cavity is kept, others not."""
+    inside, outside = [[0.05, 0.0, 0.0]], [[3.0, 0.0, 0.0]]
+    seen = extraction.extract_mesh(hollow_ball(), BOX, 0.0, 32, viewpoints=np.array(inside + outside))
+    unseen = extraction.extract_mesh(hollow_ball(), BOX, 0.0, 32, viewpoints=np.array(outside))
+    assert seen.cavity_nodes_filled == 0 and metrics.connected_components(seen.mesh)[0] == 2
+    assert unseen.cavity_nodes_filled > 0 and metrics.connected_components(unseen.mesh)[0] == 1
+
+
+def test_a_crack_is_sealed_but_an_opening_is_not():
+    """The lattice's step is 2/31; a channel of radius 0.05 is two nodes wide (sealed: the cavity
+    behind it is filled), one of radius 0.15 four (an opening: the cavity stays, open)."""
+    res, h = 32, 2 / 31
+    crack = extraction.extract_mesh(hollow_ball(channel=0.05), BOX, 0.0, res)
+    assert metrics.connected_components(crack.mesh)[0] == 1
+    assert metrics.signed_volume(crack.mesh) == pytest.approx(ball_volume(0.7), rel=0.03)
+    unsealed, count = extraction.fill_cavities(
+        extraction.density_lattice(hollow_ball(channel=0.05), BOX, res), 0.0, seal=0)
+    assert count == 0  # without the seal, the crack joins the cavity to the outside
+    opening = extraction.extract_mesh(hollow_ball(channel=0.15), BOX, 0.0, res)
+    hollow = ball_volume(0.7) - ball_volume(0.3)
+    assert metrics.signed_volume(opening.mesh) < hollow + ball_volume(0.3) / 4
+    assert opening.cavity_nodes_filled < 0.2 * ball_volume(0.3) / h ** 3
+
+
+def test_filling_leaves_a_solid_without_cavities_unchanged():
+    f = sphere_sdf((0.1, -0.2, 0.15), 0.6)
+    raw = extraction.extract_mesh(f, BOX, 0.0, 30, cavities=True)
+    solid = extraction.extract_mesh(f, BOX, 0.0, 30)
+    assert solid.cavity_nodes_filled == 0
+    np.testing.assert_array_equal(raw.mesh.faces, solid.mesh.faces)
+    np.testing.assert_array_equal(raw.mesh.vertices, solid.mesh.vertices)
+
+
 def test_vertex_colours_are_seen_along_the_inward_normal():
     """rgb(x, d) = (1 - d) / 2: seen along d = -n it is (1 + n) / 2, n = the sphere's normal."""
     sigma = sphere_sdf((0, 0, 0), 0.6)

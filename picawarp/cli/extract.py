@@ -5,7 +5,8 @@ threshold (default ln 2 / delta, delta = box diagonal / training samples per ray
 at which one training step is half opaque), and writes PLY, OBJ or GLB (by the extension) in
 the dataset's world coordinates: for a run made from a mesh (``--mesh``, or the built-in
 scene) the mesh's own coordinates, for a capture (transforms.json, COLMAP) the capture's, the
-normalization into the scene box undone.
+normalization into the scene box undone. Cavities inside solids (below-threshold bubbles no
+camera outside sees) are filled first, so the mesh is the outer surface (``--keep-cavities``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from picawarp.cli import common
 from picawarp.geometry import extraction
 from picawarp.progress import bar as progress_bar
 from picawarp.train.checkpoint import CHECKPOINT, load_field, resolve_device, run_normalization
+from picawarp.train.renders import run_viewpoints
 from picawarp.warp_ops import bridge
 
 DEFAULT_OUT = "mesh.ply"
@@ -32,6 +34,10 @@ def build_parser() -> common.ArgumentParser:
                    help="density of the level set; default ln 2 / delta (see above)")
     p.add_argument("--out", default=None, help=f"mesh file (.ply, .obj, .glb); default RUN/{DEFAULT_OUT}")
     p.add_argument("--largest", action="store_true", help="keep the largest connected component only")
+    p.add_argument("--keep-cavities", action="store_true",
+                   help="keep the surfaces of the bubbles inside solids (by default they are filled: "
+                        "no camera outside sees them, but each is an extra, inward-facing surface; a "
+                        "bubble holding a training camera always stays)")
     p.add_argument("--colors", action="store_true",
                    help="vertex colours: the field's rgb seen along the inward normal")
     p.add_argument("--checkpoint", default=None, help=f"checkpoint to extract; default RUN/{CHECKPOINT}")
@@ -70,8 +76,10 @@ def extract_run(args) -> tuple[extraction.Extraction, Path, dict | None]:
     with progress_bar(total=extraction.lattice_chunks(args.res, args.chunk), desc="density",
                       unit="chunk") as bar:
         result = extraction.extract_trained(trained, args.res, args.threshold, colors=args.colors,
-                                          largest=args.largest, normalization=normalization,
-                                          chunk=args.chunk, device=device, progress=bar.update)
+                                            largest=args.largest, cavities=args.keep_cavities,
+                                            viewpoints=run_viewpoints(run, trained),
+                                            normalization=normalization, chunk=args.chunk,
+                                            device=device, progress=bar.update)
     extraction.export_mesh(result.mesh, out)
     return result, out, normalization
 
@@ -83,9 +91,11 @@ def main(argv=None):
     result, out, normalization = extract_run(args)
     frame = "the source's own coordinates" if normalization else "scene coordinates"
     how = "given" if args.threshold is not None else "default ln2/delta"
+    filled = (f"; {result.cavity_nodes_filled} lattice nodes of cavities filled (--keep-cavities "
+              f"keeps them)" if result.cavity_nodes_filled else "")
     print(f"{out}: {len(result.mesh.vertices)} vertices, {len(result.mesh.faces)} faces "
           f"({frame}); threshold {result.threshold:.4g} ({how}); cubeness mesh "
-          f"{result.mesh_cubeness:.4f}, field {result.field_cubeness:.4f}")
+          f"{result.mesh_cubeness:.4f}, field {result.field_cubeness:.4f}{filled}")
     return 0
 
 

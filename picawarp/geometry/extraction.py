@@ -18,6 +18,21 @@ Threshold     by default tau = ln 2 / delta with delta = diag(box) / samples, th
               built-in scene (1500 CPU steps, 96^3): Chamfer to the source mesh 0.0135 at tau,
               0.0095 at tau / 2, 0.048 at 2 tau (diagonal units); the density at the rays'
               median termination points was 1.4 tau.
+Cavities      nodes below tau that no path of below-tau nodes (6-neighbours) joins to the
+              lattice's boundary layer once the solid's gaps up to two lattice steps wide are
+              sealed (a morphological closing by one step): bubbles inside a solid, and pockets
+              joined to the outside only through a crack. No camera outside the solid sees them,
+              so training leaves the density there unconstrained; a field free to put density
+              anywhere (the hash grid) fills an object's inside with them, and each becomes an
+              extra, inward-facing surface. By default they are filled (the density of their
+              nearest occupied node) before marching cubes; a cavity holding a viewpoint (a
+              camera inside a closed room) is seen from inside and stays. Measured on a hash
+              field trained 600 s on 100 views of bunny00 (128^3 lattice, Chamfer to the source
+              mesh in units of its diagonal): 0.0159 as extracted, 0.0054 with the bubbles
+              filled, 0.0030 with the cracks sealed too (an MLP field of the same time: 0.0040,
+              0.0039, 0.0039; ``benchmarks/field_geometry.py``).
+Floaters      connected pieces (26-neighbours) of {sigma > tau} under a share of its nodes: a
+              NeRF's haze, left out of a surface meant to be stylized (``stylize.guided``).
 Colours       rgb = F(x_v, d = -n_v) at each vertex, seen along the inward normal (as a camera
               on the outward side sees it); n_v = area-weighted mean of the adjacent face normals.
 Field cubeness
@@ -39,6 +54,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import scipy.ndimage as ndimage
 import torch
 import trimesh
 
@@ -85,7 +101,9 @@ def nearest_node(points: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, res: 
     return ((points - lo) / (hi - lo) * (res - 1)).round().long().clamp(0, res - 1)
 
 
-LATTICE_BYTES_PER_NODE = 24  # the lattice (float32), its closed copy, marching cubes' own arrays
+# the lattice (float32), its closed copy, marching cubes' own arrays (24); filling its cavities:
+# a copy and the nearest occupied node's three int32 indices (16)
+LATTICE_BYTES_PER_NODE = 40
 
 
 def check_lattice_res(res) -> int:
@@ -201,6 +219,83 @@ def marching_cubes(lattice: torch.Tensor, box, threshold: float, close: bool = T
     return vertices, faces
 
 
+# ---- the solid: cavities and floaters --------------------------------------------------
+
+def viewpoint_nodes(viewpoints, box, res: int) -> np.ndarray:
+    """(K, 3) int64 lattice nodes nearest to the ``viewpoints`` (N, 3) that lie inside ``box``."""
+    if viewpoints is None:
+        return np.zeros((0, 3), np.int64)
+    points = np.asarray(viewpoints, np.float64).reshape(-1, 3)
+    lo, hi = box_arrays(box)
+    inside = np.all((points >= lo) & (points <= hi), axis=1)
+    ijk = np.rint((points[inside] - lo) / (hi - lo) * (res - 1)).astype(np.int64)
+    return np.clip(ijk, 0, res - 1)
+
+
+SEAL_STEPS = 1  # gaps of the solid up to 2 lattice steps wide are sealed before cavities are found
+
+
+def cavity_mask(lattice: torch.Tensor, threshold: float, viewpoints=None, box=None,
+                seal: int = SEAL_STEPS) -> np.ndarray:
+    """(n, n, n) bool: the cavities of the solid {lattice > threshold} (module docstring): the
+    nodes below the threshold inside the solid once it is sealed (closed by ``seal`` lattice
+    steps, 6-neighbours), those in a cavity holding a node nearest to one of ``viewpoints``
+    (scene coordinates, in ``box``) left out."""
+    occupied = lattice.cpu().numpy() > threshold
+    sealed = occupied
+    if seal > 0:
+        sealed = ndimage.binary_closing(occupied, ndimage.generate_binary_structure(3, 1), seal)
+    cavities = ndimage.binary_fill_holes(sealed) & ~occupied
+    nodes = viewpoint_nodes(viewpoints, box, occupied.shape[0]) if box is not None else np.zeros((0, 3))
+    if cavities.any() and len(nodes):
+        labels, _ = ndimage.label(cavities)  # 6-neighbours, as binary_fill_holes joins them
+        seen = np.unique(labels[nodes[:, 0], nodes[:, 1], nodes[:, 2]])
+        cavities &= ~np.isin(labels, seen[seen > 0])
+    return cavities
+
+
+def fill_cavities(lattice: torch.Tensor, threshold: float, viewpoints=None, box=None,
+                  seal: int = SEAL_STEPS) -> tuple[torch.Tensor, int]:
+    """The lattice with its cavities (:func:`cavity_mask`) given the density of their nearest
+    occupied node: (lattice, number of filled nodes). The lattice itself when none is filled."""
+    cavities = cavity_mask(lattice, threshold, viewpoints, box, seal)
+    if not cavities.any():
+        return lattice, 0
+    values = lattice.cpu().numpy().copy()
+    nearest = ndimage.distance_transform_edt(values <= threshold, return_distances=False,
+                                             return_indices=True)
+    values[cavities] = values[tuple(nearest[k][cavities] for k in range(3))]
+    return torch.from_numpy(values).to(lattice), int(cavities.sum())
+
+
+def keep_mask(lattice: torch.Tensor, threshold: float, min_share: float, margin: int) -> np.ndarray:
+    """(n, n, n) bool, False around the floaters: the connected pieces (26-neighbours) of
+    {sigma > threshold} holding less than ``min_share`` of its nodes, grown by ``margin``
+    nodes but never into a piece that stays."""
+    occupied = lattice.cpu().numpy() > threshold
+    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3)))
+    if n == 0:
+        return np.ones_like(occupied)
+    sizes = np.bincount(labels.ravel())[1:]
+    big = np.nonzero(sizes >= min_share * sizes.sum())[0] + 1
+    kept = np.isin(labels, big)
+    floaters = occupied & ~kept
+    if margin:
+        floaters = ndimage.binary_dilation(floaters, structure=np.ones((3, 3, 3)), iterations=margin)
+    return ~floaters | kept
+
+
+def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
+    """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
+    lo, hi = (torch.as_tensor(c, dtype=torch.float64) for c in box_arrays(box))
+    centres = torch.tensor(mesh.triangles_center, dtype=torch.float64)
+    ijk = nearest_node(centres, lo, hi, keep.shape[0]).numpy()
+    out = mesh.copy()
+    out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
+    out.remove_unreferenced_vertices()
+    return out
+
+
 # ---- mesh operations -----------------------------------------------------------------------
 
 def largest_component(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
@@ -279,26 +374,35 @@ class Extraction:
     mesh_cubeness: float
     field_cubeness: float
     seconds: float
+    cavity_nodes_filled: int = 0
 
     def summary(self) -> dict:
         return {"vertices": int(len(self.mesh.vertices)), "faces": int(len(self.mesh.faces)),
                 "threshold": self.threshold, "res": self.res, "mesh_cubeness": self.mesh_cubeness,
-                "field_cubeness": self.field_cubeness, "seconds": self.seconds}
+                "field_cubeness": self.field_cubeness, "cavity_nodes_filled": self.cavity_nodes_filled,
+                "seconds": self.seconds}
 
 
 def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field_fn=None,
-                 largest: bool = False, normalization: dict | None = None,
-                 chunk: int = DEFAULT_CHUNK, device="cpu", progress=None) -> Extraction:
+                 largest: bool = False, cavities: bool = False, viewpoints=None,
+                 normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device="cpu",
+                 progress=None) -> Extraction:
     """The level set sigma = threshold of a field over ``box`` as a closed, outward mesh.
 
     ``field_fn(x, d) -> (sigma, rgb)``: given, vertices get the colour seen along -n.
-    ``largest``: keep the largest connected component only. ``normalization``
+    ``largest``: keep the largest connected component only. ``cavities``: keep the surfaces of
+    the cavities inside solids (by default they are filled, but for those holding one of
+    ``viewpoints`` (N, 3), camera positions in scene coordinates). ``normalization``
     ({"scale", "offset"}): the returned ``mesh`` is mapped back to source coordinates.
     Cubeness of the mesh and of the field (its density gradient at the face centroids).
     """
     t0 = time.perf_counter()
     res = check_lattice_res(res)
     lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
+    filled = 0
+    if not cavities:
+        check_level_set(lattice, threshold)
+        lattice, filled = fill_cavities(lattice, float(threshold), viewpoints, box)
     vertices, faces = marching_cubes(lattice, box, float(threshold), inplace=True)
     del lattice
     scene_mesh = trimesh.Trimesh(vertices, faces, process=False)
@@ -310,19 +414,21 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
     cube_field = field_cubeness(field_sigma_fn, v, f, chunk, device)
     mesh = scenes.denormalize_mesh(scene_mesh, normalization) if normalization else scene_mesh.copy()
     return Extraction(mesh, scene_mesh, float(threshold), res, metrics.mesh_cubeness(scene_mesh),
-                      cube_field, time.perf_counter() - t0)
+                      cube_field, time.perf_counter() - t0, filled)
 
 
 def extract_trained(trained, res: int = 256, threshold: float | None = None, *, colors: bool = False,
-                    largest: bool = False, normalization: dict | None = None,
-                    chunk: int = DEFAULT_CHUNK, device="cpu", progress=None) -> Extraction:
+                    largest: bool = False, cavities: bool = False, viewpoints=None,
+                    normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device="cpu",
+                    progress=None) -> Extraction:
     """:func:`extract_mesh` of a ``trainer.TrainedField``; threshold None: the default
     ln 2 / delta of its box and training samples per ray."""
     if threshold is None:
         threshold = default_threshold(trained.box, trained.config.samples)
     return extract_mesh(trained.field.sigma, trained.box, threshold, res,
                         field_fn=trained.field if colors else None, largest=largest,
-                        normalization=normalization, chunk=chunk, device=device, progress=progress)
+                        cavities=cavities, viewpoints=viewpoints, normalization=normalization,
+                        chunk=chunk, device=device, progress=progress)
 
 
 MESH_FORMATS = ("ply", "obj", "glb")

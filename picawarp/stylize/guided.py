@@ -4,8 +4,8 @@ the stylized surface itself, its colour carried from the stage-1 field.
 The stage-1 field F0 = (sigma0, rgb0) stays frozen:
 
 1. its density on the res^3 extraction lattice; the cavities inside solids (nodes below tau
-   enclosed by occupied ones: bubbles no camera sees) filled; S the level set sigma0 = tau
-   (``geometry.extraction``), cleaned, with the floaters (pieces of {sigma0 > tau} under 1% of
+   enclosed by occupied ones once cracks are sealed: bubbles no camera sees) filled, as
+   ``geometry.extraction`` does; S the level set sigma0 = tau, cleaned, with the floaters (pieces of {sigma0 > tau} under 1% of
    it) left out: Liu & Jacobson stylize a clean mesh, not a NeRF's haze;
 2. S denoised by bilateral normal filtering (``geometry.denoise``): the NeRF's bumps at the
    lattice scale go, its edges and corners stay (without it, L&J spend their per-vertex
@@ -30,7 +30,6 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-import scipy.ndimage as ndimage
 import torch
 import trimesh
 
@@ -64,38 +63,6 @@ class GuidedConfig:
 
 # ---- the rest surface ----------------------------------------------------------------------
 
-def keep_mask(lattice: torch.Tensor, threshold: float, min_share: float, margin: int) -> np.ndarray:
-    """(n, n, n) bool, False around the floaters: the connected pieces (26-neighbours) of
-    {sigma > threshold} holding less than ``min_share`` of its nodes, grown by ``margin``
-    nodes but never into a piece that stays."""
-    occupied = lattice.cpu().numpy() > threshold
-    labels, n = ndimage.label(occupied, structure=np.ones((3, 3, 3)))
-    if n == 0:
-        return np.ones_like(occupied)
-    sizes = np.bincount(labels.ravel())[1:]
-    big = np.nonzero(sizes >= min_share * sizes.sum())[0] + 1
-    kept = np.isin(labels, big)
-    floaters = occupied & ~kept
-    if margin:
-        floaters = ndimage.binary_dilation(floaters, structure=np.ones((3, 3, 3)), iterations=margin)
-    return ~floaters | kept
-
-
-def fill_cavities(lattice: torch.Tensor, threshold: float) -> tuple[torch.Tensor, int]:
-    """The lattice with its cavities filled: nodes below ``threshold`` that no path of such
-    nodes joins to the box's boundary get the density of their nearest occupied node.
-    Returns (lattice, number of filled nodes)."""
-    occupied = lattice.cpu().numpy() > threshold
-    cavities = ndimage.binary_fill_holes(occupied) & ~occupied
-    if not cavities.any():
-        return lattice, 0
-    _, nearest = ndimage.distance_transform_edt(~occupied, return_indices=True)
-    values = lattice.cpu().numpy().copy()
-    idx = tuple(nearest[k][cavities] for k in range(3))
-    values[cavities] = values[idx]
-    return torch.from_numpy(values).to(lattice), int(cavities.sum())
-
-
 def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """The extracted mesh made fit for Liu & Jacobson: duplicate vertices merged, the zero-area
     slivers marching cubes leaves removed (merging can make new ones: three rounds)."""
@@ -108,26 +75,17 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return cleaned
 
 
-def drop_floaters(mesh: trimesh.Trimesh, keep: np.ndarray, box) -> trimesh.Trimesh:
-    """The faces of ``mesh`` whose centroid lies on a kept node of ``keep`` (nearest)."""
-    lo, hi = (torch.as_tensor(c, dtype=torch.float64) for c in box)
-    centres = torch.tensor(mesh.triangles_center, dtype=torch.float64)
-    ijk = extraction.nearest_node(centres, lo, hi, keep.shape[0]).numpy()
-    out = mesh.copy()
-    out.update_faces(keep[ijk[:, 0], ijk[:, 1], ijk[:, 2]])
-    out.remove_unreferenced_vertices()
-    return out
-
-
-def rest_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig):
-    """Step 1: (the level set mesh, cleaned and without floaters; nodes of filled cavities)."""
+def rest_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig, viewpoints=None):
+    """Step 1: (the level set mesh, cleaned and without floaters; nodes of filled cavities).
+    ``viewpoints`` (N, 3): camera positions; a cavity holding one is not filled."""
     filled = 0
     if cfg.fill_cavities:
-        lattice, filled = fill_cavities(lattice, threshold)
+        lattice, filled = extraction.fill_cavities(lattice, threshold, viewpoints, box)
     rest = clean_mesh(trimesh.Trimesh(*extraction.marching_cubes(lattice, box, threshold),
                                       process=False))
     if cfg.floaters > 0:
-        rest = drop_floaters(rest, keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin), box)
+        keep = extraction.keep_mask(lattice, threshold, cfg.floaters, cfg.floater_margin)
+        rest = extraction.drop_floaters(rest, keep, box)
     return rest, filled
 
 
@@ -205,13 +163,15 @@ def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None) -> 
 
 
 def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
-                       progress=None, lattice: torch.Tensor | None = None) -> GuidedResult:
+                       progress=None, lattice: torch.Tensor | None = None,
+                       viewpoints=None) -> GuidedResult:
     """Steps 1-5 of the module docstring for the field ``base`` (``.sigma(x)``, ``base(x, d)``)
-    over ``box``; ``lattice``: its cfg.res^3 density lattice, if already evaluated."""
+    over ``box``; ``lattice``: its cfg.res^3 density lattice, if already evaluated;
+    ``viewpoints`` (N, 3): the cameras' positions (a cavity holding one is not filled)."""
     t0 = time.perf_counter()
     if lattice is None:
         lattice = extraction.density_lattice(base.sigma, box, cfg.res)
-    rest, filled = rest_surface(lattice, box, threshold, cfg)
+    rest, filled = rest_surface(lattice, box, threshold, cfg, viewpoints)
     denoised, stylized, summary = stylize_surface(rest, cfg, progress)
     t1 = time.perf_counter()
     lo, hi = extraction.box_arrays(box)
@@ -234,17 +194,22 @@ def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedCo
 
 
 def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold: float | None = None,
-                      progress=None) -> tuple[StylizedField, dict]:
+                      progress=None, viewpoints=None) -> tuple[StylizedField, dict]:
     """Stylize a ``train.checkpoint.TrainedField`` (frozen) by the guided method:
     (StylizedField, summary) with the extracted meshes' cubeness and shape metrics before and
-    after. ``progress(iteration, max_iterations)`` follows Liu & Jacobson."""
+    after (both with their cavities filled, as ``extraction.extract_mesh`` makes them).
+    ``progress(iteration, max_iterations)`` follows Liu & Jacobson; ``viewpoints``: the
+    cameras' positions (scene coordinates)."""
     if threshold is None:
         threshold = cfg.threshold or extraction.default_threshold(trained.box, trained.config.samples)
     # the stage-1 lattice is evaluated once: for the mesh before, and for the method itself
     lattice = extraction.density_lattice(trained.field.sigma, trained.box, cfg.res)
-    before = trimesh.Trimesh(*extraction.marching_cubes(lattice, trained.box, threshold), process=False)
-    result = guided_stylization(trained.field, trained.box, threshold, cfg, progress, lattice)
-    after = extraction.extract_mesh(result.field.sigma, trained.box, threshold, cfg.res)
+    solid, _ = extraction.fill_cavities(lattice, threshold, viewpoints, trained.box)
+    before = trimesh.Trimesh(*extraction.marching_cubes(solid, trained.box, threshold), process=False)
+    del solid
+    result = guided_stylization(trained.field, trained.box, threshold, cfg, progress, lattice, viewpoints)
+    after = extraction.extract_mesh(result.field.sigma, trained.box, threshold, cfg.res,
+                                    viewpoints=viewpoints)
     summary = {**result.summary, "cubeness_before": metrics.mesh_cubeness(before),
                "cubeness_after": after.mesh_cubeness,
                **metrics.shape_report(after.scene_mesh, before)}

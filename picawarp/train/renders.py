@@ -85,6 +85,14 @@ def run_cameras(run, trained: TrainedField, split: str) -> cameras.CameraPath:
     return nerf_synthetic.load_cameras(root, split, cfg.downscale)
 
 
+def run_viewpoints(run, trained: TrainedField) -> np.ndarray | None:
+    """(N, 3) positions of the run's training cameras in scene coordinates (where a cavity of
+    the solid is seen from, ``geometry.extraction``); None when its dataset is gone."""
+    if run_dataset(run, trained.config) is None:
+        return None
+    return np.asarray(run_cameras(run, trained, "train").c2w, np.float64)[:, :3, 3]
+
+
 def box_center(trained: TrainedField) -> np.ndarray:
     lo, hi = np.asarray(trained.box, np.float64)
     return 0.5 * (lo + hi)

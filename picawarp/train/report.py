@@ -227,7 +227,8 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
             field = after
         elif lam > 0:
             styl = guided.guided_stylization(before.field, before.box, threshold,
-                                             dataclasses.replace(cfg, lam=float(lam)), lattice=lattice)
+                                             dataclasses.replace(cfg, lam=float(lam)), lattice=lattice,
+                                             viewpoints=split.c2w[:, :3, 3].double().cpu().numpy())
             field = dataclasses.replace(before, field=styl.field.to(device))
         panels.append(render_view(field, split, 0, device, field.sampler(device), size).color.cpu().numpy())
     return images.side_by_side(*panels)
@@ -337,10 +338,11 @@ def _bar(total: int, desc: str, progress: bool):
     return progress_bar(total=total, desc=desc, unit="chunk", enabled=progress)
 
 
-def _extract(trained, res, normalization, device, progress, desc):
+def _extract(trained, res, normalization, viewpoints, device, progress, desc):
     with _bar(extraction.lattice_chunks(res), desc, progress) as bar:
-        return extraction.extract_trained(trained, res, colors=True, normalization=normalization,
-                                        device=device, progress=bar.update)
+        return extraction.extract_trained(trained, res, colors=True, viewpoints=viewpoints,
+                                          normalization=normalization, device=device,
+                                          progress=bar.update)
 
 
 def write_report(run, before=None, after=None, reference=None, *, res: int = 128, out=None,
@@ -371,12 +373,14 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     ref, ref_name = reference_mesh(reference, root, normalization, config)
     files.prepare_output_dir(out, overwrite, what="report")
 
+    viewpoints = split.c2w[:, :3, 3].double().cpu().numpy()  # the test cameras' positions
     n_views = len(split) if views == 0 else min(views, len(split))
     keep = min(pictures, n_views)
     report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}
     extractions, renders, written = {}, {}, []
     for w in WHICH:
-        extractions[w] = _extract(trained[w], res, normalization, device, progress, f"{w}: density")
+        extractions[w] = _extract(trained[w], res, normalization, viewpoints, device, progress,
+                                  f"{w}: density")
         written.append(out / f"{w}.ply")
         extraction.export_mesh(extractions[w].mesh, written[-1])
         look, renders[w] = appearance(trained[w], split, n_views, device, keep,

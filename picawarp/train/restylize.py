@@ -21,6 +21,7 @@ from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, field_from_state,
                                        load_checkpoint, run_normalization)
+from picawarp.train.renders import run_viewpoints
 
 OUT = "stylized"
 METHODS = ("guided", "deform")
@@ -53,6 +54,7 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = Guide
     out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,
                                    what="stylization")
     regions, pins = [list(r) for r in regions], [list(p) for p in pins]
+    viewpoints = run_viewpoints(run, trained)
     if method == "guided":
         for box in [*regions, *pins]:
             if len(box) not in (6, 7) or any(a >= b for a, b in zip(box[:3], box[3:6])):
@@ -60,7 +62,7 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = Guide
         cfg = GuidedConfig(lam=lam, regions=regions, pins=pins,
                            rotation=None if rotation is None else list(rotation), res=res,
                            max_cubify_iters=iters or GuidedConfig.max_cubify_iters)
-        field, summary = run_guided_stage2(trained, cfg)
+        field, summary = run_guided_stage2(trained, cfg, viewpoints=viewpoints)
     else:
         cfg = StylizeConfig(lam=lam, iters=iters or StylizeConfig.iters, res=res)
         field, summary = run_stage2(trained, cfg)
@@ -73,7 +75,7 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = Guide
         torch.save(stylized, tmp)
     norm = run_normalization(run, trained.config)
     ext = extraction.extract_mesh(field.sigma, trained.box, summary["threshold"], res,
-                                  field_fn=field, normalization=norm)
+                                  field_fn=field, viewpoints=viewpoints, normalization=norm)
     extraction.export_mesh(ext.mesh, out / "mesh.ply")
     with files.atomic_path(out / "metrics.json") as tmp:
         tmp.write_text(json.dumps({"checkpoint": str(ckpt.resolve()), "method": method,

@@ -230,7 +230,7 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
     if trainer.stage == 2 and trainer.cfg.stage2 in ("guided", "deform"):
         fresh = trainer.stylization is None  # (a resumed run may have finished it already)
         if fresh:
-            stylize_stage(trainer, run)
+            stylize_stage(trainer, run, viewpoints=train_views.c2w[:, :3, 3].cpu().numpy())
         stylized = stylized_field(trainer)
         if fresh and val_views is not None:  # the stylized field against the val views
             psnr = validation_psnr(view_renderer(trainer, stylized), val_views)
@@ -326,9 +326,10 @@ def pica_regularizer(cfg: config.TrainConfig, box) -> CubenessRegularizer:
                                use_occupancy=cfg.grid_cells != "all")
 
 
-def stylize_stage(trainer: Trainer, run: Path) -> None:
+def stylize_stage(trainer: Trainer, run: Path, viewpoints=None) -> None:
     """Stage 2 by a stylization of the frozen stage-1 field (guided or deform); the trainer keeps
-    its state, so RUN/checkpoint.pt holds it from now on."""
+    its state, so RUN/checkpoint.pt holds it from now on. ``viewpoints`` (N, 3): the training
+    cameras' positions (a cavity of the solid holding one is not filled)."""
     method = trainer.cfg.stage2
     what = "Liu & Jacobson on the stage-1 surface" if method == "guided" else "deform"
     total = trainer.cfg.stage2_iters
@@ -342,7 +343,7 @@ def stylize_stage(trainer: Trainer, run: Path) -> None:
     try:
         if method == "guided":
             scfg = guided_config(trainer.cfg)
-            field, summary = run_guided_stage2(trained, scfg, progress=progress)
+            field, summary = run_guided_stage2(trained, scfg, progress=progress, viewpoints=viewpoints)
             steps = summary["cubify_iterations"]
         else:
             scfg = deform_config(trainer.cfg)
