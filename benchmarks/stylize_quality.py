@@ -5,7 +5,7 @@ docs/stylization.md.
         --out docs/results/stylize_quality.json --img-dir docs/img/stylize
 
 Per scene, a stage-1 NeRF is trained once with the default run's settings (``python -m
-picawarp.train --mesh MESH --stage2 off``; cached in --runs/SCENE) on renders of the scene's
+picawarp.train --mesh MESH --stage2 off [--field F]``; cached in --runs/SCENE) on renders of the scene's
 mesh. Then, per lambda, the guided stylization of that field (the default stage 2, with its
 defaults) is measured against the reference: ``picawarp.stylize.cubify`` at the same lambda on
 the *source mesh* (in the run's scene coordinates, its faces split to at most 1.5 extraction
@@ -79,13 +79,13 @@ def cgal_mesh(name: str) -> Path:
     return path
 
 
-def stage1_run(scene: str, runs: Path) -> Path:
-    """runs/SCENE with a trained stage-1 checkpoint (the default run, stage 2 off), trained here
-    if absent."""
+def stage1_run(scene: str, runs: Path, field: str = "auto") -> Path:
+    """runs/SCENE with a trained stage-1 checkpoint (the default run with ``--field field``,
+    stage 2 off), trained here if absent."""
     run = runs / scene
     if (run / "checkpoint.pt").exists():
         return run
-    cmd = [PYTHON, "-m", "picawarp.train", "--out", str(run), "--stage2", "off",
+    cmd = [PYTHON, "-m", "picawarp.train", "--out", str(run), "--stage2", "off", "--field", field,
            "--turntable-frames", "0", "--overwrite"]
     if scene != "builtin":
         cmd += ["--mesh", str(cgal_mesh(scene))]
@@ -212,6 +212,8 @@ def parse_args(argv=None):
     p.add_argument("--scenes", nargs="+", default=["builtin", "bunny00", "cow", "fandisk"])
     p.add_argument("--lambdas", nargs="+", type=float, default=[0.2, 1.0])
     p.add_argument("--variants", nargs="*", default=[], choices=["no-denoise"])
+    p.add_argument("--field", choices=["auto", "mlp", "hash"], default="auto",
+                   help="the stage-1 runs' field (their other settings: the field's defaults)")
     p.add_argument("--runs", type=Path, default=Path.home() / ".cache" / "picawarp" / "stylize_runs")
     p.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "stylize_quality.json")
     p.add_argument("--img-dir", type=Path, default=None, help="a picture per scene")
@@ -234,7 +236,7 @@ def main(argv=None):
     bridge.init_warp()
     results = json.loads(args.out.read_text()) if args.out.exists() else {}
     for name in args.scenes:
-        run = stage1_run(name, args.runs)
+        run = stage1_run(name, args.runs, args.field)
         scene = Scene(run, args)
         entry = results.setdefault(name, {})
         stage1_mesh = extraction.extract_mesh(scene.trained.field.sigma, scene.box, scene.threshold,

@@ -506,7 +506,8 @@ def test_train_and_extract_on_a_capture(tmp_path, settings):
     path, _, _ = nerfstudio_capture(tmp_path / "cap", n=10, H=24, W=32, camera_model="OPENCV", k1=-0.05)
     out = tmp_path / "run"
     train.main(["--data", str(path), "--out", str(out), "--iters", "60", "--stage2", "off",
-                "--width", "32", "--turntable-frames", "0", *settings(rays=256, samples=16, warmup=5)])
+                "--field", "mlp", "--width", "32", "--turntable-frames", "0",
+                *settings(rays=256, samples=16, warmup=5)])
     record = json.loads((out / "capture.json").read_text())
     assert record["format"] == "nerfstudio" and record["normalized_by"] == "the masks' visual hull"
     metrics = json.loads((out / "metrics.json").read_text())

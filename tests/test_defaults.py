@@ -17,7 +17,7 @@ TABLE = [
     ("device", "auto", CPU, 64, "cpu"),
     ("device", "auto", CUDA, 64, "cuda"),
     ("precision", "fp32", CUDA, 64, "fp32"),
-    ("lr", 0.0, CPU, 64, 6e-3),
+    ("lr", 0.0, CPU, 64, 6e-3),  # the mlp field's, occupancy sampler
     ("lr", 3e-3, CPU, 64, 3e-3),
     ("march_steps", 0, CPU, 64, 128),  # the image size within 128..1024
     ("march_steps", 0, CPU, 400, 400),
@@ -45,11 +45,18 @@ TABLE = [
     ("field", "auto", CUDA, 64, "mlp"),
     ("field", "hash", CUDA, 64, "hash"),
     ("hash_log2_table", 0, CPU, 64, 15),
+    ("hash_max_res", 0, CPU, 64, 256),  # 4 cells a pixel, within 128..2048
+    ("hash_max_res", 0, CPU, 16, 128),
+    ("hash_max_res", 0, CUDA, 800, 2048),
+    ("hash_max_res", 300, CPU, 64, 300),
     ("hash_log2_table", 0, CUDA, 64, 19),
     ("hash_log2_table", 12, CUDA, 64, 12),
     ("density_activation", "auto", CPU, 64, "relu"),
     ("density_activation", "softplus", CPU, 64, "softplus"),
     ("train_background", "auto", CPU, 64, "fixed"),
+    ("iters", 0, CPU, 64, 2400),  # the mlp field's
+    ("iters", 0, CUDA, 64, 2400),
+    ("iters", 100, CPU, 64, 100),
     ("train_background", "random", CPU, 64, "random"),
 ]
 
@@ -67,6 +74,14 @@ def test_each_field_has_its_own_defaults():
     assert resolve(TrainConfig(field="mlp", sampler="stratified"), CPU, 64).lr == 2e-3
     hash_ = resolve(TrainConfig(field="hash"), CPU, 64)
     assert (hash_.lr, hash_.density_activation, hash_.train_background) == (1e-2, "softplus", "random")
+    assert (mlp.iters, hash_.iters) == (2400, 4800)
+
+
+def test_auto_picks_the_hash_field_for_its_own_options():
+    """trunc_exp is the hash field's: auto then means it, with its own step count."""
+    for device in (CPU, CUDA):
+        cfg = resolve(TrainConfig(density_activation="trunc_exp"), device, 64)
+        assert (cfg.field, cfg.iters, cfg.lr) == ("hash", 4800, 1e-2)
 
 
 def test_the_trainers_parts_read_the_resolved_values():
@@ -94,6 +109,7 @@ def test_a_run_records_the_values_it_used(tmp_path):
                 "--turntable-frames", "0", "--width", "32", "--stage2", "off"])
     recorded = json.loads((out / "metrics.json").read_text())["config"]
     assert recorded["device"] == "cpu" and recorded["lr"] == 6e-3 and recorded["occ_res"] == 48
+    assert recorded["field"] == "mlp" and recorded["iters"] == 3
     assert recorded["march_steps"] == 128 and recorded["early_stop"] == 1e-4
     assert recorded["precision"] in ("fp32", "bf16") and recorded["early_stop_from"] == "grid"
     state = torch.load(out / "checkpoint.pt", weights_only=True)

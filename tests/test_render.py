@@ -17,7 +17,7 @@ from picawarp.cli import render
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
-TINY = ["--res", "16", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "2",
+TINY = ["--res", "16", "--field", "mlp", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "2",
         "--turntable-frames", "0"]
 TINY_SETTINGS = {"field": "mlp", "pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5,
                  "stylize_res": 32, "val_every": 40, "val_views": 2}

@@ -18,7 +18,7 @@ from picawarp.train import report
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
-TINY = ["--res", "16", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "1",
+TINY = ["--res", "16", "--field", "mlp", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "1",
         "--turntable-frames", "0"]
 TINY_SETTINGS = {"pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5}
 

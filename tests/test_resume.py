@@ -30,7 +30,7 @@ def tiny(tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     scenes.builtin_dataset(root / "data", res=16, n_train=8, n_val=1, n_test=1, progress=False)
     (root / "settings.json").write_text(json.dumps({"rays": 256, "warmup": 5, "ckpt_every": CKPT_EVERY}))
-    args = ["--data", str(root / "data"), "--width", "32", "--depth", "2", "--device", "cpu",
+    args = ["--data", str(root / "data"), "--field", "mlp", "--width", "32", "--depth", "2", "--device", "cpu",
             "--turntable-frames", "0", "--test-views", "1", "--stage2", "off",
             "--config", str(root / "settings.json")]
     return root, args

@@ -90,7 +90,7 @@ def test_overwrite_renders_the_new_mesh_not_the_previous_runs(tmp_path):
     trimesh.creation.box(extents=(1.0, 0.6, 0.4)).export(a)
     trimesh.creation.icosphere(subdivisions=2).export(b)
     out = tmp_path / "run"
-    tiny = ["--out", str(out), "--iters", "2", "--res", "8", "--width", "16", "--depth", "2",
+    tiny = ["--out", str(out), "--iters", "2", "--res", "8", "--field", "mlp", "--width", "16", "--depth", "2",
             "--device", "cpu", "--turntable-frames", "0", "--test-views", "1", "--stage2", "off"]
     train.main(["--mesh", str(a), *tiny])
     first = trimesh.load(out / "dataset" / "scene_mesh.ply")
@@ -111,7 +111,7 @@ def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch
     monkeypatch.setattr(Trainer, "train_step", lambda self: torch.tensor(float("nan")))
     with pytest.raises(SystemExit) as exit_info:
         train.main(["--data", str(data), "--out", str(tmp_path / "run"), "--iters", "5",
-                    "--device", "cpu", "--width", "16", "--stage2", "off"])
+                    "--device", "cpu", "--field", "mlp", "--width", "16", "--stage2", "off"])
     assert exit_info.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "non-finite" in err and "no checkpoint was written before it" in err
@@ -127,7 +127,7 @@ def good_checkpoint(tmp_path_factory):
     root = tmp_path_factory.mktemp("ckpt")
     scenes.builtin_dataset(root / "data", res=8, n_train=3, n_val=1, n_test=1, progress=False)
     train.main(["--data", str(root / "data"), "--out", str(root / "run"), "--iters", "2",
-                "--width", "16", "--depth", "2", "--device", "cpu", "--turntable-frames", "0",
+                "--field", "mlp", "--width", "16", "--depth", "2", "--device", "cpu", "--turntable-frames", "0",
                 "--test-views", "1", "--stage2", "off"])
     return torch.load(root / "run" / "checkpoint.pt", weights_only=True)
 

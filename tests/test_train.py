@@ -15,7 +15,7 @@ from picawarp.train import run
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
-TINY = ["--width", "64", "--turntable-frames", "2", "--lr", "3e-3"]
+TINY = ["--field", "mlp", "--width", "64", "--turntable-frames", "2", "--lr", "3e-3"]
 TINY_SETTINGS = {"rays": 256, "samples": 24, "warmup": 20}
 
 
@@ -94,7 +94,7 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
 
 
 @pytest.mark.parametrize("bad, values, message", [
-    (["--iters", "0"], None, "--iters"),
+    (["--iters", "-1"], None, "--iters"),  # 0 is the field's count
     (["--lr", "nan"], None, "--lr"),
     ([], {"rays": -5}, "rays: '-5' must be a positive integer"),
     ([], {"samples": "abc"}, "samples: 'abc' is not a integer"),

@@ -71,9 +71,10 @@ class TrainConfig:
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
                                 "positional encoding and 8-layer MLP; --width, --depth), or "
-                                "auto (mlp: its surface, which stage 2 stylizes, is the better; "
-                                "the hash field renders better after 10 CPU minutes and is 4x "
-                                "sooner to 28-31 dB: docs/benchmarks.md)", choices=["auto", "hash", "mlp"])
+                                "auto (mlp: its surface, which stage 2 stylizes, is the "
+                                "smoother; the hash field renders as well in 60%% of the time "
+                                "and better after 10 CPU minutes: docs/benchmarks.md)",
+                  choices=["auto", "hash", "mlp"])
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)
     hash_log2_table: int = option(0, "hash field: log2 of the rows T of each hashed level "
@@ -82,8 +83,10 @@ class TrainConfig:
                                   type=checks.nonnegative_int)
     hash_min_res: int = option(16, "hash field: the coarsest level's cells per axis",
                                type=checks.positive_int)
-    hash_max_res: int = option(1024, "hash field: the finest level's cells per axis, over the "
-                                     "scene box", type=checks.positive_int)
+    hash_max_res: int = option(0, "hash field: the finest level's cells per axis, over the "
+                                  "scene box (0: 4 per pixel of the images' larger side, within "
+                                  "128..2048: 256 for 64-pixel images, 2048 for 800)",
+                               type=checks.nonnegative_int)
     hash_hidden: int = option(64, "hash field: hidden units of its density and colour MLPs",
                               type=checks.positive_int)
     width: int = option(128, "mlp field: hidden units per layer", type=checks.positive_int)
@@ -99,8 +102,9 @@ class TrainConfig:
                                              "surfaces lose PSNR as training goes on)",
                                      choices=["auto", "relu", "softplus", "trunc_exp"])
     # --- optimization ------------------------------------------------------------------------
-    iters: int = option(2400, "steps of stage 1 (vanilla NeRF)", type=checks.positive_int,
-                        flag=("--iters", "--stage1-iters"))
+    iters: int = option(0, "steps of stage 1 (vanilla NeRF); 0: the field's, 4800 for the hash "
+                           "field (33 ms a step on a 2-core CPU) and 2400 for the mlp field (98 ms)",
+                        type=checks.nonnegative_int, flag=("--iters", "--stage1-iters"))
     rays: int = option(512, "rays per batch, drawn from all training images (occupancy sampler: "
                             "of the first batch; then --batch-samples sets it)", type=checks.positive_int)
     samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",

@@ -7,9 +7,11 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
-| field (auto) | mlp (its surface is the better: Chamfer 4x lower at equal time; hash renders +1.6 dB after 600 s on BUNNY100, 4x sooner to 28-31 dB on the built-in scene) | mlp (the hash field is not measured on a GPU) |
+| field (auto) | mlp (what stage 2 stylizes is its surface, the smoother: stylized against Liu & Jacobson on the source, fandisk's cubeness 1.160 against the hash field's 1.235, reference 1.100; the hash field renders as well or better in less time: built-in scene 32.66 dB in 4800 steps, 145 s, against 32.63 in 2400, 235 s); hash where an option only it has is given (trunc_exp) | mlp (the hash field is not measured on a GPU) |
+| iters (0) | hash field 4800, mlp field 2400 | the same |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), softplus (hash field: with trunc_exp its test PSNR falls as training goes on) | the same |
+| hash_max_res (0) | 4 cells per pixel of the images' larger side, within 128..2048 (built-in scene, 64 px: 256 against 1024 gave the same PSNR and a smoother surface, mesh cubeness 1.456 against 1.480; instant-NGP's 2048 at 800 px) | the same |
 | hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
 | precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
 | lr (0) | hash field 1e-2 (instant-ngp); mlp field 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
@@ -35,6 +37,16 @@ from picawarp.nerf.occupancy import OccupancyConfig
 from picawarp.train.config import TrainConfig
 
 STAGE2_STEPS = {"guided": 1000, "deform": 300, "original": 200, "off": 0}
+STAGE1_STEPS = {"hash": 4800, "mlp": 2400}  # --iters 0: the field's
+
+
+def resolve_field(cfg: TrainConfig) -> str:
+    """The field ``--field auto`` stands for: the mlp field (on the CPU its surface stylizes
+    the cleaner; on CUDA the hash field is not measured), but the hash field where an option
+    only it has is given (trunc_exp)."""
+    if cfg.field != "auto":
+        return cfg.field
+    return "hash" if cfg.density_activation == "trunc_exp" else "mlp"
 
 
 def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainConfig:
@@ -42,7 +54,7 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
     ``device`` for images of ``image_size`` pixels (the larger side). Resolving a resolved
     configuration changes nothing."""
     cuda = device.type == "cuda"
-    field = "mlp" if cfg.field == "auto" else cfg.field
+    field = resolve_field(cfg)
     if cfg.density_activation != "auto":
         activation = cfg.density_activation
     else:
@@ -55,10 +67,12 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
         cfg,
         device=device.type,
         field=field,
+        iters=cfg.iters or STAGE1_STEPS[field],
         train_background=(("random" if field == "hash" else "fixed")
                           if cfg.train_background == "auto" else cfg.train_background),
         density_activation=activation,
         hash_log2_table=cfg.hash_log2_table or (19 if cuda else 15),
+        hash_max_res=cfg.hash_max_res or min(max(4 * int(image_size), 128), 2048),
         precision=resolve_precision(cfg.precision, device),
         lr=cfg.lr or lr,
         march_steps=cfg.march_steps or min(max(int(image_size), 128), 1024),
