@@ -258,6 +258,30 @@ def test_floaters_are_left_out_of_the_rest_surface():
     assert np.linalg.norm(rest.vertices, axis=1).max() < 0.7
 
 
+def test_smoothing_removes_bumps_below_a_lattice_step_and_keeps_the_sphere():
+    """A sphere whose density carries random bumps node to node (as a hash grid's does below a
+    pixel): smoothed by a Gaussian of one lattice step, its rest surface is the sphere's again
+    (cubeness near a sphere's 1.5, area near 4 pi r^2); unsmoothed, it is crumpled."""
+    res, radius = 48, 0.6
+    lattice = extraction.density_lattice(Sphere().sigma, BOX, res)
+    rng = torch.Generator().manual_seed(int(torch.randint(0, 2**31, (1,))))
+    bumpy = lattice * (1 + 0.9 * (torch.rand(lattice.shape, generator=rng) - 0.5))
+    sphere_area = 4 * math.pi * radius ** 2
+    crumpled, _ = guided.rest_surface(bumpy, BOX, 25.0, guided.GuidedConfig(res=res, smooth=0.0))
+    smooth, _ = guided.rest_surface(bumpy, BOX, 25.0, guided.GuidedConfig(res=res, smooth=1.0))
+    step = 2.0 / (res - 1)
+    assert crumpled.area > 1.06 * sphere_area and metrics.mesh_cubeness(crumpled) > 1.515
+    assert np.abs(np.linalg.norm(crumpled.vertices, axis=1) - radius).max() > 0.8 * step
+    assert smooth.area == pytest.approx(sphere_area, rel=0.025)
+    assert metrics.mesh_cubeness(smooth) == pytest.approx(1.5, abs=0.01)
+    # the level set stays where it was: within half a lattice step of the sphere
+    assert np.abs(np.linalg.norm(smooth.vertices, axis=1) - radius).max() < 0.5 * step
+    # the smoothing is a Gaussian of that many lattice steps (a float64 reference)
+    import scipy.ndimage as ndimage
+    expected = ndimage.gaussian_filter(bumpy.double().numpy(), 1.0, mode="nearest")
+    np.testing.assert_allclose(guided.smoothed(bumpy, 1.0).numpy(), expected, rtol=1e-4, atol=1e-3)
+
+
 def test_stylized_field_survives_a_checkpoint(sphere_result):
     field = sphere_result.field
     state = deformation_state(field, guided.GuidedConfig(res=40, lam=1.0))

@@ -3,10 +3,13 @@ the stylized surface itself, its colour carried from the stage-1 field.
 
 The stage-1 field F0 = (sigma0, rgb0) stays frozen:
 
-1. its density on the res^3 extraction lattice; the cavities inside solids (nodes below tau
-   enclosed by occupied ones once cracks are sealed: bubbles no camera sees) filled, as
-   ``geometry.extraction`` does; S the level set sigma0 = tau, cleaned, with the floaters (pieces of {sigma0 > tau} under 1% of
-   it) left out: Liu & Jacobson stylize a clean mesh, not a NeRF's haze;
+1. its density on the res^3 extraction lattice, smoothed by a Gaussian of one lattice step
+   (half a pixel's footprint at 64 px: below it no view constrains the surface, and a hash
+   grid's density is bumpy there); the cavities inside solids (nodes below tau enclosed by
+   occupied ones once cracks are sealed: bubbles no camera sees) filled, as
+   ``geometry.extraction`` does; S the level set sigma0 = tau, cleaned, with the floaters
+   (pieces of {sigma0 > tau} under 1% of it) left out: Liu & Jacobson stylize a clean mesh,
+   not a NeRF's haze;
 2. S denoised by bilateral normal filtering (``geometry.denoise``): the NeRF's bumps at the
    lattice scale go, its edges and corners stay (without it, L&J spend their per-vertex
    rotations on the bumps);
@@ -30,6 +33,7 @@ import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
+import scipy.ndimage as ndimage
 import torch
 import trimesh
 
@@ -56,6 +60,7 @@ class GuidedConfig:
     floaters: float = 0.01  # pieces of {sigma0 > tau} holding less than this share are left out
     floater_margin: int = 2  # lattice nodes left out around a floater
     fill_cavities: bool = True  # fill the bubbles inside solids (unseen, but extra surfaces)
+    smooth: float = 1.0  # lattice steps: the Gaussian the density is smoothed by before S is made
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -75,10 +80,19 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     return cleaned
 
 
+def smoothed(lattice: torch.Tensor, steps: float) -> torch.Tensor:
+    """The lattice convolved with a Gaussian of ``steps`` lattice steps (its border nodes
+    continued outward as the box's empty outside would be: by the nearest value)."""
+    values = ndimage.gaussian_filter(lattice.cpu().numpy().astype(np.float32), float(steps), mode="nearest")
+    return torch.from_numpy(values).to(lattice)
+
+
 def rest_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig, viewpoints=None):
     """Step 1: (the level set mesh, cleaned and without floaters; nodes of filled cavities).
     ``viewpoints`` (N, 3): camera positions; a cavity holding one is not filled."""
     filled = 0
+    if cfg.smooth > 0:
+        lattice = smoothed(lattice, cfg.smooth)
     if cfg.fill_cavities:
         lattice, filled = extraction.fill_cavities(lattice, threshold, viewpoints, box)
     rest = clean_mesh(trimesh.Trimesh(*extraction.marching_cubes(lattice, box, threshold),

@@ -203,6 +203,9 @@ class TrainConfig:
     denoise_iters: int = option(10, "guided: iterations of the bilateral normal filter on the "
                                     "stage-1 surface before it is stylized (0: none)",
                                 type=checks.nonnegative_int)
+    smooth_steps: float = option(1.0, "guided: the Gaussian (in lattice steps) the stage-1 density "
+                                      "is smoothed by before its surface is extracted (0: none)",
+                                 type=checks.nonnegative_float)
     stylize_lambda: float = option(1.0, "deform: weight of the cubeness term against ARAP",
                                    type=checks.nonnegative_float)
     init: str = option(None, "start stage 2 from this stage-1 checkpoint (its data and model "

@@ -307,7 +307,7 @@ def guided_config(cfg: config.TrainConfig) -> GuidedConfig:
                         pins=[list(p) for p in cfg.pins],
                         rotation=None if cfg.cube_rotation is None else list(cfg.cube_rotation),
                         res=cfg.stylize_res, max_cubify_iters=max(1, cfg.stage2_iters),
-                        denoise_iters=cfg.denoise_iters)
+                        denoise_iters=cfg.denoise_iters, smooth=cfg.smooth_steps)
 
 
 def deform_config(cfg: config.TrainConfig) -> StylizeConfig:
