@@ -400,8 +400,7 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
     res = check_lattice_res(res)
     lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
     filled = 0
-    if not cavities:
-        check_level_set(lattice, threshold)
+    if not cavities:  # (an empty level set has none: marching cubes then names the problem)
         lattice, filled = fill_cavities(lattice, float(threshold), viewpoints, box)
     vertices, faces = marching_cubes(lattice, box, float(threshold), inplace=True)
     del lattice

@@ -81,9 +81,10 @@ def clean_mesh(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
 
 
 def smoothed(lattice: torch.Tensor, steps: float) -> torch.Tensor:
-    """The lattice convolved with a Gaussian of ``steps`` lattice steps (its border nodes
-    continued outward as the box's empty outside would be: by the nearest value)."""
-    values = ndimage.gaussian_filter(lattice.cpu().numpy().astype(np.float32), float(steps), mode="nearest")
+    """The lattice convolved with a Gaussian of ``steps`` lattice steps (beyond the box, its
+    border nodes' values repeated)."""
+    values = ndimage.gaussian_filter(lattice.cpu().numpy().astype(np.float32), float(steps),
+                                     mode="nearest")
     return torch.from_numpy(values).to(lattice)
 
 
