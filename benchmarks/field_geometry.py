@@ -5,8 +5,9 @@
 Each run's final field (a stage-1 run: ``--stage2 off``) is extracted as ``python -m
 picawarp.extract`` does (its default threshold, cavities filled unless ``--keep-cavities``) on
 a ``--res`` lattice, and compared with the mesh its dataset was rendered from (the dataset's
-``scene_mesh.ply``, in the run's world coordinates): Chamfer and Hausdorff distance in units of the source's bounding-box diagonal,
-area and volume ratios, connected components. Prints a table and writes JSON.
+``scene_mesh.ply``, in the run's world coordinates): Chamfer and Hausdorff distance in units of
+the source's bounding-box diagonal, area and volume ratios, connected components. Prints a
+table and writes JSON.
 """
 
 from __future__ import annotations

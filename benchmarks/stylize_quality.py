@@ -5,8 +5,8 @@ docs/stylization.md.
         --out docs/results/stylize_quality.json --img-dir docs/img/stylize
 
 Per scene, a stage-1 NeRF is trained once with the default run's settings (``python -m
-picawarp.train --mesh MESH --stage2 off [--field F]``; cached in --runs/SCENE) on renders of the scene's
-mesh. Then, per lambda, the guided stylization of that field (the default stage 2, with its
+picawarp.train --mesh MESH --stage2 off [--field F]``; cached in --runs/SCENE) on renders of
+the scene's mesh. Then, per lambda, the guided stylization of that field (the default stage 2, with its
 defaults) is measured against the reference: ``picawarp.stylize.cubify`` at the same lambda on
 the *source mesh* (in the run's scene coordinates, its faces split to at most 1.5 extraction
 lattice steps so that Liu & Jacobson have the vertices to bend it with, as on the NeRF's own

@@ -228,8 +228,8 @@ def viewpoint_nodes(viewpoints, box, res: int) -> np.ndarray:
     points = np.asarray(viewpoints, np.float64).reshape(-1, 3)
     lo, hi = box_arrays(box)
     inside = np.all((points >= lo) & (points <= hi), axis=1)
-    ijk = np.rint((points[inside] - lo) / (hi - lo) * (res - 1)).astype(np.int64)
-    return np.clip(ijk, 0, res - 1)
+    return nearest_node(torch.from_numpy(points[inside]), torch.from_numpy(lo), torch.from_numpy(hi),
+                        res).numpy()
 
 
 SEAL_STEPS = 1  # gaps of the solid up to 2 lattice steps wide are sealed before cavities are found
