@@ -43,10 +43,10 @@ class SeedTrainer(Trainer):
     """The trainer with the seed's pure-torch rendering in place of the Warp kernels."""
 
     def photometric_loss(self):
-        rays, target = self._batch()
+        rays, target, background = self._batch()  # background: one colour, or one a ray
         o, d, near, far = rays.origins, rays.dirs, rays.near, rays.far  # same rays as picawarp
         color, _, _ = torch_reference.render_rays(self.field, o, d, near, far, self.cfg.samples,
-                                                  self.background, generator=self.generator)
+                                                  background, generator=self.generator)
         self.samples_seen += o.shape[0] * self.cfg.samples
         self.rays_seen += o.shape[0]
         return torch.mean((color - target) ** 2)
