@@ -158,3 +158,38 @@ def test_fused_padded_layers_are_the_same_field(rng, depth):
     assert not f._fused(x)
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert not f._fused(x.float())
+
+
+@pytest.mark.parametrize("in_place", [True, False])
+def test_fused_layers_graph_is_freed_with_its_outputs(rng, in_place):
+    """A fused pass's autograd nodes die with its outputs, with no garbage collection: the layer
+    that writes h into the skip's rows must not keep the rows' view read by the first layer
+    alive (a cycle through that view leaked every step's graph, and under CUDA graphs tied the
+    parameters' AccumulateGrad nodes to the stream of an earlier eager pass)."""
+    import gc
+    import weakref
+
+    f = RadianceField(FieldConfig(width=32, depth=4))
+    f.fused_layers, f.skip_in_place = True, in_place
+    x = torch.rand(64, 3, generator=rng) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(64, 3, generator=rng), dim=-1)
+
+    def pass_nodes():
+        sigma, rgb = f(x, d)
+        nodes, stack = [], [sigma.grad_fn, rgb.grad_fn]
+        while stack:
+            node = stack.pop()
+            if node is not None and not any(n() is node for n in nodes):
+                if type(node).__name__.startswith("_LinearReLU"):  # the custom Functions' nodes
+                    nodes.append(weakref.ref(node))
+                stack += [m for m, _ in node.next_functions]
+        (sigma.sum() + rgb.sum()).backward()
+        return nodes
+
+    gc.disable()
+    try:
+        nodes = pass_nodes()
+        assert len(nodes) >= 4
+        assert [type(n()).__name__ for n in nodes if n() is not None] == []
+    finally:
+        gc.enable()

@@ -113,8 +113,9 @@ class _LinearReLU(torch.autograd.Function):
         ctx.save_for_backward(w, y)
         # x unversioned: it may be the gamma(x) columns of the skip's input rows, whose other
         # columns a later layer fills in place (_LinearReLUInto); those columns are never
-        # written again, and x is an input (no reference cycle)
-        ctx.x = x
+        # written again. Detached: such a view would reach, through its base's new grad_fn,
+        # this very node, a cycle that no garbage collection frees (each step's graph leaked)
+        ctx.x = x.detach()
         return y
 
     @staticmethod
@@ -144,7 +145,7 @@ class _LinearReLUInto(torch.autograd.Function):
         torch._addmm_activation(b, x, w.t(), out=rows[:, :w.shape[0]])
         ctx.mark_dirty(rows)
         ctx.save_for_backward(w, rows)
-        ctx.x = x  # unversioned, as in _LinearReLU
+        ctx.x = x.detach()  # unversioned, as in _LinearReLU
         return rows
 
     @staticmethod
