@@ -4,6 +4,7 @@ early-termination pass, and the rest (field forward + backward, compositing, Ada
     python benchmarks/occupancy_profile.py --device cpu --steps 1200 --every 200
     python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 600 --every 100
     python benchmarks/occupancy_profile.py --device cuda --data DATA --steps 300 --trace-steps 20
+    python benchmarks/occupancy_profile.py --device cuda --data DATA --field hash --trace-steps 20
 
 Each phase is timed with a device sync around it, and the sample counts are read every step
 (so the phases add up to the step, and the step is slower than unprofiled: a training step
@@ -137,6 +138,7 @@ def main(argv=None):
                         "samples (above 1: always)")
     config.add_option(p, "early_stop_prefix")
     config.add_option(p, "early_stop_from")
+    p.add_argument("--field", default="mlp", choices=["mlp", "hash"], help="the field to train")
     field_paths.add_options(p)  # --fused-layers, --compile
     p.add_argument("--trace-steps", type=int, default=0,
                    help="then profile this many unsynced steps kernel by kernel (torch.profiler)")
@@ -148,7 +150,8 @@ def main(argv=None):
     root = Path(args.data) if args.data else Path.home() / ".cache" / "picawarp" / "datasets" / f"builtin{args.res}_100"
     if not args.data and not (root / "transforms_train.json").exists():
         scenes.builtin_dataset(root, res=args.res, n_train=100, overwrite=True)
-    cfg = config.TrainConfig(sampler="occupancy", iters=args.steps, device=device.type, seed=0,
+    cfg = config.TrainConfig(sampler="occupancy", field=args.field, iters=args.steps,
+                             device=device.type, seed=0,
                              compile=bool(args.compile), early_stop_prefix=args.early_stop_prefix,
                              early_stop_from=args.early_stop_from)
     train_views, split = load_views(root, "train", cfg, device)

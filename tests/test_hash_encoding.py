@@ -104,6 +104,26 @@ def test_colliding_points_both_receive_their_gradient():
     assert (t.grad > 1.0).all()  # both rows are hit by many points
 
 
+def test_table_gradient_skips_exactly_the_zero_rows():
+    # rows of dLoss/dy that are 0 at a level add nothing there; with the skip on or off the table
+    # gradient is the reference's (half the points padding at one point outside the box)
+    from picawarp.warp_ops.hash_encoding import table_gradient
+
+    gen = torch.Generator().manual_seed(torch.seed() % 2 ** 31)
+    levels = _levels()
+    u = torch.rand(600, 3, dtype=torch.float64, generator=gen) * 1.1 - 0.05
+    u[300:] = torch.tensor([1.5, -0.3, 2.0], dtype=torch.float64)
+    grad_out = torch.randn(600, len(levels) * 2, dtype=torch.float64, generator=gen)
+    grad_out[300:] = 0.0
+    grad_out[:100, 2] = 0.0  # one feature of one level 0: the other must still be added
+    grad_out[100:200, 4:6] = 0.0  # both features of level 2 0
+    t = torch.randn(levels.rows, 2, dtype=torch.float64, generator=gen, requires_grad=True)
+    (_reference(u, t, levels) * grad_out).sum().backward()
+    for skip_zero in (True, False):
+        got = table_gradient(u, grad_out, levels, 2, skip_zero)
+        torch.testing.assert_close(got, t.grad, rtol=1e-12, atol=1e-12)
+
+
 def test_double_backward_raises():
     levels = _levels()
     table = torch.randn(levels.rows, 2, dtype=torch.float64, requires_grad=True)
@@ -121,9 +141,18 @@ def test_cuda_matches_reference_forward_and_backward(n_features):
     gen = torch.Generator().manual_seed(torch.seed() % 2 ** 31)
     levels = HashLevels.make(8, 12, 4, 200)
     table = torch.randn(levels.rows, n_features, dtype=torch.float64, generator=gen)
-    # points a float32 holds exactly, so both sides put them in the same cells
+    # points a float32 holds exactly, at least 1e-4 of a cell from any cell face, so that u N
+    # rounded to float32 puts them in the same cells as the reference does (across a face the
+    # point-gradient jumps)
     u = (torch.rand(4000, 3, dtype=torch.float64, generator=gen) * 1.2 - 0.1).float().double()
-    weights = torch.randn(4000, len(levels) * n_features, dtype=torch.float64, generator=gen)
+    inside = (u > 0.0) & (u < 1.0)  # outside, a coordinate is clamped onto the box's face
+    near_face = torch.zeros_like(inside)
+    for res in levels.resolutions:
+        frac = torch.frac(u * res)
+        near_face |= inside & ((frac < 1e-4) | (frac > 1.0 - 1e-4))
+    u = u[~near_face.any(dim=1)]
+    assert u.shape[0] > 3800
+    weights = torch.randn(u.shape[0], len(levels) * n_features, dtype=torch.float64, generator=gen)
     t = table.clone().requires_grad_(True)
     p = u.clone().requires_grad_(True)
     y_ref = _reference(p, t, levels)
@@ -132,6 +161,12 @@ def test_cuda_matches_reference_forward_and_backward(n_features):
     pc = u.float().cuda().requires_grad_(True)
     y = hash_encode(pc, tc, levels)
     (y * weights.float().cuda()).sum().backward()
-    torch.testing.assert_close(y.double().cpu(), y_ref.detach(), rtol=1e-5, atol=1e-5)
+    # u N rounded to float32 moves a point by up to N eps / 2 of a cell: each of the three axes'
+    # weights by as much, each weight multiplying a difference of two table values
+    atol = 3 * levels.resolutions[-1] * torch.finfo(torch.float32).eps * 2 * table.abs().max().item()
+    torch.testing.assert_close(y.double().cpu(), y_ref.detach(), rtol=1e-5, atol=atol)
     torch.testing.assert_close(tc.grad.double().cpu(), t.grad, rtol=1e-4, atol=1e-4)
-    torch.testing.assert_close(pc.grad.double().cpu(), p.grad, rtol=1e-3, atol=2e-3)
+    # the point-gradient sums N_l (t_a - t_b) terms whose weights carry the same float32 error
+    # times N_l: its error scales with its largest value (float32 on the CPU: 1.5e-5 of it)
+    torch.testing.assert_close(pc.grad.double().cpu(), p.grad, rtol=1e-3,
+                               atol=1e-4 * p.grad.abs().max().item())

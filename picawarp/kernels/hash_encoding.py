@@ -113,13 +113,18 @@ def hash_encode_table_grad(
     dense: wp.array(dtype=wp.int32),
     grad_out: wp.array2d(dtype=Any),  # (N, L) of F-vectors: dLoss / dy
     grad_table: wp.array(dtype=Any),  # in/out (rows,) of F-vectors: += w_b dLoss / dy_l
+    skip_zero: int,  # 1: a point whose dLoss / dy_l is 0 adds nothing (no atomic adds)
 ):
     l, i = wp.tid()  # level-major: neighbouring threads, neighbouring points of one level
+    g = grad_out[i, l]
+    if skip_zero != 0 and wp.max(wp.abs(g)) == u.dtype(0.0):
+        # e.g. the padding of a fixed-size sample buffer: one point, outside the box, so that
+        # its atomic adds of 0 would all go to the same 8 rows of each level
+        return
     res = resolutions[l]
     cx, rx = axis_cell(u[i, 0], res)
     cy, ry = axis_cell(u[i, 1], res)
     cz, rz = axis_cell(u[i, 2], res)
-    g = grad_out[i, l]
     for b in range(8):
         row = corner_row(b, cx, cy, cz, res, offsets[l], sizes[l], dense[l])
         wp.atomic_add(grad_table, row, corner_w(b, rx, ry, rz) * g)

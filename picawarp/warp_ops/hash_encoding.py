@@ -83,6 +83,16 @@ def _rows(t: torch.Tensor, n_features: int):
     return view(t.reshape(*t.shape[:-1], -1, n_features), dtype=wp_type)
 
 
+def table_gradient(u, grad_out, levels: HashLevels, n_features: int, skip_zero: bool = True):
+    """d Loss / d theta (rows, F) from d Loss / d y (N, L F) of points u (N, 3), by atomic adds;
+    ``skip_zero``: points whose gradient at a level is 0 add nothing there."""
+    grad_table = grad_out.new_zeros(levels.rows, n_features)
+    bridge.launch(_kernel(kernels.hash_encode_table_grad, grad_table), (len(levels), u.shape[0]),
+                  [view(u), *map(view, levels.tensors(u.device)), _rows(grad_out, n_features),
+                   _rows(grad_table, n_features), int(skip_zero)], grad_table)
+    return grad_table
+
+
 class _HashEncode(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, table, levels: HashLevels):
@@ -107,11 +117,7 @@ class _HashEncode(torch.autograd.Function):
         grad_out = grad_out.to(table.dtype).contiguous()
         grad_u = grad_table = None
         if ctx.needs_input_grad[1]:
-            grad_table = torch.zeros_like(table)
-            bridge.launch(_kernel(kernels.hash_encode_table_grad, table),
-                          (len(levels), u.shape[0]),
-                          [view(u), *map(view, layout), _rows(grad_out, n_features),
-                           _rows(grad_table, n_features)], table)
+            grad_table = table_gradient(u, grad_out, levels, n_features)
         if ctx.needs_input_grad[0]:
             grad_u = torch.empty_like(u)
             bridge.launch(_kernel(kernels.hash_encode_point_grad, table), u.shape[0],
