@@ -113,9 +113,8 @@ class _LinearReLU(torch.autograd.Function):
         ctx.save_for_backward(w, y)
         # x unversioned: it may be the gamma(x) columns of the skip's input rows, whose other
         # columns a later layer fills in place (_LinearReLUInto); those columns are never
-        # written again. Detached: such a view would reach, through its base's new grad_fn,
-        # this very node, a cycle that no garbage collection frees (each step's graph leaked)
-        ctx.x = x.detach()
+        # written again (that view is detached: _position_branch says why)
+        ctx.x = x
         return y
 
     @staticmethod
@@ -145,7 +144,7 @@ class _LinearReLUInto(torch.autograd.Function):
         torch._addmm_activation(b, x, w.t(), out=rows[:, :w.shape[0]])
         ctx.mark_dirty(rows)
         ctx.save_for_backward(w, rows)
-        ctx.x = x.detach()  # unversioned, as in _LinearReLU
+        ctx.x = x  # unversioned, as in _LinearReLU
         return rows
 
     @staticmethod
@@ -287,7 +286,11 @@ class RadianceField(nn.Module):
             lead = self.config.width if self.skip_at > 0 else 0
             skip_rows = padded_encoding(p, n_freqs, _layer_dtype(x), lead=lead,
                                         warp=self.warp_encoding)
-            enc = skip_rows[:, lead:]
+            # detached (gamma(x) needs no gradient): a differentiable view would take the rows'
+            # grad_fn once h is written into them, and the first layer, which keeps its input,
+            # would close a reference cycle that no garbage collection frees (every pass's
+            # autograd graph leaked, and tied the parameters to the stream it ran on)
+            enc = skip_rows[:, lead:].detach()
         elif fused and not x.requires_grad:  # [gamma(x), 0] at the layers' dtype, written once
             enc = padded_encoding(p, n_freqs, _layer_dtype(x), warp=self.warp_encoding)
         elif fused:  # [gamma(x), 0]: the skip's [h, gamma(x), 0] is padded too
