@@ -17,6 +17,8 @@
 #               budget 40 s; evaluated every 0.25 s from 12 s on: train_speed flags a run that
 #               is already past the PSNR at its first evaluation)
 #   profile     benchmarks/occupancy_profile.py, 400 steps (phases, and a kernel trace)
+#   profilehash the same with the hash field
+#   hashkernels benchmarks/hash_encoding_speed.py, the hash encoding's kernels alone
 #   mlp         benchmarks/mlp_step.py, the fused MLP passes at 2^18 samples, bf16, with torch's
 #               encoding and with the Warp kernel's, and with the skip's concatenation
 #   tests       the CUDA tests
@@ -64,9 +66,14 @@ for j in "$@"; do
     case $j in
         profile) job profile 200 python3 benchmarks/occupancy_profile.py --device cuda --data "$data" \
                      --steps 400 --every 100 --trace-steps 20 --out "$out/profile.json" ;;
+        profilehash) job profilehash 200 python3 benchmarks/occupancy_profile.py --device cuda \
+                         --data "$data" --field hash --steps 400 --every 100 --trace-steps 20 \
+                         --out "$out/profilehash.json" ;;
+        hashkernels) job hashkernels 200 python3 benchmarks/hash_encoding_speed.py --device cuda \
+                         --out "$out/hashkernels.json" ;;
         mlp) job mlp 200 python3 benchmarks/mlp_step.py --batches 262144 --precisions bf16 \
                  --variants fused fused-cat fused-warp --steps 40 --out "$out/mlp.json" ;;
-        tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py tests/test_occupancy.py \
+        tests) job tests 300 python3 -m pytest -q -p no:cacheprovider tests/test_graphs.py tests/test_occupancy.py tests/test_hash_encoding.py \
                    tests/test_field.py tests/test_cubify.py -k "cuda or graphed or field" ;;
         occ_[0-9]*) job "$j" 150 $speed $occupancy --seed "$seed" --out "$out/$j.json" ;;
         hash_[0-9]*) job "$j" 150 $speed $hash --seed "$seed" --out "$out/$j.json" ;;
