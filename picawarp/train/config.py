@@ -73,7 +73,8 @@ class TrainConfig:
                                 "positional encoding and 8-layer MLP; --width, --depth), or "
                                 "auto (mlp: its surface, which stage 2 stylizes, is the "
                                 "smoother; the hash field renders as well in 60%% of the time "
-                                "and better after 10 CPU minutes: docs/benchmarks.md)",
+                                "and better after 10 CPU minutes, and on a GPU reaches 30 dB "
+                                "in half the time: docs/benchmarks.md)",
                   choices=["auto", "hash", "mlp"])
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)

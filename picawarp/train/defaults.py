@@ -7,7 +7,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
-| field (auto) | mlp (what stage 2 stylizes is its surface, the smoother: stylized against Liu & Jacobson on the source, fandisk's cubeness 1.160 against the hash field's 1.235, reference 1.100; the hash field renders as well or better in less time: built-in scene 32.66 dB in 4800 steps, 145 s, against 32.63 in 2400, 235 s); hash where an option only it has is given (trunc_exp) | mlp (the hash field is not measured on a GPU) |
+| field (auto) | mlp (what stage 2 stylizes is its surface, the smoother: stylized against Liu & Jacobson on the source, fandisk's cubeness 1.160 against the hash field's 1.235, reference 1.100; the hash field renders as well or better in less time: built-in scene 32.66 dB in 4800 steps, 145 s, against 32.63 in 2400, 235 s); hash where an option only it has is given (trunc_exp) | mlp, for the same reason (the hash field trains faster here too: on an H100, 30 dB on the 400x400 bunny in 1.3-1.4 s against 2.7-3.0 s, and 41.8 dB against 38.0 in 15 s) |
 | iters (0) | hash field 4800, mlp field 2400 | the same |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), softplus (hash field: with trunc_exp its test PSNR falls as training goes on) | the same |
@@ -41,9 +41,9 @@ STAGE1_STEPS = {"hash": 4800, "mlp": 2400}  # --iters 0: the field's
 
 
 def resolve_field(cfg: TrainConfig) -> str:
-    """The field ``--field auto`` stands for: the mlp field (on the CPU its surface stylizes
-    the cleaner; on CUDA the hash field is not measured), but the hash field where an option
-    only it has is given (trunc_exp)."""
+    """The field ``--field auto`` stands for: the mlp field (its surface stylizes the cleaner;
+    the hash field trains faster on either device), but the hash field where an option only it
+    has is given (trunc_exp)."""
     if cfg.field != "auto":
         return cfg.field
     return "hash" if cfg.density_activation == "trunc_exp" else "mlp"
