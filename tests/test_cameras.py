@@ -8,6 +8,7 @@ import imageio.v3 as iio
 import imageio_ffmpeg
 import numpy as np
 import pytest
+import torch
 
 from picawarp.checks import UserError
 from picawarp.data import cameras, images, plots
@@ -199,3 +200,18 @@ def test_tensorboard_without_the_package_is_a_one_line_error(monkeypatch):
                         lambda name, *a: no_tensorboard(name) if "tensorboard" in name else real(name))
     with pytest.raises(UserError, match="--tensorboard needs the tensorboard package"):
         log.check_tensorboard()
+
+
+def test_camera_positions_are_the_translation_column_of_numpy_and_torch_cameras():
+    from picawarp.data.cameras import camera_positions
+
+    rng = np.random.default_rng()
+    c2w = np.tile(np.eye(4), (5, 1, 1))
+    c2w[:, :3, :3] = np.linalg.qr(rng.normal(size=(5, 3, 3)))[0]
+    c2w[:, :3, 3] = rng.normal(size=(5, 3))
+    for given in (c2w, torch.from_numpy(c2w).float().requires_grad_(True)):
+        got = camera_positions(given)
+        assert got.dtype == np.float64 and got.shape == (5, 3)
+        np.testing.assert_allclose(got, c2w[:, :3, 3], rtol=1e-6, atol=1e-6)
+    # the camera's origin mapped to the world: c2w @ (0, 0, 0, 1)
+    np.testing.assert_allclose(camera_positions(c2w), (c2w @ np.array([0, 0, 0, 1.0]))[:, :3])

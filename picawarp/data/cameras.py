@@ -84,11 +84,19 @@ def orbit_axes(up) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return u, a, np.cross(u, a)
 
 
+def camera_positions(c2w) -> np.ndarray:
+    """(N, 3) float64 positions (the translation column) of cameras ``c2w`` (N, 4, 4), a numpy
+    array or a torch tensor on any device."""
+    if hasattr(c2w, "detach"):  # a torch tensor
+        c2w = c2w.detach().double().cpu().numpy()
+    return np.asarray(c2w, np.float64)[:, :3, 3]
+
+
 def orbit_of(c2w, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> tuple[float, float]:
     """(radius, elevation in radians) of cameras ``c2w`` (N, 4, 4) about ``center``: their
     mean distance from it and their mean angle above the plane normal to ``up``."""
     u, _, _ = orbit_axes(up)
-    offsets = np.asarray(c2w, np.float64)[:, :3, 3] - np.asarray(center, np.float64)
+    offsets = camera_positions(c2w) - np.asarray(center, np.float64)
     dist = np.linalg.norm(offsets, axis=-1)
     sines = np.clip(offsets @ u / np.maximum(dist, 1e-12), -1.0, 1.0)
     return float(dist.mean()), float(np.arcsin(sines).mean())

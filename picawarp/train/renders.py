@@ -90,7 +90,7 @@ def run_viewpoints(run, trained: TrainedField) -> np.ndarray | None:
     the solid is seen from, ``geometry.extraction``); None when its dataset is gone."""
     if run_dataset(run, trained.config) is None:
         return None
-    return np.asarray(run_cameras(run, trained, "train").c2w, np.float64)[:, :3, 3]
+    return cameras.camera_positions(run_cameras(run, trained, "train").c2w)
 
 
 def box_center(trained: TrainedField) -> np.ndarray:

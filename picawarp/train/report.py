@@ -228,7 +228,7 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
         elif lam > 0:
             styl = guided.guided_stylization(before.field, before.box, threshold,
                                              dataclasses.replace(cfg, lam=float(lam)), lattice=lattice,
-                                             viewpoints=split.c2w[:, :3, 3].double().cpu().numpy())
+                                             viewpoints=cameras.camera_positions(split.c2w))
             field = dataclasses.replace(before, field=styl.field.to(device))
         panels.append(render_view(field, split, 0, device, field.sampler(device), size).color.cpu().numpy())
     return images.side_by_side(*panels)
@@ -373,7 +373,7 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     ref, ref_name = reference_mesh(reference, root, normalization, config)
     files.prepare_output_dir(out, overwrite, what="report")
 
-    viewpoints = split.c2w[:, :3, 3].double().cpu().numpy()  # the test cameras' positions
+    viewpoints = cameras.camera_positions(split.c2w)  # the test cameras' positions
     n_views = len(split) if views == 0 else min(views, len(split))
     keep = min(pictures, n_views)
     report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}

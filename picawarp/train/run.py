@@ -230,7 +230,7 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
     if trainer.stage == 2 and trainer.cfg.stage2 in ("guided", "deform"):
         fresh = trainer.stylization is None  # (a resumed run may have finished it already)
         if fresh:
-            stylize_stage(trainer, run, viewpoints=train_views.c2w[:, :3, 3].cpu().numpy())
+            stylize_stage(trainer, run, viewpoints=cameras.camera_positions(train_views.c2w))
         stylized = stylized_field(trainer)
         if fresh and val_views is not None:  # the stylized field against the val views
             psnr = validation_psnr(view_renderer(trainer, stylized), val_views)
