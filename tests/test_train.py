@@ -228,6 +228,32 @@ def test_max_seconds_alone_trains_for_the_budget(tiny_dataset, tmp_path, tiny):
     assert 10 < m["iterations"] < m["config"]["iters"]
 
 
+def test_first_step_warm_up_is_not_spent_from_the_budget(tiny_dataset, tmp_path, tiny,
+                                                         monkeypatch):
+    """The first step of a process compiles Warp kernels on a cold cache (an H100 took 13 s for
+    the hash field's): it is timed apart, so that --max-seconds still trains for its budget."""
+    import time
+
+    from picawarp.train.trainer import Trainer
+
+    step, calls = Trainer.train_step, []
+
+    def slow_first_step(self):
+        calls.append(self.step)
+        if len(calls) == 1:
+            time.sleep(3.0)  # as a cold kernel cache would
+        return step(self)
+
+    monkeypatch.setattr(Trainer, "train_step", slow_first_step)
+    out = tmp_path / "run"
+    train.main(["--data", str(tiny_dataset), "--out", str(out), "--max-seconds", "2",
+                "--test-views", "1", "--stage2", "off", *tiny])
+    m = json.loads((out / "metrics.json").read_text())
+    assert 2.0 <= m["train_seconds"] < 2.9  # the budget, without the 3 s warm-up
+    assert m["warmup_seconds"]["stage1"] >= 3.0
+    assert m["iterations"] == len(calls) > 5
+
+
 @pytest.mark.parametrize("prefix, stop_from", [(None, "field"), (2.0, "field"), (None, "grid")])
 def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, prefix, stop_from):
     """A training step never waits for the device: no tensor's value is read by the host (on

@@ -147,7 +147,9 @@ class TrainConfig:
                                   choices=["field", "grid"])
     max_seconds: float = option(0.0, "wall-clock training budget in seconds (0: none): the run "
                                      "stops at the budget (or at --iters, if given too, whichever "
-                                     "comes first), and the learning-rate schedule follows the budget",
+                                     "comes first), and the learning-rate schedule follows the budget; "
+                                     "the first step (Warp's kernel compilation on a cold cache, "
+                                     "CUDA graph captures) is not counted",
                                 type=checks.nonnegative_float)
     precision: str = option("auto", "arithmetic of the MLP in stage 1: bf16 (autocast: bfloat16 "
                                     "matmuls, float32 weights and outputs), fp32, or auto (bf16 "

@@ -248,6 +248,9 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
     metrics.update({
         "iterations": trainer.step,
         "train_seconds": trainer.train_seconds,
+        # each stage's first step in this process, not in train_seconds: Warp kernels compiled
+        # (a cold cache only), CUDA graphs captured
+        "warmup_seconds": {f"stage{k}": round(v, 3) for k, v in trainer.warmup_seconds.items()},
         "rays_per_second": trainer.rays_seen / max(trainer.train_seconds, 1e-9),
         "samples_per_second": trainer.samples_seen / max(trainer.train_seconds, 1e-9),
         "sampler": cfg.sampler,
@@ -405,10 +408,14 @@ def optimize(trainer: Trainer, run: Path, log_every: int = 25, val: Views = None
             losses = []
             for _ in range(n):
                 losses.append(trainer.train_step())
+                if trainer.stage not in trainer.warmup_seconds:  # the warm-up (Trainer says why)
+                    losses[-1].item()  # waits for the step's kernels
+                    trainer.warmup_seconds[trainer.stage] = time.perf_counter() - t0
+                    t0, seen, rays = time.perf_counter(), trainer.samples_seen, trainer.rays_seen
                 if cfg.max_seconds and trainer.train_seconds + time.perf_counter() - t0 >= cfg.max_seconds:
                     break
             losses = torch.stack(losses).float().cpu()
-            dt = time.perf_counter() - t0
+            dt = max(time.perf_counter() - t0, 1e-9)  # (a window of the warm-up step alone)
             trainer.train_seconds += dt
             if not torch.isfinite(losses).all():
                 raise NonFiniteLoss(f"the loss became non-finite by step {trainer.step}")

@@ -173,6 +173,10 @@ class Trainer:
         self.last_regularizer = None  # the regularizer's value at the last step it ran (0-dim)
         self.stage_metrics = {}  # "stage1" / "stage2": test PSNR, L_n, steps, seconds at its end
         self.train_seconds = 0.0  # of optimization, kept across --resume
+        # the first step of each stage in this process, timed apart (run.optimize): it compiles
+        # the Warp kernels it launches (once per machine, into Warp's cache) and captures CUDA
+        # graphs, so that a cold cache does not spend a --max-seconds budget
+        self.warmup_seconds = {}  # stage -> seconds
         self._samples_seen = 0  # an int, or a device tensor: counting needs no host sync
         self.rays_seen = 0
         self._opacity_sum = self._opacity_steps = 0  # batches' mean opacity, since last read
