@@ -14,6 +14,8 @@ writes JSON (``--out``).
 ``--trace-steps N`` then runs N more steps as a training run does (no phase syncs) under
 ``torch.profiler`` and prints where the device's time goes, kernel by kernel (Warp's kernels
 included), against the wall time of a step: whether a step is bound by the device or the host.
+On the CPU it prints each op's own CPU time instead (a Warp launch inside the op or autograd
+Function that makes it: ``_HashEncode``, ``_Composite``, ...).
 """
 
 from __future__ import annotations
@@ -96,8 +98,10 @@ def device_time_us(event) -> float:
 
 
 def trace(trainer: Trainer, steps: int, clock: PhaseClock, top: int = 25, trace_out: str = None) -> dict:
-    """``steps`` unsynced training steps under torch.profiler: wall ms a step, and the device's
-    ms a step in each kernel (summed over launches), most expensive first."""
+    """``steps`` unsynced training steps under torch.profiler: wall ms a step, and where the
+    time goes, most expensive first: on CUDA the device's ms a step in each kernel (summed over
+    launches), on the CPU each op's own CPU time (less the ops it calls; a Warp launch counts
+    in the torch op or autograd Function that makes it)."""
     from torch.profiler import ProfilerActivity, profile
 
     cuda = clock.device.type == "cuda"
@@ -109,21 +113,26 @@ def trace(trainer: Trainer, steps: int, clock: PhaseClock, top: int = 25, trace_
             trainer.train_step()
         clock.sync()
         wall = (time.perf_counter() - t0) / steps * 1e3
-    kernels = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
-    kernels.sort(key=device_time_us, reverse=True)
-    rows = [{"kernel": e.key, "launches_per_step": e.count / steps,
-             "ms_per_step": device_time_us(e) / steps / 1e3} for e in kernels]
+    if cuda:
+        events = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CUDA]
+        time_us, what, unit = device_time_us, "kernel", "kernel launches"
+    else:
+        events = [e for e in prof.key_averages() if e.device_type == torch.autograd.DeviceType.CPU]
+        time_us, what, unit = (lambda e: e.self_cpu_time_total), "op", "op calls"
+    events.sort(key=time_us, reverse=True)
+    rows = [{what: e.key, "launches_per_step": e.count / steps,
+             "ms_per_step": time_us(e) / steps / 1e3} for e in events]
     busy = sum(r["ms_per_step"] for r in rows)
     print(f"\n{steps} steps from step {trainer.step - steps}: {wall:.2f} ms/step wall, "
-          f"{busy:.2f} ms/step in {sum(r['launches_per_step'] for r in rows):.0f} kernel launches")
-    print(f"{'ms/step':>8s} {'share':>6s} {'launches':>8s}  kernel")
+          f"{busy:.2f} ms/step in {sum(r['launches_per_step'] for r in rows):.0f} {unit}")
+    print(f"{'ms/step':>8s} {'share':>6s} {'calls':>8s}  {what}")
     for r in rows[:top]:
         print(f"{r['ms_per_step']:8.3f} {r['ms_per_step'] / max(busy, 1e-9):6.1%} "
-              f"{r['launches_per_step']:8.1f}  {r['kernel'][:110]}")
+              f"{r['launches_per_step']:8.1f}  {r[what][:110]}")
     if trace_out:
         prof.export_chrome_trace(trace_out)
     return {"from_step": trainer.step - steps, "steps": steps, "wall_ms_per_step": wall,
-            "kernel_ms_per_step": busy, "kernels": rows}
+            f"{what}_ms_per_step": busy, f"{what}s": rows}
 
 
 def main(argv=None):
