@@ -18,6 +18,14 @@ def _reference(u, table, levels):
                                    levels.dense)
 
 
+def _float32_atol(levels, table):
+    """How far a float32 encoding may lie from the float64 one: u and u N rounded to float32
+    move a point by up to N eps of a cell, each of the three axes' weights by as much, each
+    weight multiplying a difference of two table values."""
+    eps = torch.finfo(torch.float32).eps
+    return 3 * levels.resolutions[-1] * eps * 2 * table.abs().max().item()
+
+
 def test_levels_follow_instant_ngp():
     levels = HashLevels.make(16, 19, 16, 2048)
     assert levels.resolutions[0] == 16 and levels.resolutions[-1] == 2048
@@ -44,7 +52,7 @@ def test_forward_matches_reference_on_random_points_faces_and_outside():
     torch.testing.assert_close(y, _reference(u, table, levels), rtol=1e-12, atol=1e-12)
     # float32 agrees to float32 precision
     y32 = hash_encode(u.float(), table.float(), levels)
-    torch.testing.assert_close(y32.double(), y, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(y32.double(), y, rtol=1e-5, atol=_float32_atol(levels, table))
 
 
 def test_backward_matches_reference_autograd():
@@ -161,10 +169,8 @@ def test_cuda_matches_reference_forward_and_backward(n_features):
     pc = u.float().cuda().requires_grad_(True)
     y = hash_encode(pc, tc, levels)
     (y * weights.float().cuda()).sum().backward()
-    # u N rounded to float32 moves a point by up to N eps / 2 of a cell: each of the three axes'
-    # weights by as much, each weight multiplying a difference of two table values
-    atol = 3 * levels.resolutions[-1] * torch.finfo(torch.float32).eps * 2 * table.abs().max().item()
-    torch.testing.assert_close(y.double().cpu(), y_ref.detach(), rtol=1e-5, atol=atol)
+    torch.testing.assert_close(y.double().cpu(), y_ref.detach(), rtol=1e-5,
+                               atol=_float32_atol(levels, table))
     torch.testing.assert_close(tc.grad.double().cpu(), t.grad, rtol=1e-4, atol=1e-4)
     # the point-gradient sums N_l (t_a - t_b) terms whose weights carry the same float32 error
     # times N_l: its error scales with its largest value (float32 on the CPU: 1.5e-5 of it)

@@ -336,11 +336,13 @@ def test_grid_update_marks_exactly_the_dense_cells(rng):
 
 
 def test_cell_points_lie_in_their_cells(rng):
-    grid = _grid(4)
-    cells = torch.randint(0, grid.n_cells, (500,), generator=rng)
+    # 2^20 draws in a fine grid: float32 rounding put about 10 of them on the face of the
+    # next cell before draws were kept off the faces
+    grid = _grid(128)
+    cells = torch.randint(0, grid.n_cells, (1 << 20,), generator=rng)
     p = grid.cell_points(cells, rng)
-    ijk = ((p + 1.0) / 2.0 * 4).floor().long()
-    assert torch.equal((ijk[:, 0] * 4 + ijk[:, 1]) * 4 + ijk[:, 2], cells)
+    ijk = ((p + 1.0) / 2.0 * 128).floor().long()
+    assert torch.equal((ijk[:, 0] * 128 + ijk[:, 1]) * 128 + ijk[:, 2], cells)
 
 
 def test_after_warmup_a_quarter_random_and_a_quarter_occupied_cells_are_updated(rng):

@@ -57,10 +57,14 @@ class OccupancyGrid:
         return tuple((h - l) / r for l, h, r in zip(*self.bounds, self.res))
 
     def cell_points(self, cells: torch.Tensor, generator=None) -> torch.Tensor:
-        """One point drawn uniformly inside each of ``cells`` (flat indices)."""
+        """One point drawn uniformly inside each of ``cells`` (flat indices), kept 2^-10 of a
+        cell off its faces: float32's rounding of lo + (ijk + u) * size could otherwise put a
+        draw near u = 1 on the face it shares with the next cell."""
         r = self.config.resolution
         ijk = torch.stack([cells // (r * r), (cells // r) % r, cells % r], -1)  # x-major
-        u = torch.rand(cells.shape[0], 3, device=self.device, generator=generator)
+        margin = 2.0 ** -10
+        u = margin + (1.0 - 2.0 * margin) * torch.rand(cells.shape[0], 3, device=self.device,
+                                                       generator=generator)
         return self.lo + (ijk.float() + u) * self.cell_size
 
     def cells_to_update(self, step: int, generator=None) -> torch.Tensor:
