@@ -4,7 +4,7 @@ interpolation, gradcheck, and collisions."""
 import pytest
 import torch
 
-from picawarp.warp_ops.hash_encoding import HashLevels, hash_encode
+from picawarp.warp_ops.hash_encoding import HashLevels, hash_encode, table_gradient
 from reference import hash_encoding_reference
 
 
@@ -115,8 +115,6 @@ def test_colliding_points_both_receive_their_gradient():
 def test_table_gradient_skips_exactly_the_zero_rows():
     # rows of dLoss/dy that are 0 at a level add nothing there; with the skip on or off the table
     # gradient is the reference's (half the points padding at one point outside the box)
-    from picawarp.warp_ops.hash_encoding import table_gradient
-
     gen = torch.Generator().manual_seed(torch.seed() % 2 ** 31)
     levels = _levels()
     u = torch.rand(600, 3, dtype=torch.float64, generator=gen) * 1.1 - 0.05
