@@ -203,8 +203,12 @@ class Trainer:
         self.foreground_pixels = self._foreground(self.hit_pixels)
         # the share of a batch drawn from them, so that with the rest (uniform) FOREGROUND_SHARE
         # of the rays show the object: f = share + (1 - share) c, c the object's share of pixels
-        c = 0.0 if self.foreground_pixels is None else self.foreground_pixels.shape[0] / self.hit_pixels.shape[0]
-        self.foreground_draw = max(0.0, (FOREGROUND_SHARE - c) / (1.0 - c))
+        # (none where the images have no alpha, or where the object covers every pixel)
+        if self.foreground_pixels is None:
+            self.foreground_draw = 0.0
+        else:
+            c = self.foreground_pixels.shape[0] / self.hit_pixels.shape[0]
+            self.foreground_draw = max(0.0, (FOREGROUND_SHARE - c) / (1.0 - c))
 
     # ---- batches ------------------------------------------------------------------------
     def _pixels_that_see_the_box(self) -> torch.Tensor:
