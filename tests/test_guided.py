@@ -51,7 +51,7 @@ def test_closest_point_lattices_of_a_sphere_match_the_analytic_distance(winding)
     point of the rest sphere in the same direction minus the moved one: -(s - 1) r x / |x|."""
     r, s, n, band = 0.5, 1.3, 33, 0.3
     rest = trimesh.creation.icosphere(subdivisions=5, radius=r)
-    distance, displacement = closest_point_lattices(rest.vertices * s, rest.faces, BOX, n, band,
+    distance, displacement = closest_point_lattices(rest.vertices * s, rest.faces, BOX, n, band, device="cpu",
                                                     rest_vertices=rest.vertices, winding=winding)
     x = lattice_nodes(n)
     norm = x.norm(dim=-1)
@@ -73,7 +73,7 @@ def test_open_or_folded_surfaces_get_their_sign_from_the_winding_number():
     b = a.copy()
     b.apply_translation([0.3, 0, 0])
     both = trimesh.util.concatenate([a, b])
-    distance, _ = closest_point_lattices(both.vertices, both.faces, BOX, 21, None, winding=True)
+    distance, _ = closest_point_lattices(both.vertices, both.faces, BOX, 21, None, winding=True, device="cpu")
     x = lattice_nodes(21)
     inside = ((x.norm(dim=-1) < 0.45) | ((x - torch.tensor([0.3, 0, 0], dtype=torch.float64)).norm(dim=-1) < 0.45))
     outside = (x.norm(dim=-1) > 0.55) & ((x - torch.tensor([0.3, 0, 0], dtype=torch.float64)).norm(dim=-1) > 0.55)
@@ -134,7 +134,7 @@ def test_surface_profile_is_the_threshold_on_the_surface():
 def stylized_cube(n=41, half=0.5):
     """A StylizedField whose surface is an axis-aligned cube (the identity deformation)."""
     cube = trimesh.creation.box(extents=(2 * half,) * 3)
-    distance, displacement = closest_point_lattices(cube.vertices, cube.faces, BOX, n, None, winding=True)
+    distance, displacement = closest_point_lattices(cube.vertices, cube.faces, BOX, n, None, winding=True, device="cpu")
     return StylizedField(Sphere(), GridDeformation(BOX, n, displacement), distance, BOX,
                          SurfaceProfile(50.0, 10.0, 0.02))
 
@@ -160,7 +160,7 @@ def test_stylized_field_colour_comes_from_where_the_surface_was():
     one that sphere scaled by 1.4, a point on the stylized sphere takes the colour (here: the
     position) of the rest point in its direction."""
     rest = trimesh.creation.icosphere(subdivisions=5, radius=0.5)
-    distance, displacement = closest_point_lattices(rest.vertices * 1.4, rest.faces, BOX, 65, 0.3,
+    distance, displacement = closest_point_lattices(rest.vertices * 1.4, rest.faces, BOX, 65, 0.3, device="cpu",
                                                     rest_vertices=rest.vertices, winding=True)
     field = StylizedField(Sphere(), GridDeformation(BOX, 65, displacement), distance, BOX,
                           SurfaceProfile(50.0, 10.0, 0.02))

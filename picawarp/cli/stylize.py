@@ -6,6 +6,7 @@ from __future__ import annotations
 from picawarp import checks
 from picawarp.cli import common
 from picawarp.stylize.guided import GuidedConfig
+from picawarp.train.checkpoint import resolve_device
 from picawarp.train.restylize import stylize_run
 from picawarp.warp_ops import bridge
 
@@ -36,6 +37,9 @@ def build_parser():
                    help="guided: at most this many Liu & Jacobson iterations (1000); deform: Adam steps (300)")
     p.add_argument("--res", type=checks.positive_int, default=GuidedConfig.res, help="extraction lattice")
     p.add_argument("--overwrite", action="store_true", help="replace RUN/stylized")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                   help="where the field is evaluated and the Warp kernels run (auto: CUDA where "
+                        "there is one)")
     return p
 
 
@@ -46,7 +50,7 @@ def main(argv=None):
         bridge.init_warp()
         out, summary = stylize_run(args.run, args.checkpoint, args.method, args.lam, args.regions,
                                    args.pins, args.cube_rotation, args.res, args.iters,
-                                   overwrite=args.overwrite)
+                                   overwrite=args.overwrite, device=resolve_device(args.device))
         print(f"cubeness {summary['cubeness_before']:.3f} -> {summary['cubeness_after']:.3f}, "
               f"Chamfer {summary['chamfer']:.4f}; written to {out}")
         return 0

@@ -84,9 +84,10 @@ def lattice_spacing(box, res: int) -> np.ndarray:
     return (hi - lo) / (res - 1)
 
 
-def lattice_points(box, res: int, start: int, stop: int, device="cpu") -> torch.Tensor:
+def lattice_points(box, res: int, start: int, stop: int, device=None) -> torch.Tensor:
     """(stop - start, 3) float32 positions of the lattice nodes with flat indices start:stop,
-    flat index = (i res + j) res + k for node (i, j, k) along (x, y, z)."""
+    flat index = (i res + j) res + k for node (i, j, k) along (x, y, z); on ``device`` (None:
+    the CPU)."""
     lo, hi = box_arrays(box)
     idx = torch.arange(start, stop, device=device, dtype=torch.int64)
     ijk = torch.stack([idx // (res * res), (idx // res) % res, idx % res], -1).to(torch.float64)
@@ -114,14 +115,16 @@ def check_lattice_res(res) -> int:
 
 
 @torch.no_grad()
-def density_lattice(field_sigma_fn, box, res: int, chunk: int = DEFAULT_CHUNK, device="cpu",
+def density_lattice(field_sigma_fn, box, res: int, chunk: int = DEFAULT_CHUNK, device=None,
                     progress=None) -> torch.Tensor:
     """(res, res, res) float32 sigma at the lattice nodes, [i, j, k] = sigma(x_i, y_j, z_k).
 
     ``field_sigma_fn``: (N, 3) float32 -> (N,) densities (e.g. ``RadianceField.sigma``);
-    evaluated ``chunk`` nodes at a time, with no gradient; ``progress(k)`` after each chunk.
+    evaluated ``chunk`` nodes at a time, with no gradient, on ``device`` (None: the field's,
+    ``bridge.device_of``); ``progress(k)`` after each chunk.
     """
     res = check_lattice_res(res)
+    device = bridge.device_of(field_sigma_fn) if device is None else torch.device(device)
     if chunk < 1:
         raise UserError(f"chunk must be positive, not {chunk}")
     n = res ** 3
@@ -321,8 +324,10 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 @torch.no_grad()
 def vertex_colors(field_fn, vertices: np.ndarray, normals: np.ndarray, chunk: int = DEFAULT_CHUNK,
-                  device="cpu") -> np.ndarray:
-    """(V, 4) uint8 RGBA: rgb = field_fn(x_v, -n_v)[1], the colour seen along the inward normal."""
+                  device=None) -> np.ndarray:
+    """(V, 4) uint8 RGBA: rgb = field_fn(x_v, -n_v)[1], the colour seen along the inward normal
+    (evaluated on ``device``; None: the field's)."""
+    device = bridge.device_of(field_fn) if device is None else torch.device(device)
     rgb = np.empty((len(vertices), 3), np.float32)
     for start in range(0, len(vertices), chunk):
         x = torch.as_tensor(vertices[start:start + chunk], dtype=torch.float32, device=device)
@@ -345,9 +350,10 @@ def density_gradients(field_sigma_fn, points: torch.Tensor, chunk: int = DEFAULT
 
 
 def field_cubeness(field_sigma_fn, vertices: np.ndarray, faces: np.ndarray, chunk: int = DEFAULT_CHUNK,
-                   device="cpu", eps: float = 1e-8) -> float:
+                   device=None, eps: float = 1e-8) -> float:
     """sum_f A_f ||g_f / |g_f| ||_1 / sum_f A_f at face centroids (module docstring), where
-    |g_f| > eps; NaN if no face has a gradient."""
+    |g_f| > eps; NaN if no face has a gradient. On ``device`` (None: the field's)."""
+    device = bridge.device_of(field_sigma_fn) if device is None else torch.device(device)
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     area = 0.5 * np.linalg.norm(metrics.face_cross(v, f), axis=1)
@@ -385,7 +391,7 @@ class Extraction:
 
 def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field_fn=None,
                  largest: bool = False, cavities: bool = False, viewpoints=None,
-                 normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device="cpu",
+                 normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device=None,
                  progress=None) -> Extraction:
     """The level set sigma = threshold of a field over ``box`` as a closed, outward mesh.
 
@@ -394,10 +400,12 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
     the cavities inside solids (by default they are filled, but for those holding one of
     ``viewpoints`` (N, 3), camera positions in scene coordinates). ``normalization``
     ({"scale", "offset"}): the returned ``mesh`` is mapped back to source coordinates.
-    Cubeness of the mesh and of the field (its density gradient at the face centroids).
+    Cubeness of the mesh and of the field (its density gradient at the face centroids). The
+    field is evaluated on ``device`` (None: the field's own, ``bridge.device_of``).
     """
     t0 = time.perf_counter()
     res = check_lattice_res(res)
+    device = bridge.device_of(field_sigma_fn) if device is None else torch.device(device)
     lattice = density_lattice(field_sigma_fn, box, res, chunk, device, progress)
     filled = 0
     if not cavities:  # (an empty level set has none: marching cubes then names the problem)
@@ -418,7 +426,7 @@ def extract_mesh(field_sigma_fn, box, threshold: float, res: int = 256, *, field
 
 def extract_trained(trained, res: int = 256, threshold: float | None = None, *, colors: bool = False,
                     largest: bool = False, cavities: bool = False, viewpoints=None,
-                    normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device="cpu",
+                    normalization: dict | None = None, chunk: int = DEFAULT_CHUNK, device=None,
                     progress=None) -> Extraction:
     """:func:`extract_mesh` of a ``trainer.TrainedField``; threshold None: the default
     ln 2 / delta of its box and training samples per ray."""

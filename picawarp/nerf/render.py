@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from picawarp.warp_ops import ops
+from picawarp.warp_ops import bridge, ops
 
 
 @dataclass
@@ -156,33 +156,45 @@ class RenderOutput:
     complete: torch.Tensor = None  # (R,) bool: the ray had all its samples (None: every ray)
 
 
-def render_rays(field_fn, rays: ops.Rays, sampler, background: torch.Tensor,
+def render_rays(field_fn, rays: ops.Rays, sampler, background,
                 seed: int = 0, jitter: bool = True, budget: SampleBudget = None) -> RenderOutput:
     """Volume rendering of ``rays`` (differentiable through the field's outputs).
 
     ``sampler``: a sampler above, or an int (that many stratified samples per ray).
+    ``background``: a colour (3,) or (R, 3) behind the box, or a background model, a callable
+    ``background(rays, seed=, jitter=) -> (R, 3)`` (``picawarp.nerf.background``): the box is
+    composited on 0 and each ray's C_bg put behind it, C = C_box + (1 - A_box) C_bg,
+    differentiable in both (the opacity and depth stay the box's).
     ``budget``: fixed sample buffers (occupancy sampler; see :class:`SampleBudget`).
     """
     if isinstance(sampler, int):
         sampler = StratifiedSampler(sampler)
     samples = sampler(rays, seed, jitter, budget)
     sigma, rgb = field_fn(samples.positions, samples.directions)
-    out = ops.composite(sigma, rgb, samples.t, samples.delta, samples.offsets, background)
-    return RenderOutput(out.color, out.opacity, out.depth, samples.count, samples.complete)
+    model = callable(background)
+    behind = sigma.new_zeros(3) if model else background
+    out = ops.composite(sigma, rgb, samples.t, samples.delta, samples.offsets, behind)
+    color = out.color
+    if model:
+        c_bg = background(rays, seed=seed, jitter=jitter).to(color.dtype)
+        color = color + (1.0 - out.opacity)[:, None] * c_bg
+    return RenderOutput(color, out.opacity, out.depth, samples.count, samples.complete)
 
 
 @torch.no_grad()
 def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, background,
-                 chunk: int = None, device="cpu", pixels=None) -> RenderOutput:
+                 chunk: int = None, device=None, pixels=None) -> RenderOutput:
     """Render one full image (H, W) of the camera ``c2w`` (4, 4), ``chunk`` rays at a time
-    (default: 4096 on the CPU, 65536 on a GPU, where small launches would dominate).
+    (default: 4096 on the CPU, 65536 on a GPU, where small launches would dominate), on
+    ``device`` (None: the field's, ``bridge.device_of``).
     ``pixels``: (H W, 2) the pinhole pixels to cast the rays through, row by row (a distorted
     camera's, ``picawarp.data.distortion.ray_pixels``); default the pixel centres.
 
     Samples are not jittered (bin centres, or steps from near + dt/2), so a render is
-    deterministic.
+    deterministic. ``background``: as in :func:`render_rays`.
     """
-    chunk = chunk or (1 << 16 if torch.device(device).type == "cuda" else 4096)
+    device = bridge.device_of(field_fn) if device is None else torch.device(device)
+    chunk = chunk or (1 << 16 if device.type == "cuda" else 4096)
     if pixels is None:
         v, u = torch.meshgrid(torch.arange(height, device=device), torch.arange(width, device=device),
                               indexing="ij")
@@ -190,7 +202,7 @@ def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, backgro
     pixels = pixels.to(device)
     c2w = c2w.reshape(1, 4, 4).to(device)
     intrinsics = intrinsics.reshape(1, 4).to(device)
-    background = background.to(device)
+    background = background if callable(background) else background.to(device)
     parts = []
     for start in range(0, pixels.shape[0], chunk):
         px = pixels[start:start + chunk]

@@ -158,10 +158,12 @@ class StylizedField(DeformedField):
         return self.sigma(x), rgb
 
     @torch.no_grad()
-    def occupancy_grid(self, resolution: int, step_size: float, device="cpu") -> OccupancyGrid:
-        """An occupancy grid of this field (for :class:`render.OccupancySampler`): a cell's value
-        bounds the opacity of a step anywhere in it, sigma'(d(centre) - half its diagonal)
-        x step (d is 1-Lipschitz: no point of the cell is nearer the inside)."""
+    def occupancy_grid(self, resolution: int, step_size: float, device=None) -> OccupancyGrid:
+        """An occupancy grid of this field (for :class:`render.OccupancySampler`) on ``device``
+        (None: the field's): a cell's value bounds the opacity of a step anywhere in it,
+        sigma'(d(centre) - half its diagonal) x step (d is 1-Lipschitz: no point of the cell is
+        nearer the inside)."""
+        device = self.distance.device if device is None else device
         box = self.box.tolist()
         grid = OccupancyGrid(box, OccupancyConfig(resolution=resolution), step_size, device)
         cells = torch.arange(grid.n_cells, device=grid.device)

@@ -40,6 +40,7 @@ import trimesh
 from picawarp.geometry import denoise, extraction, metrics
 from picawarp.stylize import cubify
 from picawarp.stylize.deformed import GridDeformation, StylizedField, SurfaceProfile
+from picawarp.warp_ops import bridge
 from picawarp.warp_ops.meshes import closest_point_lattices
 
 
@@ -157,8 +158,10 @@ class GuidedResult:
     summary: dict
 
 
-def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None) -> tuple[trimesh.Trimesh, dict]:
-    """Steps 2-3: (S denoised, S' = Liu & Jacobson's stylization of it) and a summary."""
+def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None,
+                    device="cpu") -> tuple[trimesh.Trimesh, dict]:
+    """Steps 2-3: (S denoised, S' = Liu & Jacobson's stylization of it) and a summary; the
+    local step's Warp kernel runs on ``device`` (a Warp device name), the global solve on the CPU."""
     t0 = time.perf_counter()
     vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
     if cfg.denoise_iters > 0:
@@ -171,7 +174,7 @@ def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None) -> 
     pinned = pinned_vertices(vertices, cfg)
     callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
     styl = cubify.cubify(vertices, faces, vertex_lambdas(vertices, cfg), max_iters=cfg.max_cubify_iters,
-                         pinned=pinned, axes_rotation=axes, callback=callback)
+                         pinned=pinned, axes_rotation=axes, callback=callback, device=device)
     summary = {"denoise_seconds": t1 - t0, "cubify_seconds": time.perf_counter() - t1,
                "cubify_iterations": styl.iterations, "pinned_vertices": int(len(pinned))}
     return denoised, trimesh.Trimesh(styl.vertices, faces, process=False), summary
@@ -187,12 +190,13 @@ def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedCo
     if lattice is None:
         lattice = extraction.density_lattice(base.sigma, box, cfg.res)
     rest, filled = rest_surface(lattice, box, threshold, cfg, viewpoints)
-    denoised, stylized, summary = stylize_surface(rest, cfg, progress)
+    denoised, stylized, summary = stylize_surface(rest, cfg, progress, bridge.warp_device(lattice))
     t1 = time.perf_counter()
     lo, hi = extraction.box_arrays(box)
     band = cfg.band * float(np.max(hi - lo)) / (cfg.res - 1)
     distance, displacement = closest_point_lattices(stylized.vertices, stylized.faces, box, cfg.res,
-                                                    band, rest_vertices=denoised.vertices, winding=True)
+                                                    band, rest_vertices=denoised.vertices, winding=True,
+                                                    device=lattice.device)
     profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
     deformation = GridDeformation(box, cfg.res, displacement)
     styled = StylizedField(base, deformation, distance, box, profile).eval()

@@ -63,14 +63,20 @@ class TrainedField:
     occupancy: dict | None = None  # the occupancy grid's state, where the run kept one
     stylize_config: dict | None = None  # the settings of the stylization the field is, if one
 
-    def sampler(self, device="cpu"):
+    @property
+    def device(self) -> torch.device:
+        """Where the field's weights are (``load_field``'s device)."""
+        return bridge.device_of(self.field)
+
+    def sampler(self, device=None):
         """The sampler the run renders its test views with, so that every PSNR of a run comes
         from one renderer: the occupancy grid of a stage-1 field trained with it (rebuilt from
         the checkpoint); for a guided stylization, the stylized field's own grid
         (``StylizedField.occupancy_grid``) at a step no longer than its surface's width; else
         stratified bins (a learnt deformation: the grid knows the stage-1 shape only; a
-        checkpoint that did not record its marching step)."""
+        checkpoint that did not record its marching step). On ``device`` (None: the field's)."""
         cfg = self.config
+        device = self.device if device is None else torch.device(device)
         if isinstance(self.field, StylizedField):
             diagonal = math.dist(self.box[0], self.box[1])
             step = min(diagonal / (cfg.march_steps or 128), self.field.profile.width)
@@ -87,12 +93,13 @@ class TrainedField:
 
 
     def render(self, c2w, intrinsics, height: int, width: int, sampler=None,
-               device="cpu", pixels=None) -> RenderOutput:
+               device=None, pixels=None) -> RenderOutput:
         """The image (height, width) of the camera ``c2w`` (4, 4) with ``intrinsics`` (fx, fy,
         cx, cy) in pixels, rendered with ``sampler`` (default: :meth:`sampler`, built anew: pass
         it in to render many images) on the run's background; ``pixels``: each pixel's ray
         through these pinhole pixels instead of its centre (a distorted lens,
-        ``data.distortion.ray_pixels``)."""
+        ``data.distortion.ray_pixels``). On ``device`` (None: the field's)."""
+        device = self.device if device is None else torch.device(device)
         sampler = sampler if sampler is not None else self.sampler(device)
         return render_image(self.field, torch.as_tensor(c2w, dtype=torch.float32),
                             torch.as_tensor(intrinsics, dtype=torch.float32), height, width,

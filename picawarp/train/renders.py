@@ -136,10 +136,11 @@ def camera_path(run, trained: TrainedField, path: str = "orbit", frames: int = N
     return result.resized(width) if width else result
 
 
-def render_frames(fields: list[TrainedField], path: cameras.CameraPath, device="cpu",
+def render_frames(fields: list[TrainedField], path: cameras.CameraPath, device=None,
                   progress: bool = True):
     """The frames (uint8, H x W x 3; several fields side by side, 2 px apart) of ``fields``
-    along ``path``, each field with its own sampler, one frame at a time."""
+    along ``path``, each field with its own sampler, one frame at a time, on ``device`` (None:
+    each field's own)."""
     samplers = [f.sampler(device) for f in fields]
     for i in progress_bar(range(len(path)), desc="render", unit="frame", enabled=progress):
         panels = [f.render(path.c2w[i], path.intrinsics[i], path.height, path.width, s,
@@ -163,7 +164,7 @@ def output_path(out, overwrite: bool) -> Path:
 
 
 def render_video(fields: list[TrainedField], path: cameras.CameraPath, out, fps: float = None,
-                 device="cpu", overwrite: bool = False, progress: bool = True) -> Path:
+                 device=None, overwrite: bool = False, progress: bool = True) -> Path:
     """Render ``fields`` along ``path`` into the video ``out`` (:func:`output_path`) at
     ``fps`` (default: the path's own, else :data:`DEFAULT_FPS`); returns the file written."""
     out = output_path(out, overwrite)

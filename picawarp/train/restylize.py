@@ -20,7 +20,7 @@ from picawarp.stylize.deformed import deformation_state
 from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
 from picawarp.stylize.learned import StylizeConfig, run_stage2
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, field_from_state,
-                                       load_checkpoint, run_normalization)
+                                       load_checkpoint, resolve_device, run_normalization)
 from picawarp.train.renders import run_viewpoints
 
 OUT = "stylized"
@@ -39,16 +39,18 @@ def stage1_checkpoint(run: Path, given=None) -> Path:
 
 def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = GuidedConfig.lam,
                 regions=(), pins=(), rotation=None, res: int = GuidedConfig.res, iters: int = None,
-                out=None, overwrite: bool = False, device="cpu") -> tuple[Path, dict]:
+                out=None, overwrite: bool = False, device=None) -> tuple[Path, dict]:
     """Stylize ``run``'s stage-1 field (``checkpoint``: another one) by ``method`` into ``out``
     (the module docstring); ``regions`` [x0 y0 z0 x1 y1 z1 lambda] and ``pins`` [x0 .. z1]
     boxes and ``rotation`` (degrees about x, y, z) are the guided method's. Returns (the
-    folder written, the stylization's summary: cubeness before and after, Chamfer, ...)."""
+    folder written, the stylization's summary: cubeness before and after, Chamfer, ...). On
+    ``device`` (None: CUDA where there is one, else the CPU)."""
     run = Path(run)
     if method not in METHODS:
         raise checks.UserError(f"unknown stylization method {method!r}: {' or '.join(METHODS)}")
     ckpt = stage1_checkpoint(run, checkpoint)
     extraction.check_lattice_res(res)  # its memory, before any work
+    device = resolve_device("auto") if device is None else torch.device(device)
     state = load_checkpoint(ckpt)
     trained = field_from_state({**state, "stylization": None}, device, source=ckpt)
     out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,

@@ -37,7 +37,7 @@ from picawarp.nerf.render import background_color, render_image
 from picawarp.stylize import guided
 from picawarp.stylize.deformed import StylizedField
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
-                                       field_from_state, load_checkpoint)
+                                       field_from_state, load_checkpoint, resolve_device)
 
 STAGE1 = "stage 1"
 STYLIZED = "stylized"
@@ -147,9 +147,9 @@ class RunFields:
     own sampler (``TrainedField.sampler``, built once), rendered to 8-bit frames; the guided
     stylization of stage 1 redone at another lambda (:meth:`restylize`) replaces the stylized one."""
 
-    def __init__(self, stage1: TrainedField, stylized: TrainedField | None = None, device="cpu",
+    def __init__(self, stage1: TrainedField, stylized: TrainedField | None = None, device=None,
                  stylize_res: int | None = None):
-        self.device = torch.device(device)
+        self.device = stage1.device if device is None else torch.device(device)
         self.stage1 = stage1
         self.background = background_color(stage1.config.background)
         self.stylize_res = stylize_res
@@ -161,11 +161,12 @@ class RunFields:
             self._set_stylized(stylized)
 
     @classmethod
-    def from_run(cls, run, stylized=None, device="cpu", stylize_res: int | None = None) -> "RunFields":
+    def from_run(cls, run, stylized=None, device=None, stylize_res: int | None = None) -> "RunFields":
         """The fields of a run folder: stage 1 from RUN/stage1.pt (else RUN/checkpoint.pt, a
         stage-1 run); the stylized field from ``stylized``, else from RUN/checkpoint.pt when
         that is a stage-2 checkpoint beside RUN/stage1.pt (a stylization, or the field itself
-        fine-tuned by ``--stage2 original``)."""
+        fine-tuned by ``--stage2 original``). On ``device`` (None: CUDA where there is one)."""
+        device = resolve_device("auto") if device is None else torch.device(device)
         run = Path(run)
         if not run.is_dir():
             raise checks.UserError(f"run folder {run} does not exist")

@@ -65,6 +65,19 @@ def best_device() -> str:
     return "cuda" if cuda_available() else "cpu"
 
 
+def device_of(obj) -> torch.device:
+    """The torch device ``obj`` lives on: a tensor's; a module's (its first parameter or
+    buffer); a module's bound method's (``field.sigma``). Anything else (a plain function: an
+    analytic field) computes wherever its inputs are: the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.device
+    module = obj if isinstance(obj, torch.nn.Module) else getattr(obj, "__self__", None)
+    if isinstance(module, torch.nn.Module):
+        for tensor in (*module.parameters(), *module.buffers()):
+            return tensor.device
+    return torch.device("cpu")
+
+
 def warp_device(tensor: torch.Tensor) -> str:
     if tensor.device.type == "cuda":
         return f"cuda:{tensor.device.index if tensor.device.index is not None else torch.cuda.current_device()}"

@@ -13,7 +13,8 @@ from picawarp.warp_ops import bridge
 
 
 def closest_point_lattices(vertices, faces, box, n: int, band: float | None = None,
-                           rest_vertices=None, winding: bool = False, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
+                           rest_vertices=None, winding: bool = False, *,
+                           device) -> tuple[torch.Tensor, torch.Tensor]:
     """(distance (n, n, n), displacement (3, n, n, n)), float32, over the n^3 lattice of ``box``
     ((lo, hi)): the signed distance (negative inside) to the closed mesh (vertices (V, 3),
     faces (F, 3), outward-wound), and D = (the closest point's position on ``rest_vertices``,
@@ -21,7 +22,8 @@ def closest_point_lattices(vertices, faces, box, n: int, band: float | None = No
 
     ``band``: values are exact within it; a node beyond takes the nearest in-band node's
     displacement and sign, and distance +-band (to change side, a path must cross the band).
-    None: exact everywhere (slower: every query searches the whole BVH)."""
+    None: exact everywhere (slower: every query searches the whole BVH). The lattices are
+    made on ``device``, where the mesh's BVH is built and the kernel runs."""
     bridge.init_warp()
     device = torch.device(device)
     lo, hi = (np.asarray(c, dtype=np.float64) for c in box)
@@ -53,8 +55,3 @@ def closest_point_lattices(vertices, faces, box, n: int, band: float | None = No
         displacement = torch.where(far[..., None], displacement[nearest], displacement)
     return distance, displacement.permute(3, 0, 1, 2).contiguous()
 
-
-def signed_distance_lattice(vertices, faces, box, n: int, band: float | None = None,
-                            device="cpu") -> torch.Tensor:
-    """(n, n, n) signed distances of :func:`closest_point_lattices`."""
-    return closest_point_lattices(vertices, faces, box, n, band, device=device)[0]
