@@ -89,10 +89,11 @@ def _settings(settings: dict) -> dict:
     return config.checked_settings({k: _lists(v) for k, v in settings.items()}, "settings")
 
 
-def load(run_dir, checkpoint=None) -> "Run":
+def load(run_dir, checkpoint=None, device: str = "auto") -> "Run":
     """The run in folder ``run_dir`` (``checkpoint``: another final field, e.g. a
-    stylization's ``RUN/stylized/checkpoint.pt``)."""
-    return Run(run_dir, checkpoint)
+    stylization's ``RUN/stylized/checkpoint.pt``), its fields on ``device`` (auto, cpu or
+    cuda; auto: CUDA where there is one)."""
+    return Run(run_dir, checkpoint, device)
 
 
 class Run:

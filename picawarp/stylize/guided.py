@@ -199,7 +199,8 @@ def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedCo
                                                     device=lattice.device)
     profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
     deformation = GridDeformation(box, cfg.res, displacement)
-    styled = StylizedField(base, deformation, distance, box, profile).eval()
+    # (its box and lattice buffers are made where the lattices are: on the stage-1 field's device)
+    styled = StylizedField(base, deformation, distance, box, profile).to(lattice.device).eval()
     moved = np.linalg.norm(np.asarray(stylized.vertices) - np.asarray(denoised.vertices), axis=1)
     areas = cubify.barycentric_areas(np.asarray(denoised.vertices), np.asarray(denoised.faces))
     summary.update({
