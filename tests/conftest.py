@@ -12,6 +12,17 @@ bridge.init_warp()
 torch.set_num_threads(1)
 
 
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``cuda`` run where torch and Warp both see a CUDA device (``pytest -m cuda
+    tests`` runs those alone), and are skipped elsewhere."""
+    if bridge.cuda_available():
+        return
+    skip = pytest.mark.skip(reason="needs a CUDA device that torch and Warp both see")
+    for item in items:
+        if item.get_closest_marker("cuda") is not None:
+            item.add_marker(skip)
+
+
 @pytest.fixture
 def settings(tmp_path):
     """settings(**values) -> ["--config", FILE]: advanced training settings as the train

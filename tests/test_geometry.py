@@ -11,7 +11,6 @@ from picawarp.checks import UserError
 from picawarp.cli import extract
 from picawarp.data import scenes
 from picawarp.geometry import extraction, metrics
-from picawarp.warp_ops import bridge
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
 
@@ -204,9 +203,8 @@ def test_vertex_colours_are_seen_along_the_inward_normal():
     np.testing.assert_allclose(colors, 0.5 * (1 + radial), atol=0.05)  # n is outward
 
 
+@pytest.mark.cuda
 def test_marching_cubes_on_cuda_matches_cpu():
-    if not bridge.cuda_available():
-        pytest.skip("no CUDA device")
     f = sphere_sdf((0.1, 0, 0), 0.5)
     cpu = extraction.extract_mesh(f, BOX, 0.0, 24)
     gpu = extraction.extract_mesh(lambda x: f(x.cpu()).to(x.device), BOX, 0.0, 24, device="cuda")

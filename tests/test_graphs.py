@@ -5,7 +5,7 @@ import torch
 
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision
 
-cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+cuda = pytest.mark.cuda
 
 
 @cuda

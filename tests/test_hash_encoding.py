@@ -139,7 +139,7 @@ def test_double_backward_raises():
         g.sum().backward()
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.cuda
 @pytest.mark.parametrize("n_features", [2, 4])
 def test_cuda_matches_reference_forward_and_backward(n_features):
     # the same kernels compiled for CUDA: float32 tables as training uses them, against the

@@ -10,9 +10,9 @@ import torch
 import warp as wp
 
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.warp_ops import bridge, ops
+from picawarp.warp_ops import ops
 
-needs_cuda = pytest.mark.skipif(not bridge.cuda_available(), reason="no CUDA device")
+needs_cuda = pytest.mark.cuda
 DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
 
 LO = torch.tensor([-1.0, -0.5, -0.75])

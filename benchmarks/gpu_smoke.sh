@@ -1,0 +1,13 @@
+#!/usr/bin/env bash
+# Every user-facing path of picawarp on the GPU, end to end, each output checked
+# (benchmarks/gpu_smoke.py says which commands and checks; under 5 minutes on one H100):
+#
+#   benchmarks/gpu_smoke.sh [WORK_DIR] [gpu_smoke.py options...]
+#
+# WORK_DIR (default /tmp/picawarp_smoke) holds the runs and each step's log; the table is
+# printed and written to WORK_DIR/gpu_smoke.json. Exit code 1 if any check failed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+work=${1:-/tmp/picawarp_smoke}
+shift || true
+exec python3 benchmarks/gpu_smoke.py --work "$work" --out "$work/gpu_smoke.json" "$@"
