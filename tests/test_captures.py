@@ -223,12 +223,173 @@ def test_instant_ngp_unit_cube_is_the_bound(tmp_path):
     (tmp_path / "transforms.json").write_text(json.dumps(meta))
     s = captures.load_split(tmp_path, "train")
     assert s.capture["format"] == "instant-ngp" and s.capture["aabb_scale"] == 4
-    # x_ngp = 0.25 (y, z, x) + offset in [0, 1]^3: x in [-0.7, 0.3]/0.25, y in [-0.5, 0.5]/0.25, ...
-    lo = np.array([-0.7, -0.5, -0.3]) / 0.25
-    hi = np.array([0.3, 0.5, 0.7]) / 0.25
+    # x_ngp = cycle(0.25 x + offset) in [0, 1]^3, the offset added in the capture's axes:
+    # x in [-0.5, 0.5] / 0.25, y in [-0.3, 0.7] / 0.25, z in [-0.7, 0.3] / 0.25
+    lo = np.array([-0.5, -0.3, -0.7]) / 0.25
+    hi = np.array([0.5, 0.7, 0.3]) / 0.25
     np.testing.assert_allclose(s.normalization["offset"], (lo + hi) / 2, atol=1e-9)
     assert s.normalization["scale"] == pytest.approx(0.25 * 2)
     assert s.intrinsics[0, 0] == pytest.approx(2.0 / math.tan(0.4))
+
+
+# ---- instant-NGP's transforms.json as colmap2nerf.py writes it -------------------------------
+
+def colmap2nerf_camera(w, h, fl_x, fl_y, cx, cy, k1=0.0, k2=0.0, p1=0.0, p2=0.0):
+    """A camera's keys as instant-NGP's scripts/colmap2nerf.py writes them (from a COLMAP
+    PINHOLE or OPENCV camera): floats for w and h, k3 and k4 zero, the fields of view."""
+    angle_x, angle_y = 2 * math.atan(w / (2 * fl_x)), 2 * math.atan(h / (2 * fl_y))
+    return {"w": float(w), "h": float(h), "fl_x": fl_x, "fl_y": fl_y, "k1": k1, "k2": k2, "k3": 0,
+            "k4": 0, "p1": p1, "p2": p2, "cx": cx, "cy": cy, "is_fisheye": False,
+            "camera_angle_x": angle_x, "camera_angle_y": angle_y,
+            "fovx": math.degrees(angle_x), "fovy": math.degrees(angle_y)}
+
+
+NGP_CAMERAS = [colmap2nerf_camera(16, 12, 14.0, 15.0, 8.2, 5.9),
+               colmap2nerf_camera(16, 12, 13.0, 13.5, 7.7, 6.1, k1=-0.05, k2=0.01, p1=0.001, p2=0.002)]
+
+
+def colmap2nerf_capture(root, n=10, cameras=1, missing=(5,), **top):
+    """transforms.json as colmap2nerf.py writes it for ``cameras`` COLMAP cameras (one: its keys
+    at the top level; more: each frame its camera's): ``aabb_scale``, frames in COLMAP's order
+    (not by name) with ``"file_path": "./images/frame_K.jpg"`` (K = 1..n, relative to the json),
+    a ``sharpness`` and a pose of a ring of cameras 4 units from the origin looking at it, z up;
+    the JPEGs of frames ``missing`` (K) deleted afterwards. Returns (json path, {K: c2w},
+    {K: camera keys})."""
+    c2w = ring_cameras(n, 4.0)
+    frames, poses, camera_of = [], {}, {}
+    for i in np.random.default_rng(5).permutation(n):
+        k = int(i) + 1
+        path = root / "images" / f"frame_{k}.jpg"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        iio.imwrite(path, np.full((12, 16, 3), (20 * k, 120, 200 - 10 * k), np.uint8), extension=".jpg")
+        frame = {"file_path": f"./images/frame_{k}.jpg", "sharpness": 40.0 + 3.1 * k,
+                 "transform_matrix": c2w[i].tolist()}
+        camera_of[k] = NGP_CAMERAS[k % cameras]
+        if cameras > 1:
+            frame.update(camera_of[k])
+        frames.append(frame)
+        poses[k] = c2w[i]
+    meta = {**(NGP_CAMERAS[0] if cameras == 1 else {}), "aabb_scale": 16, **top, "frames": frames}
+    path = root / "transforms.json"
+    path.write_text(json.dumps(meta, indent=2))
+    for k in missing:
+        (root / "images" / f"frame_{k}.jpg").unlink()
+    return path, poses, camera_of
+
+
+def cycle(v):
+    """instant-NGP's axes of capture vectors (..., 3): (y, z, x) (nerf_loader.h)."""
+    return v[..., [1, 2, 0]]
+
+
+def uncycle(v):
+    return v[..., [2, 0, 1]]
+
+
+def nerf_matrix_to_ngp(c2w, scale, offset):
+    """instant-NGP's camera matrix (3 x 4) of a transforms.json pose, as nerf_loader.h's
+    nerf_matrix_to_ngp computes it: columns 1 and 2 negated, the position scaled and offset,
+    then the rows cycled."""
+    m = c2w[:3].copy()
+    m[:, 1:3] *= -1
+    m[:, 3] = m[:, 3] * scale + offset
+    return m[[1, 2, 0]]
+
+
+def frame_number(file_name):
+    return int(file_name.rsplit("_", 1)[1].split(".")[0])
+
+
+# variant: (top-level keys, instant-NGP's scale and offset worked out by hand from its loader:
+# defaults 0.33 and 0.5; "aabb" fits that box in the unit cube: scale 1 / longest side 4,
+# offset 0.5 - scale * centre (1, -0.5, 1))
+NGP_PLACEMENTS = {
+    "as colmap2nerf writes it": ({}, 0.33, [0.5, 0.5, 0.5]),
+    "scale and offset": ({"scale": 0.2, "offset": [0.4, 0.6, 0.5]}, 0.2, [0.4, 0.6, 0.5]),
+    "offset one number": ({"scale": 0.25, "offset": 0.45}, 0.25, [0.45, 0.45, 0.45]),
+    "aabb": ({"aabb": [[-1, -2, 0], [3, 1, 2]], "scale": 7}, 0.25, [0.25, 0.625, 0.25]),
+}
+
+
+@pytest.mark.parametrize("placement", list(NGP_PLACEMENTS))
+def test_colmap2nerf_output_reads_as_instant_ngp_reads_it(tmp_path, capsys, placement):
+    top, scale, offset = NGP_PLACEMENTS[placement]
+    path, poses, _ = colmap2nerf_capture(tmp_path, integer_depth_scale=0.001, up=[0, 0, 1], **top)
+    captures._CACHE.clear()
+    train = captures.load_split(path, "train")
+    test = captures.load_split(tmp_path, "test")
+    # the frame without its image is skipped, with one warning line for the capture
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "1 of 10 frames skipped" in warnings[0] and "frame_5.jpg" in warnings[0]
+    # the frames in instant-NGP's natural order (frame_2 before frame_10), split every 8th
+    kept = [1, 2, 3, 4, 6, 7, 8, 9, 10]
+    assert [frame_number(f) for f in test.file_names] == [kept[0], kept[8]]
+    assert [frame_number(f) for f in train.file_names] == kept[1:8]
+    # the poses: instant-NGP's unit cube [0, 1]^3 is the object's [-1, 1]^3 (the scene box
+    # grown by 0.25): x_scene = 2 uncycle(x_ngp) - 1, axes as instant-NGP's camera has them
+    # (its columns 1 and 2 negated)
+    np.testing.assert_allclose(train.box.numpy(), [[-1.25] * 3, [1.25] * 3], atol=1e-6)
+    for split in (train, test):
+        for c2w, name in zip(split.c2w.double().numpy(), split.file_names):
+            ngp = nerf_matrix_to_ngp(poses[frame_number(name)], scale, np.array(offset))
+            np.testing.assert_allclose(c2w[:3, 3], 2 * uncycle(ngp[:, 3]) - 1, atol=1e-5)
+            np.testing.assert_allclose(c2w[:3, :3], uncycle(ngp[:, :3].T).T * [1, -1, -1], atol=1e-6)
+    # intrinsics: fl_x in pixels of the image (w is its width), the principal point cx / w of it
+    camera = NGP_CAMERAS[0]
+    np.testing.assert_allclose(train.intrinsics.numpy(), [[camera["fl_x"], camera["fl_y"],
+                                                           camera["cx"], camera["cy"]]] * 7, rtol=1e-6)
+    assert train.distortion is None and train.capture["aabb_scale"] == 16
+
+
+def test_colmap2nerf_cameras_per_frame(tmp_path):
+    path, _, camera_of = colmap2nerf_capture(tmp_path, cameras=2, missing=())
+    s = captures.load_split(path, "train")
+    for K, D, name in zip(s.intrinsics.numpy(), s.distortion.numpy(), s.file_names):
+        camera = camera_of[frame_number(name)]
+        np.testing.assert_allclose(K, [camera["fl_x"], camera["fl_y"], camera["cx"], camera["cy"]], rtol=1e-6)
+        np.testing.assert_allclose(D, [camera["k1"], camera["k2"], camera["p1"], camera["p2"], 0.0], rtol=1e-6)
+    assert len({tuple(K) for K in s.intrinsics.tolist()}) == 2
+
+
+def test_n_frames_and_sharpness_discard_threshold_pick_frames_as_instant_ngp(tmp_path, capsys):
+    """n_frames keeps the first frames in instant-NGP's order; sharpness_discard_threshold t drops
+    a frame whose sharpness is at most t times its neighbours' mean (frame_3's 5 against about
+    45, at t = 0.5; the others' are within 20% of their neighbours')."""
+    path, _, _ = colmap2nerf_capture(tmp_path, n_frames=8, sharpness_discard_threshold=0.5)
+    meta = json.loads(path.read_text())
+    next(f for f in meta["frames"] if f["file_path"].endswith("frame_3.jpg"))["sharpness"] = 5.0
+    path.write_text(json.dumps(meta))
+    s = captures.load_split(path, "train")
+    test = captures.load_split(path, "test")
+    names = sorted(frame_number(f) for f in s.file_names + test.file_names)
+    assert names == [1, 2, 4, 6, 7, 8]
+    warning = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "2 of 8 frames skipped" in warning and "1 whose image file is missing" in warning \
+        and "1 whose sharpness" in warning
+
+
+def test_a_capture_of_missing_images_is_one_line_error(tmp_path):
+    colmap2nerf_capture(tmp_path, n=3, missing=(1, 2, 3))
+    one_line_error(lambda: captures.load_split(tmp_path, "train"), "no frame to train on",
+                   "3 whose image file is missing")
+
+
+@pytest.mark.parametrize("top", [{"aabb_scale": 128}, {"aabb_scale": 1}, {"aabb_scale": 3.0},
+                                 {"x_fov": 53.0, **dict.fromkeys(["fl_x", "fl_y", "camera_angle_x", "camera_angle_y"])},
+                                 {"camera_angle_y": 0.8, **dict.fromkeys(["fl_x", "fl_y", "camera_angle_x"])},
+                                 {"enable_depth_loading": True, "render_aabb": [[0, 0, 0], [1, 1, 1]],
+                                  "sharpen": 0.5, "n_extra_learnable_dims": 16}])
+def test_instant_ngp_accepts(tmp_path, top):
+    path, _, _ = colmap2nerf_capture(tmp_path, n=3, missing=())
+    meta = json.loads(path.read_text())
+    meta.update(top)
+    path.write_text(json.dumps({k: v for k, v in meta.items() if v is not None}))
+    s = captures.load_split(path, "test")
+    fx, fy = s.intrinsics[0, :2].tolist()
+    if "x_fov" in top:  # degrees, and fy the same where only x is given
+        assert fx == pytest.approx(8 / math.tan(math.radians(26.5))) and fy == pytest.approx(fx)
+    elif "camera_angle_y" in top:
+        assert fx == pytest.approx(6 / math.tan(0.4)) and fy == pytest.approx(fx)
 
 
 # ---- COLMAP ---------------------------------------------------------------------------------
@@ -450,15 +611,33 @@ def test_frame_level_refusals(tmp_path):
     one_line_error(lambda: captures.load_split(path, "train"), "frames[", "transform_matrix has shape")
 
 
-def test_instant_ngp_refusals(tmp_path):
-    write_png(tmp_path / "a.png", np.zeros((4, 4, 3), np.uint8))
-    base = {"camera_angle_x": 0.8, "aabb_scale": 4,
-            "frames": [{"file_path": "a.png", "transform_matrix": m.tolist()} for m in ring_cameras(3, 4.0)]}
-    for change, match in (({"is_fisheye": True}, "'is_fisheye'"), ({"offset": [0.5, 0.5]}, "'offset'"),
-                          ({"scale": 0}, "'scale' must be a positive"), ({"aabb_scale": "x"}, "'aabb_scale'")):
-        (tmp_path / "transforms.json").write_text(json.dumps({**base, **change}))
-        captures._CACHE.clear()
-        one_line_error(lambda: captures.load_split(tmp_path, "train"), match)
+@pytest.mark.parametrize("change, match", [
+    ({"is_fisheye": True}, ["'is_fisheye'"]),
+    ({"latlong": True}, ["'latlong'", "not supported"]),
+    ({"offset": [0.5, 0.5]}, ["'offset' must be a number or [x, y, z]"]),
+    ({"offset": "middle"}, ["'offset'"]),
+    ({"aabb": [[0, 0, 0], [1, 1]]}, ["'aabb' must be"]),
+    ({"scale": 0}, ["'scale' must be a positive"]),
+    ({"aabb_scale": "x"}, ["'aabb_scale'"]),
+    ({"aabb_scale": 1e300}, ["'aabb_scale' must be a number from 1 to 128", "1e+300"]),
+    ({"aabb_scale": 256}, ["'aabb_scale' must be a number from 1 to 128"]),
+    ({"aabb_scale": 0.5}, ["'aabb_scale' must be a number from 1 to 128"]),
+    ({"aabb_scale": True}, ["'aabb_scale'"]),
+    ({"n_frames": 0}, ["'n_frames' must be a positive integer"]),
+    ({"n_frames": 2.5}, ["'n_frames' must be a positive integer"]),
+    ({"sharpness_discard_threshold": "high"}, ["'sharpness_discard_threshold'"]),
+    ({"frames": [{"file_path": "./images/frame_1.jpg", "sharpness": "x", "transform_matrix": np.eye(4).tolist()}]},
+     ["frames[0]", "'sharpness' must be a finite number"]),
+    ({"frames": [{"file_path": "../frame_1.jpg", "transform_matrix": np.eye(4).tolist()}]},
+     ["frames[0]", "leaves the dataset folder"]),
+])
+def test_instant_ngp_refusals(tmp_path, change, match):
+    path, _, _ = colmap2nerf_capture(tmp_path, n=3, missing=())
+    meta = json.loads(path.read_text())
+    meta.update(change)
+    path.write_text(json.dumps(meta))
+    captures._CACHE.clear()
+    one_line_error(lambda: captures.load_split(tmp_path, "train"), *match)
 
 
 def test_colmap_refusals(tmp_path):
@@ -534,3 +713,113 @@ def test_train_and_extract_on_a_capture(tmp_path, settings):
     with pytest.raises(SystemExit) as e:
         train.main(["--data", str(tmp_path / "cap"), "--mesh", "x.ply", "--out", str(tmp_path / "r2")])
     assert e.value.code == 2
+
+
+# ---- captures without alpha train -----------------------------------------------------------
+
+def colmap_capture(root):
+    """A COLMAP model (binary, sparse/0) of the ring of colmap_world_to_camera, its photos in
+    images/, no masks."""
+    poses = colmap_world_to_camera()
+    points = np.random.default_rng(0).normal([1.0, 2.0, -3.0], 0.4, (40, 3))
+    write_colmap_binary(root / "sparse" / "0", poses, points)
+    for i in range(len(poses)):
+        write_png(root / "images" / f"img_{i}.png", np.full((12, 16, 3), (90, 128, 30 + 20 * i), np.uint8))
+    return root
+
+
+def white_masks_capture(root):
+    """nerfstudio_capture with every mask all white (the object everywhere)."""
+    path, _, _ = nerfstudio_capture(root)
+    for mask in (root / "masks").iterdir():
+        write_png(mask, np.full((12, 16), 255, np.uint8))
+    return path
+
+
+CAPTURES_WITHOUT_ALPHA = {
+    "nerfstudio without masks": lambda root: nerfstudio_capture(root, masks=False)[0],
+    "nerfstudio with all-white masks": white_masks_capture,
+    "COLMAP without masks": colmap_capture,
+    "instant-NGP (colmap2nerf.py)": lambda root: colmap2nerf_capture(root)[0],
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", list(CAPTURES_WITHOUT_ALPHA))
+def test_a_capture_without_alpha_trains(tmp_path, kind):
+    from test_data import train_a_few_steps
+
+    data = CAPTURES_WITHOUT_ALPHA[kind](tmp_path / "capture")
+    split = captures.load_split(data, "train")
+    assert torch.all(split.alpha == 1) and torch.all(torch.isfinite(split.images))
+    train_a_few_steps(data, tmp_path / "run")
+
+
+def test_all_white_masks_bound_the_object_as_no_masks_do(tmp_path):
+    """A mask with no background outlines nothing: the capture is bounded as one without masks
+    (what the cameras look at), not by a hull as large as the views' common frustum."""
+    white = captures.load_split(white_masks_capture(tmp_path / "white"), "train")
+    plain = captures.load_split(nerfstudio_capture(tmp_path / "plain", masks=False)[0], "train")
+    assert white.capture["normalized_by"] == plain.capture["normalized_by"] != "the masks' visual hull"
+    assert white.normalization == plain.normalization
+    np.testing.assert_allclose(white.normalization["offset"], [2.0, -1.0, 3.0], atol=1e-6)
+
+
+# ---- decompression bombs: every image a reader opens is refused from its header --------------
+
+@pytest.fixture(scope="module")
+def bomb(tmp_path_factory):
+    """A 12000 x 12000 grey PNG of zeros: 140 KB."""
+    from test_safety import png_bomb
+
+    path = tmp_path_factory.mktemp("bomb") / "bomb.png"
+    png_bomb(path, 12000, 12000)
+    assert path.stat().st_size < 200_000
+    return path
+
+
+def _bomb_in(root, kind, bomb):
+    """A capture of ``kind`` whose one file read as an image of a training view (the photo, its
+    mask, its images_2 sibling) is ``bomb``; returns (--data, downscale)."""
+    import shutil
+
+    if kind.startswith("COLMAP"):
+        colmap_capture(root)
+        target = {"COLMAP image": "images/img_1.png", "COLMAP mask": "masks/img_1.png.png",
+                  "COLMAP images_2": "images_2/img_1.png"}[kind]
+        if kind == "COLMAP images_2":
+            for photo in (root / "images").iterdir():
+                write_png(root / "images_2" / photo.name, np.zeros((6, 8, 3), np.uint8))
+        data = root
+    elif kind == "instant-NGP image":
+        data, _, _ = colmap2nerf_capture(root, missing=())
+        target = "images/frame_2.jpg"  # Pillow goes by the content, not the name
+    else:
+        data, _, _ = nerfstudio_capture(root)
+        target = {"nerfstudio image": "images/frame_003.png", "nerfstudio mask": "masks/frame_003.png",
+                  "nerfstudio images_2": "images_2/frame_003.png",
+                  "nerfstudio masks_2": "masks_2/frame_003.png"}[kind]
+        if "_2" in kind:
+            for folder, shape in (("images", (6, 8, 3)), ("masks", (6, 8))):
+                for image in (root / folder).iterdir():
+                    write_png(root / f"{folder}_2" / image.name, np.zeros(shape, np.uint8))
+    (root / target).parent.mkdir(exist_ok=True)
+    shutil.copyfile(bomb, root / target)
+    return data, 2 if "_2" in kind else 1
+
+
+@pytest.mark.parametrize("kind", ["nerfstudio image", "nerfstudio mask", "nerfstudio images_2",
+                                  "nerfstudio masks_2", "instant-NGP image", "COLMAP image",
+                                  "COLMAP mask", "COLMAP images_2"])
+def test_a_small_png_of_a_huge_image_is_refused_before_decoding_by_every_reader(tmp_path, monkeypatch,
+                                                                              bomb, kind):
+    from PIL import Image
+
+    data, downscale = _bomb_in(tmp_path / "capture", kind, bomb)
+    decoded = []
+    load = Image.Image.load
+    monkeypatch.setattr(Image.Image, "load", lambda self: decoded.append(self.size) or load(self))
+    captures._CACHE.clear()
+    one_line_error(lambda: captures.load_split(data, "train", downscale=downscale),
+                   "image is 12000x12000 (144,000,000 pixels), more than the 89,478,485", "refused before decoding")
+    assert (12000, 12000) not in decoded

@@ -6,20 +6,25 @@
 * **nerfstudio** ``transforms.json`` (the file, or the folder holding it), as ``ns-process-data``
   writes it: camera-to-world ``transform_matrix`` per frame (OpenGL axes, as NeRF-synthetic);
   ``fl_x fl_y cx cy w h`` at the top level or per frame (a frame's keys win); ``camera_model``
-  PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV with ``k1 k2 p1 p2`` (and ``k3``),
-  which bend the rays (``picawarp.data.distortion``): the photos are used as taken; ``mask_path``
-  per frame, the mask used as alpha (the object alone on ``--background``); ``ply_file_path``,
+  PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV with ``k1 k2 p1 p2`` (and ``k3``;
+  or their list ``distortion_params``), which bend the rays (``picawarp.data.distortion``): the
+  photos are used as taken; ``mask_path`` per frame, the mask used as alpha (the object alone
+  on ``--background``); ``ply_file_path``,
   the sparse points; ``train_filenames`` / ``val_filenames`` / ``test_filenames`` where given,
   else nerfstudio's interval split: frames sorted by file name, every 8th (0, 8, 16, ...) held
   out for val and test. With ``--downscale k``, images (and masks) come from the sibling folder
   ``images_k/`` (``masks_k/``) where it exists, as ``ns-process-data`` writes them, else they
   are area-averaged in memory.
 * **instant-NGP** ``transforms.json`` (``colmap2nerf.py``): recognised by ``aabb_scale``,
-  ``scale`` or ``offset`` without ``camera_model``. Same cameras (``camera_angle_x`` or
-  ``fl_x``..., ``k1 k2 p1 p2``; ``is_fisheye`` is refused). instant-NGP maps a capture point x
-  to ``x_ngp = scale * (x_1, x_2, x_0) + offset`` (its axes cycled) and expects the object in
-  its unit cube: that cube, mapped back, is the object's bound here (default scale 0.33,
-  offset 0.5: [-1.5, 1.5]^3).
+  ``scale``, ``offset`` or ``aabb`` without ``camera_model``, and read as instant-NGP's loader
+  reads it (:func:`ngp_frames`, :func:`_ngp_bound`): frames in its natural order of file_path,
+  the first ``n_frames``, those blurrier than ``sharpness_discard_threshold`` times their
+  neighbours' ``sharpness`` dropped, and frames whose image is missing skipped with one warning
+  line. Same cameras (``fl_x``, ``camera_angle_x``, ``x_fov`` or their y's, ``k1 k2 p1 p2``, at
+  the top or per frame; ``is_fisheye`` and instant-NGP's other lenses are refused). instant-NGP
+  maps a capture point x to ``x_ngp = cycle(scale x + offset)`` (its axes cycled to y, z, x)
+  and expects the object in its unit cube: that cube, mapped back, is the object's bound here
+  (default scale 0.33, offset 0.5: [-1.5, 1.5]^3). Keys picawarp has no use for are ignored.
 * a **COLMAP** sparse model: a folder with ``sparse/0/`` (or ``sparse/``, or the model folder
   itself) holding ``cameras``, ``images`` and ``points3D`` (``.bin`` or ``.txt``) and the
   photos in ``images/`` (``images_k/`` with ``--downscale k``); masks, where present, in
@@ -29,7 +34,8 @@
 **Normalization.** A capture's poses may be in any frame and unit. The object's bound B
 (world units) is, by priority: ``object_box`` (``--capture-box``), instant-NGP's unit cube, the
 visual hull of the masks (voxels inside the mask, grown by a pixel, of every view that sees
-them, on two 64^3 grids, coarse then fine), the sparse points (1st to 99th percentile per axis, grown by 5%), or
+them, on two 64^3 grids, coarse then fine; masks all white, outlining nothing, left out),
+the sparse points (1st to 99th percentile per axis, grown by 5%), or
 else what the cameras look at (the point nearest all optical axes, the view's half-width at
 the median distance). Then
 
@@ -47,6 +53,8 @@ from __future__ import annotations
 import math
 import numbers
 import os
+import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -56,8 +64,9 @@ import torch
 from picawarp.checks import UserError
 from picawarp.data import colmap, nerf_synthetic
 from picawarp.data.distortion import DISTORTION_KEYS, distort
-from picawarp.data.nerf_synthetic import (Split, _background, _image_path, _intrinsics, _matrix,
-                                          _read_image, _read_json, composite_downscaled)
+from picawarp.data.image_files import image_size, load_images, read_mask
+from picawarp.data.nerf_synthetic import (INTRINSICS_KEYS, Split, _background, _image_path, _intrinsics,
+                                          _matrix, _read_json, find_image, number)
 
 CAPTURE_JSON = "transforms.json"
 EVAL_INTERVAL = 8  # nerfstudio's interval split: every 8th frame held out
@@ -88,7 +97,8 @@ class Capture:
     points: np.ndarray | None = None  # (P, 3) sparse points, capture coordinates
     object_box: np.ndarray | None = None  # (2, 3) a bound the format itself gives (instant-NGP)
     extra: dict = field(default_factory=dict)
-    hull: np.ndarray | None = None  # the masks' visual hull's bounds, once worked out
+    hull: np.ndarray | None = None  # the masks' visual hull's bounds (masks_hull) ...
+    hull_known: bool = False  # ... once worked out
 
 
 # ---- finding the format --------------------------------------------------------------------
@@ -145,33 +155,16 @@ def load_split(path, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1,
     frames = [capture.frames[i] for i in capture.splits[split]]
     s, offset = normalization["scale"], np.asarray(normalization["offset"])
 
-    images = alpha = None
-    c2w = np.zeros((len(frames), 4, 4), np.float32)
-    intrinsics = np.zeros((len(frames), 4), np.float32)
-    distortion = np.zeros((len(frames), 5), np.float32)
-    names, size = [], None
-    for i, frame in enumerate(frames):
-        rgb, a = _read_image(frame.image)
-        if frame.mask is not None:
-            a = _read_mask(frame.mask, rgb.shape[:2], frame.image)
-        k = 1 if frame.downscaled else downscale
-        if size is None:
-            size = rgb.shape[:2]
-            h, w = size[0] // k, size[1] // k
-            if h == 0 or w == 0:
-                raise UserError(f"{frame.image}: {size[1]}x{size[0]} image is smaller than downscale {k}")
-            images = np.empty((len(frames), h, w, 3), np.float32)
-            alpha = np.empty((len(frames), h, w), np.float32)
-        elif rgb.shape[:2] != size:
-            raise UserError(f"{frame.image}: image is {rgb.shape[1]}x{rgb.shape[0]}, but {names[0]} "
-                            f"is {size[1]}x{size[0]} (picawarp needs one image size per capture)")
-        images[i], alpha[i] = composite_downscaled(rgb, a, bg, k)
-        intrinsics[i] = np.asarray(_intrinsics(frame.camera, {}, size, frame.where), np.float32) / k
-        m = frame.c2w.copy()
-        m[:3, 3] = s * (m[:3, 3] - offset)
-        c2w[i] = m
-        distortion[i] = frame.distortion
-        names.append(str(frame.image))
+    factors = [1 if frame.downscaled else downscale for frame in frames]
+    images, alpha, sizes = load_images([(frame.image, k, frame.mask) for frame, k in zip(frames, factors)],
+                                       bg, capture.path.name)
+    intrinsics = np.array([np.asarray(_intrinsics(frame.camera, {}, size, frame.where)) / k
+                           for frame, size, k in zip(frames, sizes, factors)], np.float32)
+    c2w = np.stack([frame.c2w for frame in frames])
+    c2w[:, :3, 3] = s * (c2w[:, :3, 3] - offset)
+    c2w = c2w.astype(np.float32)
+    distortion = np.stack([frame.distortion for frame in frames]).astype(np.float32)
+    names = [str(frame.image) for frame in frames]
     return Split(
         images=torch.from_numpy(images), alpha=torch.from_numpy(alpha),
         c2w=torch.from_numpy(c2w), intrinsics=torch.from_numpy(intrinsics),
@@ -207,32 +200,51 @@ def read_capture(path, downscale: int = 1) -> Capture:
     return _CACHE[stamp]
 
 
-def _number(meta: dict, frame: dict, key: str, where: str, default=None):
-    value = frame.get(key, meta.get(key, default))
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise UserError(f"{where}: '{key}' must be a finite number, not {value!r}")
-    return float(value)
+# nerfstudio's order of its 'distortion_params' (camera_utils.get_distortion_params)
+NERFSTUDIO_DISTORTION_ORDER = ("k1", "k2", "k3", "k4", "p1", "p2")
+# instant-NGP's lenses other than the pinhole with k1 k2 p1 p2 (its read_lens): the key that
+# selects each
+NGP_OTHER_LENSES = {"ftheta_p0": "f-theta", "latlong": "latitude-longitude",
+                    "equirectangular": "equirectangular", "orthographic": "orthographic"}
 
 
 def _camera_model(meta: dict, frame: dict, where: str, kind: str) -> np.ndarray:
-    """The frame's distortion (k1, k2, p1, p2, k3); refuses models picawarp does not handle."""
-    if kind == "instant-ngp" and frame.get("is_fisheye", meta.get("is_fisheye", False)):
-        raise UserError(f"{where}: 'is_fisheye' cameras are not supported (only pinhole cameras "
-                        "with k1 k2 p1 p2)")
+    """The frame's distortion (k1, k2, p1, p2, k3) from its keys k1 k2 k3 p1 p2 (k4 must be 0),
+    or from nerfstudio's ``distortion_params`` [k1, k2, k3, k4, p1, p2] where given (a frame's
+    win over the file's). nerfstudio applies the coefficients whatever ``camera_model`` is
+    called, and so does picawarp. Models and lenses picawarp does not handle are refused."""
+    if kind == "instant-ngp":
+        if frame.get("is_fisheye", meta.get("is_fisheye", False)):
+            raise UserError(f"{where}: 'is_fisheye' cameras are not supported (only pinhole cameras "
+                            "with k1 k2 p1 p2)")
+        for key, lens in NGP_OTHER_LENSES.items():
+            if key in frame or key in meta:
+                raise UserError(f"{where}: '{key}': instant-NGP's {lens} lens is not supported (only "
+                                "pinhole cameras with k1 k2 p1 p2)")
     model = frame.get("camera_model", meta.get("camera_model"))
     if model is not None and model not in SUPPORTED_CAMERA_MODELS:
         raise UserError(f"{where}: camera_model {model!r} is not supported; supported: "
                         f"{', '.join(SUPPORTED_CAMERA_MODELS)}")
-    k4 = _number(meta, frame, "k4", where, 0.0)
-    if k4:
-        raise UserError(f"{where}: 'k4' = {k4:g}: only OpenCV's k1 k2 k3 p1 p2 are supported "
+    listed = frame.get("distortion_params", meta.get("distortion_params"))
+    if listed is None:
+        coeffs = {key: number(meta, frame, key, where, 0.0) for key in NERFSTUDIO_DISTORTION_ORDER}
+    else:
+        coeffs = dict(zip(NERFSTUDIO_DISTORTION_ORDER, _distortion_params(listed, where)))
+    if coeffs["k4"]:
+        raise UserError(f"{where}: 'k4' = {coeffs['k4']:g}: only OpenCV's k1 k2 k3 p1 p2 are supported "
                         "(k4 belongs to fisheye and FULL_OPENCV models)")
-    coeffs = np.array([_number(meta, frame, k, where, 0.0) for k in DISTORTION_KEYS], np.float64)
-    if model in ("PINHOLE", "SIMPLE_PINHOLE") and np.any(coeffs != 0):
-        pass  # nerfstudio applies given coefficients whatever the model is called; so do we
-    return coeffs
+    return np.array([coeffs[key] for key in DISTORTION_KEYS], np.float64)
+
+
+def _distortion_params(listed, where: str) -> np.ndarray:
+    try:
+        values = np.asarray(listed, np.float64)
+    except (TypeError, ValueError):
+        values = np.zeros(0)
+    if values.shape != (len(NERFSTUDIO_DISTORTION_ORDER),) or not np.all(np.isfinite(values)):
+        raise UserError(f"{where}: 'distortion_params' must be six numbers "
+                        f"[{', '.join(NERFSTUDIO_DISTORTION_ORDER)}], not {listed!r}")
+    return values
 
 
 def _split_lists(meta: dict, frames: list, path: Path) -> dict | None:
@@ -286,74 +298,192 @@ def _sibling(folder: Path, relative: str, k: int) -> Path | None:
 
 def _read_transforms(path: Path, kind: str, downscale: int) -> Capture:
     meta = _read_json(path)
-    folder = path.parent
-    raw = meta.get("frames")
-    if not isinstance(raw, list):
-        raise UserError(f"{path}: missing key 'frames' (a list of frames)")
-    if not raw:
-        raise UserError(f"{path}: 'frames' is empty")
-    frames = []
-    for i, frame in enumerate(raw):
-        where = f"{path}: frames[{i}]"
-        if not isinstance(frame, dict):
-            raise UserError(f"{where} is not an object")
-        c2w = _matrix(frame, where)
-        image = _image_path(folder, frame, where)
-        camera = {k: frame.get(k, meta.get(k)) for k in
-                  ("fl_x", "fl_y", "cx", "cy", "w", "h", "camera_angle_x", "camera_angle_y")}
-        camera = {k: v for k, v in camera.items() if v is not None}
-        _intrinsics(camera, {}, (1, 1), where)  # the keys' presence and values, checked now
-        camera["_file_path"] = frame["file_path"]
-        distortion = _camera_model(meta, frame, where, kind)
-        mask = None
-        if frame.get("mask_path") is not None:
-            if not isinstance(frame["mask_path"], str) or not frame["mask_path"]:
-                raise UserError(f"{where}: 'mask_path' must be a file name, not {frame['mask_path']!r}")
-            mask = _image_path(folder, {"file_path": frame["mask_path"]}, where + " mask_path")
-        small = _sibling(folder, os.path.relpath(image, folder), downscale)
-        if small is not None:
-            image = small
-            if mask is not None:
-                mask = _sibling(folder, os.path.relpath(mask, folder), downscale) or mask
-            if "w" not in camera and "camera_angle_x" not in camera:
-                raise UserError(f"{where}: images from {small.parent.name}/ need 'w' and 'h' "
-                                "(the size fl_x, cx... refer to)")
-        frames.append(Frame(image, mask, c2w, camera, distortion, where, downscaled=small is not None))
-    order = sorted(range(len(frames)), key=lambda i: str(frames[i].camera["_file_path"]))
-    frames = [frames[i] for i in order]
+    entries = _frame_entries(meta, path)
+    if kind == "instant-ngp":
+        entries = ngp_frames(entries, meta, path)
+    else:
+        entries.sort(key=lambda entry: entry[1]["file_path"])  # nerfstudio's order
+    frames = [_transforms_frame(meta, frame, where, path.parent, kind, downscale)
+              for where, frame in entries]
     splits = _split_lists(meta, frames, path) or interval_split(len(frames), path)
-    points = _ply_points(folder, meta, path) if meta.get("ply_file_path") is not None else None
+    points = _ply_points(path.parent, meta, path) if meta.get("ply_file_path") is not None else None
     extra, object_box = {}, None
     if kind == "instant-ngp":
         object_box, extra = _ngp_bound(meta, path)
     return Capture(kind, path, frames, splits, points, object_box, extra)
 
 
+def _frame_entries(meta: dict, path: Path) -> list:
+    """[(where, frame)] of the file's frames, each an object with a file_path."""
+    raw = meta.get("frames")
+    if not isinstance(raw, list):
+        raise UserError(f"{path}: missing key 'frames' (a list of frames)")
+    if not raw:
+        raise UserError(f"{path}: 'frames' is empty")
+    entries = []
+    for i, frame in enumerate(raw):
+        where = f"{path}: frames[{i}]"
+        if not isinstance(frame, dict):
+            raise UserError(f"{where} is not an object")
+        if not isinstance(frame.get("file_path"), str) or not frame["file_path"]:
+            raise UserError(f"{where}: missing key 'file_path'")
+        entries.append((where, frame))
+    return entries
+
+
+def _transforms_frame(meta: dict, frame: dict, where: str, folder: Path, kind: str,
+                      downscale: int) -> Frame:
+    """One frame of a transforms.json: its pose, image (``images_k/`` where it has one), mask,
+    intrinsics keys (checked) and distortion."""
+    c2w = _matrix(frame, where)
+    image = _image_path(folder, frame, where)
+    camera = {key: frame.get(key, meta.get(key)) for key in INTRINSICS_KEYS}
+    camera = {key: value for key, value in camera.items() if value is not None}
+    _intrinsics(camera, {}, (1, 1), where)  # the keys' presence and values, checked now
+    camera["_file_path"] = frame["file_path"]
+    distortion = _camera_model(meta, frame, where, kind)
+    mask = None
+    if frame.get("mask_path") is not None:
+        if not isinstance(frame["mask_path"], str) or not frame["mask_path"]:
+            raise UserError(f"{where}: 'mask_path' must be a file name, not {frame['mask_path']!r}")
+        mask = _image_path(folder, {"file_path": frame["mask_path"]}, where + " mask_path")
+    small = _sibling(folder, os.path.relpath(image, folder), downscale)
+    if small is not None:
+        image = small
+        if mask is not None:
+            mask = _sibling(folder, os.path.relpath(mask, folder), downscale) or mask
+        in_pixels = any(key in camera for key in ("fl_x", "fl_y", "cx", "cy"))
+        if in_pixels and not ("w" in camera and "h" in camera):
+            raise UserError(f"{where}: images from {small.parent.name}/ need 'w' and 'h' "
+                            "(the size fl_x, cx... refer to)")
+    return Frame(image, mask, c2w, camera, distortion, where, downscaled=small is not None)
+
+
+# ---- instant-NGP ---------------------------------------------------------------------------
+
+SHARPNESS_NEIGHBOURS = 3  # instant-NGP compares a frame's sharpness with frames i-3 .. i+2
+
+
+def ngp_frames(entries: list, meta: dict, path: Path) -> list:
+    """The frames (``entries``: [(where, frame)]) instant-NGP trains on, in its order, as its
+    loader (src/nerf_loader.cu) picks them: backslashes in file_path made slashes, frames sorted
+    by file_path in natural order ("img2" before "img10"), the first ``n_frames`` kept where
+    given, and where the first frame has a ``sharpness``, only those whose sharpness exceeds
+    ``sharpness_discard_threshold`` (default 0) times the mean of their neighbours'
+    (:func:`blurry_frames`). A frame whose image file is missing is skipped (instant-NGP skips
+    it where frames have a sharpness, nerfstudio's instant-NGP parser always), and one warning
+    line counts the frames skipped; none left is a UserError."""
+    entries = [(where, {**frame, "file_path": frame["file_path"].replace("\\", "/")})
+               for where, frame in entries]
+    entries.sort(key=lambda entry: _natural_key(entry[1]["file_path"]))
+    if "n_frames" in meta:
+        n_frames = number(meta, {}, "n_frames", str(path))
+        if not (n_frames >= 1 and n_frames.is_integer()):
+            raise UserError(f"{path}: 'n_frames' must be a positive integer, not {meta['n_frames']!r}")
+        entries = entries[:int(n_frames)]
+    missing = {i for i, (where, frame) in enumerate(entries)
+               if find_image(path.parent, frame["file_path"], where) is None}
+    blurry = blurry_frames(entries, meta, path) - missing
+    kept = [entry for i, entry in enumerate(entries) if i not in missing | blurry]
+    reasons = []
+    if missing:
+        first = entries[min(missing)][1]["file_path"]
+        reasons.append(f"{len(missing)} whose image file is missing ({first}"
+                       + (", ..." if len(missing) > 1 else "") + ")")
+    if blurry:
+        reasons.append(f"{len(blurry)} whose sharpness is at most sharpness_discard_threshold times "
+                       "their neighbours' mean")
+    if not kept:
+        raise UserError(f"{path}: no frame to train on: {'; '.join(reasons)}")
+    if reasons:
+        print(f"warning: {path}: {len(entries) - len(kept)} of {len(entries)} frames skipped: "
+              f"{'; '.join(reasons)}", file=sys.stderr)
+    return kept
+
+
+def _natural_key(name: str) -> list:
+    """Sorts names as instant-NGP's natural order does: digit runs by their value."""
+    return [int(part) if i % 2 else part for i, part in enumerate(re.split(r"([0-9]+)", name))]
+
+
+def blurry_frames(entries: list, meta: dict, path: Path) -> set:
+    """Indices of the frames instant-NGP discards as blurrier than their neighbours, where the
+    first frame has a ``sharpness`` (colmap2nerf.py writes each frame's variance of the
+    Laplacian): frame i goes where its sharpness is not above t times the mean sharpness of
+    frames max(0, i - 3) to min(i + 3, n - 1) - 1, t = ``sharpness_discard_threshold``
+    (default 0: only frames of sharpness 0 or below go), a frame without one counting 1."""
+    if not entries or "sharpness" not in entries[0][1]:
+        return set()
+    threshold = number(meta, {}, "sharpness_discard_threshold", str(path), 0.0)
+    sharpness = [number({}, frame, "sharpness", where, 1.0) for where, frame in entries]
+    blurry = set()
+    n = len(sharpness)
+    for i, value in enumerate(sharpness):
+        window = sharpness[max(0, i - SHARPNESS_NEIGHBOURS):min(i + SHARPNESS_NEIGHBOURS, n - 1)]
+        mean = sum(window) / len(window) if window else value  # (no neighbours: one frame)
+        if not value > threshold * mean:
+            blurry.add(i)
+    return blurry
+
+
+NGP_MAX_AABB_SCALE = 128  # instant-NGP refuses more (1 << (NERF_CASCADES() - 1))
+
+
 def _ngp_bound(meta: dict, path: Path):
-    """instant-NGP's unit cube in the capture's coordinates, and its aabb_scale."""
-    scale = meta.get("scale", NGP_DEFAULT_SCALE)
-    offset = meta.get("offset", list(NGP_DEFAULT_OFFSET))
-    aabb = meta.get("aabb_scale", 1)
-    ok = (isinstance(scale, (int, float)) and not isinstance(scale, bool) and math.isfinite(scale)
-          and scale > 0)
-    if not ok:
-        raise UserError(f"{path}: 'scale' must be a positive number, not {scale!r}")
+    """(instant-NGP's unit cube in the capture's coordinates, the record of what placed it).
+
+    instant-NGP maps a capture point x to x_ngp = cycle(scale x + offset), its axes cycled to
+    (y, z, x) (nerf_loader.h's nerf_position_to_ngp: the offset is added in the capture's axes),
+    and expects the object in the unit cube [0, 1]^3, which the cycle maps onto itself: in the
+    capture's coordinates the object's bound is [-offset / scale, (1 - offset) / scale] on each
+    axis. ``scale`` (default 0.33) and ``offset`` (default 0.5; one number, or [x, y, z]) are the
+    file's, unless ``aabb`` [[x0, y0, z0], [x1, y1, z1]] is given: instant-NGP then fits that box
+    into the unit cube, scale = 1 / its longest side, offset = 0.5 - scale * its centre.
+    ``aabb_scale`` (instant-NGP's training cube, that many unit cubes wide) must be within
+    instant-NGP's range, 1 to 128."""
+    where = str(path)
+    scale = number(meta, {}, "scale", where, NGP_DEFAULT_SCALE)
+    if not scale > 0:
+        raise UserError(f"{path}: 'scale' must be a positive number, not {meta['scale']!r}")
+    offset = _ngp_offset(meta.get("offset", NGP_DEFAULT_OFFSET), path)
+    if "aabb" in meta:
+        aabb = _ngp_aabb(meta["aabb"], path)
+        scale = 1.0 / max(float(np.abs(aabb[1] - aabb[0]).max()), 1e-6)
+        offset = 0.5 - scale * aabb.mean(axis=0)
+    aabb_scale = number(meta, {}, "aabb_scale", where, 1.0)
+    if not 1 <= aabb_scale <= NGP_MAX_AABB_SCALE:
+        raise UserError(f"{path}: 'aabb_scale' must be a number from 1 to {NGP_MAX_AABB_SCALE} "
+                        "(instant-NGP's range; colmap2nerf.py writes a power of two), not "
+                        f"{meta['aabb_scale']!r}")
+    bound = np.stack([(0.0 - offset) / scale, (1.0 - offset) / scale])
+    return bound, {"aabb_scale": aabb_scale, "ngp_scale": scale, "ngp_offset": offset.tolist()}
+
+
+def _ngp_offset(offset, path: Path) -> np.ndarray:
+    values = _finite_array(offset)
+    if values is not None and values.ndim == 0:
+        values = np.full(3, values)
+    if values is None or values.shape != (3,):
+        raise UserError(f"{path}: 'offset' must be a number or [x, y, z], not {offset!r}")
+    return values
+
+
+def _ngp_aabb(aabb, path: Path) -> np.ndarray:
+    values = _finite_array(aabb)
+    if values is None or values.shape != (2, 3):
+        raise UserError(f"{path}: 'aabb' must be [[x0, y0, z0], [x1, y1, z1]], not {aabb!r}")
+    return values
+
+
+def _finite_array(value) -> np.ndarray | None:
+    """``value`` as a float64 array where it is numbers, all finite (no booleans); else None."""
+    if isinstance(value, bool) or (isinstance(value, list) and any(isinstance(v, bool) for v in value)):
+        return None
     try:
-        offset = np.asarray(offset, np.float64)
+        values = np.asarray(value, np.float64)
     except (TypeError, ValueError):
-        offset = np.zeros(0)
-    if offset.shape != (3,) or not np.all(np.isfinite(offset)):
-        raise UserError(f"{path}: 'offset' must be [x, y, z], not {meta.get('offset')!r}")
-    if isinstance(aabb, bool) or not isinstance(aabb, (int, float)) or not aabb >= 1 or \
-            not math.isfinite(aabb):
-        raise UserError(f"{path}: 'aabb_scale' must be a number >= 1 (a power of two up to 128), "
-                        f"not {aabb!r}")
-    # x_ngp[j] = scale * x[(j + 1) % 3] + offset[j]: capture axis a is instant-NGP's axis (a - 1) % 3
-    ngp_axis = [(a - 1) % 3 for a in range(3)]
-    lo = (0.0 - offset[ngp_axis]) / scale
-    hi = (1.0 - offset[ngp_axis]) / scale
-    return np.stack([lo, hi]), {"aabb_scale": float(aabb), "ngp_scale": float(scale),
-                                "ngp_offset": offset.tolist()}
+        return None
+    return values if np.all(np.isfinite(values)) else None
 
 
 def _ply_points(folder: Path, meta: dict, path: Path) -> np.ndarray:
@@ -407,14 +537,6 @@ def _read_colmap(model_folder: Path, downscale: int) -> Capture:
                    model.points if len(model.points) else None)
 
 
-def _read_mask(path: Path, size, image: Path) -> np.ndarray:
-    rgb, a = _read_image(path)
-    if rgb.shape[:2] != tuple(size):
-        raise UserError(f"{path}: mask is {rgb.shape[1]}x{rgb.shape[0]}, but its image {image} is "
-                        f"{size[1]}x{size[0]}")
-    return rgb[..., 0] * a  # a grey mask (or its alpha, for an RGBA one)
-
-
 # ---- normalization -------------------------------------------------------------------------
 
 def capture_normalization(capture: Capture, object_box=None):
@@ -423,9 +545,7 @@ def capture_normalization(capture: Capture, object_box=None):
         bound, how = _box_array(object_box), "--capture-box"
     elif capture.object_box is not None:
         bound, how = capture.object_box, "instant-NGP's unit cube (scale, offset)"
-    elif any(f.mask is not None for f in capture.frames):
-        if capture.hull is None:
-            capture.hull = mask_hull_bounds(capture.frames)
+    elif masks_hull(capture) is not None:
         bound, how = capture.hull, "the masks' visual hull"
     elif capture.points is not None and len(capture.points) >= 8:
         bound, how = point_bounds(capture.points), "the sparse points"
@@ -474,7 +594,7 @@ def camera_bounds(frames: list) -> np.ndarray:
     c2w = np.stack([f.c2w for f in frames])
     centre = look_at_centre(c2w)
     distance = float(np.median(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))
-    size = _image_size(frames[0])
+    size = image_size(frames[0].image)[::-1]
     fx, fy, _, _ = _intrinsics(frames[0].camera, {}, size, frames[0].where)
     fx, fy = fx / size[1], fy / size[0]  # focal lengths over the image's width and height
     half = distance * 0.5 * min(1.0 / fx, 1.0 / fy)
@@ -483,29 +603,33 @@ def camera_bounds(frames: list) -> np.ndarray:
     return np.stack([centre - half, centre + half])
 
 
-def _image_size(frame: Frame):
-    """(H, W) of a frame's image, from the file's header."""
-    from PIL import Image
+def masks_hull(capture: Capture) -> np.ndarray | None:
+    """The bounds of the capture's masks' visual hull (:func:`mask_hull_bounds`), worked out
+    once; None without masks, or where no mask has background to outline the object."""
+    if not capture.hull_known:
+        has_masks = any(f.mask is not None for f in capture.frames)
+        capture.hull = mask_hull_bounds(capture.frames) if has_masks else None
+        capture.hull_known = True
+    return capture.hull
 
-    try:
-        with Image.open(frame.image) as im:
-            return im.size[1], im.size[0]
-    except Exception as e:  # Pillow raises many kinds for unreadable files
-        raise UserError(f"{frame.image}: cannot read image ({type(e).__name__}: {e})") from None
 
-
-def mask_hull_bounds(frames: list) -> np.ndarray:
+def mask_hull_bounds(frames: list) -> np.ndarray | None:
     """Bounds of the masks' visual hull: voxels (64^3 over a cube around the cameras' common
     centre, then again over the first pass's bounds) inside the mask of every view whose image
-    they fall in, and in at least half the views' images."""
+    they fall in, and in at least half the views' images. Views whose mask is all object (all
+    white: no silhouette) bound nothing and are left out; None where every view's is."""
     views = []
     for f in frames:
         if f.mask is None:
             continue
-        mask = _read_mask(f.mask, _image_size(f), f.image)
+        mask = read_mask(f.mask, image_size(f.image)[::-1], f.image) >= 0.5
+        if mask.all():
+            continue
         step = max(1, mask.shape[1] // HULL_MASK_WIDTH)
         K = np.asarray(_intrinsics(f.camera, {}, mask.shape, f.where), np.float64)
-        views.append((_dilate(mask[::step, ::step] >= 0.5), K / step, f.c2w, f.distortion))
+        views.append((_dilate(mask[::step, ::step]), K / step, f.c2w, f.distortion))
+    if not views:
+        return None
     c2w = np.stack([v[2] for v in views])
     centre = look_at_centre(c2w)
     radius = float(np.max(np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)))

@@ -9,12 +9,14 @@ A dataset folder holds ``transforms_{train,val,test}.json`` and the images they 
 
 Cameras use OpenGL/Blender axes (+X right, +Y up, looking down -Z), as ``ops.camera_rays``
 expects. Instead of ``camera_angle_x`` the instant-ngp / nerfstudio keys ``fl_x``, ``fl_y``,
-``cx``, ``cy`` (pixels) with ``w``, ``h`` (the image size they refer to) are accepted, at the
-top level or per frame (a frame's keys win). Intrinsics come out as (fx, fy, cx, cy) in pixels
-of the loaded (possibly downscaled) images, pixel centres at +0.5:
+``cx``, ``cy`` (pixels) with ``w``, ``h`` (the image size they refer to), and instant-NGP's
+``x_fov``, ``y_fov`` (degrees) are accepted, at the top level or per frame (a frame's keys
+win). Intrinsics come out as (fx, fy, cx, cy) in pixels of the loaded (possibly downscaled)
+images, pixel centres at +0.5:
 
-    fx = 0.5 W / tan(0.5 camera_angle_x)   (or fl_x W / w),   fy = fl_y H / h, else
-         0.5 H / tan(0.5 camera_angle_y), else fx;   cx = cx W / w, else W / 2 (cy alike).
+    fx = fl_x W / w, else 0.5 W / tan(0.5 camera_angle_x), else from x_fov alike, else fy;
+    fy alike from fl_y, camera_angle_y, y_fov and H, h, else fx;   cx = cx W / w, else W / 2
+    (cy alike).   (w, h: the image's own size where not given)
 
 picawarp's own keys (written by ``picawarp.scenes``; optional, ignored by other tools):
 
@@ -24,9 +26,10 @@ picawarp's own keys (written by ``picawarp.scenes``; optional, ignored by other 
   mapped the source mesh into the scene, ``x_scene = s * (x_mesh - offset)`` (so
   ``x_mesh = x_scene / s + offset``).
 
-Images may be RGBA or RGB (or grey), 8- or 16-bit (Pillow reads 16-bit colour PNGs at 8-bit
-precision; 16-bit grey keeps all 16 bits). Colour is composited on ``background`` with the
-image's straight alpha: ``c = a rgb + (1 - a) bg``.
+Images: PNG, JPEG, WebP or any other file Pillow reads, of up to 89,478,485 pixels, RGBA, RGB,
+grey, palette or CMYK (``picawarp.data.image_files``: how each is read). Colour is composited
+on ``background`` with the image's straight alpha, ``c = a rgb + (1 - a) bg`` (a = 1 where the
+file has no alpha).
 """
 
 from __future__ import annotations
@@ -40,8 +43,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from picawarp.checks import UserError, check_memory
+from picawarp.checks import UserError
 from picawarp.data.cameras import CameraPath
+from picawarp.data.image_files import image_size, load_images
 from picawarp.files import atomic_path
 
 SPLITS = ("train", "val", "test")
@@ -98,37 +102,19 @@ def load_split(root, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1)
     if not frames:
         raise UserError(f"{path}: 'frames' is empty")
 
-    images = alpha = None
     c2w = np.zeros((len(frames), 4, 4), np.float32)
     intrinsics = np.zeros((len(frames), 4), np.float32)
-    names, size = [], None
-    for i, frame in enumerate(frames):
+    image_paths = []
+    for i, frame in enumerate(frames):  # every frame checked (images from their headers) first
         where = f"{path}: frames[{i}]"
         if not isinstance(frame, dict):
             raise UserError(f"{where} is not an object")
         c2w[i] = _matrix(frame, where)
-        image_path = _image_path(path.parent, frame, where)
-        width, height = image_size(image_path)  # from the header: nothing decoded yet
-        if size is None:
-            size = (height, width)
-            h, w = size[0] // downscale, size[1] // downscale
-            if h == 0 or w == 0:
-                raise UserError(f"{image_path}: {size[1]}x{size[0]} image is smaller than downscale {downscale}")
-            check_memory(len(frames) * h * w * LOADED_BYTES_PER_PIXEL + height * width * DECODE_BYTES_PER_PIXEL,
-                         f"{path.name}'s {len(frames)} images of {width}x{height}"
-                         + (f" downscaled by {downscale}" if downscale > 1 else ""), "--downscale", "raise")
-            images = np.empty((len(frames), h, w, 3), np.float32)
-            alpha = np.empty((len(frames), h, w), np.float32)
-        if (height, width) != size:
-            raise UserError(f"{image_path}: image is {width}x{height}, "
-                            f"but {names[0]} is {size[1]}x{size[0]}")
-        rgb, a = _read_image(image_path)
-        if rgb.shape[:2] != size:  # a header that does not tell the decoded size
-            raise UserError(f"{image_path}: image decodes to {rgb.shape[1]}x{rgb.shape[0]}, but its "
-                            f"header says {width}x{height}")
-        images[i], alpha[i] = composite_downscaled(rgb, a, bg, downscale)
+        image_paths.append(_image_path(path.parent, frame, where))
+        size = image_size(image_paths[-1])[::-1]
         intrinsics[i] = np.asarray(_intrinsics(meta, frame, size, where), np.float32) / downscale
-        names.append(str(image_path))
+    images, alpha, _ = load_images([(p, downscale, None) for p in image_paths], bg, path.name)
+    names = [str(p) for p in image_paths]
 
     return Split(
         images=torch.from_numpy(images), alpha=torch.from_numpy(alpha),
@@ -143,8 +129,6 @@ def load_cameras(root, split: str, downscale: int = 1):
     """The cameras of split ``split`` (a :class:`picawarp.data.cameras.CameraPath`) without
     reading its images: poses and intrinsics as :func:`load_split` gives them, the image size
     from the first image's header."""
-    from PIL import Image
-
     path = transforms_path(root, split)
     meta = _read_json(path)
     frames = meta.get("frames")
@@ -159,12 +143,7 @@ def load_cameras(root, split: str, downscale: int = 1):
             raise UserError(f"{where} is not an object")
         c2w[i] = _matrix(frame, where)
         if size is None:
-            image_path = _image_path(path.parent, frame, where)
-            try:
-                with Image.open(image_path) as image:
-                    size = image.size[::-1]
-            except Exception as e:  # Pillow raises many kinds for unreadable files
-                raise UserError(f"{image_path}: cannot read image ({type(e).__name__})") from None
+            size = image_size(_image_path(path.parent, frame, where))[::-1]
         intrinsics[i] = np.asarray(_intrinsics(meta, frame, size, where)) / downscale
     return CameraPath(c2w, intrinsics, size[0] // downscale, size[1] // downscale)
 
@@ -182,21 +161,6 @@ def transforms_path(root, split: str) -> Path:
     if split == "val" and fallback.is_file():
         return fallback
     raise UserError(f"{path}: transforms file not found")
-
-
-def composite_downscaled(rgb: np.ndarray, a: np.ndarray, background, k: int = 1):
-    """Area-average (H, W, 3) straight colour and (H, W) alpha by k, composite on ``background``.
-
-    c = mean(a rgb) + (1 - mean(a)) bg over each k x k block; returns (colour, alpha) float32.
-    """
-    h, w = rgb.shape[0] // k, rgb.shape[1] // k
-    premult = (rgb[: h * k, : w * k] * a[: h * k, : w * k, None]).astype(np.float32)
-    a = a[: h * k, : w * k].astype(np.float32)
-    if k > 1:
-        premult = premult.reshape(h, k, w, k, 3).mean(axis=(1, 3))
-        a = a.reshape(h, k, w, k).mean(axis=(1, 3))
-    color = premult + (1.0 - a[..., None]) * np.asarray(background, np.float32)
-    return color, a
 
 
 def _background(background) -> tuple[float, float, float]:
@@ -261,88 +225,30 @@ def _image_path(folder: Path, frame: dict, where: str) -> Path:
     name = frame.get("file_path")
     if not isinstance(name, str) or not name:
         raise UserError(f"{where}: missing key 'file_path'")
-    base = folder / name
+    found = find_image(folder, name, where)
+    if found is None:
+        raise UserError(f"{where}: image {folder / name} not found (nor with "
+                        f"{', '.join(IMAGE_EXTENSIONS[:3])}, ...)")
+    return found
+
+
+def find_image(folder: Path, name: str, where: str) -> Path | None:
+    """The file ``name`` (relative to ``folder``) names, as given or with one of
+    :data:`IMAGE_EXTENSIONS` appended; None where there is none. A name that leaves ``folder``
+    (absolute, or through ``..``) is refused."""
     root = folder.resolve()
     if Path(name).is_absolute() or root not in (root / name).resolve().parents:
         raise UserError(f"{where}: file_path {name!r} leaves the dataset folder {folder} (images "
                         "must lie inside it)")
-    if base.is_file():
-        return base
-    for ext in IMAGE_EXTENSIONS:
-        candidate = folder / (name + ext)
-        if candidate.is_file():
-            return candidate
-    raise UserError(f"{where}: image {base} not found (nor with {', '.join(IMAGE_EXTENSIONS[:3])}, ...)")
+    for candidate in (name, *(name + ext for ext in IMAGE_EXTENSIONS)):
+        if (folder / candidate).is_file():
+            return folder / candidate
+    return None
 
 
-# Memory a split takes as it loads: each view's colour and alpha in float32 (16 bytes a pixel
-# of the loaded size) and, one image at a time, the decoded file in its working copies (its
-# 8- or 16-bit pixels, them as float32, the straight colour, alpha and premultiplied colour).
-LOADED_BYTES_PER_PIXEL = 16
-DECODE_BYTES_PER_PIXEL = 56
-
-# The most pixels one dataset image may have: Pillow's decompression-bomb limit (a 9459 x 9459
-# image; Pillow itself warns above it and refuses twice it). A small file can decode to a huge
-# image (a 140 KB grey PNG to 12000 x 12000: 2.3 GB as float32 colour and alpha), so the size
-# is read from the file's header and checked before anything is decoded.
-MAX_IMAGE_PIXELS = 89_478_485
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image from its header alone (Pillow opens files lazily). An image
-    of more than :data:`MAX_IMAGE_PIXELS` pixels is refused here, before any decoding."""
-    import re
-    import warnings
-
-    from PIL import Image
-
-    try:
-        with warnings.catch_warnings():  # the size is checked here, against the same limit
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
-            with Image.open(path) as im:
-                width, height = im.size
-    except Image.DecompressionBombError as e:  # over twice the limit: no size object comes back
-        found = re.search(r"\((\d+) pixels\)", str(e))
-        pixels = f"{int(found.group(1)):,} pixels" if found else f"over {2 * MAX_IMAGE_PIXELS:,} pixels"
-        raise UserError(f"{path}: image of {pixels}, more than the {MAX_IMAGE_PIXELS:,} a dataset "
-                        "image may have: refused before decoding (a decompression bomb?)") from None
-    except Exception as e:  # Pillow raises many kinds for unreadable files
-        raise UserError(f"{path}: cannot read image ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    if width * height > MAX_IMAGE_PIXELS:
-        raise UserError(f"{path}: image is {width}x{height} ({width * height:,} pixels), more than the "
-                        f"{MAX_IMAGE_PIXELS:,} a dataset image may have: refused before decoding")
-    return width, height
-
-
-def _read_image(path: Path):
-    """(H, W, 3) straight colour and (H, W) alpha in [0, 1], float32."""
-    import imageio.v3 as iio
-
-    try:
-        img = np.asarray(iio.imread(path, plugin="pillow"))
-    except Exception as e:  # imageio raises many kinds for unreadable files
-        raise UserError(f"{path}: cannot read image ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from None
-    if img.dtype == np.uint8:
-        img = img.astype(np.float32) / 255.0
-    elif img.dtype == np.uint16:
-        img = img.astype(np.float32) / 65535.0
-    elif img.dtype.kind == "f":
-        img = img.astype(np.float32)
-    else:
-        raise UserError(f"{path}: unsupported pixel type {img.dtype}")
-    if img.ndim == 2:
-        img = img[..., None]
-    if img.ndim != 3 or img.shape[2] not in (1, 2, 3, 4):
-        raise UserError(f"{path}: unsupported image shape {img.shape}")
-    channels = img.shape[2]
-    color = img[..., :3] if channels >= 3 else np.repeat(img[..., :1], 3, axis=2)
-    alpha = img[..., -1] if channels in (2, 4) else np.ones(img.shape[:2], np.float32)
-    return color, alpha
-
-
-def _number(meta: dict, frame: dict, key: str, where: str):
-    """A per-frame value of ``key``, else the file's, else None; must be a finite number."""
-    value = frame.get(key, meta.get(key))
+def number(meta: dict, frame: dict, key: str, where: str, default=None) -> float | None:
+    """A per-frame value of ``key``, else the file's, else ``default``; a finite number."""
+    value = frame.get(key, meta.get(key, default))
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
@@ -350,33 +256,39 @@ def _number(meta: dict, frame: dict, key: str, where: str):
     return float(value)
 
 
+# A focal length's keys per image axis, by priority: in pixels of the size "w" / "h" name, or
+# a field of view in radians (NeRF's camera_angle_*) or degrees (instant-NGP's *_fov).
+FOCAL_KEYS = {"x": ("fl_x", "camera_angle_x", "x_fov"), "y": ("fl_y", "camera_angle_y", "y_fov")}
+INTRINSICS_KEYS = (*FOCAL_KEYS["x"], *FOCAL_KEYS["y"], "cx", "cy", "w", "h")
+
+
 def _intrinsics(meta: dict, frame: dict, size, where: str):
     """(fx, fy, cx, cy) in pixels of an image of ``size`` (H, W) (see the module docstring)."""
     H, W = size
-    get = lambda key: _number(meta, frame, key, where)  # noqa: E731
+    get = lambda key: number(meta, frame, key, where)  # noqa: E731
     for key in ("w", "h", "fl_x", "fl_y"):
         if get(key) is not None and not get(key) > 0:
             raise UserError(f"{where}: '{key}' = {get(key):g} must be positive")
     sx = W / get("w") if get("w") else 1.0
     sy = H / get("h") if get("h") else 1.0
 
-    def focal(fl_key, angle_key, extent, scale):
-        if get(fl_key) is not None:
-            return get(fl_key) * scale
-        angle = get(angle_key)
-        if angle is None:
-            return None
-        if not 0.0 < angle < math.pi:
-            raise UserError(f"{where}: '{angle_key}' = {angle} is not an angle in (0, pi) radians")
-        return 0.5 * extent / math.tan(0.5 * angle)
+    def focal(axis, extent, scale):
+        pixels_key, radians_key, degrees_key = FOCAL_KEYS[axis]
+        if get(pixels_key) is not None:
+            return get(pixels_key) * scale
+        for key, radians in ((radians_key, 1.0), (degrees_key, math.pi / 180.0)):
+            if get(key) is not None:
+                angle = get(key) * radians
+                if not 0.0 < angle < math.pi:
+                    raise UserError(f"{where}: '{key}' = {get(key):g} is not an angle in (0, "
+                                    + ("pi) radians" if radians == 1.0 else "180) degrees"))
+                return 0.5 * extent / math.tan(0.5 * angle)
+        return None
 
-    fx = focal("fl_x", "camera_angle_x", W, sx)
-    if fx is None:
-        raise UserError(f"{where}: missing key 'camera_angle_x' (or 'fl_x')")
-    fy = focal("fl_y", "camera_angle_y", H, sy)
-    fy = fx if fy is None else fy
-    if fx <= 0 or fy <= 0:
-        raise UserError(f"{where}: focal length must be positive (fx={fx}, fy={fy})")
+    fx, fy = focal("x", W, sx), focal("y", H, sy)
+    if fx is None and fy is None:
+        raise UserError(f"{where}: missing key 'camera_angle_x' (or 'fl_x', or their y's)")
+    fx, fy = (fy if fx is None else fx), (fx if fy is None else fy)  # one given: square pixels
     cx = get("cx") * sx if get("cx") is not None else 0.5 * W
     cy = get("cy") * sy if get("cy") is not None else 0.5 * H
     return fx, fy, cx, cy
