@@ -101,6 +101,48 @@ def test_overwrite_renders_the_new_mesh_not_the_previous_runs(tmp_path):
     assert source["mesh"] == str(b.resolve())
 
 
+def test_overwrite_leaves_nothing_of_the_old_run_but_the_users_own_files(tmp_path, capsys):
+    """What a two-stage run wrote (stage1.pt, test/, compare_*, report/, stylized/, a kill -9's
+    temporary file) is gone after --overwrite with --stage2 off, so no command can take the old
+    stage-1 field for the new one; a file of the user's own in the folder stays; an --init
+    checkpoint inside what would be removed is refused before anything is."""
+    from picawarp.cli import train
+
+    out = tmp_path / "run"
+    tiny = ["--out", str(out), "--iters", "2", "--res", "8", "--field", "mlp", "--width", "16",
+            "--depth", "2", "--device", "cpu", "--turntable-frames", "0", "--test-views", "1"]
+    train.main([*tiny, "--stage2", "off"])
+    old = {"stage1.pt": (out / "checkpoint.pt").read_bytes(), "compare_2.png": b"old", ".curves.png.x1.png.tmp": b"",
+           "report/views_0.png": b"old", "stylized/checkpoint.pt": b"old", "notes.txt": b"mine"}
+    for name, data in old.items():
+        (out / name).parent.mkdir(parents=True, exist_ok=True)
+        (out / name).write_bytes(data)
+    (out / "test" / "r_9.png").write_bytes(b"old")
+    with pytest.raises(SystemExit) as e:
+        train.main([*tiny, "--overwrite", "--init", str(out / "stage1.pt")])
+    assert e.value.code == 2 and "--init" in capsys.readouterr().err
+    assert (out / "stage1.pt").read_bytes() == old["stage1.pt"]  # refused before anything went
+    train.main([*tiny, "--stage2", "off", "--overwrite"])
+    left = sorted(str(p.relative_to(out)) for p in out.rglob("*") if p.is_file())
+    assert "notes.txt" in left and (out / "notes.txt").read_bytes() == b"mine"
+    for name in (*old, "test/r_9.png"):
+        if name != "notes.txt":
+            assert name not in left, name
+    assert (out / "checkpoint.pt").is_file() and (out / "test" / "r_0.png").is_file()
+
+
+def test_a_failed_start_leaves_no_empty_run_folder(tmp_path):
+    """A run whose data can't be read fails with one line, and its new folder is gone."""
+    from picawarp.cli import train
+
+    out = tmp_path / "run"
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "transforms_train.json").write_text("{}")
+    with pytest.raises(SystemExit) as e:
+        train.main(["--data", str(tmp_path / "data"), "--out", str(out), "--device", "cpu"])
+    assert e.value.code == 2 and not out.exists()
+
+
 def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch, capsys):
     from picawarp.cli import train
     from picawarp.data import scenes

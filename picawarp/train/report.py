@@ -345,6 +345,12 @@ def _extract(trained, res, normalization, viewpoints, device, progress, desc):
                                           progress=bar.update)
 
 
+# what a report writes into its folder (--overwrite removes these first; nothing else)
+REPORT_OUTPUTS = ("views_*.png", "normals_*.png", "grad_normals_*.png", "turntable.gif",
+                  "turntable.mp4", "mesh_turntable.gif", "lambda_strip.png", "before.ply",
+                  "after.ply", "metrics.json", "metrics.md", files.TEMPORARY)
+
+
 def write_report(run, before=None, after=None, reference=None, *, res: int = 128, out=None,
                  views: int = 0, pictures: int = 3, turntable_frames: int = 24,
                  render_size: int = RENDER_SIZE, strip: bool = True,
@@ -371,47 +377,47 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     split = test_split(root, run, config)
     normalization = run_normalization(run, config)
     ref, ref_name = reference_mesh(reference, root, normalization, config)
-    files.prepare_output_dir(out, overwrite, what="report")
-
-    viewpoints = cameras.camera_positions(split.c2w)  # the test cameras' positions
-    n_views = len(split) if views == 0 else min(views, len(split))
-    keep = min(pictures, n_views)
-    report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}
-    extractions, renders, written = {}, {}, []
-    for w in WHICH:
-        extractions[w] = _extract(trained[w], res, normalization, viewpoints, device, progress,
-                                  f"{w}: density")
-        written.append(out / f"{w}.ply")
-        extraction.export_mesh(extractions[w].mesh, written[-1])
-        look, renders[w] = appearance(trained[w], split, n_views, device, keep,
-                                      desc=f"{w}: test views", progress=progress)
-        report[w] = {"checkpoint": str(paths[w]), "step": trained[w].step,
-                     "geometry": geometry_summary(extractions[w]), "appearance": look,
-                     "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
-    report["after_vs_before"] = compare_shapes(extractions["after"].mesh, extractions["before"].mesh, samples)
-    written += write_pictures(out, trained, split, renders, device, render_size)
-    if turntable_frames:
-        frames = field_turntable([trained[w] for w in WHICH], split, turntable_frames, device,
-                                 render_size, progress)
-        written.append(out / "turntable.gif")
-        images.write_gif(written[-1], frames)
-        if images.write_mp4(out / "turntable.mp4", frames):
-            written.append(out / "turntable.mp4")
-        written.append(out / "mesh_turntable.gif")
-        images.write_gif(written[-1], turntable([extractions[w].scene_mesh for w in WHICH], split,
-                                                 turntable_frames, device, progress=progress))
-    if strip:
-        panel = lambda_strip(trained["before"], trained["after"], split, device, render_size,
-                             progress=progress)
-        if panel is not None:
-            written.append(out / "lambda_strip.png")
-            images.write_png(written[-1], panel)
-            report["lambda_strip"] = list(STRIP_LAMBDAS)
-    written += [out / "metrics.json", out / "metrics.md"]
-    report["files"] = [str(f) for f in written]
-    report["seconds"] = time.perf_counter() - t0
-    with files.atomic_path(out / "metrics.json") as tmp:
-        tmp.write_text(json.dumps(report, indent=2))
-    with files.atomic_path(out / "metrics.md") as tmp:
-        tmp.write_text(markdown(report))
-    return report
+    files.prepare_output_dir(out, overwrite, what="report", owned=REPORT_OUTPUTS)
+    with files.removed_on_failure(out, REPORT_OUTPUTS):
+        viewpoints = cameras.camera_positions(split.c2w)  # the test cameras' positions
+        n_views = len(split) if views == 0 else min(views, len(split))
+        keep = min(pictures, n_views)
+        report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}
+        extractions, renders, written = {}, {}, []
+        for w in WHICH:
+            extractions[w] = _extract(trained[w], res, normalization, viewpoints, device, progress,
+                                      f"{w}: density")
+            written.append(out / f"{w}.ply")
+            extraction.export_mesh(extractions[w].mesh, written[-1])
+            look, renders[w] = appearance(trained[w], split, n_views, device, keep,
+                                          desc=f"{w}: test views", progress=progress)
+            report[w] = {"checkpoint": str(paths[w]), "step": trained[w].step,
+                         "geometry": geometry_summary(extractions[w]), "appearance": look,
+                         "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
+        report["after_vs_before"] = compare_shapes(extractions["after"].mesh, extractions["before"].mesh, samples)
+        written += write_pictures(out, trained, split, renders, device, render_size)
+        if turntable_frames:
+            frames = field_turntable([trained[w] for w in WHICH], split, turntable_frames, device,
+                                     render_size, progress)
+            written.append(out / "turntable.gif")
+            images.write_gif(written[-1], frames)
+            if images.write_mp4(out / "turntable.mp4", frames):
+                written.append(out / "turntable.mp4")
+            written.append(out / "mesh_turntable.gif")
+            images.write_gif(written[-1], turntable([extractions[w].scene_mesh for w in WHICH], split,
+                                                     turntable_frames, device, progress=progress))
+        if strip:
+            panel = lambda_strip(trained["before"], trained["after"], split, device, render_size,
+                                 progress=progress)
+            if panel is not None:
+                written.append(out / "lambda_strip.png")
+                images.write_png(written[-1], panel)
+                report["lambda_strip"] = list(STRIP_LAMBDAS)
+        written += [out / "metrics.json", out / "metrics.md"]
+        report["files"] = [str(f) for f in written]
+        report["seconds"] = time.perf_counter() - t0
+        with files.atomic_path(out / "metrics.json") as tmp:
+            tmp.write_text(json.dumps(report, indent=2))
+        with files.atomic_path(out / "metrics.md") as tmp:
+            tmp.write_text(markdown(report))
+        return report

@@ -24,6 +24,7 @@ from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, field_from
 from picawarp.train.renders import run_viewpoints
 
 OUT = "stylized"
+OUTPUTS = (CHECKPOINT, "mesh.ply", "metrics.json", files.TEMPORARY)  # what --overwrite removes first
 METHODS = ("guided", "deform")
 
 
@@ -54,7 +55,7 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = Guide
     state = load_checkpoint(ckpt)
     trained = field_from_state({**state, "stylization": None}, device, source=ckpt)
     out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,
-                                   what="stylization")
+                                   what="stylization", owned=OUTPUTS)
     regions, pins = [list(r) for r in regions], [list(p) for p in pins]
     viewpoints = run_viewpoints(run, trained)
     if method == "guided":

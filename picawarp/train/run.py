@@ -27,7 +27,7 @@ from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
 from picawarp.train import config
 from picawarp.train.checkpoint import (CAPTURE_RECORD, CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
                                        field_from_state, load_checkpoint, resolve_device)
-from picawarp.train.log import RunLog, check_tensorboard, trim_log, write_curves
+from picawarp.train.log import TENSORBOARD, RunLog, check_tensorboard, trim_log, write_curves
 from picawarp.train.report import write_report
 from picawarp.train.trainer import EmptyField, NonFiniteLoss, Trainer, Views
 
@@ -140,6 +140,26 @@ INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "capture_b
              "occ_res", "march_steps", "early_stop", "seed")
 
 
+# what a run writes into its folder, and --overwrite removes first (the rendered dataset/ of the
+# built-in scene or a mesh stays: it is rendered again wherever the mesh or --res differs)
+RUN_OUTPUTS = (CHECKPOINT, STAGE1_CHECKPOINT, "metrics.json", "log.csv", "curves.png", CAPTURE_RECORD,
+               "test", "compare_*.png", "turntable.gif", "turntable.mp4", "report", "renders",
+               "stylized", TENSORBOARD, "mesh.ply", files.TEMPORARY)
+
+
+def check_inputs_kept(cfg: config.TrainConfig) -> None:
+    """UserError where --overwrite would remove a file the run reads (--init, --mesh, --data)."""
+    out = Path(cfg.out).resolve()
+    owned = [p.resolve() for pattern in RUN_OUTPUTS for p in out.glob(pattern)]
+    for option, value in (("--init", cfg.init), ("--mesh", cfg.mesh), ("--data", cfg.data)):
+        if not value:
+            continue
+        source = Path(value).resolve()
+        if any(source == p or p in source.parents for p in owned):
+            raise checks.UserError(f"{option} {value} lies in what --overwrite would remove from "
+                                   f"{cfg.out}: copy it elsewhere first, or choose another --out")
+
+
 def new_run(cfg: config.TrainConfig, overwrite: bool = False,
             iters_given: bool = True) -> tuple[Path, dict | None]:
     """Check a new run's configuration ``cfg`` (changed in place) and make its folder
@@ -162,7 +182,9 @@ def new_run(cfg: config.TrainConfig, overwrite: bool = False,
     if cfg.max_seconds > 0 and not init and not iters_given:
         cfg.iters = UNCAPPED_ITERS  # a budget alone: train for the budget
     check_config(cfg)
-    return files.prepare_output_dir(Path(cfg.out), overwrite=overwrite), init
+    if overwrite:
+        check_inputs_kept(cfg)
+    return files.prepare_output_dir(Path(cfg.out), overwrite=overwrite, owned=RUN_OUTPUTS), init
 
 
 def resume_run(out, iters: int = None, stage2_iters: int = None, tensorboard: bool = None,
@@ -181,12 +203,22 @@ def resume_run(out, iters: int = None, stage2_iters: int = None, tensorboard: bo
     saved.out = str(out)
     if saved.tensorboard:
         check_tensorboard()
+    files.remove_owned(run, (files.TEMPORARY,))  # what a kill -9 mid-write left
     return saved, run, state
 
 
 def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None = None) -> dict:
     """The whole run: stage 1 (unless ``init`` gives it), stage 2 (cfg.stage2), the test
-    renders, metrics.json and, after two stages, the report. ``state``: a checkpoint to resume."""
+    renders, metrics.json and, after two stages, the report. ``state``: a checkpoint to resume.
+    A run that fails before it writes anything leaves no empty folder behind."""
+    try:
+        return _run(cfg, run, state, init)
+    except BaseException:
+        files.remove_if_empty(run)
+        raise
+
+
+def _run(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None) -> dict:
     device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     root = dataset_root(cfg, run)
