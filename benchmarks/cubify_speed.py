@@ -6,9 +6,9 @@
 Meshes: geodesic spheres (icosahedron faces split f x f, projected: 10 f^2 + 2 vertices, the
 nearest to each --sizes entry) and any --mesh files. For each: the precomputation (weights,
 matrices, SuperLU factor, device upload), seconds per outer iteration split into the local step
-(covariance and ADMM kernels, with the host <-> device copies), the global step (three solves)
-and the energy, the mean ADMM iterations per vertex, and the iterations and seconds to
-convergence (relative displacement <= 1e-3). Kernels are compiled before any timing.
+(covariance and ADMM kernels, which also give the energy, with the host <-> device copies), the
+global step (three solves), the mean ADMM iterations per vertex, and the iterations and seconds
+to convergence (relative displacement < 1e-3). Kernels are compiled before any timing.
 """
 
 from __future__ import annotations
@@ -71,17 +71,16 @@ def measure(name, vertices, faces, args) -> dict:
     start = time.perf_counter()
     solver = cubify.CubicStylizer(vertices, faces, args.lam, device=args.device, dtype=args.dtype)
     precompute = time.perf_counter() - start
-    totals = {"local": 0.0, "global": 0.0, "energy": 0.0}
+    totals = {"local": 0.0, "global": 0.0}
     solver.local_step = timed(solver.local_step, totals, "local")
     solver.global_step = timed(solver.global_step, totals, "global")
-    solver.quadratic_energy = timed(solver.quadratic_energy, totals, "energy")
     admm, iterations, converged = [], 0, False
     start = time.perf_counter()
     while iterations < args.max_iters and not converged:
         _, displacement = solver.step()
         iterations += 1
         admm.append(solver.last_admm_iterations)
-        converged = displacement <= cubify.DEFAULT_TOL
+        converged = displacement < cubify.DEFAULT_TOL
     loop = time.perf_counter() - start
     out = (solver.output_vertices(), faces)
     return {
@@ -92,7 +91,6 @@ def measure(name, vertices, faces, args) -> dict:
         "per_iteration_s": loop / iterations,
         "local_s": totals["local"] / iterations,
         "global_s": totals["global"] / iterations,
-        "energy_s": totals["energy"] / iterations,
         "admm_iterations": float(np.mean(admm)),
         "iterations": iterations,
         "converged": converged,
@@ -105,13 +103,13 @@ def measure(name, vertices, faces, args) -> dict:
 
 def print_table(rows):
     head = (f"{'mesh':<18} {'verts':>7} {'pre s':>7} {'s/iter':>8} {'local':>7} {'global':>7} "
-            f"{'energy':>7} {'admm':>5} {'iters':>5} {'total s':>8} {'cube':>11} {'vol':>5}")
+            f"{'admm':>5} {'iters':>5} {'total s':>8} {'cube':>11} {'vol':>5}")
     print(head)
     print("-" * len(head))
     for r in rows:
         print(f"{r['mesh']:<18} {r['vertices']:>7} {r['precompute_s']:>7.2f} "
               f"{r['per_iteration_s']:>8.4f} {r['local_s']:>7.4f} {r['global_s']:>7.4f} "
-              f"{r['energy_s']:>7.4f} {r['admm_iterations']:>5.1f} "
+              f"{r['admm_iterations']:>5.1f} "
               f"{r['iterations']:>4}{'' if r['converged'] else '+'} {r['to_convergence_s']:>8.2f} "
               f"{r['cubeness_before']:.3f}>{r['cubeness_after']:.3f} {r['volume_ratio']:>5.2f}")
 

@@ -111,7 +111,7 @@ def source_mesh(run: Path, max_edge: float) -> trimesh.Trimesh:
 
 def reference_stylization(source: trimesh.Trimesh, lam: float) -> tuple[trimesh.Trimesh, float]:
     t0 = time.perf_counter()
-    r = cubify.cubify(source.vertices, source.faces, lam)
+    r = cubify.cubify(source.vertices, source.faces, lam, keep_centroid=True)
     out = trimesh.Trimesh(r.vertices, source.faces, process=False)
     out.visual.face_colors = source.visual.face_colors
     return out, time.perf_counter() - t0

@@ -12,14 +12,16 @@ from picawarp.cli import cubify_mesh
 from picawarp.geometry import metrics
 from picawarp.kernels import cubify as kernels
 from picawarp.stylize import cubify
-from picawarp.warp_ops import bridge
 
 # ---- an independent float64 reference of the local step -------------------------------------
 
-def admm_reference(S0, n, k, z, u, rho, max_iters=100, abstol=1e-6, reltol=1e-3, mu=10.0, tau=2.0):
-    """Liu & Jacobson's per-vertex ADMM in numpy: LAPACK SVD with the explicit det fix."""
+def admm_reference(S0, n, k, z, u, rho, max_iters=100, abstol=1e-5, reltol=1e-3, mu=10.0, tau=2.0):
+    """The authors' per-vertex ADMM (fit_rotations_l1.cpp) in numpy: LAPACK SVD with the explicit
+    det fix. (R, z, u, rho, iterations, converged), the state (z, u, rho) as saved: the one it
+    started from where it did not converge."""
+    z0, u0, rho0 = z.copy(), u.copy(), rho
     z, u = z.copy(), u.copy()
-    R, taken = np.eye(3), 0
+    R, taken, converged = np.eye(3), 0, False
     for it in range(max_iters):
         Us, _, Vt = np.linalg.svd(S0 + rho * np.outer(n, z - u))
         R = Vt.T @ np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ Us.T))]) @ Us.T
@@ -34,10 +36,13 @@ def admm_reference(S0, n, k, z, u, rho, max_iters=100, abstol=1e-6, reltol=1e-3,
         elif s > mu * r:
             rho, u = rho / tau, u * tau
         taken = it + 1
-        if (r < np.sqrt(3) * abstol + reltol * max(np.linalg.norm(Rn), np.linalg.norm(z))
+        if (r < np.sqrt(6) * abstol + reltol * max(np.linalg.norm(Rn), np.linalg.norm(z))
                 and s < np.sqrt(3) * abstol + reltol * rho * np.linalg.norm(u)):
+            converged = True
             break
-    return R, z, u, rho, taken
+    if not converged:
+        z, u, rho = z0, u0, rho0
+    return R, z, u, rho, taken, converged
 
 
 def random_local_problems(seed, count):
@@ -56,20 +61,21 @@ def random_local_problems(seed, count):
     return S0, n, k, z, u, rho
 
 
-def run_kernel(S0, n, k, z, u, rho, T, device="cpu"):
+def run_kernel(S0, n, k, z, u, rho, T, device="cpu", max_iters=100):
     vec3, mat33 = wp.types.vector(3, T), wp.types.matrix((3, 3), T)
     count = len(S0)
     put = lambda x, dtype: wp.array(x, dtype=dtype, device=device)  # noqa: E731
     state = [put(z, vec3), put(u, vec3), put(rho, T)]
     R = wp.zeros(count, dtype=mat33, device=device)
     taken = wp.zeros(count, dtype=wp.int32, device=device)
+    energy = wp.zeros(count, dtype=T, device=device)
     wp.launch(kernels.admm_rotations, dim=count, device=device,
-              inputs=[put(S0, mat33), put(n, vec3), put(k, T), *state,
-                      100, T(1e-6), T(1e-3), T(10.0), T(2.0), R, taken])
+              inputs=[put(S0, mat33), put(np.zeros(count), T), put(n, vec3), put(k, T), *state,
+                      max_iters, T(1e-5), T(1e-3), T(10.0), T(2.0), 0, R, taken, energy])
     return R.numpy().astype(np.float64), *(a.numpy() for a in state), taken.numpy()
 
 
-needs_cuda = pytest.mark.skipif(not bridge.cuda_available(), reason="no CUDA device")
+needs_cuda = pytest.mark.cuda
 DEVICES = ["cpu", pytest.param("cuda", marks=needs_cuda)]
 
 
@@ -83,7 +89,17 @@ def test_local_step_matches_float64_numpy_admm_and_is_in_so3(device):
     assert np.array_equal(taken, [r[4] for r in ref])
     np.testing.assert_allclose(R, np.array([r[0] for r in ref]), atol=1e-10)
     np.testing.assert_allclose(z, np.array([r[1] for r in ref]), atol=1e-10)
+    np.testing.assert_allclose(u, np.array([r[2] for r in ref]), atol=1e-10)
     np.testing.assert_allclose(rho, np.array([r[3] for r in ref]), rtol=1e-12)
+    # an ADMM stopped unconverged keeps the state it started from (its rotation is written)
+    R3, z3, u3, rho3, taken3 = run_kernel(*problems, wp.float64, device, max_iters=3)
+    ref3 = [admm_reference(*(p[i] for p in problems), max_iters=3) for i in range(400)]
+    stopped = ~np.array([r[5] for r in ref3])
+    assert stopped.sum() > 50 and np.all(taken3[stopped] == 3)
+    np.testing.assert_array_equal(z3[stopped], problems[3][stopped])
+    np.testing.assert_array_equal(rho3[stopped], problems[5][stopped])
+    np.testing.assert_allclose(R3, np.array([r[0] for r in ref3]), atol=1e-10)
+    np.testing.assert_allclose(z3, np.array([r[1] for r in ref3]), atol=1e-10)
     identity = np.broadcast_to(np.eye(3), R.shape)
     np.testing.assert_allclose(np.einsum("nab,nac->nbc", R, R), identity, atol=1e-12)
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
@@ -93,23 +109,144 @@ def test_local_step_matches_float64_numpy_admm_and_is_in_so3(device):
     assert np.median(np.abs(R32 - R).max(axis=(1, 2))) < 1e-3
 
 
-def test_covariance_kernel_sums_the_spokes_and_rims():
-    mesh = trimesh.creation.icosphere(subdivisions=1)
-    solver = cubify.CubicStylizer(mesh.vertices, mesh.faces, 0.2)
-    rng = np.random.default_rng(0)
-    solver.U = solver.rest + 0.02 * rng.normal(size=solver.rest.shape)
-    solver.local_step()
+def random_mesh(rng, subdivisions=2, open_cap=False):
+    """An icosphere with its vertices moved at random (by up to a third of an edge) and turned,
+    and optionally a cap cut off (boundary edges: one face each)."""
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    edge = float(np.mean(sphere.edges_unique_length))
+    vertices = sphere.vertices * rng.uniform(0.5, 2.0, 3) + rng.uniform(-edge, edge, sphere.vertices.shape) / 3
+    vertices = vertices @ Rotation.random(random_state=rng.integers(1 << 31)).as_matrix().T
+    faces = sphere.faces
+    if open_cap:
+        keep = sphere.vertices[faces].mean(axis=1)[:, 2] < 0.6
+        faces = faces[keep]
+        used = np.unique(faces)
+        remap = np.full(len(vertices), -1)
+        remap[used] = np.arange(len(used))
+        vertices, faces = vertices[used], remap[faces]
+    return vertices, faces
+
+
+def angle_at(p, a, b):
+    """The angle at p of the triangle (p, a, b), from arccos of the unit edge vectors."""
+    u, v = (a - p) / np.linalg.norm(a - p), (b - p) / np.linalg.norm(b - p)
+    return np.arccos(np.clip(u @ v, -1.0, 1.0))
+
+
+@pytest.mark.parametrize("open_cap", [False, True])
+def test_local_weights_are_the_cotmatrix_entries_of_the_edges(open_cap):
+    """W of a half-edge (j -> k) = 1/2 sum of cot(angle opposite) over every face of the edge
+    (libigl's cotmatrix entry), computed here from angles, face by face; w (the global step's)
+    is that face's own cot / 2."""
+    seed = int(np.random.default_rng().integers(1 << 31))
+    print(f"numpy seed {seed}")
+    vertices, faces = random_mesh(np.random.default_rng(seed), open_cap=open_cap)
+    solver = cubify.CubicStylizer(vertices, faces, 0.2)
+    rest, F = solver.rest, solver.faces
+    faces_of_edge = {}
+    for f, tri in enumerate(F):
+        for e in range(3):
+            faces_of_edge.setdefault(frozenset((tri[e], tri[(e + 1) % 3])), []).append(f)
+    boundary = 0
+    for f, tri in enumerate(F):
+        for e in range(3):
+            j, k = tri[e], tri[(e + 1) % 3]
+            cots = []
+            for g in faces_of_edge[frozenset((j, k))]:
+                opposite = next(x for x in F[g] if x not in (j, k))
+                cots.append(1.0 / np.tan(angle_at(rest[opposite], rest[j], rest[k])))
+                if g == f:
+                    own = cots[-1]
+            boundary += len(cots) == 1
+            assert solver.local_weights[f, e] == pytest.approx(0.5 * sum(cots), rel=1e-9, abs=1e-12)
+            assert solver.weights[f, e] == pytest.approx(0.5 * own, rel=1e-9, abs=1e-12)
+    assert (boundary > 0) == open_cap
+    interior = ~np.isclose(solver.local_weights, solver.weights, rtol=1e-6)
+    assert interior.sum() >= 3 * len(F) - boundary - 3  # two faces: the weights differ
+
+
+def test_local_step_energy_covariance_normals_and_areas_against_a_float64_reference():
+    """Per vertex, from the mesh directly: a_i = a third of the areas of its faces, n_i = the
+    normalized sum of their normals times their areas (libigl's per_vertex_normals, default
+    weighting), S0 = sum W d d~^T over the half-edges of its faces, and the kernel's energy
+    E_i(R_i) = 1/2 sum W |R_i d - d~|^2 + lambda a_i |R_i n_i|_1 at the rotations it returns."""
+    seed = int(np.random.default_rng().integers(1 << 31))
+    print(f"numpy seed {seed}")
+    rng = np.random.default_rng(seed)
+    vertices, faces = random_mesh(rng, open_cap=bool(rng.integers(2)))
+    lam = rng.uniform(0.1, 2.0, len(vertices))
+    solver = cubify.CubicStylizer(vertices, faces, lam)
+    rest, F = solver.rest, solver.faces
+    solver.U = rest + 0.02 * rng.normal(size=rest.shape)
+    R = solver.local_step()
     S = solver.wp_covariance.numpy()
-    deformed = cubify.edge_vectors(solver.U, solver.faces)
-    for i in (0, 7, 41):
-        expected = np.zeros((3, 3))
-        for f in np.nonzero((solver.faces == i).any(axis=1))[0]:
+    energy = solver.wp_energy.numpy()
+    for i in rng.choice(len(rest), 25, replace=False):
+        around = [tri for tri in F if i in tri]
+        area = normal = 0.0
+        S_ref = np.zeros((3, 3))
+        E_arap = 0.0
+        for tri in around:
+            a, b, c = rest[tri]
+            cross = np.cross(b - a, c - a)
+            area += np.linalg.norm(cross) / 2 / 3
+            normal = normal + cross  # unit normal times twice the area
             for e in range(3):
-                expected += solver.weights[f, e] * np.outer(solver.rest_edges[f, e], deformed[f, e])
-        np.testing.assert_allclose(S[i], expected, atol=1e-15)
+                j, k = tri[e], tri[(e + 1) % 3]
+                W = 0.0
+                for other in F:
+                    if j in other and k in other:
+                        opposite = next(x for x in other if x not in (j, k))
+                        W += 0.5 / np.tan(angle_at(rest[opposite], rest[j], rest[k]))
+                d, deformed = rest[k] - rest[j], solver.U[k] - solver.U[j]
+                S_ref += W * np.outer(d, deformed)
+                E_arap += 0.5 * W * np.sum((R[i] @ d - deformed) ** 2)
+        n = normal / np.linalg.norm(normal)
+        assert solver.areas[i] == pytest.approx(area, rel=1e-12)
+        np.testing.assert_allclose(solver.normals[i], n, atol=1e-12)
+        np.testing.assert_allclose(S[i], S_ref, rtol=1e-9, atol=1e-14)
+        expected = E_arap + lam[i] * area * np.abs(R[i] @ n).sum()
+        assert energy[i] == pytest.approx(expected, rel=1e-8, abs=1e-14)
+    # the reported total is the per-face sum of the same energy
+    assert solver.last_energy == pytest.approx(solver.energy(solver.U, R), rel=1e-9)
 
 
-def test_global_step_minimizes_the_energy_for_fixed_rotations():
+def test_repeated_faces_count_as_often_as_listed():
+    """The authors' kleinBottle.obj lists every face twice: accepted (not a non-manifold edge),
+    every copy counted, as libigl counts it: the cotmatrix entries and areas double."""
+    sphere = trimesh.creation.icosphere(subdivisions=2)
+    twice = np.r_[sphere.faces, sphere.faces[:, [1, 2, 0]]]
+    cubify.check_mesh(sphere.vertices, twice)
+    one = cubify.CubicStylizer(sphere.vertices, sphere.faces, 0.2)
+    two = cubify.CubicStylizer(sphere.vertices, twice, 0.2)
+    np.testing.assert_allclose(two.local_weights[:len(sphere.faces)], 2 * one.local_weights, rtol=1e-12)
+    np.testing.assert_allclose(two.areas, 2 * one.areas, rtol=1e-12)
+    np.testing.assert_allclose(two.normals, one.normals, atol=1e-12)
+    result = cubify.cubify(sphere.vertices, twice, 1.0)
+    assert result.converged and np.all(np.isfinite(result.vertices))
+    assert metrics.mesh_cubeness((result.vertices, sphere.faces)) < 1.4
+
+
+def test_the_authors_admm_start_is_eigens_setrandom_on_glibc_rand():
+    """z and u of the first vertices as CubicStylization_Cpp starts them (Eigen 3.4, glibc):
+    uniform numbers -1 + 2 rand() / RAND_MAX, z's 3 V first, column by column."""
+    z, u = cubify.authors_admm_start(4)
+    np.testing.assert_allclose(z[:2], [[0.68037543430941905, -0.21123414636181392, 0.56619844751721171],
+                                       [0.59688006695214657, 0.82329471587356862, -0.60489726141323208]],
+                               rtol=0, atol=1e-16)
+    np.testing.assert_allclose(u[0], [-0.27043105441631332, 0.026801820391231024, 0.90445945034942565],
+                               rtol=0, atol=1e-16)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    libc.srand(1)
+    assert np.array_equal(cubify.glibc_rand(2000), [libc.rand() for _ in range(2000)])
+
+
+def test_global_step_minimizes_its_energy_for_fixed_rotations():
     mesh = trimesh.creation.icosphere(subdivisions=2)
     solver = cubify.CubicStylizer(mesh.vertices, mesh.faces, 0.2)
     R = Rotation.from_rotvec(np.random.default_rng(1).normal(size=(len(mesh.vertices), 3)) * 0.3).as_matrix()
@@ -120,11 +257,9 @@ def test_global_step_minimizes_the_energy_for_fixed_rotations():
             plus, minus = U.copy(), U.copy()
             plus[i, a] += h
             minus[i, a] -= h
-            assert abs(solver.energy(plus, R) - solver.energy(minus, R)) / (2 * h) < 1e-7
+            slope = (solver.energy(plus, R, solver.weights) - solver.energy(minus, R, solver.weights)) / (2 * h)
+            assert abs(slope) < 1e-7
     assert np.array_equal(U[solver.pins], solver.rest[solver.pins])
-    # the energy through L and K (used while iterating) is the per-face sum
-    assert solver.quadratic_energy(U, R) == pytest.approx(solver.energy(U, R), rel=1e-10)
-    assert solver.quadratic_energy(solver.rest, R) == pytest.approx(solver.energy(solver.rest, R), rel=1e-10)
 
 
 # ---- the algorithm --------------------------------------------------------------------------
@@ -141,8 +276,8 @@ def test_icosphere_becomes_cubic(icosphere_result):
     out = (result.vertices, sphere.faces)
     assert metrics.mesh_cubeness(sphere) == pytest.approx(1.5, abs=0.005)
     assert result.converged
-    assert metrics.mesh_cubeness(out) <= 1.15
-    assert 0.75 <= metrics.volume_ratio(out, sphere) <= 1.0
+    assert metrics.mesh_cubeness(out) <= 1.2
+    assert 0.8 <= metrics.volume_ratio(out, sphere) <= 1.0
 
 
 def test_energy_at_convergence_is_below_the_start(icosphere_result):
@@ -156,8 +291,8 @@ def test_icosphere_on_cuda():
     sphere = trimesh.creation.icosphere(subdivisions=4)
     result = cubify.cubify(sphere.vertices, sphere.faces, 0.2, device="cuda")
     out = (result.vertices, sphere.faces)
-    assert result.converged and metrics.mesh_cubeness(out) <= 1.15
-    assert 0.75 <= metrics.volume_ratio(out, sphere) <= 1.0
+    assert result.converged and metrics.mesh_cubeness(out) <= 1.2
+    assert 0.8 <= metrics.volume_ratio(out, sphere) <= 1.0
     assert result.energies[-1] < result.initial_energy
 
 
@@ -199,11 +334,17 @@ def test_per_vertex_lambda():
     V = len(sphere.vertices)
     same = cubify.cubify(sphere.vertices, sphere.faces, np.full(V, 0.2), max_iters=10).vertices
     np.testing.assert_allclose(same, cubify.cubify(sphere.vertices, sphere.faces, 0.2, max_iters=10).vertices)
-    still = cubify.cubify(sphere.vertices, sphere.faces, np.zeros(V), max_iters=10)
+    # lambda 0: ARAP alone keeps the shape, exactly from the ADMM start z = n, u = 0; from the
+    # authors' random start the first steps' rotations are off by the rho n (z - u)^T term
+    exact = cubify.ADMMSettings(authors_start=False)
+    still = cubify.cubify(sphere.vertices, sphere.faces, np.zeros(V), max_iters=10, admm=exact)
     assert still.converged
     np.testing.assert_allclose(still.vertices, sphere.vertices, atol=1e-10)
+    nearly = cubify.cubify(sphere.vertices, sphere.faces, np.zeros(V))
+    assert nearly.converged
+    np.testing.assert_allclose(nearly.vertices, sphere.vertices, atol=1e-4)
     upper = sphere.vertices[:, 2] > 0
-    half = cubify.cubify(sphere.vertices, sphere.faces, np.where(upper, 0.3, 0.0)).vertices
+    half = cubify.cubify(sphere.vertices, sphere.faces, np.where(upper, 1.0, 0.0)).vertices
     top, bottom = (sphere.faces[side[sphere.faces].all(axis=1)] for side in (upper, ~upper))
     assert metrics.mesh_cubeness((half, top)) < metrics.mesh_cubeness((half, bottom)) - 0.05
     assert metrics.mesh_cubeness((half, bottom)) > 1.49
@@ -217,7 +358,8 @@ def test_every_connected_component_is_pinned():
     both = trimesh.util.concatenate([a, b])
     solver = cubify.CubicStylizer(both.vertices, both.faces, 0.2)
     assert len(solver.pins) == 2
-    result = cubify.cubify(both.vertices, both.faces, 0.2, max_iters=30)
+    assert np.array_equal(solver.pins, [both.faces[0, 0], both.faces[len(a.faces), 0]])
+    result = cubify.cubify(both.vertices, both.faces, 0.5, max_iters=30)
     assert np.all(np.isfinite(result.vertices))
     for half in (slice(0, len(a.faces)), slice(len(a.faces), None)):
         assert metrics.mesh_cubeness((result.vertices, both.faces[half])) < 1.45
@@ -238,21 +380,41 @@ def test_pinned_vertices_stay_and_their_component_is_not_moved():
         cubify.CubicStylizer(sphere.vertices, sphere.faces, 0.2, pinned=[len(sphere.vertices)])
 
 
-def test_an_unpinned_result_keeps_its_area_weighted_centroid():
-    """The energy ignores translations; the result is placed where the rest shape was (area-
-    weighted centroid, per component), whichever vertex the solver pinned: the same shape
-    with its vertices in another order lands in the same place."""
+def test_one_vertex_is_pinned_by_default_and_the_result_turns_about_it():
+    """As in the authors' code: F(0, 0) (the first face's first corner) stays exactly where it
+    was, and nothing holds the orientation: an ellipsoid turned by 20 degrees about z turns
+    back towards the axes as it becomes a box."""
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    Q = cubify.rotation_from_degrees(0, 0, 20)
+    vertices = (sphere.vertices * [1.6, 1.0, 0.8]) @ Q.T
+    faces = np.roll(sphere.faces, 1, axis=0)
+    result = cubify.cubify(vertices, faces, 1.0)
+    assert np.array_equal(result.pins, [faces[0, 0]])
+    assert np.array_equal(result.vertices[faces[0, 0]], vertices[faces[0, 0]])
+    def major_axis_angle(v):  # degrees between the x axis and the longest principal axis
+        w, vec = np.linalg.eigh(np.cov((v - v.mean(0)).T))
+        return np.degrees(np.arccos(abs(vec[0, -1])))
+    assert major_axis_angle(vertices) == pytest.approx(20, abs=0.5)
+    assert major_axis_angle(result.vertices) < 18
+
+
+def test_keep_centroid_keeps_the_area_weighted_centroid():
+    """With keep_centroid the result is placed where the rest shape was (area-weighted centroid,
+    per component), whichever vertex the solver pinned: the same shape with its vertices and
+    faces in another order lands in the same place."""
     rng = np.random.default_rng()
     sphere = trimesh.creation.icosphere(subdivisions=3)
     sphere.vertices[:, 0] *= 1.4  # an ellipsoid: L&J move it a lot
     order = rng.permutation(len(sphere.vertices))
     inverse = np.argsort(order)
-    a = cubify.cubify(sphere.vertices, sphere.faces, 1.0).vertices
-    b = cubify.cubify(sphere.vertices[order], inverse[sphere.faces], 1.0).vertices[inverse]
+    a = cubify.cubify(sphere.vertices, sphere.faces, 1.0, keep_centroid=True).vertices
+    b = cubify.cubify(sphere.vertices[order], inverse[sphere.faces], 1.0, keep_centroid=True).vertices[inverse]
     areas = cubify.barycentric_areas(sphere.vertices, sphere.faces)
     centroid = lambda v: areas @ v / areas.sum()  # noqa: E731
     assert np.abs(centroid(a) - centroid(sphere.vertices)).max() < 1e-9
-    assert np.abs(a - b).max() < 1e-4
+    assert np.abs(a - b).max() < 1e-3
+    plain = cubify.cubify(sphere.vertices, sphere.faces, 1.0).vertices
+    assert np.abs(centroid(plain) - centroid(sphere.vertices)).max() > 1e-3
 
 
 def test_bad_meshes_are_refused():
@@ -286,7 +448,7 @@ def test_cli_writes_the_mesh_and_the_metrics(tmp_path, capsys):
     sphere.vertices = sphere.vertices * 3.0 + [1.0, 2.0, 3.0]
     src = tmp_path / "ball.ply"
     sphere.export(src)
-    np.savetxt(tmp_path / "lam.txt", np.full(len(sphere.vertices), 0.25))
+    np.savetxt(tmp_path / "lam.txt", np.full(len(sphere.vertices), 0.5))
     code, out, err = run_cli(capsys, src, tmp_path / "ball_cubic.obj", "--lambda-file", tmp_path / "lam.txt",
                              "--axes-rotation", "0 0 45")
     assert code == 0, err
@@ -297,7 +459,8 @@ def test_cli_writes_the_mesh_and_the_metrics(tmp_path, capsys):
         assert np.isfinite(table[key])
     result = trimesh.load(tmp_path / "ball_cubic.obj", process=False)
     assert len(result.faces) == len(sphere.faces)
-    assert np.allclose(result.vertices.mean(0), sphere.vertices.mean(0), atol=0.3)  # same place
+    assert np.allclose(result.vertices[sphere.faces[0, 0]], sphere.vertices[sphere.faces[0, 0]], atol=1e-6)
+    assert table["pinned_vertices"] == 1 and table["keep_centroid"] is False
     assert "cubeness" in out
 
 
@@ -308,7 +471,7 @@ def test_cli_lambda_from_a_ply_vertex_attribute(tmp_path, capsys):
     code, _, err = run_cli(capsys, tmp_path / "ball.ply", tmp_path / "out.ply", "--lambda-attribute", "stiff")
     assert code == 0, err
     still = trimesh.load(tmp_path / "out.ply", process=False)
-    np.testing.assert_allclose(still.vertices, sphere.vertices, atol=1e-6)  # lambda 0: no change
+    np.testing.assert_allclose(still.vertices, sphere.vertices, atol=1e-4)  # lambda 0: no change
 
 
 BAD_CASES = {

@@ -6,10 +6,14 @@ extension (.ply, .obj, .glb). Prints the metrics (cubeness before and after, Cha
 Hausdorff distance to the input in units of its bounding-box diagonal, volume ratio,
 iterations, seconds) and writes them as JSON beside OUT (OUT with .json) or to --metrics.
 
-Vertices at exactly the same position are merged first (OBJ and GLB files split vertices
-along texture seams, which would tear the surface apart), and vertices of no face are dropped;
-OUT keeps the input's colours and texture coordinates only where neither happened.
-Per-vertex lambda: --lambda-file (one number per input vertex: .npy or text) or
+An OBJ's vertices are its v lines, in order (one texture coordinate each: along texture seams,
+one of the vertex's). Vertices at exactly the same position are merged first (GLB files split
+vertices along texture seams, which would tear the surface apart), and vertices of no face are
+dropped; OUT keeps the input's colours and texture coordinates only where neither happened.
+One vertex is held, the first corner of the first face, and the result turns freely about it,
+as in Liu & Jacobson's code (HTDerekLiu/CubicStylization_Cpp; docs/stylization.md has the
+comparison); --keep-centroid moves the result so that its area-weighted centroid is the
+input's. Per-vertex lambda: --lambda-file (one number per input vertex: .npy or text) or
 --lambda-attribute (a PLY vertex property), in the input's vertex order.
 """
 
@@ -25,7 +29,6 @@ from picawarp import checks, files
 from picawarp.checks import UserError
 from picawarp.cli import common
 from picawarp.data import scenes
-from picawarp.data.orientation import orient_faces
 from picawarp.progress import bar as progress_bar
 
 FORMATS = {".ply": "ply", ".obj": "obj", ".glb": "glb"}
@@ -75,6 +78,9 @@ def parse_args(argv):
                    help="stop when max|U - U_prev| <= tol * max|U - V|")
     p.add_argument("--axes-rotation", type=axes_rotation, default=None, metavar='"RX RY RZ"',
                    help="turn the cube's axes by these angles in degrees (about x, then y, then z)")
+    p.add_argument("--keep-centroid", action="store_true",
+                   help="move the result so that its area-weighted centroid stays where the input's was "
+                        "(default: the first vertex of the first face stays, as in Liu & Jacobson's code)")
     p.add_argument("--device", type=device_name, default="cpu", help="Warp device of the local step")
     p.add_argument("--metrics", type=Path, default=None, help="metrics JSON (default: OUT with .json)")
     p.add_argument("--overwrite", action="store_true", help="replace OUT and the metrics file")
@@ -147,7 +153,8 @@ def per_vertex_lambda(args, mesh) -> np.ndarray | float:
 
 
 def clean(vertices, faces, lam):
-    """Merge vertices at the same position, drop vertices of no face (lambda follows)."""
+    """Merge vertices at the same position, drop vertices of no face (lambda follows):
+    (vertices, faces, lambda, notes, the index in the input of each vertex kept)."""
     _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
     order = np.argsort(first)  # keep the input's order of first occurrences
     rank = np.empty_like(order)
@@ -164,12 +171,12 @@ def clean(vertices, faces, lam):
     if len(used) < len(first):
         notes.append(f"dropped {len(first) - len(used)} vertices of no face")
     lam = lam[keep] if isinstance(lam, np.ndarray) else lam
-    return vertices[keep], remap[faces], lam, notes
+    return vertices[keep], remap[faces], lam, notes, keep
 
 
 # ---- main ----------------------------------------------------------------------------------
 
-def cubify_mesh(args, vertices, faces, lam):
+def cubify_mesh(args, vertices, faces, lam, start_ids=None):
     """Run the stylization with a progress bar; MeshError becomes a one-line UserError."""
     from picawarp.stylize.cubify import MeshError, check_mesh, cubify
     from picawarp.warp_ops import bridge
@@ -192,7 +199,8 @@ def cubify_mesh(args, vertices, faces, lam):
 
     try:
         return cubify(vertices, faces, lam, max_iters=args.iters, tol=args.tol,
-                      axes_rotation=args.axes_rotation, device=args.device, callback=progress)
+                      axes_rotation=args.axes_rotation, keep_centroid=args.keep_centroid, device=args.device,
+                      start_ids=start_ids, callback=progress)
     except MeshError as e:
         raise UserError(f"{args.input}: {e}") from None
     finally:
@@ -226,9 +234,12 @@ def report(args, cleaned, result) -> dict:
         "initial_energy": result.initial_energy,
         "final_energy": result.energies[-1],
         "seconds": result.seconds,
+        "cpu_seconds": result.cpu_seconds,
         "vertices": len(result.vertices),
         "faces": len(result.faces),
         "device": args.device,
+        "keep_centroid": args.keep_centroid,
+        "pinned_vertices": int(len(result.pins)),
         "distance_unit": shape["distance_unit"],
     }
 
@@ -244,21 +255,25 @@ def write_mesh(path: Path, vertices, faces, visual=None) -> None:
 
 
 def main(argv=None):
+    from picawarp.stylize.cubify import oriented_faces
+
     args = parse_args(argv)
     metrics_path = check_outputs(args)
-    mesh = scenes.load_mesh(args.input)
+    mesh = scenes.load_mesh(args.input, maintain_order=True)
     lam = per_vertex_lambda(args, mesh)
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    vertices, faces, lam, notes = clean(vertices, faces, lam)
+    vertices, faces, lam, notes, kept = clean(vertices, faces, lam)
     same_vertices = not notes  # the file's vertex (and face) colours still fit
-    oriented = orient_faces(vertices, faces)
+    if (repeats := len(faces) - len(np.unique(np.sort(faces, axis=1), axis=0))):
+        notes.append(f"{repeats} faces repeat others (the same three vertices): each copy counts")
+    oriented = oriented_faces(vertices, faces)
     if (flipped := int(np.sum(np.any(oriented != faces, axis=1)))):
         notes.append(f"reversed {flipped} faces wound against their neighbours (or inward)")
-    faces = oriented
     for note in notes:
         print(f"note: {note}", file=sys.stderr)
-    result = cubify_mesh(args, vertices, faces, lam)
+    # the faces as read: the one vertex pinned is the first corner of the first face, as there
+    result = cubify_mesh(args, vertices, faces, lam, kept)
     write_mesh(args.output, result.vertices, result.faces, mesh.visual if same_vertices else None)
     table = report(args, (vertices, faces), result)
     with files.atomic_path(metrics_path) as tmp:

@@ -271,20 +271,21 @@ def render_mesh(mesh, c2w, intrinsics, H: int, W: int, supersample: int = 3, see
 
 # ---- datasets ------------------------------------------------------------------------------
 
-def load_mesh(path):
+def load_mesh(path, maintain_order: bool = False):
     """A trimesh from any file trimesh reads (a scene's meshes are concatenated), as stored: no
     vertex merging or reordering, so per-vertex data stays aligned with the file's vertices
     and a mesh of any scale keeps its vertices (trimesh merges by an absolute tolerance); only
     faces wound against their neighbours, or closed parts wound inward, are reversed
     (:func:`picawarp.data.orientation.orient_faces`: normals and volumes need one winding).
-    UserError otherwise."""
+    maintain_order: an OBJ's vertices are its v lines, in order, not split where a vertex has
+    several texture coordinates (it keeps one of them). UserError otherwise."""
     import trimesh
 
     path = Path(path)
     if not path.is_file():
         raise UserError(f"mesh file {path} does not exist" if not path.exists() else f"{path} is not a file")
     try:
-        loaded = trimesh.load(path, process=False)
+        loaded = trimesh.load(path, process=False, **({"maintain_order": True} if maintain_order else {}))
     except ImportError:  # a loader trimesh lacks the module of: the file is not what it says
         raise UserError(f"cannot read mesh {path}: not a mesh file trimesh can read") from None
     except Exception as e:  # trimesh raises many kinds for unreadable files

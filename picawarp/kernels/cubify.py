@@ -1,29 +1,36 @@
 """The local step of cubic stylization (Liu & Jacobson 2019): one rotation per vertex.
 
-Vertex i owns the edges of its incident faces ("spokes and rims"), rest edge vectors d_ij,
-deformed ones d~_ij, weights w_ij (half the cotangent of the angle opposite the edge in that
-face), its unit area-weighted normal n_i and penalty k_i = lambda_i a_i (a_i: barycentric area).
-The local problem is
+Vertex i owns the half-edges (j -> k) of its incident faces ("spokes and rims"), rest edge
+vectors d_jk, deformed ones d~_jk, weights W_jk (libigl's ``cotmatrix`` entry of the edge:
+1/2 (cot alpha + cot beta) over the edge's two faces, as the authors' code weights them), its
+unit area-weighted normal n_i and penalty k_i = lambda_i a_i (a_i: barycentric area). The local
+problem is
 
-    min_{R in SO(3)}  sum_j w_ij / 2 ||R d_ij - d~_ij||^2 + k_i ||R n_i||_1
+    min_{R in SO(3)}  1/2 sum_{f ni i} sum_{(j -> k) in f} W_jk ||R d_jk - d~_jk||^2 + k_i ||R n_i||_1
 
 solved by ADMM on the split z = R n_i, with the scaled dual u and penalty rho:
 
-    S   = sum_j w_ij d_ij d~_ij^T + rho n_i (z - u)^T          (covariance, 3x3)
+    S   = sum W_jk d_jk d~_jk^T + rho n_i (z - u)^T          (covariance, 3x3)
     R   = argmax_{R in SO(3)} tr(R S) = V U^T  for S = U Sigma V^T  (orthogonal Procrustes)
     z   = shrink(R n_i + u, k_i / rho),   shrink(x, t) = sign(x) max(|x| - t, 0)
     u  += R n_i - z
     r = ||z - R n_i||  (primal residual),  s = rho ||z - z_old||  (dual residual)
     rho *= tau, u /= tau   if r > mu s;     rho /= tau, u *= tau   if s > mu r
-    stop when r < sqrt(3) ABSTOL + RELTOL max(||R n_i||, ||z||)
+    stop when r < sqrt(6) ABSTOL + RELTOL max(||R n_i||, ||z||)
           and s < sqrt(3) ABSTOL + RELTOL ||rho u||
+    (the authors' sqrt(2 nz) and sqrt(nz) with nz = 3)
 
 Warp's ``svd3`` returns U and V with determinant +1 and puts the sign of det(S) on the
 smallest singular value, so V U^T is already the SO(3) solution (LAPACK's convention needs
-V diag(1, 1, det(V U^T)) U^T). z, u and rho are kept between calls (warm start).
+V diag(1, 1, det(V U^T)) U^T). z, u and rho are kept between calls (warm start). A vertex whose
+ADMM stops at max_iters unconverged gets its last R (the authors' code leaves that rotation
+unwritten) and, unless keep_unconverged, keeps the state it started from, as the authors' code
+does (it saves z, u and rho only on convergence).
 
 Two kernels, one launch each, a thread per vertex: ``spokes_rims_covariance`` builds the first
-term of S from the deformed positions; ``admm_rotations`` runs the whole ADMM.
+term of S from the deformed positions (and sum W (|d|^2 + |d~|^2) / 2); ``admm_rotations`` runs
+the whole ADMM and evaluates E_i at its R, as 1/2 sum W (|d|^2 + |d~|^2) - tr(R S0) + k_i ||R n_i||_1
+(the authors' per-vertex ``objVal``).
 """
 
 from typing import Any
@@ -37,23 +44,32 @@ from ._generic import overload_floats
 def spokes_rims_covariance(
     faces: wp.array2d(dtype=wp.int32),  # (F, 3)
     rest_edges: wp.array2d(dtype=Any),  # (F, 3) vec3: d of edges (0->1, 1->2, 2->0)
-    weights: wp.array2d(dtype=Any),  # (F, 3): w of those edges (cot of the opposite angle / 2)
+    weights: wp.array2d(dtype=Any),  # (F, 3): W of those edges (their cotmatrix entries)
     positions: wp.array(dtype=Any),  # (V,) vec3: deformed vertices
     vf_offsets: wp.array(dtype=wp.int32),  # (V + 1,): faces of i are vf_faces[off[i]:off[i+1]]
     vf_faces: wp.array(dtype=wp.int32),
-    covariance: wp.array(dtype=Any),  # out (V,) mat33: sum_j w_ij d_ij d~_ij^T
+    covariance: wp.array(dtype=Any),  # out (V,) mat33: S0 = sum W_jk d_jk d~_jk^T
+    spread: wp.array(dtype=Any),  # out (V,): sum W_jk (|d_jk|^2 + |d~_jk|^2) / 2
 ):
     i = wp.tid()
     S = covariance.dtype()  # zero 3x3
+    q = spread.dtype(0.0)
     for k in range(vf_offsets[i], vf_offsets[i + 1]):
         f = vf_faces[k]
         p0 = positions[faces[f, 0]]
         p1 = positions[faces[f, 1]]
         p2 = positions[faces[f, 2]]
-        S += weights[f, 0] * wp.outer(rest_edges[f, 0], p1 - p0)
-        S += weights[f, 1] * wp.outer(rest_edges[f, 1], p2 - p1)
-        S += weights[f, 2] * wp.outer(rest_edges[f, 2], p0 - p2)
+        for e in range(3):
+            d = rest_edges[f, e]
+            deformed = p1 - p0
+            if e == 1:
+                deformed = p2 - p1
+            elif e == 2:
+                deformed = p0 - p2
+            S += weights[f, e] * wp.outer(d, deformed)
+            q += weights[f, e] * (wp.dot(d, d) + wp.dot(deformed, deformed))
     covariance[i] = S
+    spread[i] = q * spread.dtype(0.5)
 
 
 @wp.func
@@ -72,7 +88,8 @@ def nearest_rotation(S: Any):
 
 @wp.kernel
 def admm_rotations(
-    covariance: wp.array(dtype=Any),  # (V,) mat33: sum_j w_ij d_ij d~_ij^T
+    covariance: wp.array(dtype=Any),  # (V,) mat33: S0 = sum W_jk d_jk d~_jk^T
+    spread: wp.array(dtype=Any),  # (V,): sum W_jk (|d_jk|^2 + |d~_jk|^2) / 2
     normals: wp.array(dtype=Any),  # (V,) vec3: unit n_i
     penalty: wp.array(dtype=Any),  # (V,): lambda_i a_i
     z_state: wp.array(dtype=Any),  # (V,) vec3, in/out
@@ -83,8 +100,10 @@ def admm_rotations(
     reltol: Any,
     mu: Any,
     tau: Any,
+    keep_unconverged: int,  # 1: save the state of an unconverged ADMM too; 0: only a converged one's
     rotations: wp.array(dtype=Any),  # out (V,) mat33
     iterations: wp.array(dtype=wp.int32),  # out (V,): ADMM iterations taken
+    energy: wp.array(dtype=Any),  # out (V,): E_i(R) = spread - tr(R S0) + k_i ||R n_i||_1
 ):
     i = wp.tid()
     S0 = covariance[i]
@@ -94,8 +113,10 @@ def admm_rotations(
     u = u_state[i]
     rho = rho_state[i]
     root3 = wp.sqrt(type(rho)(3.0))
+    root6 = wp.sqrt(type(rho)(6.0))
     R = wp.identity(n=3, dtype=type(rho))
     taken = int(0)
+    converged = int(0)
     for it in range(max_iters):
         R = nearest_rotation(S0 + rho * wp.outer(n, z - u))
         Rn = R * n
@@ -111,15 +132,19 @@ def admm_rotations(
             rho = rho / tau
             u = u * tau
         taken = it + 1
-        eps_pri = root3 * abstol + reltol * wp.max(wp.length(Rn), wp.length(z))
+        eps_pri = root6 * abstol + reltol * wp.max(wp.length(Rn), wp.length(z))
         eps_dual = root3 * abstol + reltol * rho * wp.length(u)
         if r_norm < eps_pri and s_norm < eps_dual:
+            converged = 1
             break
     rotations[i] = R
-    z_state[i] = z
-    u_state[i] = u
-    rho_state[i] = rho
+    if converged == 1 or keep_unconverged == 1:
+        z_state[i] = z
+        u_state[i] = u
+        rho_state[i] = rho
     iterations[i] = taken
+    Rn = R * n
+    energy[i] = spread[i] - wp.ddot(R, wp.transpose(S0)) + k * (wp.abs(Rn[0]) + wp.abs(Rn[1]) + wp.abs(Rn[2]))
 
 
 def _vec3(T):

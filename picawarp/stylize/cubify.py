@@ -1,30 +1,38 @@
-"""Cubic stylization of a triangle mesh (Liu & Jacobson, SIGGRAPH Asia 2019).
+"""Cubic stylization of a triangle mesh (Liu & Jacobson, SIGGRAPH Asia 2019), computed as the
+authors' own implementation (HTDerekLiu/CubicStylization_Cpp, libigl) computes it.
 
-Energy over the deformed vertices U and one rotation R_i per vertex:
+The mesh is scaled so that its bounding box's longest side is 1 (lambda = 0.2 is the paper's
+default at that scale); the result is mapped back to the input's coordinates. Per vertex i:
+d = rest and d~ = deformed edge vectors of the half-edges (j -> k) of every face around i
+("spokes and rims"), n_i its unit area-weighted normal (libigl's ``per_vertex_normals``), a_i its
+barycentric area (``massmatrix``), and two sets of cotangent weights:
 
-    E(U, R) = sum_i sum_{(j,k) in E_i} w_jk / 2 ||R_i d_jk - d~_jk||^2  +  sum_i lambda_i a_i ||R_i n_i||_1
+- w_fe = cot(theta) / 2, theta the angle opposite edge e in face f (``cotmatrix_entries``);
+- W_jk = sum of w_fe over the faces f of the edge (j, k): the ``cotmatrix`` entry L(j, k),
+  1/2 (cot alpha + cot beta) for an edge between two faces.
 
-E_i: the edges of the faces around vertex i ("spokes and rims"), w_jk = cot(theta) / 2 with theta
-the angle opposite the edge in that face (libigl's ``cotmatrix_entries``), d = rest and d~ =
-deformed edge vectors, a_i the barycentric area, n_i the unit area-weighted vertex normal. All of
-it on the mesh scaled so that its bounding box's longest side is 1 and centred (lambda = 0.2 is
-the paper's default at that scale); the result is mapped back to the input's coordinates.
+Local-global iterations, alternately:
+- local (``kernels/cubify.py``, one Warp launch for all vertices): every R_i by the ADMM on
+      E_i(R) = 1/2 sum_{f ni i} sum_{(j -> k) in f} W_jk ||R d_jk - d~_jk||^2 + lambda_i a_i ||R n_i||_1
+  (the authors weight each half-edge by its edge's cotmatrix entry: about twice the face's own
+  w_fe of the global step, so lambda weighs half as much against ARAP as in a single energy);
+- global: with R fixed, U minimizes
+      sum_i 1/2 sum_{f ni i} sum_{e = (j -> k) in f} w_fe ||R_i d_e - d~_e||^2
+  (libigl's ``arap_rhs`` with spokes and rims, solved by ``min_quad_with_fixed`` on the
+  ``cotmatrix``). An edge e of face f lies in the sets of f's three corners, so with
+  R_f = R_f0 + R_f1 + R_f2, dE/dU = 0 at every free vertex is L U = K R: L the cotangent
+  Laplacian sum_f w_fe (positive semi-definite), K R = G b / 3 with b_fe = w_fe R_f d_e and G the
+  edge incidence (+1 at the head, -1 at the tail of an edge). L restricted to the free vertices
+  is factored once (SuperLU) and solved for x, y and z every iteration.
+- stop when max |U - U_prev| < tol max |U - V| (relative displacement, tol 1e-3), at most 1000
+  iterations.
 
-Local-global iterations:
-- local: every R_i by the ADMM of ``kernels/cubify.py`` (one Warp launch for all vertices);
-- global: with R fixed, dE/dU = 0 is the ARAP Poisson system. An edge e of face f lies in the
-  sets of f's three corners, so with R_f = R_f0 + R_f1 + R_f2:
-      sum_{e = (j -> k) in f, f} w_e (3 (u_k - u_j) - R_f d_e) = 0 at every free vertex,
-  i.e. L U = K R: L the cotangent Laplacian sum_f w_e (positive semi-definite), K R = G b / 3
-  with b_fe = w_e R_f d_e and G the edge incidence (+1 at the head, -1 at the tail of an edge).
-  The vertices the caller pins keep their rest positions, and so does one vertex of every
-  connected component without such a pin (the energy ignores translations); L restricted to
-  the free vertices is factored once (SuperLU) and solved for x, y, z.
-- the result: a component without pins is moved (rigidly, which changes no term of E) so that
-  its area-weighted centroid is the rest one's. The paper keeps its one pinned vertex fixed,
-  which puts the shrunken result wherever that vertex happens to be: the same shape tessellated
-  twice would land in two places.
-- stop when max |U - U_prev| <= tol max |U - V| (the paper's relative displacement, 1e-3).
+Pins: the vertices the caller pins keep their rest positions; a connected component with none of
+them pins one vertex, the first corner of its first face (the authors' F(0, 0)), so it stays
+free to turn as a whole, which the L1 term rewards (2-13 degrees on common meshes). With
+``keep_centroid`` such a component is moved afterwards (rigidly, which changes no term) so that
+its area-weighted centroid is the rest one's: the same shape tessellated twice then lands in
+the same place, wherever its first vertex is.
 """
 
 from __future__ import annotations
@@ -52,14 +60,24 @@ TINY_DISPLACEMENT = 1e-9  # floor of the displacement's denominator, in unit-box
 
 @dataclass(frozen=True)
 class ADMMSettings:
-    """The per-vertex ADMM's constants (the paper's defaults)."""
+    """The per-vertex ADMM's constants (the authors' code: its ``cube_style_data::reset()`` sets
+    ABSTOL 1e-5, over the struct's 1e-6)."""
 
     rho_init: float = 1e-3
-    abstol: float = 1e-6
+    abstol: float = 1e-5
     reltol: float = 1e-3
     mu: float = 10.0
     tau: float = 2.0
     max_iters: int = 100
+    # z and u start as the authors' program starts them (:func:`authors_admm_start`); False:
+    # z = n_i, u = 0 (R = I's split). The first ADMM steps run from there, and the stopping
+    # rule (relative displacement < 1e-3) fires along the way, so the result depends on it a
+    # little: on the authors' beetle at lambda 1, by 0.005 of the diagonal (Chamfer).
+    authors_start: bool = True
+    # save z, u and rho of a vertex whose ADMM ran max_iters steps unconverged (False: it
+    # starts from its last converged state next time, as in the authors' code; its rotation is
+    # the last iterate either way). Which one moves the authors' beetle at lambda 1 by 0.004.
+    keep_unconverged: bool = False
 
 
 class MeshError(ValueError):
@@ -70,20 +88,23 @@ class MeshError(ValueError):
 class CubifyResult:
     vertices: np.ndarray  # (V, 3) stylized, in the input's coordinates
     faces: np.ndarray  # (F, 3), as given, each component wound one way (outward where closed)
+    pins: np.ndarray  # the vertices held at their rest positions
     iterations: int
     converged: bool
-    initial_energy: float  # E(V, I)
-    energies: list = field(default_factory=list)  # E(U_k, R_k) after each iteration
+    initial_energy: float  # the local energy at the rest shape with R = I: lambda sum_i a_i ||n_i||_1
+    energies: list = field(default_factory=list)  # each iteration's local energy (the authors' objVal)
     displacements: list = field(default_factory=list)  # relative displacement of each iteration
     admm_iterations: list = field(default_factory=list)  # mean ADMM iterations per vertex
     seconds: float = 0.0  # precomputation + iterations
+    cpu_seconds: float = 0.0  # the same, this process's CPU time (all its threads)
 
 
 # ---- checks and mesh quantities ------------------------------------------------------------
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
     """Raise MeshError where the stylization is undefined: no faces, bad indices, vertices in no
-    face, zero-area faces, edges shared by more than two faces."""
+    face, zero-area faces, edges shared by more than two faces. A face listed more than once
+    (the same three vertices) is allowed: every copy counts, as in the authors' code."""
     if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
         raise MeshError("the mesh has no triangle faces")
     if not np.all(np.isfinite(vertices)):
@@ -98,7 +119,8 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
     degenerate = int(np.sum(twice_area <= 1e-12 * scale**2))
     if degenerate:
         raise MeshError(f"{degenerate} faces have zero area (cotangent weights are undefined)")
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    unique = faces[np.unique(np.sort(faces, axis=1), axis=0, return_index=True)[1]]  # repeats once
+    edges = np.sort(np.concatenate([unique[:, [0, 1]], unique[:, [1, 2]], unique[:, [2, 0]]]), axis=1)
     _, counts = np.unique(edges[:, 0] * len(vertices) + edges[:, 1], return_counts=True)
     shared = int(np.sum(counts > 2))
     if shared:
@@ -108,6 +130,44 @@ def check_mesh(vertices: np.ndarray, faces: np.ndarray) -> None:
 def _cross(vertices, faces):
     a, b, c = (vertices[faces[:, k]] for k in range(3))
     return np.cross(b - a, c - a)
+
+
+def oriented_faces(vertices, faces):
+    """:func:`orient_faces` of ``faces``, where a face listed more than once is oriented once and
+    every copy takes its winding (``faces`` itself where nothing changes)."""
+    _, first, inverse = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_inverse=True)
+    if len(first) == len(faces):
+        return orient_faces(vertices, faces)
+    order = np.argsort(first)  # the triangles in the order of their first listing
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    oriented = orient_faces(vertices, faces[first[order]])[rank[inverse.reshape(-1)]]
+    return faces if np.array_equal(oriented, faces) else oriented
+
+
+def glibc_rand(count: int, seed: int = 1) -> np.ndarray:
+    """The first ``count`` numbers of glibc's rand() after srand(seed) (seed 1: no srand call),
+    as int64: its additive feedback generator r_i = r_{i-3} + r_{i-31} mod 2^32, output r >> 1."""
+    r = [seed]
+    for _ in range(30):
+        hi, lo = divmod(r[-1], 127773)
+        word = 16807 * lo - 2836 * hi
+        r.append(word + 2147483647 if word < 0 else word)
+    r += r[0:3]
+    for i in range(34, 344 + count):
+        r.append((r[i - 31] + r[i - 3]) & 0xFFFFFFFF)
+    return np.array(r[344:], dtype=np.int64) >> 1
+
+
+def authors_admm_start(n_vertices: int, ids=None) -> tuple[np.ndarray, np.ndarray]:
+    """(z, u) (V, 3) each, as CubicStylization_Cpp's precomputation sets them: Eigen 3.4's
+    ``setRandom()`` on 3 x N matrices (column-major: vertex by vertex), z first, each number
+    -1 + 2 rand() / RAND_MAX with glibc's rand() from its default seed. ids: the vertices'
+    indices among the N of the file as read (N = max + 1; default 0 .. V - 1)."""
+    ids = np.arange(n_vertices) if ids is None else np.asarray(ids, dtype=np.int64)
+    N = int(ids.max()) + 1
+    values = -1.0 + 2.0 * glibc_rand(6 * N).astype(np.float64) / 2147483647.0
+    return values[:3 * N].reshape(-1, 3)[ids], values[3 * N:].reshape(-1, 3)[ids]
 
 
 def normalize_to_unit_box(vertices):
@@ -132,6 +192,15 @@ def cotangent_weights(vertices, faces):
         b = p[:, (corner + 2) % 3] - p[:, corner]
         w[:, edge] = 0.5 * np.einsum("ij,ij->i", a, b) / twice_area
     return w
+
+
+def cotmatrix_weights(faces, weights, n_vertices):
+    """(F, 3): for each face's edge (j, k) (0->1, 1->2, 2->0) libigl's ``cotmatrix`` entry L(j, k),
+    the sum of ``weights`` (cot / 2 of :func:`cotangent_weights`) over all faces of that edge."""
+    j, k = (x.reshape(-1) for x in _edge_ends(faces))
+    key = np.minimum(j, k) * np.int64(n_vertices) + np.maximum(j, k)
+    _, edge = np.unique(key, return_inverse=True)
+    return np.bincount(edge, weights=weights.reshape(-1))[edge].reshape(faces.shape)
 
 
 def barycentric_areas(vertices, faces):
@@ -198,11 +267,13 @@ def component_labels(faces, n_vertices) -> np.ndarray:
 
 
 def component_pins(faces, n_vertices, pinned=(), label=None):
-    """The vertices to pin: ``pinned``, and the lowest-index vertex of each connected component
-    that has none of them (``label``: the vertices' :func:`component_labels`, if known)."""
+    """The vertices to pin: ``pinned``, and for each connected component that has none of them
+    the first corner of its first face (faces[0, 0] for the first face's component: the authors'
+    one pinned vertex F(0, 0)). ``label``: the vertices' :func:`component_labels`, if known."""
     label = component_labels(faces, n_vertices) if label is None else label
     pinned = np.unique(np.asarray(pinned, dtype=np.int64))
-    _, first = np.unique(label, return_index=True)
+    _, first_face = np.unique(label[faces[:, 0]], return_index=True)
+    first = faces[first_face, 0]
     unpinned = first[~np.isin(label[first], label[pinned])]
     return np.union1d(pinned, unpinned)
 
@@ -222,24 +293,31 @@ class CubicStylizer:
 
     vertices (V, 3), faces (F, 3): the input mesh (any position and scale).
     lam: lambda, a number or one value per vertex (>= 0).
-    pinned: indices of vertices that must not move (the rest are free).
+    pinned: indices of vertices that must not move; a component with none of them pins the first
+        corner of its first face (module docstring).
     axes_rotation: 3x3 rotation whose columns are the cube's axes; the mesh is stylized in that
         frame (normalized there too) and turned back. None: the coordinate axes.
+    keep_centroid: move each component without user pins so that its area-weighted centroid
+        stays where it was (the result's shape is the same).
     device: Warp device of the local step ("cpu", "cuda", "cuda:0"); the global step is scipy.
     dtype: "float64" (default) or "float32" for the local step; the global step is float64.
+    start_ids: (V,) each vertex's index in the file it was read from, where vertices were
+        merged or dropped since (the authors' ADMM start is drawn per file vertex).
     """
 
     def __init__(self, vertices, faces, lam=DEFAULT_LAMBDA, *, pinned=(), axes_rotation=None,
-                 device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings()):
+                 keep_centroid=False, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
+                 start_ids=None):
         bridge.init_warp()
         vertices = np.asarray(vertices, dtype=np.float64)
-        faces = np.asarray(faces, dtype=np.int64)
-        check_mesh(vertices, faces)
-        faces = orient_faces(vertices, faces)  # vertex normals need one winding per component
+        given_faces = np.asarray(faces, dtype=np.int64)
+        check_mesh(vertices, given_faces)
+        faces = oriented_faces(vertices, given_faces)  # vertex normals need one winding per component
         lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (len(vertices),)).copy()
         if not np.all(np.isfinite(lam)) or lam.min() < 0:
             raise ValueError("lambda must be finite and >= 0")
         self.faces, self.admm, self.device = faces, admm, device
+        self.keep_centroid = bool(keep_centroid)
         self.axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
         if not np.allclose(self.axes @ self.axes.T, np.eye(3), atol=1e-9) or np.linalg.det(self.axes) < 0:
             raise ValueError("axes_rotation must be a rotation matrix")
@@ -252,31 +330,31 @@ class CubicStylizer:
         V = len(vertices)
 
         self.rest_edges = edge_vectors(self.rest, faces)
-        self.weights = cotangent_weights(self.rest, faces)
+        self.weights = cotangent_weights(self.rest, faces)  # w_fe: the global step
+        self.local_weights = cotmatrix_weights(faces, self.weights, V)  # W_jk: the local step
         self.normals = vertex_normals(self.rest, faces)
-        self.penalty = lam * barycentric_areas(self.rest, faces)
+        self.areas = barycentric_areas(self.rest, faces)
+        self.penalty = lam * self.areas
 
+        self.labels = component_labels(faces, V)
+        self.pins = component_pins(given_faces, V, self.user_pins, self.labels)
         self._init_global_step()
-        self._init_device_state(dtype)
+        self._init_device_state(dtype, start_ids)
         self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
         self.last_admm_iterations = 0.0
+        self.last_energy = self.energy()
 
     def _init_global_step(self):
-        """L, K, the pins and the one factorization of L over the free vertices."""
+        """L and K of the global step and one factorization of L over the free vertices."""
         V, faces = len(self.rest), self.faces
         self.L = L = arap_laplacian(faces, self.weights, V).tocsc()
         self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
-        # sum_i sum_{e in E_i} w_e |R_i d_e|^2 / 2: each edge counted once per corner of its face
-        self.rest_term = 1.5 * float(np.sum(self.weights * np.sum(self.rest_edges**2, axis=-1)))
-        self.labels = component_labels(faces, V)
-        self.pins = component_pins(faces, V, self.user_pins, self.labels)
-        self.areas = barycentric_areas(self.rest, faces)
         self.free = np.setdiff1d(np.arange(V), self.pins)
-        self.L_fp = L[self.free][:, self.pins]
+        self.pinned_rhs = L[self.free][:, self.pins] @ self.rest[self.pins]  # moved to the right
         self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(),
                                                permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
 
-    def _init_device_state(self, dtype):
+    def _init_device_state(self, dtype, start_ids=None):
         """Warp arrays of the local step: mesh constants and the warm-started ADMM state."""
         self.np_dtype = {"float64": np.float64, "float32": np.float32}[dtype]
         T = {"float64": wp.float64, "float32": wp.float32}[dtype]
@@ -285,82 +363,85 @@ class CubicStylizer:
         offsets, vf = vertex_face_csr(self.faces, V)
         self.wp_faces = wp.array(self.faces.astype(np.int32), dtype=wp.int32, device=d)
         self.wp_rest_edges = wp.array(self.rest_edges.astype(f), dtype=self.vec3, device=d)
-        self.wp_weights = wp.array(self.weights.astype(f), dtype=T, device=d)
+        self.wp_weights = wp.array(self.local_weights.astype(f), dtype=T, device=d)
         self.wp_offsets = wp.array(offsets, dtype=wp.int32, device=d)
         self.wp_vf = wp.array(vf, dtype=wp.int32, device=d)
         self.wp_normals = wp.array(self.normals.astype(f), dtype=self.vec3, device=d)
         self.wp_penalty = wp.array(self.penalty.astype(f), dtype=T, device=d)
-        # Warm start at R = I: z = R n, u = 0.
-        self.wp_z = wp.array(self.normals.astype(f), dtype=self.vec3, device=d)
-        self.wp_u = wp.zeros(V, dtype=self.vec3, device=d)
+        # ADMM state, kept from one local step to the next
+        if self.admm.authors_start:
+            z, u = authors_admm_start(V, start_ids)
+        else:
+            z, u = self.normals, np.zeros((V, 3))
+        self.wp_z = wp.array(z.astype(f), dtype=self.vec3, device=d)
+        self.wp_u = wp.array(u.astype(f), dtype=self.vec3, device=d)
         self.wp_rho = wp.full(V, self.admm.rho_init, dtype=T, device=d)
         self.wp_positions = wp.zeros(V, dtype=self.vec3, device=d)
         self.wp_covariance = wp.zeros(V, dtype=self.mat33, device=d)
+        self.wp_spread = wp.zeros(V, dtype=T, device=d)
         self.wp_rotations = wp.zeros(V, dtype=self.mat33, device=d)
         self.wp_iterations = wp.zeros(V, dtype=wp.int32, device=d)
+        self.wp_energy = wp.zeros(V, dtype=T, device=d)
 
     # -- the two steps --
 
     def local_step(self) -> np.ndarray:
-        """(V, 3, 3) float64: every vertex's rotation for the current U (one ADMM launch)."""
+        """(V, 3, 3) float64: every vertex's rotation for the current U (one ADMM launch);
+        ``last_energy``: the local energy sum_i E_i(R_i) at U."""
         V, T, a = len(self.rest), self.T, self.admm
         self.wp_positions.assign(self.U.astype(self.np_dtype))
         wp.launch(kernels.spokes_rims_covariance, dim=V, device=self.device,
                   inputs=[self.wp_faces, self.wp_rest_edges, self.wp_weights, self.wp_positions,
-                          self.wp_offsets, self.wp_vf, self.wp_covariance])
+                          self.wp_offsets, self.wp_vf, self.wp_covariance, self.wp_spread])
         wp.launch(kernels.admm_rotations, dim=V, device=self.device,
-                  inputs=[self.wp_covariance, self.wp_normals, self.wp_penalty, self.wp_z, self.wp_u,
-                          self.wp_rho, int(a.max_iters), T(a.abstol), T(a.reltol), T(a.mu), T(a.tau),
-                          self.wp_rotations, self.wp_iterations])
+                  inputs=[self.wp_covariance, self.wp_spread, self.wp_normals, self.wp_penalty, self.wp_z,
+                          self.wp_u, self.wp_rho, int(a.max_iters), T(a.abstol), T(a.reltol), T(a.mu),
+                          T(a.tau), int(a.keep_unconverged), self.wp_rotations, self.wp_iterations,
+                          self.wp_energy])
         self.last_admm_iterations = float(self.wp_iterations.numpy().mean())
+        self.last_energy = float(self.wp_energy.numpy().sum(dtype=np.float64))
         self.last_rotations = self.wp_rotations.numpy().astype(np.float64)
         return self.last_rotations
 
     def global_step(self, R: np.ndarray) -> np.ndarray:
-        """(V, 3): the minimizer of E(., R) with the pins at rest (three solves, one factor)."""
-        rhs = self.last_rhs = self.rotated_rhs(R)
+        """(V, 3): the minimizer of energy(., R, self.weights) with the pins at rest (three solves,
+        one factor)."""
+        rhs = self.rotated_rhs(R)
         U = self.rest.copy()
-        U[self.free] = self.solver.solve(rhs[self.free] - self.L_fp @ self.rest[self.pins])
+        U[self.free] = self.solver.solve(rhs[self.free] - self.pinned_rhs)
         return U
 
     def rotated_rhs(self, R: np.ndarray) -> np.ndarray:
-        """(V, 3) K R = sum_{f, e = (j -> k)} w_e R_f d_e / 3 added at k, subtracted at j."""
+        """(V, 3) K R = sum_{f, e = (j -> k)} w_fe R_f d_e / 3 added at k, subtracted at j."""
         return self.K @ R.transpose(0, 2, 1).reshape(-1, 3)
 
     def step(self) -> tuple[float, float]:
-        """One local-global iteration: (energy after it, relative displacement)."""
+        """One local-global iteration: (the local energy sum_i E_i(R_i) at its start, with the
+        rotations it found (the authors' ``objVal``), relative displacement)."""
         R = self.local_step()
         U = self.global_step(R)
         moved = np.abs(U - self.U).max()
         total = max(np.abs(U - self.rest).max(), TINY_DISPLACEMENT)
         self.U = U
-        return self.quadratic_energy(U, R, self.last_rhs), float(moved / total)
+        return self.last_energy, float(moved / total)
 
     # -- energy and output --
 
-    def energy(self, U=None, R=None) -> float:
-        """E(U, R); defaults: the current U and the last rotations (E(V, I) before any step)."""
+    def energy(self, U=None, R=None, weights=None) -> float:
+        """sum_i E_i(R_i) at U: the local steps' energy (W, the authors' ``objVal``), or with
+        ``weights`` (F, 3) for W (self.weights: the energy the global step minimizes);
+        defaults: the current U and the last rotations (E(V, I) before any step)."""
         U = self.U if U is None else U
         R = self.last_rotations if R is None else R
+        weights = self.local_weights if weights is None else weights
         deformed = edge_vectors(U, self.faces)
         arap = 0.0
         for corner in range(3):  # every edge of a face, rotated by each of its corners
             rotated = np.matmul(self.rest_edges, R[self.faces[:, corner]].transpose(0, 2, 1))  # R d
-            arap += 0.5 * np.sum(self.weights * np.sum((rotated - deformed) ** 2, axis=-1))
+            arap += 0.5 * np.sum(weights * np.sum((rotated - deformed) ** 2, axis=-1))
         Rn = (R * self.normals[:, None, :]).sum(axis=-1)
         cube = np.abs(Rn).sum(axis=1) @ self.penalty
         return float(arap + cube)
-
-    def quadratic_energy(self, U, R, rhs=None) -> float:
-        """E(U, R) through the global step's matrices (no per-face pass):
-
-        ARAP = 3/2 sum_{f,e} w_e |d_e|^2 + 3/2 tr(U^T L U) - 3 tr(U^T K R), since
-        sum_i sum_{e in E_i} w_e d~_e . R_i d_e = sum_{f,e} w_e d~_e . R_f d_e = 3 tr(U^T K R).
-        """
-        rhs = self.rotated_rhs(R) if rhs is None else rhs
-        arap = self.rest_term + 1.5 * np.sum(U * (self.L @ U)) - 3.0 * np.sum(U * rhs)
-        Rn = (R * self.normals[:, None, :]).sum(axis=-1)
-        return float(arap + np.abs(Rn).sum(axis=1) @ self.penalty)
 
     def anchored(self, U) -> np.ndarray:
         """U with every component that has no user pin moved so that its area-weighted centroid
@@ -376,23 +457,26 @@ class CubicStylizer:
         return U
 
     def output_vertices(self, U=None) -> np.ndarray:
-        """U (anchored) mapped back to the input's frame, position and scale."""
-        U = self.anchored(self.U if U is None else U)
+        """U (anchored where keep_centroid) mapped back to the input's frame, position and scale."""
+        U = self.U if U is None else U
+        if self.keep_centroid:
+            U = self.anchored(U)
         return (U * self.scale + self.centre) @ self.axes.T
 
 
 def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, tol=DEFAULT_TOL,
-           pinned=(), axes_rotation=None, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
-           callback=None) -> CubifyResult:
-    """Stylize (vertices, faces) until the relative displacement is <= tol or max_iters.
+           pinned=(), axes_rotation=None, keep_centroid=False, device="cpu", dtype="float64",
+           admm: ADMMSettings = ADMMSettings(), start_ids=None, callback=None) -> CubifyResult:
+    """Stylize (vertices, faces) until the relative displacement is < tol or max_iters.
 
     callback(iteration, energy, displacement, admm_iterations), if given, runs after each
     iteration (a progress bar). See :class:`CubicStylizer` for the other arguments.
     """
-    start = time.perf_counter()
-    solver = CubicStylizer(vertices, faces, lam, pinned=pinned, axes_rotation=axes_rotation, device=device,
-                           dtype=dtype, admm=admm)
-    result = CubifyResult(vertices=None, faces=solver.faces, iterations=0, converged=False,
+    start, cpu_start = time.perf_counter(), time.process_time()
+    solver = CubicStylizer(vertices, faces, lam, pinned=pinned, axes_rotation=axes_rotation,
+                           keep_centroid=keep_centroid, device=device, dtype=dtype, admm=admm,
+                           start_ids=start_ids)
+    result = CubifyResult(vertices=None, faces=solver.faces, pins=solver.pins, iterations=0, converged=False,
                           initial_energy=solver.energy())
     for it in range(1, max_iters + 1):
         energy, displacement = solver.step()
@@ -402,9 +486,10 @@ def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, 
         result.admm_iterations.append(solver.last_admm_iterations)
         if callback is not None:
             callback(it, energy, displacement, solver.last_admm_iterations)
-        if displacement <= tol:
+        if displacement < tol:
             result.converged = True
             break
     result.vertices = solver.output_vertices()
     result.seconds = time.perf_counter() - start
+    result.cpu_seconds = time.process_time() - cpu_start
     return result

@@ -173,8 +173,11 @@ def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None,
     axes = None if cfg.rotation is None else cubify.rotation_from_degrees(*cfg.rotation)
     pinned = pinned_vertices(vertices, cfg)
     callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
+    # keep_centroid: the stylized surface stays where the field's was (with no pins, Liu &
+    # Jacobson's one pinned vertex would put it wherever the first face happens to be)
     styl = cubify.cubify(vertices, faces, vertex_lambdas(vertices, cfg), max_iters=cfg.max_cubify_iters,
-                         pinned=pinned, axes_rotation=axes, callback=callback, device=device)
+                         pinned=pinned, axes_rotation=axes, keep_centroid=True, callback=callback,
+                         device=device)
     summary = {"denoise_seconds": t1 - t0, "cubify_seconds": time.perf_counter() - t1,
                "cubify_iterations": styl.iterations, "pinned_vertices": int(len(pinned))}
     return denoised, trimesh.Trimesh(styl.vertices, faces, process=False), summary
