@@ -220,14 +220,15 @@ class Run:
             extraction.export_mesh(result.mesh, out)
         return result.mesh
 
-    def stylize(self, lambda_: float = 0.2, *, method: str = "guided", regions=(), pins=(),
-                rotation=None, res: int = 128, iters: int = None, out=None,
+    def stylize(self, lambda_: float = None, *, method: str = "guided", regions=None, pins=None,
+                rotation=None, res: int = None, iters: int = None, out=None,
                 overwrite: bool = False) -> "Run":
         """The run's stage-1 field stylized again (``python -m picawarp.stylize``): Liu &
         Jacobson's ``lambda_`` (``regions`` [x0, y0, z0, x1, y1, z1, lambda] and ``pins``
-        [x0, .., z1] boxes, ``rotation`` in degrees), or ``method="deform"``; written to
-        ``out`` (default RUN/stylized/, replaced only with ``overwrite``). Returns the run with
-        that field as its final one (its ``metrics``: the stylization's)."""
+        [x0, .., z1] boxes, ``rotation`` in degrees), or ``method="deform"``; each setting left
+        None is the run's own. Written to ``out`` (default RUN/stylized/, replaced only with
+        ``overwrite``). Returns the run with that field as its final one (its ``metrics``: the
+        stylization's)."""
         bridge.init_warp()
         folder, _ = restylize.stylize_run(self.path, None, method, lambda_, regions, pins,
                                           rotation, res, iters, out, overwrite, self.device)

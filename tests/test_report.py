@@ -153,3 +153,28 @@ def test_report_without_a_reference_leaves_the_reference_rows_out(tiny_run, tmp_
     md = (lone / "report" / "metrics.md").read_text()
     assert "Chamfer to reference" not in md and "| mesh cubeness |" in md
     assert not (lone / "report" / "turntable.gif").exists()
+
+
+def test_stylize_at_the_runs_settings_reproduces_the_runs_stylized_field(tmp_path):
+    """`stylize RUN` with no settings redoes the run's own guided stage 2 (its lambda, lattice,
+    denoising and smoothing, none of them the defaults): the same settings, the same surface."""
+    from picawarp.train import restylize
+    from picawarp.train.checkpoint import load_checkpoint
+
+    run = tmp_path / "run"
+    settings = tmp_path / "settings.json"
+    settings.write_text(json.dumps({**TINY_SETTINGS, "stylize_res": 32, "denoise_iters": 3,
+                                    "smooth_steps": 0.5}))
+    train.main(["--out", str(run), "--iters", "100", "--lambda", "0.5", "--report", "no", *TINY,
+                "--config", str(settings)])
+    trained = load_checkpoint(run / "checkpoint.pt")["stylization"]
+    out, summary = restylize.stylize_run(run, device="cpu")
+    again = load_checkpoint(out / "checkpoint.pt")["stylization"]
+    assert again["stylize_config"] == trained["stylize_config"]
+    assert trained["stylize_config"]["denoise_iters"] == 3 and trained["stylize_config"]["smooth"] == 0.5
+    assert trained["stylize_config"]["lam"] == 0.5 and trained["stylize_config"]["res"] == 32
+    d0, d1 = trained["surface"]["distance"], again["surface"]["distance"]
+    assert d0.shape == (32, 32, 32) and torch.allclose(d0, d1, atol=1e-5)
+    other, _ = restylize.stylize_run(run, lam=2.0, out=tmp_path / "strong", device="cpu")
+    strong = load_checkpoint(other / "checkpoint.pt")["stylization"]["stylize_config"]
+    assert strong == {**trained["stylize_config"], "lam": 2.0}  # the lambda alone changed

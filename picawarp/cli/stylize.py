@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from picawarp import checks
 from picawarp.cli import common
-from picawarp.stylize.guided import GuidedConfig
 from picawarp.train.checkpoint import resolve_device
 from picawarp.train.restylize import stylize_run
 from picawarp.warp_ops import bridge
@@ -15,7 +14,8 @@ def build_parser():
     p = common.ArgumentParser(prog="python -m picawarp.stylize",
                               description="Cubic stylization of a trained run's stage-1 field, "
                                           "written to RUN/stylized/ (checkpoint.pt, mesh.ply, "
-                                          "metrics.json); `python -m picawarp.report RUN --after "
+                                          "metrics.json), with the run's own stylization settings "
+                                          "but those given; `python -m picawarp.report RUN --after "
                                           "RUN/stylized/checkpoint.pt` compares it with stage 1",
                               formatter_class=common.formatter)
     p.add_argument("run", help="run folder with stage1.pt (or checkpoint.pt of a stage-1 run)")
@@ -23,19 +23,24 @@ def build_parser():
                    help="the stage-1 field to stylize; default RUN/stage1.pt, else RUN/checkpoint.pt")
     p.add_argument("--method", choices=["guided", "deform"], default="guided",
                    help="guided: Liu & Jacobson on the extracted surface; deform: a learnt deformation")
-    p.add_argument("--lambda", dest="lam", type=checks.nonnegative_float, default=GuidedConfig.lam,
-                   metavar="LAMBDA", help="cubeness strength (guided: Liu & Jacobson's lambda on the unit box)")
-    p.add_argument("--lambda-region", dest="regions", type=float, nargs=7, action="append", default=[],
+    p.add_argument("--lambda", dest="lam", type=checks.nonnegative_float, default=None,
+                   metavar="LAMBDA", help="cubeness strength (guided: Liu & Jacobson's lambda on the "
+                                          "unit box); default the run's")
+    p.add_argument("--lambda-region", dest="regions", type=float, nargs=7, action="append", default=None,
                    metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1", "L"),
-                   help="guided: lambda L inside this box of the scene (repeat for more)")
-    p.add_argument("--pin", dest="pins", type=float, nargs=6, action="append", default=[],
+                   help="guided: lambda L inside this box of the scene (repeat for more); default the run's")
+    p.add_argument("--pin", dest="pins", type=float, nargs=6, action="append", default=None,
                    metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
-                   help="guided: the surface inside this box does not move (repeat for more)")
+                   help="guided: the surface inside this box does not move (repeat for more); "
+                        "default the run's")
     p.add_argument("--cube-rotation", type=float, nargs=3, default=None, metavar=("RX", "RY", "RZ"),
-                   help="guided: the cube's axes turned by these degrees about x, then y, then z")
+                   help="guided: the cube's axes turned by these degrees about x, then y, then z; "
+                        "default the run's")
     p.add_argument("--iters", type=checks.positive_int, default=None,
-                   help="guided: at most this many Liu & Jacobson iterations (1000); deform: Adam steps (300)")
-    p.add_argument("--res", type=checks.positive_int, default=GuidedConfig.res, help="extraction lattice")
+                   help="guided: at most this many Liu & Jacobson iterations (1000); deform: Adam "
+                        "steps (300); default the run's")
+    p.add_argument("--res", type=checks.positive_int, default=None,
+                   help="extraction lattice; default the run's (--config stylize_res, 128)")
     p.add_argument("--overwrite", action="store_true", help="replace RUN/stylized")
     p.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                    help="where the field is evaluated and the Warp kernels run (auto: CUDA where "

@@ -48,6 +48,7 @@ from picawarp.data.distortion import ray_pixels
 from picawarp.geometry import extraction, metrics
 from picawarp.nerf.render import background_color
 from picawarp.progress import bar as progress_bar
+from picawarp.train import stylization
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, load_field, resolve_device,
                                        run_dataset, run_normalization)
 from picawarp.warp_ops import ops
@@ -215,8 +216,7 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
 
     if not isinstance(after.field, StylizedField) or after.stylize_config is None:
         return None
-    known = {f for f in guided.GuidedConfig.__dataclass_fields__}
-    cfg = guided.GuidedConfig(**{k: v for k, v in after.stylize_config.items() if k in known})
+    cfg = stylization.recorded_guided_config(after.stylize_config, before.config)
     threshold = after.field.profile.threshold
     cfg = dataclasses.replace(cfg, res=min(cfg.res, STRIP_RES))
     lattice = extraction.density_lattice(before.field.sigma, before.box, cfg.res, device=device)

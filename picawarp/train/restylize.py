@@ -17,8 +17,9 @@ import torch
 from picawarp import checks, files
 from picawarp.geometry import extraction
 from picawarp.stylize.deformed import deformation_state
-from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
-from picawarp.stylize.learned import StylizeConfig, run_stage2
+from picawarp.stylize.guided import run_guided_stage2
+from picawarp.stylize.learned import run_stage2
+from picawarp.train import stylization
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, field_from_state,
                                        load_checkpoint, resolve_device, run_normalization)
 from picawarp.train.renders import run_viewpoints
@@ -38,36 +39,40 @@ def stage1_checkpoint(run: Path, given=None) -> Path:
     raise checks.UserError(f"{run} has no {STAGE1_CHECKPOINT} or {CHECKPOINT}: not a run folder")
 
 
-def stylize_run(run, checkpoint=None, method: str = "guided", lam: float = GuidedConfig.lam,
-                regions=(), pins=(), rotation=None, res: int = GuidedConfig.res, iters: int = None,
+def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None = None,
+                regions=None, pins=None, rotation=None, res: int | None = None, iters: int = None,
                 out=None, overwrite: bool = False, device=None) -> tuple[Path, dict]:
     """Stylize ``run``'s stage-1 field (``checkpoint``: another one) by ``method`` into ``out``
     (the module docstring); ``regions`` [x0 y0 z0 x1 y1 z1 lambda] and ``pins`` [x0 .. z1]
-    boxes and ``rotation`` (degrees about x, y, z) are the guided method's. Returns (the
-    folder written, the stylization's summary: cubeness before and after, Chamfer, ...). On
-    ``device`` (None: CUDA where there is one, else the CPU)."""
+    boxes and ``rotation`` (degrees about x, y, z) are the guided method's. Every setting left
+    None is the run's own (``stylization.guided_config``: the stylization the run made, redone
+    where none is changed). Returns (the folder written, the stylization's summary: cubeness
+    before and after, Chamfer, ...). On ``device`` (None: CUDA where there is one, else the CPU)."""
     run = Path(run)
     if method not in METHODS:
         raise checks.UserError(f"unknown stylization method {method!r}: {' or '.join(METHODS)}")
     ckpt = stage1_checkpoint(run, checkpoint)
-    extraction.check_lattice_res(res)  # its memory, before any work
+    if res is not None:
+        extraction.check_lattice_res(res)  # its memory, before any work
     device = resolve_device("auto") if device is None else torch.device(device)
     state = load_checkpoint(ckpt)
     trained = field_from_state({**state, "stylization": None}, device, source=ckpt)
+    res = extraction.check_lattice_res(res if res is not None else trained.config.stylize_res)
     out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,
                                    what="stylization", owned=OUTPUTS)
-    regions, pins = [list(r) for r in regions], [list(p) for p in pins]
+    regions = None if regions is None else [list(r) for r in regions]
+    pins = None if pins is None else [list(p) for p in pins]
     viewpoints = run_viewpoints(run, trained)
     if method == "guided":
-        for box in [*regions, *pins]:
+        for box in [*(regions or []), *(pins or [])]:
             if len(box) not in (6, 7) or any(a >= b for a, b in zip(box[:3], box[3:6])):
                 raise checks.UserError(f"box {' '.join(f'{v:g}' for v in box[:6])}: each lo must be below its hi")
-        cfg = GuidedConfig(lam=lam, regions=regions, pins=pins,
-                           rotation=None if rotation is None else list(rotation), res=res,
-                           max_cubify_iters=iters or GuidedConfig.max_cubify_iters)
+        cfg = stylization.guided_config(trained.config, lam=lam, regions=regions, pins=pins,
+                                        rotation=None if rotation is None else list(rotation),
+                                        res=res, max_cubify_iters=iters)
         field, summary = run_guided_stage2(trained, cfg, viewpoints=viewpoints)
     else:
-        cfg = StylizeConfig(lam=lam, iters=iters or StylizeConfig.iters, res=res)
+        cfg = stylization.deform_config(trained.config, lam=lam, iters=iters, res=res)
         field, summary = run_stage2(trained, cfg)
     summary.pop("history", None)
     stylized = {**state, "stylization": deformation_state(field, cfg), "stage": 2,

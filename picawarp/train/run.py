@@ -21,10 +21,10 @@ from picawarp.geometry.metrics import psnr_from_mse
 from picawarp.nerf.render import background_color, render_image
 from picawarp.progress import bar as progress_bar
 from picawarp.stylize.deformed import deformation_state, deformed_from_state
-from picawarp.stylize.guided import GuidedConfig, run_guided_stage2
-from picawarp.stylize.learned import StylizeConfig, run_stage2
+from picawarp.stylize.guided import run_guided_stage2
+from picawarp.stylize.learned import run_stage2
 from picawarp.stylize.pica import CubenessConfig, CubenessRegularizer
-from picawarp.train import config
+from picawarp.train import config, stylization
 from picawarp.train.checkpoint import (CAPTURE_RECORD, CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
                                        field_from_state, load_checkpoint, resolve_device)
 from picawarp.train.log import TENSORBOARD, RunLog, check_tensorboard, trim_log, write_curves
@@ -337,19 +337,6 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
             trainer.stage_metrics["restarts"] = list(restarts)
 
 
-def guided_config(cfg: config.TrainConfig) -> GuidedConfig:
-    return GuidedConfig(lam=cfg.guided_lambda, regions=[list(r) for r in cfg.lambda_regions],
-                        pins=[list(p) for p in cfg.pins],
-                        rotation=None if cfg.cube_rotation is None else list(cfg.cube_rotation),
-                        res=cfg.stylize_res, max_cubify_iters=max(1, cfg.stage2_iters),
-                        denoise_iters=cfg.denoise_iters, smooth=cfg.smooth_steps)
-
-
-def deform_config(cfg: config.TrainConfig) -> StylizeConfig:
-    return StylizeConfig(lam=cfg.stylize_lambda, iters=max(1, cfg.stage2_iters),
-                         res=cfg.stylize_res, seed=cfg.seed)
-
-
 def pica_regularizer(cfg: config.TrainConfig, box) -> CubenessRegularizer:
     """The original method's L_n over the jittered G^3 grid; W defaults to the scene box's
     largest extent; auto and occupied skip empty space where there is an occupancy grid."""
@@ -377,11 +364,11 @@ def stylize_stage(trainer: Trainer, run: Path, viewpoints=None) -> None:
     trained.field.eval()
     try:
         if method == "guided":
-            scfg = guided_config(trainer.cfg)
+            scfg = stylization.guided_config(trainer.cfg)
             field, summary = run_guided_stage2(trained, scfg, progress=progress, viewpoints=viewpoints)
             steps = summary["cubify_iterations"]
         else:
-            scfg = deform_config(trainer.cfg)
+            scfg = stylization.deform_config(trainer.cfg)
             field, summary = run_stage2(trained, scfg, callback=lambda step, _: progress(step, total))
             steps = scfg.iters
         bar.total = max(bar.n, 1)  # converged before the iteration cap: that is the end

@@ -36,6 +36,7 @@ from picawarp.geometry import extraction
 from picawarp.nerf.render import background_color, render_image
 from picawarp.stylize import guided
 from picawarp.stylize.deformed import StylizedField
+from picawarp.train import stylization
 from picawarp.train.checkpoint import (CHECKPOINT, STAGE1_CHECKPOINT, TrainedField,
                                        field_from_state, load_checkpoint, resolve_device)
 
@@ -230,13 +231,13 @@ class RunFields:
     # ---- the guided stylization at another lambda
 
     def guided_config(self, lam: float) -> guided.GuidedConfig:
-        """The settings of the shown stylization (where it is a guided one), else the guided
-        defaults, at lambda ``lam`` and the lattice ``stylize_res`` when one was given."""
+        """The settings of the shown stylization (where it is a guided one), else the run's
+        (``stylization.guided_config``), at lambda ``lam`` and the lattice ``stylize_res`` when
+        one was given."""
         styl = self._fields.get(STYLIZED)
-        known = set(guided.GuidedConfig.__dataclass_fields__)
-        base = styl.stylize_config if styl is not None and isinstance(styl.field, StylizedField) else None
-        cfg = guided.GuidedConfig(**{k: v for k, v in (base or {}).items() if k in known})
-        return dataclasses.replace(cfg, lam=float(lam), res=self.stylize_res or cfg.res)
+        recorded = styl.stylize_config if styl is not None and isinstance(styl.field, StylizedField) else None
+        return stylization.recorded_guided_config(recorded, self.stage1.config, lam=float(lam),
+                                                  res=self.stylize_res)
 
     def threshold(self, cfg: guided.GuidedConfig) -> float:
         styl = self._fields.get(STYLIZED)
