@@ -27,7 +27,7 @@ import picawarp.train.config as config
 import picawarp.train.renders as renders
 import picawarp.train.restylize as restylize
 import picawarp.train.run as run_module
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_image_size
 from picawarp.data.cameras import CameraPath
 from picawarp.train.checkpoint import CHECKPOINT, TrainedField, resolve_device, run_normalization
 from picawarp.warp_ops import bridge
@@ -168,8 +168,12 @@ class Run:
             intrinsics, height, width = cams.intrinsics[0], cams.height, cams.width
         elif height is None or width is None:
             raise UserError("give height and width with intrinsics (the image they refer to)")
-        out = trained.render(c2w, np.asarray(intrinsics, np.float64), int(height), int(width),
-                             device=self.device)
+        check_image_size(height, width, "height and width")
+        intrinsics = np.asarray(intrinsics, np.float64)
+        if intrinsics.shape != (4,) or not np.all(np.isfinite(intrinsics)) or not np.all(intrinsics[:2] > 0):
+            raise UserError(f"intrinsics must be 4 finite numbers fx, fy, cx, cy (fx, fy > 0), not "
+                            f"{intrinsics.tolist()}")
+        out = trained.render(c2w, intrinsics, int(height), int(width), device=self.device)
         color = out.color.cpu().numpy()
         if depth:
             return color, out.depth.cpu().numpy(), out.opacity.cpu().numpy()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import numbers
 
 
 class UserError(Exception):
@@ -43,6 +44,7 @@ positive_float = _number(float, "number", lambda v: v > 0, "positive")
 nonnegative_float = _number(float, "number", lambda v: v >= 0, "zero or positive")
 finite_float = _number(float, "number", lambda v: True, "finite")
 unit_float = _number(float, "number", lambda v: 0 <= v <= 1, "between 0 and 1")
+seed_int = _number(int, "integer", lambda v: -2**63 <= v < 2**63, "a 64-bit integer")
 
 
 def yes_no(text: str) -> bool:
@@ -65,6 +67,30 @@ def memory_bytes() -> int:
 
 
 MEMORY_SHARE = 0.75  # the most of the machine's memory one array's estimate may take
+
+
+MAX_IMAGE_SIDE = 16384  # pixels: the widest or tallest image picawarp renders
+MAX_FRAMES = 100_000  # frames of one video (an hour at 30 fps)
+RENDER_BYTES_PER_PIXEL = 64  # a rendered image's colour, opacity, depth, rays and 8-bit frame
+
+
+def check_image_size(height, width, option: str) -> None:
+    """UserError, before any work, for an image to render that is not 1 to
+    :data:`MAX_IMAGE_SIDE` pixels a side or would not fit in memory; ``option`` names what sets
+    it (``--res``, ``--render-size``, a camera path's ``render_width``)."""
+    for side in (height, width):
+        if isinstance(side, bool) or not isinstance(side, numbers.Integral) \
+                or not 1 <= side <= MAX_IMAGE_SIDE:
+            raise UserError(f"{option}: an image of {width}x{height} pixels; each side must be a "
+                            f"whole number from 1 to {MAX_IMAGE_SIDE}")
+    check_memory(float(height) * width * RENDER_BYTES_PER_PIXEL, f"a {width}x{height} render",
+                 option)
+
+
+def check_frames(n, option: str) -> None:
+    """UserError for a video of other than 1 to :data:`MAX_FRAMES` frames."""
+    if isinstance(n, bool) or not isinstance(n, numbers.Integral) or not 1 <= n <= MAX_FRAMES:
+        raise UserError(f"{option} {n}: a video takes 1 to {MAX_FRAMES:,} frames")
 
 
 def check_memory(needed: float, what: str, option: str, change: str = "lower") -> None:

@@ -161,8 +161,8 @@ def test_a_run_that_diverges_before_any_checkpoint_says_so(tmp_path, monkeypatch
 
 
 @pytest.fixture(scope="module")
-def good_checkpoint(tmp_path_factory):
-    """A real (tiny) run's checkpoint to spoil."""
+def small_run(tmp_path_factory):
+    """A real (tiny) run folder: 8 px, 2 steps, stage 1 alone."""
     from picawarp.cli import train
     from picawarp.data import scenes
 
@@ -171,7 +171,13 @@ def good_checkpoint(tmp_path_factory):
     train.main(["--data", str(root / "data"), "--out", str(root / "run"), "--iters", "2",
                 "--field", "mlp", "--width", "16", "--depth", "2", "--device", "cpu", "--turntable-frames", "0",
                 "--test-views", "1", "--stage2", "off"])
-    return torch.load(root / "run" / "checkpoint.pt", weights_only=True)
+    return root / "run"
+
+
+@pytest.fixture(scope="module")
+def good_checkpoint(small_run):
+    """A real (tiny) run's checkpoint to spoil."""
+    return torch.load(small_run / "checkpoint.pt", weights_only=True)
 
 
 MALFORMED = {
@@ -302,6 +308,103 @@ def test_hostile_input_is_a_one_line_error(case, tmp_path):
     lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
     assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
     assert len(lines) == 1 and words in lines[0], r.stderr
+
+
+# numbers a user can give that would overflow, poison a result with NaN or never finish: each a
+# one-line error before any work (in-process: the commands' main(argv))
+NUMBERS = {  # name: (command, argv after the run folder's options, words the error must hold)
+    "seed past 64 bits": ("train", ["--seed", "99999999999999999999"], "a 64-bit integer"),
+    "seed past 64 bits in --config": ("train", {"seed": 99999999999999999999}, "a 64-bit integer"),
+    "NaN cube rotation": ("train", ["--cube-rotation", "nan", "nan", "nan"], "not a finite number"),
+    "infinite cube rotation": ("train", ["--cube-rotation", "inf", "0", "0"], "not a finite number"),
+    "NaN lambda region": ("train", ["--lambda-region", "0", "0", "0", "1", "1", "nan", "1"],
+                          "not a finite number"),
+    "NaN box": ("train", ["--box", "-1", "-1", "-1", "1", "1", "nan"], "not a finite number"),
+    "march steps past any run": ("train", {"march_steps": 100000000}, "--march-steps 100000000: at most"),
+    "occupancy grid past memory": ("train", {"occ_res": 100000}, "--occ-res 100000: at most"),
+    "image size past any run": ("train", ["--res", "100000"], "--res 100000: at most"),
+    "samples per ray past any run": ("train", {"samples": 10**7}, "--samples 10000000: at most"),
+    "resume with a config file": ("train", ["--resume", "--config", "{config}"], "leave out --config"),
+    "NaN cube rotation in stylize": ("stylize", ["--cube-rotation", "nan", "0", "0"],
+                                     "not a finite number"),
+}
+
+
+def _camera_path(tmp_path, n=2, width=64, height=48):
+    path = tmp_path / "camera_path.json"
+    camera = {"camera_to_world": [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 4, 0, 0, 0, 1], "fov": 40}
+    path.write_text(json.dumps({"render_width": width, "render_height": height,
+                                "camera_path": [camera] * n}))
+    return str(path)
+
+
+SIZES = {  # name: (command, argv after the run folder, words the error must hold)
+    "render past any image": ("render", ["--res", "100000"], "--res: an image of 100000x1 pixels"),
+    "render of a billion frames": ("render", ["--frames", "1000000000"], "a video takes 1 to 100,000"),
+    "camera path of a huge image": ("render", ["--path", "{path:2:1000000:10}"],
+                                    "'render_width' must be a whole number of pixels from 1 to 16384"),
+    "camera path of too many frames": ("render", ["--path", "{path:100001:8:8}"],
+                                       "100,001 cameras; a video takes at most 100,000"),
+    "report past any image": ("report", ["--render-size", "100000"], "--render-size"),
+    "report turntable of a billion frames": ("report", ["--turntable-frames", "1000000000"],
+                                             "a video takes 1 to 100,000"),
+}
+
+
+@pytest.mark.parametrize("case", list(SIZES))
+def test_render_sizes_past_what_fits_are_one_line_errors(case, small_run, tmp_path, capsys):
+    from picawarp.cli import render, report
+
+    command, args, words = SIZES[case]
+    expanded = []
+    for a in args:
+        if a.startswith("{path:"):
+            n, width, height = map(int, a[6:-1].split(":"))
+            a = _camera_path(tmp_path, n, width, height)
+        expanded.append(a)
+    with pytest.raises(SystemExit) as e:
+        {"render": render.main, "report": report.main}[command]([str(small_run), *expanded,
+                                                                 "--device", "cpu"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("error:") and words in err, err
+
+
+def test_the_python_api_says_what_is_wrong_in_one_line(small_run):
+    """Bad arguments to picawarp's API raise picawarp.UserError, as the commands report them."""
+    import picawarp
+
+    run = picawarp.load(small_run, device="cpu")
+    cams = run.cameras("test")
+    for bad in (dict(c2w=cams.c2w[0], intrinsics=cams.intrinsics[0], height=0, width=8),
+                dict(c2w=cams.c2w[0], intrinsics=[10.0, 10.0], height=8, width=8),
+                dict(c2w=cams.c2w[0], intrinsics=cams.intrinsics[0], height=8, width=10**6)):
+        with pytest.raises(picawarp.UserError):
+            run.render(**bad)
+    for lam in (-1.0, float("nan"), float("inf")):
+        with pytest.raises(picawarp.UserError, match="lambda"):
+            run.stylize(lambda_=lam, out=small_run / "never")
+    assert not (small_run / "never").exists()
+
+
+@pytest.mark.parametrize("case", list(NUMBERS))
+def test_bad_numbers_are_one_line_errors_before_any_work(case, tmp_path, capsys):
+    from picawarp.cli import stylize, train
+
+    command, args, words = NUMBERS[case]
+    config = tmp_path / "settings.json"
+    config.write_text(json.dumps(args if isinstance(args, dict) else {}))
+    if isinstance(args, dict):
+        args = ["--config", str(config)]
+    args = [a.replace("{config}", str(config)) for a in args]
+    out = tmp_path / "run"
+    argv = [str(out), *args] if command == "stylize" else ["--out", str(out), "--device", "cpu", *args]
+    with pytest.raises(SystemExit) as e:
+        {"train": train.main, "stylize": stylize.main}[command](argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("error:") and words in err, err
+    assert not (out / "checkpoint.pt").exists()
 
 
 @pytest.mark.parametrize("command", ["picawarp.report", "picawarp.stylize"])

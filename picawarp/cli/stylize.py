@@ -26,14 +26,14 @@ def build_parser():
     p.add_argument("--lambda", dest="lam", type=checks.nonnegative_float, default=None,
                    metavar="LAMBDA", help="cubeness strength (guided: Liu & Jacobson's lambda on the "
                                           "unit box); default the run's")
-    p.add_argument("--lambda-region", dest="regions", type=float, nargs=7, action="append", default=None,
+    p.add_argument("--lambda-region", dest="regions", type=checks.finite_float, nargs=7, action="append", default=None,
                    metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1", "L"),
                    help="guided: lambda L inside this box of the scene (repeat for more); default the run's")
-    p.add_argument("--pin", dest="pins", type=float, nargs=6, action="append", default=None,
+    p.add_argument("--pin", dest="pins", type=checks.finite_float, nargs=6, action="append", default=None,
                    metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                    help="guided: the surface inside this box does not move (repeat for more); "
                         "default the run's")
-    p.add_argument("--cube-rotation", type=float, nargs=3, default=None, metavar=("RX", "RY", "RZ"),
+    p.add_argument("--cube-rotation", type=checks.finite_float, nargs=3, default=None, metavar=("RX", "RY", "RZ"),
                    help="guided: the cube's axes turned by these degrees about x, then y, then z; "
                         "default the run's")
     p.add_argument("--iters", type=checks.positive_int, default=None,

@@ -94,7 +94,10 @@ def check_resume_options(cfg: config.TrainConfig, saved: config.TrainConfig, arg
 def open_run(args, argv: list[str]) -> tuple[config.TrainConfig, Path, dict | None, dict | None]:
     """The configuration, run folder, --resume state and --init state of this invocation."""
     cfg = config.from_namespace(args)
-    if args.config and not args.resume:
+    if args.config and args.resume:
+        raise checks.UserError("--resume continues the run with the configuration it recorded: "
+                               "leave out --config (or start a new run with it)")
+    if args.config:
         apply_config_file(cfg, args.config, argv)
     if args.resume:
         state = load_checkpoint(Path(cfg.out) / CHECKPOINT)

@@ -210,6 +210,9 @@ def start_viewer(run, *, stylized=None, host="127.0.0.1", port=8080, res=None, m
     """Load the run's fields and serve them (the server runs on threads of its own)."""
     if not Path(run).is_dir():
         raise checks.UserError(f"run folder {run} does not exist")
+    for option, value in (("--res", res), ("--move-res", move_res)):
+        if value is not None:
+            checks.check_image_size(value, value, option)
     import_viser()  # before the fields load: a missing extra is said at once
     device = resolve_device(device)
     bridge.init_warp()

@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from picawarp.checks import UserError
+from picawarp.checks import MAX_FRAMES, MAX_IMAGE_SIDE, UserError
+
+MAX_CAMERA_PATH_BYTES = MAX_FRAMES * 2048  # a camera_path.json entry is a few hundred bytes
 
 
 @dataclass
@@ -151,8 +154,13 @@ def read_camera_path(path) -> CameraPath:
     ``ns-render camera-path`` reads): ``render_height``, ``render_width``, optional ``fps`` and
     ``camera_type`` (perspective only), and ``camera_path``, a list of ``{"camera_to_world":
     16 numbers (row-major 4x4, OpenGL axes), "fov": vertical degrees}``. A malformed file is a
-    one-line UserError naming the field."""
+    one-line UserError naming the field; so is one of more than ``MAX_FRAMES`` cameras or
+    images past ``MAX_IMAGE_SIDE`` pixels (``picawarp.checks``), and a file too large to be one
+    (checked before it is parsed)."""
     try:
+        if os.path.getsize(path) > MAX_CAMERA_PATH_BYTES:
+            raise UserError(f"camera path {path}: {os.path.getsize(path):,} bytes, more than a "
+                            f"camera path of {MAX_FRAMES:,} frames holds")
         with open(path, encoding="utf-8") as f:
             meta = json.load(f)
     except FileNotFoundError:
@@ -171,10 +179,10 @@ def read_camera_path(path) -> CameraPath:
     size = []
     for key in ("render_height", "render_width"):
         value = meta.get(key)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or value != int(value) \
-                or not value >= 1:
-            raise UserError(f"camera path {path}: '{key}' must be a positive whole number of pixels, "
-                            f"not {value!r}")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                or value != int(value) or not 1 <= value <= MAX_IMAGE_SIDE:
+            raise UserError(f"camera path {path}: '{key}' must be a whole number of pixels from 1 "
+                            f"to {MAX_IMAGE_SIDE}, not {value!r}")
         size.append(int(value))
     height, width = size
     fps = meta.get("fps")
@@ -184,6 +192,9 @@ def read_camera_path(path) -> CameraPath:
     cameras = meta.get("camera_path")
     if not isinstance(cameras, list) or not cameras:
         raise UserError(f"camera path {path}: 'camera_path' must be a non-empty list of cameras")
+    if len(cameras) > MAX_FRAMES:
+        raise UserError(f"camera path {path}: {len(cameras):,} cameras; a video takes at most "
+                        f"{MAX_FRAMES:,} frames")
     c2w = np.zeros((len(cameras), 4, 4))
     intrinsics = np.zeros((len(cameras), 4))
     for i, camera in enumerate(cameras):

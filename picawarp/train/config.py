@@ -62,11 +62,13 @@ class TrainConfig:
                                            "(random for the hash field, fixed for the mlp field)",
                                    choices=["auto", "fixed", "random"])
     box: list = option(None, "scene box lo_x lo_y lo_z hi_x hi_y hi_z; default: the dataset's "
-                             "own box if it names one, else [-1.5, 1.5]^3", type=float, nargs=6)
+                             "own box if it names one, else [-1.5, 1.5]^3", type=checks.finite_float,
+                       nargs=6)
     capture_box: list = option(None, "a capture's object bound lo_x lo_y lo_z hi_x hi_y hi_z in the "
                                      "capture's own coordinates (the scene box is fitted around it "
                                      "and nothing outside is modelled); default: from the masks, "
-                                     "the sparse points or the cameras", type=float, nargs=6)
+                                     "the sparse points or the cameras", type=checks.finite_float,
+                               nargs=6)
     # --- model -------------------------------------------------------------------------------
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
@@ -170,7 +172,7 @@ class TrainConfig:
                              type=checks.positive_float)
     warmup: int = option(30, "steps of linear learning-rate warm-up", type=checks.nonnegative_int)
     adam_beta2: float = option(0.99, "Adam's beta2 (instant-ngp's 0.99)", type=checks.positive_float)
-    seed: int = option(0, "random seed (weights, batches, samples)", type=int)
+    seed: int = option(0, "random seed (weights, batches, samples)", type=checks.seed_int)
     device: str = option("auto", "cpu, cuda, or auto (cuda where torch and Warp both see one)",
                          choices=["auto", "cpu", "cuda"])
     # --- stage 2: cubic stylization ---------------------------------------------------------
@@ -192,13 +194,13 @@ class TrainConfig:
     lambda_regions: list = option([], "guided: lambda L inside the box lo_x lo_y lo_z hi_x hi_y "
                                       "hi_z (scene coordinates, as --box); repeat for more boxes, "
                                       "a later one wins where they overlap",
-                                  type=float, nargs=7, repeat=True, flag="--lambda-region",
+                                  type=checks.finite_float, nargs=7, repeat=True, flag="--lambda-region",
                                   metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1", "L"))
     pins: list = option([], "guided: the surface inside the box lo_x lo_y lo_z hi_x hi_y hi_z "
-                            "does not move; repeat for more boxes", type=float, nargs=6, repeat=True,
+                            "does not move; repeat for more boxes", type=checks.finite_float, nargs=6, repeat=True,
                         flag="--pin", metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"))
     cube_rotation: list = option(None, "guided: the cube's orientation, turns in degrees about x, "
-                                       "then y, then z (default: the scene's axes)", type=float,
+                                       "then y, then z (default: the scene's axes)", type=checks.finite_float,
                                  nargs=3, metavar=("RX", "RY", "RZ"))
     stylize_res: int = option(128, "guided, deform: lattice of the stage-1 surface extraction "
                                    "(guided: and of the stylized field's distance and colour maps)",
@@ -284,6 +286,28 @@ GROUPS = {
 }
 COMMAND_LINE = {name for names in GROUPS.values() for name in names}
 
+
+# The largest value of each setting that sizes work or memory: beyond it a run would not finish
+# (or fit) on any machine picawarp runs on, so it is refused before any work, naming the option.
+LIMITS = {"res": 16384, "downscale": 64, "hash_levels": 32, "hash_features": 8,
+          "hash_log2_table": 26, "hash_min_res": 65536, "hash_max_res": 65536, "hash_hidden": 1024,
+          "width": 4096, "depth": 64, "pos_freqs": 24, "dir_freqs": 16, "rays": 1 << 24,
+          "samples": 4096, "occ_res": 1024, "march_steps": 16384, "batch_samples": 1 << 28,
+          "background_samples": 1024, "warmup": 10**8, "stage2_iters": 10**7, "stylize_res": 1024,
+          "denoise_iters": 10**4, "grid": 4096, "grid_chunk": 1 << 26, "test_views": 10**5,
+          "turntable_frames": 10**4, "val_views": 10**4, "val_size": 16384}
+
+
+def check_limits(cfg: TrainConfig) -> None:
+    """UserError for a setting above its :data:`LIMITS` bound (its option named)."""
+    fields = {f.name: f for f in dataclasses.fields(cfg)}
+    for name, limit in LIMITS.items():
+        value = getattr(cfg, name, None)
+        if value is not None and value > limit:
+            flag = fields[name].metadata.get("flag") or "--" + name.replace("_", "-")
+            flag = flag if isinstance(flag, str) else flag[0]
+            raise checks.UserError(f"{flag} {value}: at most {limit:,} (a larger value would not "
+                                   "finish or fit in memory)")
 
 def advanced_fields(cls=TrainConfig) -> list:
     return [f for f in dataclasses.fields(cls) if f.name not in COMMAND_LINE]

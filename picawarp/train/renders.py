@@ -107,7 +107,12 @@ def camera_path(run, trained: TrainedField, path: str = "orbit", frames: int = N
     latter clamped to 10-60 degrees above the horizon), ``frames`` of them, with the first
     training camera's intrinsics; ``test``: the run's test cameras (the first ``frames``);
     else a nerfstudio camera_path.json, in the run's scene coordinates (those of its cameras).
-    ``width``: images that many pixels wide (the height keeps the aspect)."""
+    ``width``: images that many pixels wide (the height keeps the aspect). Sizes past what can
+    be rendered (frames, pixels, memory) are refused before any work."""
+    if frames is not None:
+        checks.check_frames(frames, "--frames")
+    if width is not None:
+        checks.check_image_size(1, width, "--res")
     if path in ("orbit", "spiral"):
         train = run_cameras(run, trained, "train")
         center = box_center(trained) if center is None else np.asarray(center, np.float64)
@@ -133,7 +138,9 @@ def camera_path(run, trained: TrainedField, path: str = "orbit", frames: int = N
         if frames:
             raise checks.UserError(f"{path} has its own frames: leave out --frames")
         result = cameras.read_camera_path(file)
-    return result.resized(width) if width else result
+    result = result.resized(width) if width else result
+    checks.check_image_size(result.height, result.width, "--res")
+    return result
 
 
 def render_frames(fields: list[TrainedField], path: cameras.CameraPath, device=None,

@@ -364,6 +364,9 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     """
     t0 = time.perf_counter()
     extraction.check_lattice_res(res)  # its memory, before any work
+    checks.check_image_size(render_size, render_size, "--render-size")
+    if turntable_frames:
+        checks.check_frames(turntable_frames, "--turntable-frames")
     run = Path(run)
     paths = {"before": Path(before) if before else run / STAGE1_CHECKPOINT, "after": Path(after) if after else run / CHECKPOINT}
     for w, p in paths.items():

@@ -10,6 +10,7 @@ Chamfer against the stage-1 surface).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import torch
@@ -51,6 +52,11 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None 
     run = Path(run)
     if method not in METHODS:
         raise checks.UserError(f"unknown stylization method {method!r}: {' or '.join(METHODS)}")
+    if lam is not None and (isinstance(lam, bool) or not isinstance(lam, (int, float))
+                            or not math.isfinite(lam) or lam < 0):
+        raise checks.UserError(f"lambda {lam!r}: must be a finite number >= 0")
+    if iters is not None and (isinstance(iters, bool) or not isinstance(iters, int) or iters < 1):
+        raise checks.UserError(f"iters {iters!r}: must be a positive whole number")
     ckpt = stage1_checkpoint(run, checkpoint)
     if res is not None:
         extraction.check_lattice_res(res)  # its memory, before any work

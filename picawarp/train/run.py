@@ -96,6 +96,7 @@ def dataset_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
 
 
 def check_config(cfg: config.TrainConfig) -> None:
+    config.check_limits(cfg)
     if cfg.data and cfg.mesh:
         raise checks.UserError("give --data or --mesh, not both")
     if cfg.data:
