@@ -299,6 +299,9 @@ def load_mesh(path, maintain_order: bool = False):
     return mesh
 
 
+MAX_COORDINATE = 1e30  # a mesh's coordinates: float32 (PLY, GLB) holds up to 3.4e38
+
+
 def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
     """A Trimesh with faces and finite vertices from a Trimesh or a Scene (its meshes joined, in
     world placement); UserError otherwise (``empty``: its message where there is no face)."""
@@ -311,6 +314,11 @@ def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
         raise UserError(empty or f"{name} has no faces")
     if not np.all(np.isfinite(obj.vertices)):
         raise UserError(f"{name} has non-finite vertex coordinates")
+    reach = float(np.abs(obj.vertices).max())
+    if reach > MAX_COORDINATE:
+        raise UserError(f"{name} has vertex coordinates up to {reach:.3g}, beyond +-{MAX_COORDINATE:g}: "
+                        "the meshes picawarp writes back in its units (float32) could not hold them; "
+                        "rescale it")
     if not obj.area > 0:
         raise UserError(f"{name} has no area: all its faces are degenerate (zero-area)")
     return obj

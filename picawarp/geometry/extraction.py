@@ -448,5 +448,8 @@ def export_mesh(mesh: trimesh.Trimesh, path) -> None:
     if kind not in MESH_FORMATS:
         raise UserError(f"{path}: unknown mesh format {path.suffix!r}; use one of "
                         f"{', '.join('.' + k for k in MESH_FORMATS)}")
+    if not np.all(np.isfinite(np.asarray(mesh.vertices, np.float32))):
+        raise UserError(f"{path}: the mesh's coordinates do not fit in float32 (its units are too "
+                        "large or small for a mesh file)")
     with atomic_path(path) as tmp:
         mesh.export(tmp, file_type=kind)
