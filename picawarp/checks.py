@@ -47,6 +47,22 @@ unit_float = _number(float, "number", lambda v: 0 <= v <= 1, "between 0 and 1")
 seed_int = _number(int, "integer", lambda v: -2**63 <= v < 2**63, "a 64-bit integer")
 
 
+def check_box(values, what: str) -> tuple[tuple, tuple]:
+    """(lo, hi) of a box given as 6 numbers lo_x lo_y lo_z hi_x hi_y hi_z (or as (lo, hi));
+    UserError, naming ``what`` (``--box``, ``--pin ...``), unless each is finite and lo < hi."""
+    try:
+        flat = [float(v) for corner in values for v in corner] if len(values) == 2 \
+            else [float(v) for v in values]
+    except (TypeError, ValueError):
+        flat = []
+    if len(flat) != 6 or not all(math.isfinite(v) for v in flat) \
+            or any(a >= b for a, b in zip(flat[:3], flat[3:])):
+        shown = " ".join(f"{v:g}" for v in flat) if flat else repr(values)
+        raise UserError(f"{what} {shown}: a box is 6 finite numbers lo_x lo_y lo_z hi_x hi_y hi_z, "
+                        "each lo below its hi")
+    return tuple(flat[:3]), tuple(flat[3:])
+
+
 def yes_no(text: str) -> bool:
     """argparse type of a yes/no option: 1/true/yes/on or 0/false/no/off."""
     if text.lower() in ("1", "true", "yes", "on"):

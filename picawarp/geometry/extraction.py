@@ -58,7 +58,7 @@ import scipy.ndimage as ndimage
 import torch
 import trimesh
 
-from picawarp.checks import UserError, check_memory
+from picawarp.checks import UserError, check_box, check_memory
 from picawarp.data import scenes
 from picawarp.files import atomic_path
 from picawarp.geometry import metrics
@@ -72,10 +72,9 @@ LN2 = math.log(2.0)
 
 def box_arrays(box) -> tuple[np.ndarray, np.ndarray]:
     """(lo (3,), hi (3,)) float64 of a box given as (lo, hi) or a (2, 3) array/tensor."""
-    b = np.asarray(box.tolist() if isinstance(box, torch.Tensor) else box, np.float64).reshape(2, 3)
-    if not np.all(np.isfinite(b)) or not np.all(b[0] < b[1]):
-        raise UserError(f"box {b.tolist()} must be finite with lo < hi")
-    return b[0], b[1]
+    lo, hi = check_box(np.asarray(box.tolist() if isinstance(box, torch.Tensor) else box,
+                                  np.float64).reshape(-1), "box")
+    return np.array(lo), np.array(hi)
 
 
 def lattice_spacing(box, res: int) -> np.ndarray:

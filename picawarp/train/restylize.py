@@ -57,6 +57,12 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None 
         raise checks.UserError(f"lambda {lam!r}: must be a finite number >= 0")
     if iters is not None and (isinstance(iters, bool) or not isinstance(iters, int) or iters < 1):
         raise checks.UserError(f"iters {iters!r}: must be a positive whole number")
+    for region in regions or []:
+        checks.check_box(region[:6], "--lambda-region")
+        if len(region) != 7 or not region[6] >= 0:
+            raise checks.UserError(f"--lambda-region {region}: 6 box numbers and a lambda >= 0")
+    for pin in pins or []:
+        checks.check_box(pin, "--pin")
     ckpt = stage1_checkpoint(run, checkpoint)
     if res is not None:
         extraction.check_lattice_res(res)  # its memory, before any work
@@ -70,9 +76,6 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None 
     pins = None if pins is None else [list(p) for p in pins]
     viewpoints = run_viewpoints(run, trained)
     if method == "guided":
-        for box in [*(regions or []), *(pins or [])]:
-            if len(box) not in (6, 7) or any(a >= b for a, b in zip(box[:3], box[3:6])):
-                raise checks.UserError(f"box {' '.join(f'{v:g}' for v in box[:6])}: each lo must be below its hi")
         cfg = stylization.guided_config(trained.config, lam=lam, regions=regions, pins=pins,
                                         rotation=None if rotation is None else list(rotation),
                                         res=res, max_cubify_iters=iters)

@@ -87,10 +87,7 @@ def record_capture(run: Path, split: nerf_synthetic.Split) -> None:
 def dataset_box(cfg: config.TrainConfig, split: nerf_synthetic.Split):
     """--box if given, else the dataset's own box (picawarp_box), else NeRF-synthetic's."""
     if cfg.box:
-        lo, hi = cfg.box[:3], cfg.box[3:]
-        if any(a >= b for a, b in zip(lo, hi)):
-            raise checks.UserError(f"--box {cfg.box}: each lo must be below its hi")
-        return (tuple(lo), tuple(hi))
+        return checks.check_box(cfg.box, "--box")
     lo, hi = split.box.tolist()
     return (tuple(lo), tuple(hi))
 
@@ -113,12 +110,11 @@ def check_config(cfg: config.TrainConfig) -> None:
     if not cfg.adam_beta2 < 1:
         raise checks.UserError(f"adam_beta2 {cfg.adam_beta2}: must be below 1")
     for region in cfg.lambda_regions:
-        if any(a >= b for a, b in zip(region[:3], region[3:6])) or not region[6] >= 0:
-            raise checks.UserError(f"--lambda-region {' '.join(f'{v:g}' for v in region)}: each lo "
-                                   "must be below its hi, and lambda >= 0")
+        checks.check_box(region[:6], "--lambda-region")
+        if not region[6] >= 0:
+            raise checks.UserError(f"--lambda-region ... {region[6]:g}: lambda must be >= 0")
     for pin in cfg.pins:
-        if any(a >= b for a, b in zip(pin[:3], pin[3:6])):
-            raise checks.UserError(f"--pin {' '.join(f'{v:g}' for v in pin)}: each lo must be below its hi")
+        checks.check_box(pin, "--pin")
     if cfg.density_activation == "trunc_exp" and cfg.field == "mlp":
         raise checks.UserError("--density-activation trunc_exp is the hash field's: use relu or "
                                "softplus with --field mlp")
