@@ -126,7 +126,8 @@ class HashField(nn.Module):
     def _density_branch(self, x: torch.Tensor):
         u = (x.reshape(-1, 3).to(self.table.dtype) - self.box_lo) / self.box_size
         h = self.density_mlp(hash_encode(u, self.table, self.levels))
-        return self.activation(h[:, 0].float()), h[:, 1:]
+        # (bf16 under autocast: the density in float32 at least; float64 stays float64)
+        return self.activation(h[:, 0].to(torch.promote_types(h.dtype, torch.float32))), h[:, 1:]
 
     def sigma(self, x: torch.Tensor) -> torch.Tensor:
         """Density at points x (..., 3): the density branch only, never the colour MLP."""
