@@ -378,12 +378,15 @@ def test_a_capture_of_missing_images_is_one_line_error(tmp_path):
                                  {"x_fov": 53.0, **dict.fromkeys(["fl_x", "fl_y", "camera_angle_x", "camera_angle_y"])},
                                  {"camera_angle_y": 0.8, **dict.fromkeys(["fl_x", "fl_y", "camera_angle_x"])},
                                  {"enable_depth_loading": True, "render_aabb": [[0, 0, 0], [1, 1, 1]],
-                                  "sharpen": 0.5, "n_extra_learnable_dims": 16}])
+                                  "sharpen": 0.5, "n_extra_learnable_dims": 16},
+                                 {"scale": None, "offset": None, "aabb": None, "aabb_scale": None,
+                                  "n_frames": None, "sharpness_discard_threshold": None}])
 def test_instant_ngp_accepts(tmp_path, top):
     path, _, _ = colmap2nerf_capture(tmp_path, n=3, missing=())
     meta = json.loads(path.read_text())
     meta.update(top)
-    path.write_text(json.dumps({k: v for k, v in meta.items() if v is not None}))
+    keep_nulls = "scale" in top  # nulls: no value
+    path.write_text(json.dumps({k: v for k, v in meta.items() if v is not None or keep_nulls}))
     s = captures.load_split(path, "test")
     fx, fy = s.intrinsics[0, :2].tolist()
     if "x_fov" in top:  # degrees, and fy the same where only x is given

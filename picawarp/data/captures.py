@@ -376,8 +376,8 @@ def ngp_frames(entries: list, meta: dict, path: Path) -> list:
     entries = [(where, {**frame, "file_path": frame["file_path"].replace("\\", "/")})
                for where, frame in entries]
     entries.sort(key=lambda entry: _natural_key(entry[1]["file_path"]))
-    if "n_frames" in meta:
-        n_frames = number(meta, {}, "n_frames", str(path))
+    n_frames = number(meta, {}, "n_frames", str(path))
+    if n_frames is not None:
         if not (n_frames >= 1 and n_frames.is_integer()):
             raise UserError(f"{path}: 'n_frames' must be a positive integer, not {meta['n_frames']!r}")
         entries = entries[:int(n_frames)]
@@ -445,8 +445,8 @@ def _ngp_bound(meta: dict, path: Path):
     scale = number(meta, {}, "scale", where, NGP_DEFAULT_SCALE)
     if not scale > 0:
         raise UserError(f"{path}: 'scale' must be a positive number, not {meta['scale']!r}")
-    offset = _ngp_offset(meta.get("offset", NGP_DEFAULT_OFFSET), path)
-    if "aabb" in meta:
+    offset = _ngp_offset(NGP_DEFAULT_OFFSET if meta.get("offset") is None else meta["offset"], path)
+    if meta.get("aabb") is not None:
         aabb = _ngp_aabb(meta["aabb"], path)
         scale = 1.0 / max(float(np.abs(aabb[1] - aabb[0]).max()), 1e-6)
         offset = 0.5 - scale * aabb.mean(axis=0)

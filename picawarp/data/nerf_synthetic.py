@@ -247,8 +247,9 @@ def find_image(folder: Path, name: str, where: str) -> Path | None:
 
 
 def number(meta: dict, frame: dict, key: str, where: str, default=None) -> float | None:
-    """A per-frame value of ``key``, else the file's, else ``default``; a finite number."""
-    value = frame.get(key, meta.get(key, default))
+    """A per-frame value of ``key``, else the file's, else ``default``; a finite number (a
+    JSON null counts as no value)."""
+    value = next((v for v in (frame.get(key), meta.get(key), default) if v is not None), None)
     if value is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
