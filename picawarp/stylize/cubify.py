@@ -16,6 +16,7 @@ Local-global iterations, alternately:
       E_i(R) = 1/2 sum_{f ni i} sum_{(j -> k) in f} W_jk ||R d_jk - d~_jk||^2 + lambda_i a_i ||R n_i||_1
   (the authors weight each half-edge by its edge's cotmatrix entry: about twice the face's own
   w_fe of the global step, so lambda weighs half as much against ARAP as in a single energy);
+  its constants and start are the authors' too (:class:`ADMMSettings`);
 - global: with R fixed, U minimizes
       sum_i 1/2 sum_{f ni i} sum_{e = (j -> k) in f} w_fe ||R_i d_e - d~_e||^2
   (libigl's ``arap_rhs`` with spokes and rims, solved by ``min_quad_with_fixed`` on the
@@ -70,13 +71,14 @@ class ADMMSettings:
     tau: float = 2.0
     max_iters: int = 100
     # z and u start as the authors' program starts them (:func:`authors_admm_start`); False:
-    # z = n_i, u = 0 (R = I's split). The first ADMM steps run from there, and the stopping
-    # rule (relative displacement < 1e-3) fires along the way, so the result depends on it a
-    # little: on the authors' beetle at lambda 1, by 0.005 of the diagonal (Chamfer).
+    # z = n_i, u = 0 (R = I's split). The ADMM takes about one step a vertex an iteration, so
+    # its state carries the path, and the stopping rule (relative displacement < 1e-3) fires
+    # somewhere along it: from z = n_i, u = 0 the authors' own program stops on their beetle at
+    # lambda 1 after 202 iterations instead of 712, 0.006 of the diagonal (Chamfer) away.
     authors_start: bool = True
     # save z, u and rho of a vertex whose ADMM ran max_iters steps unconverged (False: it
     # starts from its last converged state next time, as in the authors' code; its rotation is
-    # the last iterate either way). Which one moves the authors' beetle at lambda 1 by 0.004.
+    # the last iterate either way). Saving them moves the same beetle result as much.
     keep_unconverged: bool = False
 
 
