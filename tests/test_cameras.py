@@ -95,8 +95,8 @@ def test_nerfstudio_camera_path_is_read_as_its_viewer_writes_it(tmp_path):
 
 @pytest.mark.parametrize("changes, message", [
     ({"camera_type": "fisheye"}, "camera_type 'fisheye' is not supported"),
-    ({"render_height": 0}, "'render_height' must be a positive whole number"),
-    ({"render_width": 12.5}, "'render_width' must be a positive whole number"),
+    ({"render_height": 0}, "'render_height' must be a whole number of pixels from 1 to 16384"),
+    ({"render_width": 12.5}, "'render_width' must be a whole number of pixels from 1 to 16384"),
     ({"camera_path": []}, "'camera_path' must be a non-empty list"),
     ({"camera_path": [{"fov": 50}]}, "camera_path[0]: missing key 'camera_to_world'"),
     ({"camera_path": [{"camera_to_world": [1] * 15, "fov": 50}]}, "must be 16 numbers"),

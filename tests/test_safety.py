@@ -279,7 +279,7 @@ HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
         lambda t: ((t / "h.obj").write_text("v 0 0 0\nv 1e300 0 0\nv 0 1e300 0\nv 0 0 1e300\nf 1 2 3\n"
                                             "f 1 2 4\nf 1 3 4\nf 2 3 4\n"),
                    ["picawarp.make_dataset", str(t / "h.obj"), str(t / "d"), "--res", "8"])[1],
-        "beyond +-1e+30"),
+        "beyond +-1e+36"),
     "only zero-area faces": (
         lambda t: ((t / "z.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n"),
                    ["picawarp.make_dataset", str(t / "z.obj"), str(t / "d"), "--res", "8"])[1],

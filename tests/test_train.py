@@ -103,7 +103,7 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
     ([], {"sampler": "cones"}, "sampler: 'cones' is not one of stratified, occupancy"),
     (["--data", "/nonexistent/folder"], None, "no such file or folder"),
     (["--box", "50", "50", "50", "51", "51", "51", "--res", "8"], None, "no training pixel's ray meets the scene box"),
-    (["--lambda-region", "1", "0", "0", "0", "1", "1", "0.5"], None, "--lambda-region 1 0 0 0 1 1 0.5: each lo"),
+    (["--lambda-region", "1", "0", "0", "0", "1", "1", "0.5"], None, "--lambda-region 1 0 0 0 1 1: a box is"),
     (["--pin", "0", "0", "0", "1", "1"], None, "--pin: expected 6 arguments"),
     ([], {"lambda_regions": [[0, 0, 0, 1, 1, 1]]}, "lambda_regions: expected a list of 7 values"),
     (["--lambda", "-1"], None, "--lambda"),

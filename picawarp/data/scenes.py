@@ -299,7 +299,7 @@ def load_mesh(path, maintain_order: bool = False):
     return mesh
 
 
-MAX_COORDINATE = 1e30  # a mesh's coordinates: float32 (PLY, GLB) holds up to 3.4e38
+MAX_COORDINATE = 1e36  # a mesh's coordinates: float32 (PLY, GLB) holds up to 3.4e38
 
 
 def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
