@@ -85,6 +85,19 @@ def memory_bytes() -> int:
 MEMORY_SHARE = 0.75  # the most of the machine's memory one array's estimate may take
 
 
+# Liu & Jacobson's lambda: 0.2 their default, 1-2 strong; far past 1000 the L1 term alone decides
+# the rotations and the energy leaves float range (lambda 1e30 never converged)
+MAX_LAMBDA = 1000.0
+
+
+def check_lambda(value, what: str = "--lambda") -> None:
+    """UserError unless the cubeness strength ``value`` is a number from 0 to MAX_LAMBDA."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value) \
+            or not 0 <= value <= MAX_LAMBDA:
+        raise UserError(f"{what} {value!r}: the cubeness strength must be a number from 0 to "
+                        f"{MAX_LAMBDA:g}")
+
+
 MAX_IMAGE_SIDE = 16384  # pixels: the widest or tallest image picawarp renders
 MAX_FRAMES = 100_000  # frames of one video (an hour at 30 fps)
 RENDER_BYTES_PER_PIXEL = 64  # a rendered image's colour, opacity, depth, rays and 8-bit frame

@@ -280,6 +280,10 @@ HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
                                             "f 1 2 4\nf 1 3 4\nf 2 3 4\n"),
                    ["picawarp.make_dataset", str(t / "h.obj"), str(t / "d"), "--res", "8"])[1],
         "beyond +-1e+36"),
+    "cubify lambda past any use": (
+        lambda t: ((t / "s.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"),
+                   ["picawarp.cubify_mesh", str(t / "s.obj"), str(t / "o.obj"), "--lambda", "1e30"])[1],
+        "the cubeness strength must be a number from 0 to 1000"),
     "only zero-area faces": (
         lambda t: ((t / "z.obj").write_text("v 0 0 0\nv 1 0 0\nv 2 0 0\nv 3 0 0\nf 1 2 3\nf 2 3 4\n"),
                    ["picawarp.make_dataset", str(t / "z.obj"), str(t / "d"), "--res", "8"])[1],
@@ -334,6 +338,7 @@ NUMBERS = {  # name: (command, argv after the run folder's options, words the er
     "image size past any run": ("train", ["--res", "100000"], "--res 100000: at most"),
     "samples per ray past any run": ("train", {"samples": 10**7}, "--samples 10000000: at most"),
     "resume with a config file": ("train", ["--resume", "--config", "{config}"], "leave out --config"),
+    "lambda past any use": ("train", ["--lambda", "1e30"], "--lambda 1e+30: at most 1,000"),
     "NaN cube rotation in stylize": ("stylize", ["--cube-rotation", "nan", "0", "0"],
                                      "not a finite number"),
 }
@@ -440,3 +445,15 @@ def test_extract_refuses_a_huge_lattice_and_an_unwritable_output_before_any_work
                            capture_output=True, text=True, timeout=120)
         lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
         assert r.returncode == 2 and len(lines) == 1 and words in lines[-1], r.stderr
+
+
+def test_cubify_mesh_of_a_single_open_triangle_ends_in_a_result(tmp_path):
+    """An open surface encloses no volume: its volume ratio is None, not a ZeroDivisionError
+    after the output was written."""
+    from picawarp.cli import cubify_mesh
+
+    (tmp_path / "t.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    table = cubify_mesh.run([str(tmp_path / "t.obj"), str(tmp_path / "o.obj")])
+    saved = json.loads((tmp_path / "o.json").read_text())
+    assert table["volume_ratio"] is None and saved["volume_ratio"] is None
+    assert saved["cubeness_after"] == pytest.approx(1.0)  # a flat triangle is as cubic as can be

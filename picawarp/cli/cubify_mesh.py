@@ -142,13 +142,16 @@ def per_vertex_lambda(args, mesh) -> np.ndarray | float:
         source = f"vertex attribute {args.lambda_attribute!r}"
         values = _lambda_from_attribute(mesh, args.lambda_attribute, args.input)
     else:
+        if args.lam is not None:
+            checks.check_lambda(args.lam)
         return args.lam
     values = np.asarray(values, dtype=np.float64).reshape(-1)
     n = len(mesh.vertices)
     if values.size != n:
         raise UserError(f"{source} has {values.size} values; the mesh has {n} vertices")
-    if not np.all(np.isfinite(values)) or values.min() < 0:
-        raise UserError(f"{source} holds negative or non-finite lambda values")
+    if not np.all(np.isfinite(values)) or values.min() < 0 or values.max() > checks.MAX_LAMBDA:
+        raise UserError(f"{source} holds lambda values that are negative, not finite or above "
+                        f"{checks.MAX_LAMBDA:g}")
     return values
 
 
@@ -280,7 +283,7 @@ def main(argv=None):
         tmp.write_text(json.dumps(table, indent=2) + "\n")
     print(f"cubeness {table['cubeness_before']:.4f} -> {table['cubeness_after']:.4f}, "
           f"Chamfer {table['chamfer']:.4g}, Hausdorff {table['hausdorff']:.4g} (of the diagonal), "
-          f"volume ratio {table['volume_ratio']:.4f}")
+          f"volume ratio " + ("-" if table["volume_ratio"] is None else f"{table['volume_ratio']:.4f}"))
     print(f"{table['iterations']} iterations ({'converged' if result.converged else 'not converged'}), "
           f"{table['seconds']:.2f} s; wrote {args.output} and {metrics_path}")
     return table

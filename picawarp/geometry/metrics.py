@@ -136,8 +136,14 @@ def hausdorff_distance(mesh, reference, n: int = DEFAULT_SAMPLES, seed: int = 0)
     return float(max(d_pq.max(), d_qp.max()) / diag)
 
 
-def volume_ratio(mesh, reference) -> float:
-    return signed_volume(mesh) / signed_volume(reference)
+def volume_ratio(mesh, reference) -> float | None:
+    """V(mesh) / V(reference); None where the reference encloses no volume (an open surface, a
+    single triangle: up to 1e-12 of its bounding box's)."""
+    v_ref = signed_volume(reference)
+    extent = np.ptp(mesh_arrays(reference)[0], axis=0)
+    if not abs(v_ref) > 1e-12 * float(np.prod(np.maximum(extent, extent.max() * 1e-6))):
+        return None
+    return signed_volume(mesh) / v_ref
 
 
 def area_ratio(mesh, reference) -> float:

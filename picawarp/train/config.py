@@ -295,7 +295,8 @@ LIMITS = {"res": 16384, "downscale": 64, "hash_levels": 32, "hash_features": 8,
           "samples": 4096, "occ_res": 1024, "march_steps": 16384, "batch_samples": 1 << 28,
           "background_samples": 1024, "warmup": 10**8, "stage2_iters": 10**7, "stylize_res": 1024,
           "denoise_iters": 10**4, "grid": 4096, "grid_chunk": 1 << 26, "test_views": 10**5,
-          "turntable_frames": 10**4, "val_views": 10**4, "val_size": 16384}
+          "turntable_frames": 10**4, "val_views": 10**4, "val_size": 16384,
+          "guided_lambda": checks.MAX_LAMBDA, "stylize_lambda": checks.MAX_LAMBDA}
 
 
 def check_limits(cfg: TrainConfig) -> None:

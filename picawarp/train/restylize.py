@@ -10,7 +10,6 @@ Chamfer against the stage-1 surface).
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import torch
@@ -52,9 +51,8 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None 
     run = Path(run)
     if method not in METHODS:
         raise checks.UserError(f"unknown stylization method {method!r}: {' or '.join(METHODS)}")
-    if lam is not None and (isinstance(lam, bool) or not isinstance(lam, (int, float))
-                            or not math.isfinite(lam) or lam < 0):
-        raise checks.UserError(f"lambda {lam!r}: must be a finite number >= 0")
+    if lam is not None:
+        checks.check_lambda(lam, "lambda")
     if iters is not None and (isinstance(iters, bool) or not isinstance(iters, int) or iters < 1):
         raise checks.UserError(f"iters {iters!r}: must be a positive whole number")
     for region in regions or []:

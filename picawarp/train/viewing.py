@@ -249,8 +249,7 @@ class RunFields:
         """Stylize stage 1 again by the guided method at lambda ``lam`` (the other settings:
         :meth:`guided_config`) and show the result as the stylized field; the summary of
         ``guided.guided_stylization``. ``progress(iteration, max_iterations)``."""
-        if not (math.isfinite(lam) and lam >= 0):
-            raise checks.UserError(f"lambda {lam}: must be a nonnegative number")
+        checks.check_lambda(lam, "lambda")
         cfg = self.guided_config(lam)
         threshold = self.threshold(cfg)
         if self._lattice is None or self._lattice[0] != cfg.res:
