@@ -421,6 +421,126 @@ def test_bad_numbers_are_one_line_errors_before_any_work(case, tmp_path, capsys)
     assert not (out / "checkpoint.pt").exists()
 
 
+# files a dataset names that lie outside its folder (through "..", an absolute name or a
+# symbolic link, the one opened included): each a one-line error naming the file, before any
+# work (in-process, as above)
+
+def _outside_png(tmp_path, width, height):
+    """A PNG outside the dataset folder (what a hostile dataset would point at)."""
+    import imageio.v3 as iio
+    import numpy as np
+
+    path = tmp_path / "outside.png"
+    iio.imwrite(path, np.full((height, width, 3), 77, np.uint8), extension=".png")
+    return path
+
+
+def _synthetic(root, angle=0.7):
+    """A NeRF-synthetic folder of 8 x 8 views (file_path "./train/r_i", no extension)."""
+    import numpy as np
+
+    from picawarp.data import nerf_synthetic
+    from picawarp.data.cameras import look_at
+
+    c2w = np.stack([look_at(4.0 * np.array([np.cos(a), np.sin(a), 0.5]), np.zeros(3)) for a in (0, 2, 4)])
+    rgba = np.full((3, 8, 8, 4), 200, np.uint8)
+    for split in ("train", "val", "test"):
+        nerf_synthetic.write_split(root, split, rgba, c2w, angle)
+    return root
+
+
+def _symlink(link, target):
+    link.parent.mkdir(parents=True, exist_ok=True)
+    link.unlink(missing_ok=True)
+    link.symlink_to(target)
+
+
+def _nerfstudio(root, change=None, masks=False):
+    """test_captures' nerfstudio capture (16 x 12 photos), its json changed by ``change(meta)``."""
+    from test_captures import nerfstudio_capture
+
+    path, _, _ = nerfstudio_capture(root, masks=masks)
+    meta = json.loads(path.read_text())
+    if change:
+        change(meta)
+    path.write_text(json.dumps(meta))
+    return path
+
+
+def _colmap(root, rename=None):
+    """test_captures' COLMAP capture (sparse/0 binary, 16 x 12 photos in images/), its image
+    img_0.png renamed to ``rename`` in images.bin."""
+    from test_captures import colmap_capture
+
+    colmap_capture(root)
+    if rename is not None:
+        images = root / "sparse" / "0" / "images.bin"
+        images.write_bytes(images.read_bytes().replace(b"img_0.png\0", rename.encode() + b"\0"))
+    return root
+
+
+def _escape_case(setup, words, *extra):
+    return setup, words, list(extra)
+
+
+ESCAPES = {  # name: (set-up(data folder, tmp) -> --data, words the error must hold, more argv)
+    "COLMAP image name through ..": _escape_case(
+        lambda d, t: (_outside_png(d, 16, 12), _colmap(d, "../outside.png"))[1],
+        "images/../outside.png leaves the dataset folder"),
+    "COLMAP image name out of the capture": _escape_case(
+        lambda d, t: (_outside_png(t, 16, 12), _colmap(d, "../../outside.png"))[1],
+        "images/../../outside.png leaves the dataset folder"),
+    "absolute COLMAP image name": _escape_case(
+        lambda d, t: _colmap(d, str(_outside_png(t, 16, 12))), "outside.png leaves the dataset folder"),
+    "COLMAP mask linked out": _escape_case(
+        lambda d, t: (_colmap(d), _symlink(d / "masks" / "img_1.png", _outside_png(t, 16, 12)))[0],
+        "masks/img_1.png leaves the dataset folder"),
+    "COLMAP points3D linked out": _escape_case(
+        lambda d, t: (_colmap(d), (t / "points3D.bin").write_bytes((d / "sparse/0/points3D.bin").read_bytes()),
+                      _symlink(d / "sparse" / "0" / "points3D.bin", t / "points3D.bin"))[0],
+        "points3D.bin leaves the dataset folder"),
+    "NeRF-synthetic image linked out": _escape_case(
+        lambda d, t: (_synthetic(d), _symlink(d / "train" / "r_0.png", _outside_png(t, 8, 8)))[0],
+        "train/r_0.png leaves the dataset folder"),
+    "nerfstudio file_path without extension, linked out": _escape_case(
+        lambda d, t: (_nerfstudio(d, lambda m: m["frames"][2].update(file_path="images/frame_006")),
+                      _symlink(d / "images" / "frame_006.png", _outside_png(t, 16, 12)))[0],
+        "images/frame_006.png leaves the dataset folder"),
+    "nerfstudio mask_path linked out": _escape_case(
+        lambda d, t: (_nerfstudio(d, masks=True),
+                      _symlink(d / "masks" / "frame_004.png", _outside_png(t, 16, 12)))[0],
+        "masks/frame_004.png leaves the dataset folder"),
+    "images_2 sibling linked out under --downscale 2": _escape_case(
+        lambda d, t: (_nerfstudio(d), [_symlink(d / "images_2" / f"frame_{i:03d}.png", _outside_png(t, 8, 6))
+                                       for i in range(9)])[0],
+        "images_2/frame_000.png leaves the dataset folder", "--downscale", "2"),
+    "camera_angle_x of an infinite focal length": _escape_case(
+        lambda d, t: _synthetic(d, angle=1e-300), "'camera_angle_x' = 1e-300 gives a focal length"),
+}
+
+
+@pytest.mark.parametrize("case", list(ESCAPES))
+def test_dataset_files_outside_the_dataset_are_one_line_errors(case, tmp_path, capsys):
+    from picawarp.cli import train
+    from picawarp.data import captures
+
+    setup, words, extra = ESCAPES[case]
+    data = tmp_path / "data"
+    data.mkdir()
+    captures._CACHE.clear()
+    data = setup(data, tmp_path)
+    out = tmp_path / "run"
+    tiny = ["--iters", "2", "--field", "mlp", "--width", "16", "--depth", "2", "--turntable-frames", "0",
+            "--test-views", "1", "--stage2", "off"]
+    with pytest.raises(SystemExit) as e:
+        train.main(["--data", str(data), "--out", str(out), "--device", "cpu", *tiny, *extra])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith("error:") and words in last, err
+    assert not (out / "checkpoint.pt").exists()
+
+
 @pytest.mark.parametrize("command", ["picawarp.report", "picawarp.stylize"])
 def test_report_and_stylize_refuse_a_huge_lattice_before_any_work(good_checkpoint, command, tmp_path):
     run = tmp_path / "run"

@@ -31,6 +31,12 @@
   ``masks/`` as ``NAME.png`` or ``STEM.png``. Camera models SIMPLE_PINHOLE, PINHOLE,
   SIMPLE_RADIAL, RADIAL and OPENCV. The split is the interval one above.
 
+Every file a capture names (images, masks, ``images_k/`` and ``masks_k/`` siblings, sparse
+points, the COLMAP model's files) must lie inside its folder, the transforms.json's or the
+COLMAP capture's (a COLMAP NAME inside ``images/``), as the path to be opened resolves, symbolic
+links followed: one leaving it is a one-line error naming it
+(``picawarp.data.image_files.inside_dataset``).
+
 **Normalization.** A capture's poses may be in any frame and unit. The object's bound B
 (world units) is, by priority: ``object_box`` (``--capture-box``), instant-NGP's unit cube, the
 visual hull of the masks (voxels inside the mask, grown by a pixel, of every view that sees
@@ -64,7 +70,7 @@ import torch
 from picawarp.checks import UserError
 from picawarp.data import colmap, nerf_synthetic
 from picawarp.data.distortion import DISTORTION_KEYS, distort
-from picawarp.data.image_files import image_size, load_images, read_mask
+from picawarp.data.image_files import image_size, inside_dataset, load_images, read_mask
 from picawarp.data.nerf_synthetic import (INTRINSICS_KEYS, Split, _background, _image_path, _intrinsics,
                                           _matrix, _read_json, find_image, number)
 
@@ -286,14 +292,15 @@ def interval_split(n: int, where) -> dict:
     return {"train": [i for i in range(n) if i % EVAL_INTERVAL], "val": held, "test": held}
 
 
-def _sibling(folder: Path, relative: str, k: int) -> Path | None:
-    """``images/a.png`` -> ``images_k/a.png`` (under ``folder``) where that file exists."""
+def _sibling(folder: Path, relative: str, k: int, where: str) -> Path | None:
+    """``images/a.png`` -> ``images_k/a.png`` (under ``folder``) where that file exists (and
+    lies inside ``folder``: :func:`inside_dataset`)."""
     parts = Path(relative).parts
     parts = parts[1:] if parts and parts[0] == "." else parts
     if k == 1 or len(parts) < 2:
         return None
     candidate = folder.joinpath(f"{parts[0]}_{k}", *parts[1:])
-    return candidate if candidate.is_file() else None
+    return inside_dataset(candidate, folder, where) if candidate.is_file() else None
 
 
 def _read_transforms(path: Path, kind: str, downscale: int) -> Capture:
@@ -347,11 +354,11 @@ def _transforms_frame(meta: dict, frame: dict, where: str, folder: Path, kind: s
         if not isinstance(frame["mask_path"], str) or not frame["mask_path"]:
             raise UserError(f"{where}: 'mask_path' must be a file name, not {frame['mask_path']!r}")
         mask = _image_path(folder, {"file_path": frame["mask_path"]}, where + " mask_path")
-    small = _sibling(folder, os.path.relpath(image, folder), downscale)
+    small = _sibling(folder, os.path.relpath(image, folder), downscale, where)
     if small is not None:
         image = small
         if mask is not None:
-            mask = _sibling(folder, os.path.relpath(mask, folder), downscale) or mask
+            mask = _sibling(folder, os.path.relpath(mask, folder), downscale, where + " mask_path") or mask
         in_pixels = any(key in camera for key in ("fl_x", "fl_y", "cx", "cy"))
         if in_pixels and not ("w" in camera and "h" in camera):
             raise UserError(f"{where}: images from {small.parent.name}/ need 'w' and 'h' "
@@ -501,11 +508,22 @@ def _ply_points(folder: Path, meta: dict, path: Path) -> np.ndarray:
     return points[np.all(np.isfinite(points), axis=1)]
 
 
+def _in_folder(root: Path, folder: Path, name: str, where: str) -> Path:
+    """``folder / name`` for a COLMAP image NAME (relative to its images folder ``folder``),
+    checked to lie inside ``folder`` (no ``..`` or absolute name out of it) and ``folder``
+    inside the capture's folder ``root``, symbolic links followed
+    (:func:`image_files.inside_dataset`)."""
+    if folder.exists():
+        inside_dataset(folder, root, where)
+    return inside_dataset(folder / name, folder, where)
+
+
 def _read_colmap(model_folder: Path, downscale: int) -> Capture:
-    model = colmap.read_model(model_folder)
-    # the capture's folder: sparse/0 -> its grandparent, sparse -> its parent, else the model's
+    # the capture's folder: sparse/0 -> its grandparent, sparse -> its parent, else the model's;
+    # every file read (the model's, images, masks) must lie inside it
     root = next((r for r in (model_folder, model_folder.parent, model_folder.parent.parent)
                  if (r / "images").is_dir()), model_folder)
+    model = colmap.read_model(model_folder, root)
     images_dir = root / "images"
     if not images_dir.is_dir():
         raise UserError(f"{model_folder}: no images/ folder beside the model (looked in {root})")
@@ -517,16 +535,17 @@ def _read_colmap(model_folder: Path, downscale: int) -> Capture:
         where = f"{model_folder}: image {image.name!r}"
         cam = model.cameras[image.camera_id]
         (fx, fy, cx, cy), distortion = colmap.pinhole_and_distortion(cam, where)
-        path = (small_dir if use_small else images_dir) / image.name
+        path = _in_folder(root, small_dir if use_small else images_dir, image.name, where)
         if not path.is_file():
             raise UserError(f"{where}: image file {path} not found")
         mask = None
-        for candidate in (masks_dir / f"{image.name}.png", masks_dir / Path(image.name).with_suffix(".png")):
+        for name in (f"{image.name}.png", str(Path(image.name).with_suffix(".png"))):
+            candidate = _in_folder(root, masks_dir, name, f"{where}: mask")
             if candidate.is_file():
-                mask = candidate
+                mask, mask_name = candidate, name
                 break
         if use_small and mask is not None:
-            small_mask = root / f"masks_{downscale}" / mask.relative_to(masks_dir)
+            small_mask = _in_folder(root, root / f"masks_{downscale}", mask_name, f"{where}: mask")
             mask = small_mask if small_mask.is_file() else mask
         camera = {"fl_x": fx, "fl_y": fy, "cx": cx, "cy": cy, "w": cam.width, "h": cam.height,
                   "_file_path": image.name}

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from picawarp.checks import UserError
+from picawarp.data.image_files import inside_dataset
 
 # model id -> (name, number of parameters), as in COLMAP's src/colmap/sensor/models.h
 CAMERA_MODELS = {
@@ -73,16 +74,20 @@ def model_files(folder: Path) -> str | None:
     return None
 
 
-def read_model(folder) -> Model:
+def read_model(folder, root=None) -> Model:
+    """The model in ``folder``; its files must lie inside ``root`` (the capture's folder;
+    default ``folder``), symbolic links followed (:func:`image_files.inside_dataset`)."""
     folder = Path(folder)
+    root = folder if root is None else Path(root)
     ext = model_files(folder)
     if ext is None:
         raise UserError(f"{folder}: no COLMAP model (cameras.bin + images.bin, or .txt) in it")
     text = ext == ".txt"
-    cameras = (_read_cameras_text if text else _read_cameras_binary)(folder / f"cameras{ext}")
-    images = (_read_images_text if text else _read_images_binary)(folder / f"images{ext}")
+    inside = lambda name: inside_dataset(folder / name, root, f"{folder}: {name}")  # noqa: E731
+    cameras = (_read_cameras_text if text else _read_cameras_binary)(inside(f"cameras{ext}"))
+    images = (_read_images_text if text else _read_images_binary)(inside(f"images{ext}"))
     points_path = folder / f"points3D{ext}"
-    points = ((_read_points_text if text else _read_points_binary)(points_path)
+    points = ((_read_points_text if text else _read_points_binary)(inside(f"points3D{ext}"))
               if points_path.is_file() else np.zeros((0, 3)))
     for image in images.values():
         if image.camera_id not in cameras:

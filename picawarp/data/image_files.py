@@ -11,10 +11,15 @@ own ``convert`` to RGB, or to RGBA where the file has alpha: an alpha channel (R
 transparent colour (a PNG's ``tRNS`` chunk: palette entries, or one grey or RGB value). So grey,
 palette, CMYK and YCbCr JPEGs come out as RGB, and 16-bit colour PNGs at Pillow's 8-bit
 precision. EXIF orientation is not applied: poses from COLMAP refer to the pixels as stored.
+
+Every file a dataset names (frames' images, masks, ``images_k/`` siblings, sparse points, a
+COLMAP model's files) is passed through :func:`inside_dataset` before it is opened: the path to
+be opened, resolved (``..`` and symbolic links followed), must lie inside the dataset folder.
 """
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from contextlib import contextmanager
@@ -36,6 +41,22 @@ DECODE_BYTES_PER_PIXEL = 56
 
 GREY_16_BIT_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
 ALPHA_MODES = ("RGBA", "RGBa", "LA", "La", "PA")
+
+
+def inside_dataset(path, folder, where: str) -> Path:
+    """``path``, the file a reader is about to open, as given, once its resolved form (``..``
+    and symbolic links followed, the file itself included) is found inside the dataset folder
+    ``folder`` (resolved too); a one-line UserError naming the file where it leaves it (an
+    absolute name elsewhere, ``..``, or a link pointing out). Check the exact path that is
+    opened: ``name + ".png"`` may be a link where ``name`` is none."""
+    path = Path(path)
+    root = Path(folder).resolve()
+    resolved = path.resolve()
+    if resolved != root and root not in resolved.parents:
+        via = f" (it resolves to {resolved})" if resolved != Path(os.path.abspath(path)) else ""
+        raise UserError(f"{where}: {path} leaves the dataset folder {folder}{via}: the files a "
+                        "dataset names must lie inside it")
+    return path
 
 
 def _first_line(e: Exception) -> str:

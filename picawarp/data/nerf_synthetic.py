@@ -45,7 +45,7 @@ import torch
 
 from picawarp.checks import UserError
 from picawarp.data.cameras import CameraPath
-from picawarp.data.image_files import image_size, load_images
+from picawarp.data.image_files import image_size, inside_dataset, load_images
 from picawarp.files import atomic_path
 
 SPLITS = ("train", "val", "test")
@@ -235,14 +235,12 @@ def _image_path(folder: Path, frame: dict, where: str) -> Path:
 def find_image(folder: Path, name: str, where: str) -> Path | None:
     """The file ``name`` (relative to ``folder``) names, as given or with one of
     :data:`IMAGE_EXTENSIONS` appended; None where there is none. A name that leaves ``folder``
-    (absolute, or through ``..``) is refused."""
-    root = folder.resolve()
-    if Path(name).is_absolute() or root not in (root / name).resolve().parents:
-        raise UserError(f"{where}: file_path {name!r} leaves the dataset folder {folder} (images "
-                        "must lie inside it)")
+    (absolute, through ``..`` or a symbolic link) is refused, and so is the file found where it
+    does (``name + ext`` a link out of the folder: :func:`image_files.inside_dataset`)."""
+    inside_dataset(folder / name, folder, f"{where}: file_path {name!r}")
     for candidate in (name, *(name + ext for ext in IMAGE_EXTENSIONS)):
         if (folder / candidate).is_file():
-            return folder / candidate
+            return inside_dataset(folder / candidate, folder, where)
     return None
 
 
@@ -276,15 +274,22 @@ def _intrinsics(meta: dict, frame: dict, size, where: str):
     def focal(axis, extent, scale):
         pixels_key, radians_key, degrees_key = FOCAL_KEYS[axis]
         if get(pixels_key) is not None:
-            return get(pixels_key) * scale
+            return finite_positive(pixels_key, get(pixels_key) * scale)
         for key, radians in ((radians_key, 1.0), (degrees_key, math.pi / 180.0)):
             if get(key) is not None:
                 angle = get(key) * radians
                 if not 0.0 < angle < math.pi:
                     raise UserError(f"{where}: '{key}' = {get(key):g} is not an angle in (0, "
                                     + ("pi) radians" if radians == 1.0 else "180) degrees"))
-                return 0.5 * extent / math.tan(0.5 * angle)
+                return finite_positive(key, 0.5 * extent / math.tan(0.5 * angle))
         return None
+
+    def finite_positive(key, f):  # the focal length in pixels, as float32 holds it
+        if not (math.isfinite(f) and 0.0 < f <= FLOAT32_MAX and np.float32(f) > 0):
+            raise UserError(f"{where}: '{key}' = {get(key):g} gives a focal length of {f:g} pixels, "
+                            "not a finite positive number in float32 (a field of view or focal "
+                            "length far out of range)")
+        return f
 
     fx, fy = focal("x", W, sx), focal("y", H, sy)
     if fx is None and fy is None:
