@@ -208,6 +208,23 @@ def test_ply_points_bound_the_object(tmp_path):
     assert 1.0 / s.normalization["scale"] == pytest.approx(0.5 * 1.1, rel=0.06)  # grown by 5% a side
 
 
+def test_without_masks_the_background_model_bounds_the_object_by_the_cameras(tmp_path):
+    """The sparse points of a capture without masks hold the room too: with the background
+    model (on, or auto: photos without masks) the box is what the cameras look at instead."""
+    rng = np.random.default_rng(0)
+    room = rng.uniform(-8, 8, (400, 3)) + [2.0, -1.0, 3.0]  # walls and floor, all around
+    trimesh.PointCloud(room).export(tmp_path / "sparse_pc.ply")
+    path, _, _ = nerfstudio_capture(tmp_path, masks=False, ply_file_path="sparse_pc.ply")
+    off = captures.load_split(path, "train")
+    assert off.capture["normalized_by"] == "the sparse points"
+    assert 1.0 / off.normalization["scale"] > 6.0  # the room's half-size
+    for setting in ("auto", "on"):
+        s = captures.load_split(path, "train", background_model=setting)
+        assert s.capture["normalized_by"] == "the cameras' common view"
+        np.testing.assert_allclose(s.normalization["offset"], [2.0, -1.0, 3.0], atol=1e-6)
+        assert 1.0 / s.normalization["scale"] < 3.0
+
+
 def test_capture_box_wins(tmp_path):
     path, _, _ = nerfstudio_capture(tmp_path)
     s = captures.load_split(path, "train", object_box=[0, -2, 2, 4, 0, 3])
@@ -556,7 +573,7 @@ def test_mesh_moved_by_a_similarity_comes_back_in_its_frame(tmp_path):
     out = tmp_path / "run"
     out.mkdir()
     run.record_capture(out, split)
-    cfg = config.TrainConfig(data=str(root / "moved"))
+    cfg = config.TrainConfig(data=str(root / "moved"), background_model="off")  # (as loaded above)
     back = scenes.denormalize_mesh(scene, run_normalization(out, cfg))
     np.testing.assert_allclose(back.vertices, moved.vertices, atol=1e-6 * 3.7)
     # without the record it is worked out again from the capture, the same

@@ -146,9 +146,10 @@ def is_capture(path) -> bool:
 # ---- reading -------------------------------------------------------------------------------
 
 def load_split(path, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1,
-               object_box=None) -> Split:
+               object_box=None, background_model: str = "off") -> Split:
     """Split ``split`` of the dataset at ``path`` (any format above), poses normalized into the
-    scene box (captures; see the module docstring), as a :class:`nerf_synthetic.Split`."""
+    scene box (captures; see the module docstring; ``background_model``: the run's setting,
+    which picks the bound of a capture without masks), as a :class:`nerf_synthetic.Split`."""
     kind, where = dataset_format(path)
     if kind == "nerf-synthetic":
         return nerf_synthetic.load_split(where, split, background=background, downscale=downscale)
@@ -157,7 +158,7 @@ def load_split(path, split: str, background=(1.0, 1.0, 1.0), downscale: int = 1,
     bg = _background(background)
     downscale = _downscale(downscale)
     capture = read_capture(path, downscale)
-    normalization, box, how = capture_normalization(capture, object_box)
+    normalization, box, how = capture_normalization(capture, object_box, background_model)
     frames = [capture.frames[i] for i in capture.splits[split]]
     s, offset = normalization["scale"], np.asarray(normalization["offset"])
 
@@ -558,14 +559,19 @@ def _read_colmap(model_folder: Path, downscale: int) -> Capture:
 
 # ---- normalization -------------------------------------------------------------------------
 
-def capture_normalization(capture: Capture, object_box=None):
-    """({"scale", "offset"}, scene box (2, 3), what bounded the object) (module docstring)."""
+def capture_normalization(capture: Capture, object_box=None, background_model: str = "off"):
+    """({"scale", "offset"}, scene box (2, 3), what bounded the object) (module docstring).
+    ``background_model`` on (or auto, which is on for photos without masks): a capture without
+    masks is bounded by what the cameras look at, not by its sparse points (which hold the
+    room too: the background model is what stands for it, and the box is the object's)."""
     if object_box is not None:
         bound, how = _box_array(object_box), "--capture-box"
     elif capture.object_box is not None:
         bound, how = capture.object_box, "instant-NGP's unit cube (scale, offset)"
     elif masks_hull(capture) is not None:
         bound, how = capture.hull, "the masks' visual hull"
+    elif background_model in ("on", "auto"):
+        bound, how = camera_bounds(capture.frames), "the cameras' common view"
     elif capture.points is not None and len(capture.points) >= 8:
         bound, how = point_bounds(capture.points), "the sparse points"
     else:

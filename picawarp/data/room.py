@@ -23,7 +23,7 @@ import numpy as np
 from picawarp.data import scenes
 from picawarp.data.cameras import look_at
 from picawarp.data.images import to_uint8
-from picawarp.data.nerf_synthetic import BOX_KEY, SPLITS
+from picawarp.data.nerf_synthetic import BOX_KEY, SPLITS, write_split
 from picawarp.files import atomic_path
 
 ROOM_HALF = 6.0  # the room spans [-6, 6] in x and y
@@ -147,11 +147,12 @@ def room_cameras(n: int, centre, distance: float, seed: int = 0, min_elevation: 
 
 def room_dataset(out_dir, res: int = 64, n_train: int = 100, n_val: int = 10, n_test: int = 20,
                  fov: float = 55.0, distance: float = 3.6, obj=None, seed: int = 0,
-                 supersample: int = 2, tiles: float = 1.0, overwrite: bool = False,
-                 device=None) -> dict:
+                 supersample: int = 2, tiles: float = 1.0, object_only: bool = False,
+                 overwrite: bool = False, device=None) -> dict:
     """Render the room scene (:func:`room_scene_mesh`, ``tiles``) into a NeRF-synthetic dataset
     of RGB images (no alpha) at ``res`` x ``res``, ``fov`` degrees across; returns a summary
-    (paths, box, seconds)."""
+    (paths, box, seconds). ``object_only``: the object alone from the same cameras, RGBA (the
+    masked capture of the same scene: its alpha is the object's)."""
     import time
 
     start = time.perf_counter()
@@ -161,23 +162,23 @@ def room_dataset(out_dir, res: int = 64, n_train: int = 100, n_val: int = 10, n_
     centre = 0.5 * (box[0] + box[1])
     fov_x = math.radians(fov)
     K = scenes.pinhole_intrinsics(res, res, fov_x)
-    renderer = scenes.MeshRenderer(room, device)
+    renderer = scenes.MeshRenderer(obj if object_only else room, device)
     rendered = {}
     counts = dict(zip(SPLITS, (n_train, n_val, n_test)))
     for index, (split, n) in enumerate(counts.items()):
         c2w = room_cameras(n, centre, distance, seed=seed * 3 + index)
-        images = np.empty((n, res, res, 3), np.uint8)
+        images = np.empty((n, res, res, 4 if object_only else 3), np.uint8)
         for i in range(n):
             rgba, _ = renderer.render(c2w[i], K, res, res, supersample,
                                       seed=(seed * 3 + index) * 1000003 + i)
-            images[i] = to_uint8(rgba[..., :3])
+            images[i] = to_uint8(rgba if object_only else rgba[..., :3])
         rendered[split] = (images, c2w)
     obj.export(Path(out) / scenes.SCENE_MESH_FILE)
     paths = {}
     for split in reversed(SPLITS):  # transforms_train.json last: it marks a complete dataset
         if counts[split]:
-            paths[split] = write_rgb_split(out, split, *rendered[split], fov_x,
-                                           {BOX_KEY: box.tolist()})
+            write = write_split if object_only else write_rgb_split
+            paths[split] = write(out, split, *rendered[split], fov_x, {BOX_KEY: box.tolist()})
     return dict(out_dir=out, transforms=paths, box=box, seconds=time.perf_counter() - start)
 
 

@@ -13,6 +13,7 @@ import torch
 
 from picawarp import checks
 from picawarp.data import captures, nerf_synthetic
+from picawarp.nerf.background import background_from_state
 from picawarp.nerf.fields import build_field
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler,
@@ -62,6 +63,15 @@ class TrainedField:
     step: int
     occupancy: dict | None = None  # the occupancy grid's state, where the run kept one
     stylize_config: dict | None = None  # the settings of the stylization the field is, if one
+    background: torch.nn.Module | None = None  # the run's background model (stage 1's), if one
+
+    @property
+    def render_background(self):
+        """What renders put behind the box: the background model (a stylized field keeps stage
+        1's), else the run's --background colour."""
+        if self.background is not None:
+            return self.background
+        return background_color(self.config.background)
 
     @property
     def device(self) -> torch.device:
@@ -103,7 +113,7 @@ class TrainedField:
         sampler = sampler if sampler is not None else self.sampler(device)
         return render_image(self.field, torch.as_tensor(c2w, dtype=torch.float32),
                             torch.as_tensor(intrinsics, dtype=torch.float32), height, width,
-                            self.box, sampler, background_color(self.config.background),
+                            self.box, sampler, self.render_background,
                             device=device, pixels=pixels)
 
 
@@ -132,8 +142,9 @@ def _field_from_state(state: dict, device) -> TrainedField:
     if stylization is not None:  # stage 2 by guided or deform: the frozen field seen through
         field = deformed_from_state(stylization, field)  # x -> x + D(x)
     field.to(device).eval()
+    background = background_from_state(state.get("background"), device)
     return TrainedField(field, box, TrainConfig.from_dict(state["config"]), int(state["step"]),
-                        occupancy=state.get("occupancy"),
+                        occupancy=state.get("occupancy"), background=background,
                         stylize_config=None if stylization is None else dict(stylization["stylize_config"]))
 
 
@@ -169,7 +180,8 @@ def run_normalization(run, config) -> dict | None:
         return None
     if captures.is_capture(root):
         capture = captures.read_capture(root, config.downscale)
-        return captures.capture_normalization(capture, config.capture_box)[0]
+        return captures.capture_normalization(capture, config.capture_box,
+                                              config.background_model)[0]
     path = root / "transforms_train.json"
     try:
         meta = json.loads(path.read_text(encoding="utf-8"))

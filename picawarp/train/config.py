@@ -69,6 +69,24 @@ class TrainConfig:
                                      "and nothing outside is modelled); default: from the masks, "
                                      "the sparse points or the cameras", type=checks.finite_float,
                                nargs=6)
+    background_model: str = option("auto", "what the cameras see outside the scene box: on (a "
+                                           "background model, picawarp.nerf.background: a small "
+                                           "field of contracted space beyond the box, trained "
+                                           "with the object's; the box holds the object alone), "
+                                           "off (the box explains every pixel, on --background), "
+                                           "or auto (on where no training pixel is transparent: "
+                                           "photos without masks; off for images with alpha)",
+                                   choices=["auto", "on", "off"])
+    background_kind: str = option("field", "background model: field (density and colour of "
+                                           "contracted space, sampled in disparity beyond the "
+                                           "box) or directional (a colour of the view direction "
+                                           "alone, an environment map at infinity)",
+                                  choices=["field", "directional"])
+    background_samples: int = option(24, "background model (field): samples a ray beyond the box",
+                                     type=checks.positive_int)
+    background_lr: float = option(1e-2, "background model: Adam's learning rate at the start "
+                                        "(its own optimizer, decaying as the field's)",
+                                  type=checks.positive_float)
     # --- model -------------------------------------------------------------------------------
     field: str = option("auto", "the radiance field: hash (instant-NGP's multiresolution hash "
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
@@ -270,6 +288,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         names = {f.name for f in dataclasses.fields(cls)}
+        d = {"background_model": "off", **d}  # (checkpoints from before it: none)
         return cls(**{k: v for k, v in d.items() if k in names})
 
 

@@ -23,6 +23,7 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | early_stop (None) | 1e-4 | 1e-2 |
 | early_stop_prefix (None) | 0 | 2 |
 | early_stop_from (None) | grid | field |
+| background_model (auto) | on where no training pixel is transparent (photos without masks: the object in the box, the rest a background model's; the room scene, benchmarks/background.py: docs/background.md), off for images with alpha | the same |
 | stage2_iters (0) | guided 1000 (at most; Liu & Jacobson stop when converged), deform 300, original 200 | the same |
 """
 
@@ -49,10 +50,19 @@ def resolve_field(cfg: TrainConfig) -> str:
     return "hash" if cfg.density_activation == "trunc_exp" else "mlp"
 
 
-def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainConfig:
+def resolve_background(cfg: TrainConfig, alpha: bool) -> str:
+    """on or off: ``background_model`` auto is on where the training images have no
+    transparent pixel (``alpha`` False: photos without masks), off where they have."""
+    if cfg.background_model != "auto":
+        return cfg.background_model
+    return "off" if alpha else "on"
+
+
+def resolve(cfg: TrainConfig, device: torch.device, image_size: int,
+            alpha: bool = True) -> TrainConfig:
     """A copy of ``cfg`` with every device- or data-dependent default replaced by its value on
-    ``device`` for images of ``image_size`` pixels (the larger side). Resolving a resolved
-    configuration changes nothing."""
+    ``device`` for images of ``image_size`` pixels (the larger side), with transparent pixels
+    (``alpha``) or none. Resolving a resolved configuration changes nothing."""
     cuda = device.type == "cuda"
     field = resolve_field(cfg)
     if cfg.density_activation != "auto":
@@ -84,4 +94,5 @@ def resolve(cfg: TrainConfig, device: torch.device, image_size: int) -> TrainCon
         early_stop_prefix=(2.0 if cuda else 0.0) if cfg.early_stop_prefix is None else cfg.early_stop_prefix,
         early_stop_from=("field" if cuda else "grid") if cfg.early_stop_from is None else cfg.early_stop_from,
         stage2_iters=cfg.stage2_iters or STAGE2_STEPS[cfg.stage2],
+        background_model=resolve_background(cfg, alpha),
     )

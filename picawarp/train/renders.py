@@ -80,7 +80,8 @@ def run_cameras(run, trained: TrainedField, split: str) -> cameras.CameraPath:
                                f"folder): its {split} cameras are unknown")
     cfg = trained.config
     if captures.is_capture(root):  # its poses normalized into the scene box, as it trained
-        s = captures.load_split(root, split, downscale=cfg.downscale, object_box=cfg.capture_box)
+        s = captures.load_split(root, split, downscale=cfg.downscale, object_box=cfg.capture_box,
+                                background_model=cfg.background_model)
         return cameras.CameraPath(s.c2w.double().numpy(), s.intrinsics.double().numpy(), s.H, s.W)
     return nerf_synthetic.load_cameras(root, split, cfg.downscale)
 

@@ -86,7 +86,8 @@ def test_split(root: Path | None, run: Path, config) -> nerf_synthetic.Split:
         raise checks.UserError(f"run {run} has no dataset ({run / 'dataset'} or its --data folder): "
                             f"the report needs its test views")
     return captures.load_split(root, "test", background=background_color(config.background).tolist(),
-                               downscale=config.downscale, object_box=config.capture_box)
+                               downscale=config.downscale, object_box=config.capture_box,
+                               background_model=config.background_model)
 
 
 # ---- appearance --------------------------------------------------------------------------

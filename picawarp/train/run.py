@@ -66,7 +66,8 @@ def dataset_source(cfg: config.TrainConfig) -> dict:
 
 def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, nerf_synthetic.Split]:
     s = captures.load_split(root, split, background=background_color(cfg.background).tolist(),
-                            downscale=cfg.downscale, object_box=cfg.capture_box)
+                            downscale=cfg.downscale, object_box=cfg.capture_box,
+                            background_model=cfg.background_model)
     return Views(s.images.to(device), s.c2w.to(device), s.intrinsics.to(device), s.H, s.W,
                  s.alpha.to(device), None if s.distortion is None else s.distortion.to(device)), s
 
@@ -134,7 +135,8 @@ INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "capture_b
              "hash_levels",
              "hash_features", "hash_log2_table", "hash_min_res", "hash_max_res", "hash_hidden",
              "width", "depth", "pos_freqs", "dir_freqs", "density_activation", "samples", "sampler",
-             "occ_res", "march_steps", "early_stop", "seed")
+             "occ_res", "march_steps", "early_stop", "seed", "background_model", "background_kind",
+             "background_samples")
 
 
 # what a run writes into its folder, and --overwrite removes first (the rendered dataset/ of the
@@ -387,7 +389,8 @@ def stylized_field(trainer: Trainer) -> TrainedField:
     field = deformed_from_state(trainer.stylization, trainer.field).to(trainer.device).eval()
     base = trainer.trained_field()
     return TrainedField(field, base.box, trainer.cfg, trainer.step,
-                        stylize_config=dict(trainer.stylization["stylize_config"]))
+                        stylize_config=dict(trainer.stylization["stylize_config"]),
+                        background=trainer.background_model)
 
 
 def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig, psnrs=None):
@@ -515,7 +518,8 @@ def view_renderer(trainer: Trainer, stylized: TrainedField | None = None):
         pixels = views.ray_pixels(i) if c2w is None and i is not None else None
         c2w = views.c2w[i] if c2w is None else c2w
         return render_image(stylized.field, c2w, views.intrinsics[0 if i is None else i],
-                            views.height, views.width, trainer.box, sampler, trainer.background,
+                            views.height, views.width, trainer.box, sampler,
+                            trainer.render_background,
                             device=trainer.device, pixels=pixels)
 
     return render

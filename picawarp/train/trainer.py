@@ -17,6 +17,7 @@ import torch
 
 from picawarp import checks, files
 from picawarp.data.distortion import ray_pixels
+from picawarp.nerf.background import BackgroundConfig, BackgroundModel, background_state
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
 from picawarp.nerf.hash_field import HashField, HashFieldConfig
@@ -53,6 +54,14 @@ FOREGROUND_STEPS = 256
 
 # The hash field's opacity, at initialization, of a ray across the whole scene box (make_field).
 HASH_INITIAL_OPACITY = 0.7
+
+# With a background model, each batch also holds rays that miss the scene box (they train the
+# background alone; the planner sizes the batch of the box's rays as before): as many as the
+# pixels that miss it are to those that meet it, at most MISS_RATIO of the box's rays (each
+# costs the background's samples, and the object is what the box's rays train), and at least
+# MIN_MISS_RAYS, so that the background learns from the first steps on, when the box's fog keeps
+# its rays few.
+MISS_RATIO, MIN_MISS_RAYS = 0.5, 128
 
 
 @dataclass
@@ -118,6 +127,16 @@ def make_field(cfg: TrainConfig, box) -> torch.nn.Module:
     return RadianceField(fc)
 
 
+def make_background(cfg: TrainConfig, box) -> BackgroundModel | None:
+    """The background model of ``cfg`` (resolved) outside ``box``, None where it is off."""
+    if cfg.background_model != "on":
+        return None
+    return BackgroundModel(BackgroundConfig(box=[list(map(float, c)) for c in box],
+                                            kind=cfg.background_kind,
+                                            samples=cfg.background_samples,
+                                            log2_table=cfg.hash_log2_table))
+
+
 def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float,
                   warmup: int = None) -> float:
     """Linear warm-up over the first steps, then exponential decay from ``start`` to
@@ -155,12 +174,22 @@ class Trainer:
         the values, which checkpoints record). ``regularizer(field, step, grid)``, if given,
         runs after the photometric loss's backward in every stage-2 step: it adds its own
         gradient and returns its value (a 0-dim tensor) or None where it skipped the step."""
-        cfg = resolve(cfg, torch.device(device), max(train.height, train.width))
+        alpha = train.alpha is not None and bool((train.alpha < 1).any())
+        cfg = resolve(cfg, torch.device(device), max(train.height, train.width), alpha=alpha)
         self.cfg, self.train, self.device = cfg, train, device
         self.box = torch.tensor(box, dtype=torch.float32, device=device)
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
         self.field = make_field(cfg, box).to(device)
+        # what the cameras see outside the box (None: the box explains every pixel), with its
+        # own optimizer; stage 2 leaves it as stage 1 trained it
+        self.background_model = make_background(cfg, box)
+        self.background_optimizer = None
+        if self.background_model is not None:
+            self.background_model.to(device)
+            self.background_optimizer = torch.optim.Adam(
+                self.background_model.parameters(), lr=cfg.background_lr, eps=1e-15,
+                betas=(0.9, cfg.adam_beta2), fused=True)
         self.regularizer = regularizer
         self.stylization = None  # the state of a stylization made outside the loop, kept with it
         self.optimizer = torch.optim.Adam(self.field.parameters(), lr=cfg.lr, eps=1e-15,
@@ -195,7 +224,9 @@ class Trainer:
             self.planner = make_planner(cfg, device)
         else:
             self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
-        self.hit_pixels = self._pixels_that_see_the_box()
+        self.hit_pixels, self.miss_pixels = self._pixels_that_see_the_box()
+        # with a background model, the rays that miss the box train it too (MISS_RATIO)
+        self.miss_ratio = min(MISS_RATIO, self.miss_pixels.numel() / max(self.hit_pixels.numel(), 1))
         if self.hit_pixels.numel() == 0:
             lo, hi = (", ".join(f"{v:g}" for v in c) for c in box)
             raise checks.UserError(f"no training pixel's ray meets the scene box [{lo}] - [{hi}]: "
@@ -211,19 +242,25 @@ class Trainer:
             self.foreground_draw = max(0.0, (FOREGROUND_SHARE - c) / (1.0 - c))
 
     # ---- batches ------------------------------------------------------------------------
-    def _pixels_that_see_the_box(self) -> torch.Tensor:
-        """Flat indices (image, row, col) of the training pixels whose rays meet the scene box.
+    def _pixels_that_see_the_box(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Flat indices (image, row, col) of the training pixels whose rays meet the scene box,
+        and of the others (an empty tensor without a background model).
 
         A ray that misses the box shows the background whatever the field is, so training only
-        on the others loses nothing and wastes no samples.
+        on the others loses nothing and wastes no samples; with a background model the others
+        train it.
         """
         n, h, w = len(self.train), self.train.height, self.train.width
-        keep = []
+        keep, miss = [], []
         chunk = 1 << 18
         for start in range(0, n * h * w, chunk):
             idx = torch.arange(start, min(start + chunk, n * h * w), device=self.device)
-            keep.append(idx[self._rays(idx).hit])
-        return torch.cat(keep)
+            hit = self._rays(idx).hit
+            keep.append(idx[hit])
+            if self.background_model is not None:
+                miss.append(idx[~hit])
+        empty = torch.zeros(0, dtype=torch.long, device=self.device)
+        return torch.cat(keep), torch.cat(miss) if miss else empty
 
     def _foreground(self, pixels: torch.Tensor) -> torch.Tensor | None:
         """Those of ``pixels`` that show something (alpha > 0); None where every pixel does
@@ -267,7 +304,9 @@ class Trainer:
             flat = torch.cat([self._draw(self.foreground_pixels, k), flat[k:]])
         target = self.train.images.reshape(-1, 3)[flat]
         background = self.background
-        if self.cfg.train_background == "random" and self.train.alpha is not None:
+        if self.background_model is not None:
+            background = self.background_model
+        elif self.cfg.train_background == "random" and self.train.alpha is not None:
             # each ray its own background colour b': the target recomposited on it, from the
             # image composited on b: c' = a rgb + (1 - a) b' = c + (1 - a)(b' - b)
             background = torch.rand(len(flat), 3, device=self.device, generator=self.generator)
@@ -282,21 +321,32 @@ class Trainer:
 
     # ---- one step -----------------------------------------------------------------------
     def photometric_loss(self):
-        """Mean squared error of a batch's colours (over the rays that had all their samples)."""
+        """Mean squared error of a batch's colours (over the rays that had all their samples),
+        with a background model also over rays that miss the box (the background alone)."""
         rays, target, background = self._batch()
         budget = None if self.planner is None else self.planner.budget()
-        out = render_rays(self.training_field, rays, self.sampler, background,
-                          seed=self.cfg.seed * 1_000_003 + self.step, budget=budget)
+        seed = self.cfg.seed * 1_000_003 + self.step
+        out = render_rays(self.training_field, rays, self.sampler, background, seed=seed,
+                          budget=budget)
         self._samples_seen = self._samples_seen + out.n_samples
         self.rays_seen += len(rays)
         self._opacity_sum = self._opacity_sum + out.opacity.detach().mean()
         self._opacity_steps += 1
         error = ((out.color - target) ** 2).mean(-1)
         if out.complete is None:  # stratified: every ray has all its samples
-            return error.mean()
-        self.planner.record(self.sampler.last_counts)
-        ok = out.complete.to(error.dtype)
-        return (error * ok).sum() / ok.sum().clamp(min=1.0)
+            total, count = error.sum(), error.new_tensor(float(error.shape[0]))
+        else:
+            self.planner.record(self.sampler.last_counts)
+            ok = out.complete.to(error.dtype)
+            total, count = (error * ok).sum(), ok.sum()
+        if self.stage == 1 and self.background_model is not None and self.miss_pixels.numel():
+            n = max(MIN_MISS_RAYS, round(len(rays) * self.miss_ratio))
+            flat = self._draw(self.miss_pixels, n)
+            color = self.background_model(self._rays(flat), seed=seed + 7, jitter=True)
+            miss = ((color - self.train.images.reshape(-1, 3)[flat]) ** 2).mean(-1)
+            self.rays_seen += n
+            total, count = total + miss.sum(), count + n
+        return total / count.clamp(min=1.0)
 
     def mean_opacity(self) -> float:
         """The batches' mean ray opacity since the last call (reading it syncs with the device)."""
@@ -325,6 +375,8 @@ class Trainer:
 
     def begin_stage2(self) -> None:
         self.stage, self.stage_start = 2, self.step
+        if self.background_model is not None:  # stage 2 stylizes the object only
+            self.background_model.requires_grad_(False)
 
     def learning_rate(self) -> float:
         if self.stage == 2:
@@ -337,6 +389,12 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = self.learning_rate()
         self.optimizer.zero_grad(set_to_none=True)
+        train_background = self.background_optimizer is not None and self.stage == 1
+        if train_background:
+            lr = self.learning_rate() * self.cfg.background_lr / self.cfg.lr  # the same schedule
+            for group in self.background_optimizer.param_groups:
+                group["lr"] = lr
+            self.background_optimizer.zero_grad(set_to_none=True)
         # stage 2 (a regularizer's derivatives of sigma) stays in float32
         with compute_precision(self.device, self.cfg.precision if self.stage == 1 else "fp32"):
             if self.grid is not None:
@@ -350,6 +408,8 @@ class Trainer:
                 if self.step == self.stage_start:  # its value on the stage-1 field
                     self.stage_metrics["regularizer_start"] = float(value)
         self.optimizer.step()
+        if train_background:
+            self.background_optimizer.step()
         self.step += 1
         return loss.detach()
 
@@ -366,7 +426,10 @@ class Trainer:
                 "planner": self.planner.state_dict() if self.planner is not None else None,
                 "rng": self._rng_state(),
                 "last_regularizer": None if self.last_regularizer is None else float(self.last_regularizer),
-                "stylization": self.stylization}
+                "stylization": self.stylization,
+                "background": background_state(self.background_model),
+                "background_optimizer": None if self.background_optimizer is None
+                else self.background_optimizer.state_dict()}
 
     def _rng_state(self) -> dict:
         """torch's global generators (the trainer draws from its own, ``generator``; these are
@@ -407,6 +470,13 @@ class Trainer:
         if state.get("last_regularizer") is not None:
             self.last_regularizer = torch.tensor(float(state["last_regularizer"]))
         self.stylization = state.get("stylization")
+        if (state.get("background") is None) != (self.background_model is None):
+            raise checks.UserError("the checkpoint's background model does not match the run's "
+                                   f"(background_model {self.cfg.background_model})")
+        if self.background_model is not None:
+            self.background_model.load_state_dict(state["background"]["weights"])
+            self.background_optimizer.load_state_dict(state["background_optimizer"])
+            self.background_model.requires_grad_(self.stage == 1)
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
@@ -419,12 +489,17 @@ class Trainer:
         try:
             return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
                                 views.height, views.width, self.box, self.render_sampler,
-                                self.background, device=self.device,
+                                self.render_background, device=self.device,
                                 pixels=pixels)
         finally:
             self.field.train()
 
+    @property
+    def render_background(self):
+        """What renders put behind the box: the background model, else the run's colour."""
+        return self.background if self.background_model is None else self.background_model
+
     def trained_field(self) -> "TrainedField":
         occupancy = self.grid.state_dict() if self.grid is not None else None
         return TrainedField(self.field, tuple(map(tuple, self.box.tolist())), self.cfg, self.step,
-                            occupancy=occupancy)
+                            occupancy=occupancy, background=self.background_model)

@@ -33,7 +33,7 @@ import torch
 from picawarp import checks
 from picawarp.data import images
 from picawarp.geometry import extraction
-from picawarp.nerf.render import background_color, render_image
+from picawarp.nerf.render import render_image
 from picawarp.stylize import guided
 from picawarp.stylize.deformed import StylizedField
 from picawarp.train import stylization
@@ -152,7 +152,6 @@ class RunFields:
                  stylize_res: int | None = None):
         self.device = stage1.device if device is None else torch.device(device)
         self.stage1 = stage1
-        self.background = background_color(stage1.config.background)
         self.stylize_res = stylize_res
         self._fields = {STAGE1: stage1}
         self._samplers = {STAGE1: stage1.sampler(self.device)}
@@ -224,7 +223,7 @@ class RunFields:
             band_K = K.clone()
             band_K[3] -= top  # the rows [top, top + h) of the frame: the same camera, cy - top
             out = render_image(trained.field, c2w, band_K, h, W, trained.box, sampler,
-                               self.background, device=self.device)
+                               trained.render_background, device=self.device)
             bands.append(out.color.detach().cpu())
         return images.to_uint8(torch.cat(bands).numpy())
 

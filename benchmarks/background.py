@@ -1,0 +1,198 @@
+"""A capture without masks (an object on a table in a room, ``picawarp.data.room``) trained with
+and without a background model on an equal CPU budget.
+
+    python benchmarks/background.py [--seconds 180] [--res 64] [--variants ...] [--out DIR]
+
+1. ``room.room_dataset``: the built-in scene on a table in a tiled room, RGB images without
+   alpha (--res px, 100 training, 20 test views), cameras inside the room around the object;
+   the scene box is the object's bounds grown by 0.25, its floor just above the table top.
+2. Each variant trains stage 1 (the default run's settings, ``picawarp.train.trainer``) for
+   ``--seconds`` of the process's own CPU time, torch on one thread (so that other work on the
+   machine takes steps from no variant), the learning rate following that budget as
+   ``--max-seconds`` does; the first step (Warp's kernels compiled) is not counted:
+   * ``masks``: the reference, the capture with masks: the object alone from the same
+     cameras, with alpha (on white, what the default run trains on);
+   * ``off``: no background model: everything the cameras see is density in the object's box;
+   * ``room-box``: no background model, the scene box the whole room (what a box fitted to a
+     capture's sparse points gives: instant-NGP's choice, a box around everything);
+   * ``directional``: the background a colour of the view direction (an environment map);
+   * ``field``: the background model's field of contracted space, sampled beyond the box
+     (``background_samples`` K, 24 by default; ``field-K`` for another K).
+3. Of each run: test PSNR (all test views, the run's own renderer; and over the pixels whose
+   rays meet the object's box, which a box alone can explain); the occupied share of its
+   occupancy grid (over its own box); floaters: the share of the object box's volume (a 64^3
+   lattice) dense (sigma above the extraction threshold) and more than 2 lattice steps outside
+   the object; Chamfer (over the object's bounding-box diagonal, ``geometry.metrics``) of the
+   surface extracted in the object box (128^3, threshold ln 2 / delta of the object box, every
+   run alike) against the object's mesh.
+
+Writes OUT/background.json (and each run's checkpoint) and prints a table (Markdown).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from picawarp.data import room, scenes  # noqa: E402
+from picawarp.geometry import extraction, metrics  # noqa: E402
+from picawarp.train.config import TrainConfig  # noqa: E402
+from picawarp.train.run import UNCAPPED_ITERS, load_views  # noqa: E402
+from picawarp.train.trainer import Trainer  # noqa: E402
+from picawarp.warp_ops import ops  # noqa: E402
+from picawarp.warp_ops.meshes import closest_point_lattices  # noqa: E402
+
+VARIANTS = ("masks", "off", "room-box", "directional", "field")
+ROOM_BOX = [-room.ROOM_HALF, -room.ROOM_HALF, room.FLOOR, room.ROOM_HALF, room.ROOM_HALF, room.CEILING]
+EXTRACT_RES, FLOATER_RES, FLOATER_STEPS = 128, 64, 2
+CPU = torch.device("cpu")
+
+
+def variant_settings(name: str) -> tuple[dict, tuple | None]:
+    """(the run's settings, its scene box: None for the dataset's) of a variant."""
+    if name in ("off", "masks"):
+        return {"background_model": "off"}, None
+    if name == "room-box":
+        return {"background_model": "off"}, (tuple(ROOM_BOX[:3]), tuple(ROOM_BOX[3:]))
+    if name == "directional":
+        return {"background_model": "on", "background_kind": "directional"}, None
+    if name == "field":
+        return {"background_model": "on", "background_kind": "field"}, None
+    if name.startswith("field-"):
+        return {"background_model": "on", "background_kind": "field",
+                "background_samples": int(name.split("-", 1)[1])}, None
+    raise SystemExit(f"unknown variant {name!r} (known: {', '.join(VARIANTS)}, field-K)")
+
+
+def test_psnr(trainer, data: Path, object_box) -> tuple[list, float]:
+    """(PSNR of each test view, PSNR over the test pixels whose rays meet ``object_box``), the
+    views rendered by the trainer's own renderer."""
+    test, _ = load_views(data, "test", trainer.cfg, CPU)
+    psnrs, errors = [], []
+    box = torch.tensor(object_box, dtype=torch.float32)
+    for i in range(len(test)):
+        error = ((trainer.render(test, i).color - test.images[i]) ** 2).mean(-1)
+        psnrs.append(metrics.psnr_from_mse(float(error.mean())))
+        v, u = torch.meshgrid(torch.arange(test.height), torch.arange(test.width), indexing="ij")
+        pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
+        cam = torch.zeros(pixels.shape[0], dtype=torch.int32)
+        hit = ops.camera_rays(test.c2w[i:i + 1], test.intrinsics[i:i + 1], cam, pixels, box).hit
+        errors.append(error.reshape(-1)[hit])
+    return psnrs, metrics.psnr_from_mse(float(torch.cat(errors).mean()))
+
+
+def train(name: str, data: Path, seconds: float, run_dir: Path, object_box):
+    """The trainer of variant ``name`` after ``seconds`` of process CPU time, and its record."""
+    settings, box = variant_settings(name)
+    cfg = TrainConfig(data=str(data), stage2="off", device="cpu", iters=UNCAPPED_ITERS,
+                      max_seconds=seconds, val_every=0, turntable_frames=0, **settings)
+    views, split = load_views(data, "train", cfg, CPU)
+    box = box or tuple(map(tuple, split.box.tolist()))
+    trainer = Trainer(cfg, views, box, CPU)
+    trainer.train_step()  # the warm-up: Warp's kernels compiled (a cold cache), not counted
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    while not trainer.stage_done():
+        loss = trainer.train_step()
+        trainer.train_seconds = time.process_time() - cpu0
+        if trainer.step % 25 == 0:
+            if not torch.isfinite(loss):
+                raise RuntimeError(f"{name}: the loss became non-finite by step {trainer.step}")
+            trainer.check_not_empty()
+    wall = time.perf_counter() - wall0
+    run_dir.mkdir(parents=True, exist_ok=True)
+    trainer.save(run_dir / "checkpoint.pt")
+    psnrs, object_psnr = test_psnr(trainer, data, object_box)
+    record = {"test_psnr": float(np.mean(psnrs)), "test_psnr_per_view": psnrs,
+              "object_rays_psnr": object_psnr,
+              "iterations": trainer.step, "cpu_seconds": trainer.train_seconds,
+              "wall_seconds": wall, "scene_box": [list(box[0]), list(box[1])],
+              "background_model": trainer.cfg.background_model,
+              "background_kind": trainer.cfg.background_kind,
+              "background_samples": trainer.cfg.background_samples,
+              "occupied": trainer.grid.occupied_fraction() if trainer.grid is not None else None}
+    return trainer, record
+
+
+def floaters(sigma_fn, box, threshold: float, obj) -> float:
+    """The share of ``box``'s FLOATER_RES^3 lattice that is dense (sigma > threshold) and more
+    than FLOATER_STEPS lattice steps outside the object ``obj``."""
+    lattice = extraction.density_lattice(sigma_fn, box, FLOATER_RES, device="cpu")
+    distance, _ = closest_point_lattices(obj.vertices, obj.faces, box, FLOATER_RES, winding=True,
+                                         device="cpu")
+    step = float(np.max(extraction.lattice_spacing(box, FLOATER_RES)))
+    dense = lattice > threshold
+    return float((dense & (distance > FLOATER_STEPS * step)).float().mean())
+
+
+def geometry(trainer, obj, box) -> dict:
+    """Floaters and Chamfer of the trained field in the object's ``box``."""
+    threshold = extraction.default_threshold(box, trainer.cfg.samples)
+    field = trainer.field.eval()
+    out = {"threshold": threshold}
+    with torch.no_grad():
+        out["floaters"] = floaters(field.sigma, box, threshold, obj)
+        try:
+            ext = extraction.extract_mesh(field.sigma, box, threshold, EXTRACT_RES, device="cpu")
+            out["chamfer"] = metrics.chamfer_distance(ext.mesh, obj)
+            out["mesh_faces"] = int(len(ext.mesh.faces))
+        except Exception as e:  # an empty level set
+            out["chamfer"], out["extract_error"] = None, f"{type(e).__name__}: {e}"
+    return out
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--seconds", type=float, default=180, help="each run's CPU seconds")
+    p.add_argument("--res", type=int, default=64)
+    p.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    p.add_argument("--data", default=None, help="the room dataset (default OUT/data, made if absent)")
+    p.add_argument("--out", default="benchmarks/results/background")
+    args = p.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = Path(args.data) if args.data else out / "data"
+    if not (data / "transforms_train.json").exists():
+        room.room_dataset(data, res=args.res, overwrite=True)
+    masked = data.parent / (data.name + "_masks")
+    if "masks" in args.variants and not (masked / "transforms_train.json").exists():
+        room.room_dataset(masked, res=args.res, object_only=True, overwrite=True)
+    meta = json.loads((data / "transforms_train.json").read_text())
+    box = [tuple(meta["picawarp_box"][0]), tuple(meta["picawarp_box"][1])]
+    obj = scenes.load_mesh(data / scenes.SCENE_MESH_FILE)
+    results = {"command": " ".join(sys.argv), "res": args.res, "seconds": args.seconds,
+               "host": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+               "object_box": [list(c) for c in box], "runs": {}}
+    torch.set_num_threads(1)
+    for name in args.variants:
+        load = os.getloadavg()[0]
+        source = masked if name == "masks" else data
+        trainer, r = train(name, source, args.seconds, out / f"run_{name}", box)
+        r.update(geometry(trainer, obj, box), load_before=load, load_after=os.getloadavg()[0])
+        results["runs"][name] = r
+        print(f"{name}: {r['test_psnr']:.2f} dB, {r['iterations']} steps", file=sys.stderr)
+        with open(out / "background.json", "w") as f:
+            json.dump(results, f, indent=2)
+        del trainer
+    print(f"| variant | steps in {args.seconds:g} CPU s | test PSNR | test PSNR, rays meeting "
+          "the object box | occupied (its grid) | floaters (object box) | Chamfer / diagonal |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, r in results["runs"].items():
+        chamfer = "n/a" if r["chamfer"] is None else f"{100 * r['chamfer']:.2f}%"
+        occupied = "n/a" if r["occupied"] is None else f"{100 * r['occupied']:.1f}%"
+        print(f"| {name} | {r['iterations']} | {r['test_psnr']:.2f} dB | "
+              f"{r['object_rays_psnr']:.2f} dB | {occupied} | {100 * r['floaters']:.2f}% | "
+              f"{chamfer} |")
+
+
+if __name__ == "__main__":
+    main()
