@@ -337,6 +337,9 @@ NUMBERS = {  # name: (command, argv after the run folder's options, words the er
     "occupancy grid past memory": ("train", {"occ_res": 100000}, "--occ-res 100000: at most"),
     "image size past any run": ("train", ["--res", "100000"], "--res 100000: at most"),
     "samples per ray past any run": ("train", {"samples": 10**7}, "--samples 10000000: at most"),
+    "occupancy grid past this machine": ("train", {"occ_res": 1024}, "occupancy grid would need about"),
+    "hash table past this machine": ("train", {"hash_log2_table": 26, "hash_levels": 32},
+                                     "hash table of 32 levels of 2^26 entries would need about"),
     "resume with a config file": ("train", ["--resume", "--config", "{config}"], "leave out --config"),
     "lambda past any use": ("train", ["--lambda", "1e30"], "--lambda 1e+30: at most 1,000"),
     "NaN cube rotation in stylize": ("stylize", ["--cube-rotation", "nan", "0", "0"],
@@ -402,8 +405,11 @@ def test_the_python_api_says_what_is_wrong_in_one_line(small_run):
 
 
 @pytest.mark.parametrize("case", list(NUMBERS))
-def test_bad_numbers_are_one_line_errors_before_any_work(case, tmp_path, capsys):
+def test_bad_numbers_are_one_line_errors_before_any_work(case, tmp_path, capsys, monkeypatch):
+    from picawarp import checks
     from picawarp.cli import stylize, train
+
+    monkeypatch.setattr(checks, "memory_bytes", lambda: 8 << 30)  # the same on every host
 
     command, args, words = NUMBERS[case]
     config = tmp_path / "settings.json"

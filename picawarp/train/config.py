@@ -328,6 +328,13 @@ def check_limits(cfg: TrainConfig) -> None:
             flag = flag if isinstance(flag, str) else flag[0]
             raise checks.UserError(f"{flag} {value}: at most {limit:,} (a larger value would not "
                                    "finish or fit in memory)")
+    # the allocations these settings size, against this machine's memory (0: the device's default)
+    if cfg.occ_res:  # occupancy values and their update's copy (float32), the occupied bits
+        checks.check_memory(float(cfg.occ_res) ** 3 * 9, f"a {cfg.occ_res}^3 occupancy grid", "occ_res")
+    if cfg.hash_log2_table:  # each level's table, its gradient and Adam's two moments (float32)
+        table = float(cfg.hash_levels) * 2.0 ** cfg.hash_log2_table * cfg.hash_features * 16
+        checks.check_memory(table, f"a hash table of {cfg.hash_levels} levels of 2^{cfg.hash_log2_table} "
+                            "entries", "hash_log2_table")
 
 def advanced_fields(cls=TrainConfig) -> list:
     return [f for f in dataclasses.fields(cls) if f.name not in COMMAND_LINE]
