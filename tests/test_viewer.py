@@ -205,7 +205,7 @@ def test_lambda_applied_again_keeps_the_run_settings_and_replaces_the_stylized_f
     assert calls and calls[-1][1] == 100
     # a stronger lambda: a more cubic mesh than at lambda 1
     assert summary["cubeness_stylized_mesh"] < summary["cubeness_denoised"]
-    with pytest.raises(Exception, match="nonnegative"):
+    with pytest.raises(Exception, match="from 0 to 1000"):
         fields.restylize(-1.0)
 
 
