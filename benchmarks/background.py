@@ -17,7 +17,8 @@ and without a background model on an equal CPU budget.
      capture's sparse points gives: instant-NGP's choice, a box around everything);
    * ``directional``: the background a colour of the view direction (an environment map);
    * ``field``: the background model's field of contracted space, sampled beyond the box
-     (``background_samples`` K, 24 by default; ``field-K`` for another K).
+     (``background_samples`` K, 24 by default; ``field-K`` for another K; ``field-view``: its
+     colour view-dependent).
 3. Of each run: test PSNR (all test views, the run's own renderer; and over the pixels whose
    rays meet the object's box, which a box alone can explain); the occupied share of its
    occupancy grid (over its own box); floaters: the share of the object box's volume (a 64^3
@@ -26,7 +27,8 @@ and without a background model on an equal CPU budget.
    surface extracted in the object box (128^3, threshold ln 2 / delta of the object box, every
    run alike) against the object's mesh.
 
-Writes OUT/background.json (and each run's checkpoint) and prints a table (Markdown).
+Writes OUT/background.json, each run's checkpoint and OUT/views.png (test views 0 and 5: the
+photo | each variant), and prints a table (Markdown).
 """
 
 from __future__ import annotations
@@ -44,8 +46,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from picawarp.data import room, scenes  # noqa: E402
+from picawarp.data import images, room, scenes  # noqa: E402
 from picawarp.geometry import extraction, metrics  # noqa: E402
+from picawarp.train.checkpoint import load_field  # noqa: E402
 from picawarp.train.config import TrainConfig  # noqa: E402
 from picawarp.train.run import UNCAPPED_ITERS, load_views  # noqa: E402
 from picawarp.train.trainer import Trainer  # noqa: E402
@@ -53,7 +56,8 @@ from picawarp.warp_ops import ops  # noqa: E402
 from picawarp.warp_ops.meshes import closest_point_lattices  # noqa: E402
 
 VARIANTS = ("masks", "off", "room-box", "directional", "field")
-ROOM_BOX = [-room.ROOM_HALF, -room.ROOM_HALF, room.FLOOR, room.ROOM_HALF, room.ROOM_HALF, room.CEILING]
+ROOM_BOX = [-room.ROOM_HALF, -room.ROOM_HALF, room.FLOOR,
+            room.ROOM_HALF, room.ROOM_HALF, room.CEILING]
 EXTRACT_RES, FLOATER_RES, FLOATER_STEPS = 128, 64, 2
 CPU = torch.device("cpu")
 
@@ -68,6 +72,9 @@ def variant_settings(name: str) -> tuple[dict, tuple | None]:
         return {"background_model": "on", "background_kind": "directional"}, None
     if name == "field":
         return {"background_model": "on", "background_kind": "field"}, None
+    if name == "field-view":
+        return {"background_model": "on", "background_kind": "field",
+                "background_view_dependent": True}, None
     if name.startswith("field-"):
         return {"background_model": "on", "background_kind": "field",
                 "background_samples": int(name.split("-", 1)[1])}, None
@@ -119,6 +126,7 @@ def train(name: str, data: Path, seconds: float, run_dir: Path, object_box):
               "background_model": trainer.cfg.background_model,
               "background_kind": trainer.cfg.background_kind,
               "background_samples": trainer.cfg.background_samples,
+              "background_view_dependent": trainer.cfg.background_view_dependent,
               "occupied": trainer.grid.occupied_fraction() if trainer.grid is not None else None}
     return trainer, record
 
@@ -150,13 +158,35 @@ def geometry(trainer, obj, box) -> dict:
     return out
 
 
+def pictures(out: Path, data: Path, names: list, views=(0, 5), scale: int = 3) -> Path:
+    """OUT/views.png: test views ``views``, each a row: the photo | each variant's render (from
+    its saved checkpoint), enlarged ``scale`` times."""
+    test, _ = load_views(data, "test", TrainConfig(background_model="on"), CPU)
+    rows = []
+    for i in views:
+        panels = [test.images[i].numpy()]
+        for name in names:
+            trained = load_field(out / f"run_{name}" / "checkpoint.pt", CPU)
+            with torch.no_grad():
+                panels.append(trained.render(test.c2w[i], test.intrinsics[i], test.height,
+                                             test.width).color.numpy())
+        rows.append(images.side_by_side(*[np.kron(p, np.ones((scale, scale, 1))) for p in panels]))
+    gap = np.full((2, rows[0].shape[1], 3), 255, np.uint8)
+    picture = np.concatenate([x for row in rows for x in (row, gap)][:-1])
+    images.write_png(out / "views.png", picture)
+    return out / "views.png"
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=180, help="each run's CPU seconds")
     p.add_argument("--res", type=int, default=64)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS))
-    p.add_argument("--data", default=None, help="the room dataset (default OUT/data, made if absent)")
+    p.add_argument("--data", default=None,
+                   help="the room dataset (default OUT/data, made if absent)")
     p.add_argument("--out", default="benchmarks/results/background")
+    p.add_argument("--pictures-only", action="store_true",
+                   help="only OUT/views.png, from the runs already in OUT")
     args = p.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -173,6 +203,9 @@ def main():
                "host": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                "object_box": [list(c) for c in box], "runs": {}}
     torch.set_num_threads(1)
+    if args.pictures_only:
+        print(pictures(out, data, args.variants))
+        return
     for name in args.variants:
         load = os.getloadavg()[0]
         source = masked if name == "masks" else data
@@ -183,6 +216,7 @@ def main():
         with open(out / "background.json", "w") as f:
             json.dump(results, f, indent=2)
         del trainer
+    pictures(out, data, list(results["runs"]))
     print(f"| variant | steps in {args.seconds:g} CPU s | test PSNR | test PSNR, rays meeting "
           "the object box | occupied (its grid) | floaters (object box) | Chamfer / diagonal |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

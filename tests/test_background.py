@@ -29,14 +29,16 @@ class AnalyticField(torch.nn.Module):
         self.V = torch.nn.Parameter(torch.randn(3, 3, **kw))
 
     def forward(self, x, d):
-        return torch.nn.functional.softplus(x @ self.a + self.b0), torch.sigmoid(x @ self.W.T + d @ self.V.T)
+        sigma = torch.nn.functional.softplus(x @ self.a + self.b0)
+        return sigma, torch.sigmoid(x @ self.W.T + d @ self.V.T)
 
 
 def random_rays(gen, n, dtype=torch.float64, box=BOX):
     """Rays from cameras outside ``box`` towards points near it (some miss it), clipped to it."""
     centre = torch.tensor(box, dtype=dtype).mean(0)
-    eye = centre + 4.0 * torch.nn.functional.normalize(torch.randn(n, 3, generator=gen, dtype=dtype), dim=-1)
-    target = centre + 1.5 * torch.randn(n, 3, generator=gen, dtype=dtype)
+    away = torch.randn(n, 3, generator=gen, dtype=dtype)
+    eye = centre + 4.0 * torch.nn.functional.normalize(away, dim=-1)
+    target = centre + 0.8 * torch.randn(n, 3, generator=gen, dtype=dtype)
     d = torch.nn.functional.normalize(target - eye, dim=-1)
     near, far = torch.zeros(n, dtype=dtype), torch.zeros(n, dtype=dtype)
     lo, hi = (torch.tensor(v, dtype=dtype) for v in box)
@@ -58,8 +60,9 @@ def contract_reference(x, centre, half):
     return torch.stack(out).reshape(x.shape)
 
 
-def background_reference(field, rays, box, k):
-    """C_bg of each ray by a loop: samples at bin centres in u = 1 - t0 / t, the last opaque."""
+def background_reference(field, rays, box, k, view_dependent=False):
+    """C_bg of each ray by a loop: samples at bin centres in u = 1 - t0 / t, the last opaque;
+    the field seen along the ray's direction, or (diffuse) along the zero vector."""
     lo, hi = (torch.tensor(v, dtype=torch.float64) for v in box)
     centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
     colours = []
@@ -74,7 +77,7 @@ def background_reference(field, rays, box, k):
         for j in range(k):
             t = t0 / (1 - (j + 0.5) / k)
             x = contract_reference((o + t * d)[None], centre, half)
-            sigma, rgb = field(x, d[None])
+            sigma, rgb = field(x, d[None] if view_dependent else 0 * d[None])
             if j == k - 1:
                 alpha = 1.0
             else:
@@ -128,14 +131,16 @@ def test_composite_background_matches_a_loop(rng):
         torch.testing.assert_close(out[r], c)
 
 
-def test_background_model_matches_the_reference(rng):
+@pytest.mark.parametrize("view_dependent", [False, True])
+def test_background_model_matches_the_reference(rng, view_dependent):
     field = AnalyticField(rng)
-    model = bg.BackgroundModel(bg.BackgroundConfig(box=BOX, samples=7), field=field)
+    cfg = bg.BackgroundConfig(box=BOX, samples=7, view_dependent=view_dependent)
+    model = bg.BackgroundModel(cfg, field=field)
     rays = random_rays(rng, 40)
-    assert 5 < int(rays.hit.sum()) < 35  # rays that meet the box and rays that miss it
+    assert 3 < int(rays.hit.sum()) < 37  # rays that meet the box and rays that miss it
     with torch.no_grad():
         out = model(rays, jitter=False)
-        ref = background_reference(field, rays, BOX, 7)
+        ref = background_reference(field, rays, BOX, 7, view_dependent)
     torch.testing.assert_close(out, ref)
 
 
@@ -154,14 +159,16 @@ def test_composite_with_background_gradcheck(rng):
     background model, against finite differences, in float64."""
     rays = random_rays(rng, 6)
     box_field, bg_field = AnalyticField(rng), AnalyticField(rng)
-    model = bg.BackgroundModel(bg.BackgroundConfig(box=BOX, samples=5), field=bg_field)
+    model = bg.BackgroundModel(bg.BackgroundConfig(box=BOX, samples=5, view_dependent=True),
+                               field=bg_field)
     names = [n for n, _ in box_field.named_parameters()]
     values = [p.detach().clone() for p in [*box_field.parameters(), *bg_field.parameters()]]
 
     def render(*params):
         box_params = dict(zip(names, params[:4]))
         bg_params = {f"field.{n}": v for n, v in zip(names, params[4:])}
-        field_fn = lambda x, d: torch.func.functional_call(box_field, box_params, (x, d))  # noqa: E731
+        def field_fn(x, d):
+            return torch.func.functional_call(box_field, box_params, (x, d))
 
         def background(rays, **kw):
             return torch.func.functional_call(model, bg_params, (rays,), kw)
@@ -186,7 +193,8 @@ def test_hash_background_gradcheck(rng):
     inputs = [p.detach().clone().requires_grad_(True) for p in model.parameters()]
 
     def colour(*params):
-        return torch.func.functional_call(model, dict(zip(names, params)), (rays,), {"jitter": False})
+        values = dict(zip(names, params))
+        return torch.func.functional_call(model, values, (rays,), {"jitter": False})
 
     assert torch.autograd.gradcheck(colour, inputs, eps=1e-6, atol=1e-6)
 
@@ -303,3 +311,30 @@ def test_the_background_model_trains_the_room_far_better_than_the_box_alone(tiny
         assert r.metrics["config"]["background_model"] == mode
     print(psnr, constant)  # measured: on 22.2, off 7.1, the constant 18.7
     assert psnr["on"] > constant + 2.0 and psnr["on"] > psnr["off"] + 10.0, (psnr, constant)
+
+
+@pytest.mark.cuda
+def test_background_on_cuda_matches_the_cpu_and_trains_there(tiny_room, rng):
+    """The same model on CUDA (device from its weights and the rays'), and a training step,
+    a checkpoint and a render there: nothing falls back to the CPU."""
+    cuda = torch.device("cuda")
+    model = bg.BackgroundModel(bg.BackgroundConfig(box=BOX, samples=8, log2_table=12))
+    rays = random_rays(rng, 64, dtype=torch.float32)
+    with torch.no_grad():
+        cpu = model(rays, jitter=False)
+        gpu = model.to(cuda)(ops.Rays(*(getattr(rays, k).to(cuda) for k in
+                                        ("origins", "dirs", "near", "far", "hit"))), jitter=False)
+    torch.testing.assert_close(gpu.cpu(), cpu, atol=1e-4, rtol=1e-4)
+    from picawarp.train.config import TrainConfig
+    from picawarp.train.run import load_views
+    from picawarp.train.trainer import Trainer
+
+    cfg = TrainConfig(data=str(tiny_room), **{**TINY, "device": "cuda"})
+    views, split = load_views(tiny_room, "train", cfg, cuda)
+    trainer = Trainer(cfg, views, tuple(map(tuple, split.box.tolist())), cuda)
+    assert trainer.background_model is not None
+    for _ in range(3):
+        assert torch.isfinite(trainer.train_step())
+    assert all(p.device.type == "cuda" for p in trainer.background_model.parameters())
+    out = trainer.render(views, 0)
+    assert out.color.device.type == "cuda" and bool(torch.isfinite(out.color).all())

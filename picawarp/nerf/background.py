@@ -29,6 +29,10 @@ C_bg is always fully opaque), and composited as the box is:
     C_bg = sum_k T_k alpha_k c_k,  alpha_k = 1 - exp(-sigma_k delta_k) (k < K-1),  alpha_{K-1} = 1,
     T_k = exp(-sum_{j<k} sigma_j delta_j)
 
+Its colour is diffuse (``view_dependent`` False, the default): the same from every direction.
+A view-dependent one can show the object's colours from just behind the box along the rays
+through the object and the wall's along the others (docs/background.md: it scored lower).
+
 What is between the camera and the box is not modelled (a ray is background from where it
 leaves the box): the object is assumed to be what a camera sees first, as in a capture of an
 object on a table.
@@ -56,7 +60,7 @@ KINDS = ("field", "directional")
 
 @dataclass
 class BackgroundConfig:
-    box: list = field(default_factory=lambda: [[-1.5, -1.5, -1.5], [1.5, 1.5, 1.5]])  # the scene box
+    box: list = field(default_factory=lambda: [[-1.5] * 3, [1.5] * 3])  # the scene box lo, hi
     kind: str = "field"  # field | directional (module docstring)
     samples: int = 32  # K, stratified in disparity along each ray (field)
     levels: int = 12  # of the hash encoding
@@ -66,6 +70,7 @@ class BackgroundConfig:
     max_res: int = 1024
     hidden: int = 32  # units of the hidden layers of its MLPs
     initial_opacity: float = 0.5  # field: of a ray's samples over the box's diagonal, at the start
+    view_dependent: bool = False  # field: colour by the view direction too (module docstring)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -77,7 +82,8 @@ def contract(x: torch.Tensor, centre: torch.Tensor, half: torch.Tensor) -> torch
     y = (x - centre) / half
     r = y.abs().amax(-1, keepdim=True)
     outside = r > 1.0
-    scale = torch.where(outside, (2.0 - 1.0 / r.clamp(min=1.0)) / r.clamp(min=1.0), torch.ones_like(r))
+    r1 = r.clamp(min=1.0)
+    scale = torch.where(outside, (2.0 - 1.0 / r1) / r1, torch.ones_like(r))
     return y * scale
 
 
@@ -106,7 +112,8 @@ def disparity_bins(t0: torch.Tensor, n: int, seed: int = 0, jitter: bool = True)
     return t, delta
 
 
-def composite_background(sigma: torch.Tensor, rgb: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+def composite_background(sigma: torch.Tensor, rgb: torch.Tensor,
+                         delta: torch.Tensor) -> torch.Tensor:
     """C_bg (R, 3) of samples sigma (R, K), rgb (R, K, 3), delta (R, K) in ray order, the last
     one of each ray opaque: sum_k T_k alpha_k c_k (module docstring). Differentiable."""
     tau = sigma[:, :-1] * delta[:, :-1]
@@ -141,7 +148,7 @@ class BackgroundModel(nn.Module):
         lo, hi = (torch.tensor(v, dtype=torch.float64) for v in c.box)
         if not bool((hi > lo).all()):
             raise ValueError(f"background box {c.box}: each lo must be below its hi")
-        diagonal = float((hi - lo).norm())
+        self.diagonal = diagonal = float((hi - lo).norm())  # (a host number: no sync a call)
         initial_sigma = -math.log1p(-c.initial_opacity) / diagonal
         self.field = field if field is not None else HashField(hash_config(c, initial_sigma))
         self.register_buffer("box_lo", lo.float(), persistent=False)
@@ -164,11 +171,12 @@ class BackgroundModel(nn.Module):
         lo, hi = self.box_lo.to(**kw), self.box_hi.to(**kw)
         # where the ray's background begins: the box's exit, or (missing it) the box's distance
         t0 = torch.where(rays.hit.to(like.device), rays.far.to(**kw), box_distance(origins, lo, hi))
-        t0 = t0.clamp(min=1e-3 * float((hi - lo).norm()))
+        t0 = t0.clamp(min=1e-3 * self.diagonal)
         t, delta = disparity_bins(t0, self.config.samples, seed=seed, jitter=jitter)
         points = origins[:, None, :] + t[..., None] * dirs[:, None, :]
         x = contract(points, 0.5 * (lo + hi), 0.5 * (hi - lo))
-        d = dirs[:, None, :].expand_as(x)
+        # (a diffuse background: every direction the same, the direction's harmonics constant)
+        d = dirs[:, None, :].expand_as(x) if self.config.view_dependent else torch.zeros_like(x)
         sigma, rgb = self.field(x.reshape(-1, 3), d.reshape(-1, 3))
         k = self.config.samples
         return composite_background(sigma.reshape(-1, k), rgb.reshape(-1, k, 3), delta)

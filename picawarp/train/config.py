@@ -84,6 +84,10 @@ class TrainConfig:
                                   choices=["field", "directional"])
     background_samples: int = option(24, "background model (field): samples a ray beyond the box",
                                      type=checks.positive_int)
+    background_view_dependent: bool = option(False, "background model (field): its colour "
+                                                    "depends on the view direction too (no: "
+                                                    "diffuse, the same from every direction)",
+                                             type=checks.yes_no)
     background_lr: float = option(1e-2, "background model: Adam's learning rate at the start "
                                         "(its own optimizer, decaying as the field's)",
                                   type=checks.positive_float)

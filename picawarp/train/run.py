@@ -136,7 +136,7 @@ INHERITED = ("data", "mesh", "res", "downscale", "background", "box", "capture_b
              "hash_features", "hash_log2_table", "hash_min_res", "hash_max_res", "hash_hidden",
              "width", "depth", "pos_freqs", "dir_freqs", "density_activation", "samples", "sampler",
              "occ_res", "march_steps", "early_stop", "seed", "background_model", "background_kind",
-             "background_samples")
+             "background_samples", "background_view_dependent")
 
 
 # what a run writes into its folder, and --overwrite removes first (the rendered dataset/ of the

@@ -134,6 +134,7 @@ def make_background(cfg: TrainConfig, box) -> BackgroundModel | None:
     return BackgroundModel(BackgroundConfig(box=[list(map(float, c)) for c in box],
                                             kind=cfg.background_kind,
                                             samples=cfg.background_samples,
+                                            view_dependent=cfg.background_view_dependent,
                                             log2_table=cfg.hash_log2_table))
 
 
