@@ -48,11 +48,10 @@ seed_int = _number(int, "integer", lambda v: -2**63 <= v < 2**63, "a 64-bit inte
 
 
 def check_box(values, what: str) -> tuple[tuple, tuple]:
-    """(lo, hi) of a box given as 6 numbers lo_x lo_y lo_z hi_x hi_y hi_z (or as (lo, hi));
-    UserError, naming ``what`` (``--box``, ``--pin ...``), unless each is finite and lo < hi."""
+    """(lo, hi) of a box given as 6 numbers lo_x lo_y lo_z hi_x hi_y hi_z; UserError, naming
+    ``what`` (``--box``, ``--pin ...``), unless each is finite and lo < hi."""
     try:
-        flat = [float(v) for corner in values for v in corner] if len(values) == 2 \
-            else [float(v) for v in values]
+        flat = [float(v) for v in values]
     except (TypeError, ValueError):
         flat = []
     if len(flat) != 6 or not all(math.isfinite(v) for v in flat) \
@@ -61,6 +60,16 @@ def check_box(values, what: str) -> tuple[tuple, tuple]:
         raise UserError(f"{what} {shown}: a box is 6 finite numbers lo_x lo_y lo_z hi_x hi_y hi_z, "
                         "each lo below its hi")
     return tuple(flat[:3]), tuple(flat[3:])
+
+
+def check_region(values, what: str = "--lambda-region") -> None:
+    """UserError unless ``values`` are a box's 6 numbers (:func:`check_box`) and a lambda >= 0."""
+    values = list(values)
+    if len(values) != 7:
+        raise UserError(f"{what} {values}: 6 box numbers and a lambda")
+    check_box(values[:6], what)
+    if not values[6] >= 0:
+        raise UserError(f"{what} ... {values[6]:g}: lambda must be >= 0")
 
 
 def yes_no(text: str) -> bool:

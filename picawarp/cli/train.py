@@ -12,7 +12,6 @@ model), ``--mesh FILE`` on renders of a mesh. A run folder is never overwritten 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
@@ -56,16 +55,10 @@ class _AdvancedHelp(argparse.Action):
         parser.exit()
 
 
-def _option_flags(name: str) -> tuple:
-    flag = next(f for f in dataclasses.fields(config.TrainConfig) if f.name == name).metadata.get("flag")
-    flag = flag or "--" + name.replace("_", "-")
-    return (flag,) if isinstance(flag, str) else tuple(flag)
-
-
 def apply_config_file(cfg: config.TrainConfig, path, argv: list[str]) -> None:
     """Settings of a --config file into ``cfg``, except options given on the command line."""
     for name, value in config.from_file(path).items():
-        if name in config.COMMAND_LINE and _given(argv, *_option_flags(name)):
+        if name in config.COMMAND_LINE and _given(argv, *config.option_flags(name)):
             continue
         setattr(cfg, name, value)
 
@@ -82,8 +75,8 @@ def check_resume_options(cfg: config.TrainConfig, saved: config.TrainConfig, arg
     with another value would be ignored, so it is refused (one line, naming the options)."""
     conflicts = []
     for name in sorted(config.COMMAND_LINE - set(RESUME_MAY_CHANGE)):
-        if _given(argv, *_option_flags(name)) and getattr(cfg, name) != getattr(saved, name):
-            conflicts.append(f"{_option_flags(name)[0]} {getattr(cfg, name)!r} (the run has "
+        if _given(argv, *config.option_flags(name)) and getattr(cfg, name) != getattr(saved, name):
+            conflicts.append(f"{config.option_flags(name)[0]} {getattr(cfg, name)!r} (the run has "
                              f"{getattr(saved, name)!r})")
     if conflicts:
         raise checks.UserError("--resume continues the run with its own configuration; these "

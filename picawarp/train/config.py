@@ -310,6 +310,13 @@ GROUPS = {
 COMMAND_LINE = {name for names in GROUPS.values() for name in names}
 
 
+def option_flags(name: str, cls=TrainConfig) -> tuple:
+    """The command-line flags of setting ``name`` (``--iters``, ``--stage1-iters``)."""
+    flag = next(f for f in dataclasses.fields(cls) if f.name == name).metadata.get("flag")
+    flag = flag or "--" + name.replace("_", "-")
+    return (flag,) if isinstance(flag, str) else tuple(flag)
+
+
 # The largest value of each setting that sizes work or memory: beyond it a run would not finish
 # (or fit) on any machine picawarp runs on, so it is refused before any work, naming the option.
 LIMITS = {"res": 16384, "downscale": 64, "hash_levels": 32, "hash_features": 8,
@@ -324,12 +331,10 @@ LIMITS = {"res": 16384, "downscale": 64, "hash_levels": 32, "hash_features": 8,
 
 def check_limits(cfg: TrainConfig) -> None:
     """UserError for a setting above its :data:`LIMITS` bound (its option named)."""
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
     for name, limit in LIMITS.items():
         value = getattr(cfg, name, None)
         if value is not None and value > limit:
-            flag = fields[name].metadata.get("flag") or "--" + name.replace("_", "-")
-            flag = flag if isinstance(flag, str) else flag[0]
+            flag = option_flags(name)[0]
             raise checks.UserError(f"{flag} {value}: at most {limit:,} (a larger value would not "
                                    "finish or fit in memory)")
     # the allocations these settings size, against this machine's memory (0: the device's default)

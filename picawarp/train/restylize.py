@@ -56,18 +56,17 @@ def stylize_run(run, checkpoint=None, method: str = "guided", lam: float | None 
     if iters is not None and (isinstance(iters, bool) or not isinstance(iters, int) or iters < 1):
         raise checks.UserError(f"iters {iters!r}: must be a positive whole number")
     for region in regions or []:
-        checks.check_box(region[:6], "--lambda-region")
-        if len(region) != 7 or not region[6] >= 0:
-            raise checks.UserError(f"--lambda-region {region}: 6 box numbers and a lambda >= 0")
+        checks.check_region(region)
     for pin in pins or []:
         checks.check_box(pin, "--pin")
     ckpt = stage1_checkpoint(run, checkpoint)
     if res is not None:
-        extraction.check_lattice_res(res)  # its memory, before any work
+        res = extraction.check_lattice_res(res)  # its memory, before any work
     device = resolve_device("auto") if device is None else torch.device(device)
     state = load_checkpoint(ckpt)
     trained = field_from_state({**state, "stylization": None}, device, source=ckpt)
-    res = extraction.check_lattice_res(res if res is not None else trained.config.stylize_res)
+    if res is None:
+        res = extraction.check_lattice_res(trained.config.stylize_res)
     out = files.prepare_output_dir(Path(out) if out else run / OUT, overwrite=overwrite,
                                    what="stylization", owned=OUTPUTS)
     regions = None if regions is None else [list(r) for r in regions]

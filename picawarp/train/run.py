@@ -111,9 +111,7 @@ def check_config(cfg: config.TrainConfig) -> None:
     if not cfg.adam_beta2 < 1:
         raise checks.UserError(f"adam_beta2 {cfg.adam_beta2}: must be below 1")
     for region in cfg.lambda_regions:
-        checks.check_box(region[:6], "--lambda-region")
-        if not region[6] >= 0:
-            raise checks.UserError(f"--lambda-region ... {region[6]:g}: lambda must be >= 0")
+        checks.check_region(region)
     for pin in cfg.pins:
         checks.check_box(pin, "--pin")
     if cfg.density_activation == "trunc_exp" and cfg.field == "mlp":
@@ -210,31 +208,24 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     """The whole run: stage 1 (unless ``init`` gives it), stage 2 (cfg.stage2), the test
     renders, metrics.json and, after two stages, the report. ``state``: a checkpoint to resume.
     A run that fails before it writes anything leaves no empty folder behind."""
-    try:
-        return _run(cfg, run, state, init)
-    except BaseException:
-        files.remove_if_empty(run)
-        raise
-
-
-def _run(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | None) -> dict:
-    device = resolve_device(cfg.device)
-    torch.manual_seed(cfg.seed)
-    root = dataset_root(cfg, run)
-    train_views, train_split = load_views(root, "train", cfg, device)
-    record_capture(run, train_split)
-    box = dataset_box(cfg, train_split)
-    trainer = Trainer(cfg, train_views, box, device)
-    test_views, _ = load_views(root, "test", cfg, device)
-    val_views = validation_views(root, trainer.cfg, device,
-                                 max(train_views.height, train_views.width))
-    log = RunLog(run, cfg.tensorboard)
-    try:
-        return _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box,
-                      root, device, log)
-    finally:
-        log.close()
-        write_curves(run)
+    with files.removed_on_failure(run, ()):
+        device = resolve_device(cfg.device)
+        torch.manual_seed(cfg.seed)
+        root = dataset_root(cfg, run)
+        train_views, train_split = load_views(root, "train", cfg, device)
+        record_capture(run, train_split)
+        box = dataset_box(cfg, train_split)
+        trainer = Trainer(cfg, train_views, box, device)
+        test_views, _ = load_views(root, "test", cfg, device)
+        val_views = validation_views(root, trainer.cfg, device,
+                                     max(train_views.height, train_views.width))
+        log = RunLog(run, cfg.tensorboard)
+        try:
+            return _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box,
+                          root, device, log)
+        finally:
+            log.close()
+            write_curves(run)
 
 
 def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box, root, device,
