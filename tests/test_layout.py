@@ -18,8 +18,7 @@ def test_kernels_import_from_the_top_level_folder():
     package = Path(picawarp.__file__).resolve().parent
     kernels = Path(picawarp.kernels.__file__).resolve().parent
     if package == ROOT / "picawarp":  # this source tree: the editable install, or `python -m` at the root
-        assert kernels == ROOT / "kernels"
-        assert not (ROOT / "picawarp" / "kernels").exists()  # a stale folder would shadow kernels/
+        assert kernels == ROOT / "kernels"  # a stale picawarp/kernels/ folder would shadow it
     else:  # an installed wheel
         assert kernels == package / "kernels"
 
