@@ -96,9 +96,7 @@ class TrainConfig:
                                 "encoding, Warp kernels, and two small MLPs), mlp (NeRF's "
                                 "positional encoding and 8-layer MLP; --width, --depth), or "
                                 "auto (mlp: its surface, which stage 2 stylizes, is the "
-                                "smoother; the hash field renders as well in 60%% of the time "
-                                "and better after 10 CPU minutes, and on a GPU reaches 30 dB "
-                                "in half the time: docs/benchmarks.md)",
+                                "smoother; the hash field trains faster: docs/benchmarks.md)",
                   choices=["auto", "hash", "mlp"])
     hash_levels: int = option(16, "hash field: levels L of the encoding", type=checks.positive_int)
     hash_features: int = option(2, "hash field: features F per level", type=checks.positive_int)
@@ -128,10 +126,10 @@ class TrainConfig:
                                      choices=["auto", "relu", "softplus", "trunc_exp"])
     # --- optimization ------------------------------------------------------------------------
     iters: int = option(0, "steps of stage 1 (vanilla NeRF); 0: the field's, 4800 for the hash "
-                           "field (33 ms a step on a 2-core CPU) and 2400 for the mlp field (98 ms)",
+                           "field and 2400 for the mlp field",
                         type=checks.nonnegative_int, flag=("--iters", "--stage1-iters"))
     rays: int = option(512, "rays per batch, drawn from all training images (occupancy sampler: "
-                            "of the first batch; then --batch-samples sets it)", type=checks.positive_int)
+                            "of the first batch; then the batch_samples setting sets it)", type=checks.positive_int)
     samples: int = option(32, "stratified samples per ray (64 or more for 800x800 scenes)",
                           type=checks.positive_int)
     sampler: str = option("occupancy", "stratified: samples in bins on every ray; occupancy: fixed "
@@ -182,7 +180,7 @@ class TrainConfig:
     cuda_graphs: bool = option(True, "on CUDA, replay the MLP's training forward/backward and its "
                                      "density passes as CUDA graphs (fixed batch shapes; removes "
                                      "the kernel-launch overhead that bounds a step)", type=checks.yes_no)
-    compile: bool = option(False, "on CUDA with --cuda-graphs, capture torch.compile's build "
+    compile: bool = option(False, "on CUDA with cuda_graphs, capture torch.compile's build "
                                   "of the MLP passes (needs Triton; seconds of compiling in the "
                                   "first step)",
                            type=checks.yes_no)
@@ -261,7 +259,7 @@ class TrainConfig:
                              choices=["auto", "all", "occupied"])
     pica_every: int = option(1, "apply L_n every k steps of stage 2", type=checks.positive_int)
     stage2_lr: float = option(5e-4, "learning rate at the start of stage 2 (decays to "
-                                    "--lr-final)", type=checks.positive_float)
+                                    "lr_final)", type=checks.positive_float)
     # --- outputs -----------------------------------------------------------------------------
     out: str = option("runs/latest", "run folder: checkpoints, renders, metrics.json", type=str,
                       metavar="DIR")
