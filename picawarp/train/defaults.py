@@ -7,12 +7,12 @@ records the configuration the run actually used. Why each value: docs/benchmarks
 | option | CPU | CUDA |
 |---|---|---|
 | device | cpu | cuda |
-| field (auto) | mlp (what stage 2 stylizes is its surface, the smoother: stylized against Liu & Jacobson on the source, fandisk's cubeness 1.160 against the hash field's 1.235, reference 1.100; the hash field renders as well or better in less time: built-in scene 32.66 dB in 4800 steps, 145 s, against 32.63 in 2400, 235 s); hash where an option only it has is given (trunc_exp) | mlp, for the same reason (the hash field trains faster here too: on an H100, 30 dB on the 400x400 bunny in 1.3-1.4 s against 2.7-3.0 s, and 41.8 dB against 38.0 in 15 s) |
+| field (auto) | mlp (what stage 2 stylizes is its surface, the smoother: closer to Liu & Jacobson on the source shapes, docs/stylization.md section 2; the hash field trains faster, docs/benchmarks.md); hash where an option only it has is given (trunc_exp) | mlp, for the same reason |
 | iters (0) | hash field 4800, mlp field 2400 | the same |
 | train_background (auto) | random (hash field), fixed (mlp field) | the same |
 | density_activation (auto) | relu (mlp field), softplus (hash field: with trunc_exp its test PSNR falls as training goes on) | the same |
-| hash_max_res (0) | 4 cells per pixel of the images' larger side, within 128..2048 (built-in scene, 64 px: 256 against 1024 gave the same PSNR and a smoother surface, mesh cubeness 1.456 against 1.480; instant-NGP's 2048 at 800 px) | the same |
-| hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache: 2^17 took 60 ms a step, 2^15 38 ms) | 19 (instant-ngp) |
+| hash_max_res (0) | 4 cells per pixel of the images' larger side, within 128..2048 (the same PSNR as a finer level and a smoother surface: docs/benchmarks.md, the hash field; instant-NGP's 2048 at 800 px) | the same |
+| hash_log2_table (0) | 15 (a level's 256 KiB table fits a core's L2 cache; step times by table size: docs/benchmarks.md) | 19 (instant-ngp) |
 | precision (auto) | bf16 with AMX / AVX512-BF16, else fp32 | bf16 on bf16 GPUs, else fp32 |
 | lr (0) | hash field 1e-2 (instant-ngp); mlp field 6e-3 (occupancy sampler), 2e-3 (stratified) | the same |
 | march_steps (0) | the image size within 128..1024 (a step about a pixel's footprint) | the same |
