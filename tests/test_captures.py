@@ -5,6 +5,7 @@ scene box and back, and a one-line error for every field picawarp cannot use."""
 import json
 import math
 import struct
+from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -389,6 +390,67 @@ def test_a_capture_of_missing_images_is_one_line_error(tmp_path):
     colmap2nerf_capture(tmp_path, n=3, missing=(1, 2, 3))
     one_line_error(lambda: captures.load_split(tmp_path, "train"), "no frame to train on",
                    "3 whose image file is missing")
+
+
+def warning_lines(capsys):
+    return [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+
+
+@pytest.mark.parametrize("lists", [False, True])
+def test_nerfstudio_frames_without_their_image_are_skipped(tmp_path, capsys, lists):
+    """Frames 3 and 8 of 9 without their image: skipped with one warning line for the capture,
+    the interval split made of the 7 left (frame 0 held out), or the split lists without them."""
+    path, c2w, _ = nerfstudio_capture(tmp_path, masks=False)
+    if lists:
+        meta = json.loads(path.read_text())
+        meta["train_filenames"] = [f"images/frame_{i:03d}.png" for i in range(1, 8)]
+        meta["test_filenames"] = ["images/frame_000.png", "images/frame_008.png"]
+        path.write_text(json.dumps(meta))
+    for i in (3, 8):
+        (tmp_path / "images" / f"frame_{i:03d}.png").unlink()
+    captures._CACHE.clear()
+    train = captures.load_split(path, "train")
+    test = captures.load_split(path, "test")
+    warnings = warning_lines(capsys)
+    assert len(warnings) == 1, warnings
+    assert "2 of 9 frames skipped" in warnings[0] and "images/frame_003.png, ..." in warnings[0]
+    number_of = lambda name: int(Path(name).stem.split("_")[1])  # noqa: E731
+    assert [number_of(f) for f in train.file_names] == [1, 2, 4, 5, 6, 7]
+    assert [number_of(f) for f in test.file_names] == [0]
+    # each kept frame keeps its own pose (the normalization: a scale and an offset)
+    s, offset = train.normalization["scale"], np.array(train.normalization["offset"])
+    for k, name in enumerate(train.file_names):
+        np.testing.assert_allclose(train.c2w[k, :3, 3].numpy(), s * (c2w[number_of(name), :3, 3] - offset),
+                                   rtol=1e-5, atol=1e-5)
+
+
+def test_nerfstudio_split_list_of_missing_images_alone_is_one_line_error(tmp_path):
+    path, _, _ = nerfstudio_capture(tmp_path, masks=False)
+    meta = json.loads(path.read_text())
+    meta["train_filenames"] = [f"images/frame_{i:03d}.png" for i in range(1, 9)]
+    meta["test_filenames"] = ["images/frame_000.png"]
+    path.write_text(json.dumps(meta))
+    (tmp_path / "images" / "frame_000.png").unlink()
+    captures._CACHE.clear()
+    one_line_error(lambda: captures.load_split(path, "train"), "'test_filenames'", "skipped")
+
+
+def test_colmap_images_without_their_file_are_skipped(tmp_path, capsys):
+    root = colmap_capture(tmp_path / "c")
+    (root / "images" / "img_4.png").unlink()
+    captures._CACHE.clear()
+    train = captures.load_split(root, "train")
+    test = captures.load_split(root / "sparse" / "0", "test")
+    warnings = warning_lines(capsys)
+    assert len(warnings) == 1 and "1 of 9 frames skipped" in warnings[0], warnings
+    assert "1 whose image file is missing (images/img_4.png)" in warnings[0]
+    names = sorted(Path(f).name for f in train.file_names + test.file_names)
+    assert names == [f"img_{i}.png" for i in (0, 1, 2, 3, 5, 6, 7, 8)]
+    for i in range(9):
+        (root / "images" / f"img_{i}.png").unlink(missing_ok=True)
+    captures._CACHE.clear()
+    one_line_error(lambda: captures.load_split(root, "train"), "no frame to train on",
+                   "9 whose image file is missing")
 
 
 @pytest.mark.parametrize("top", [{"aabb_scale": 128}, {"aabb_scale": 1}, {"aabb_scale": 3.0},

@@ -14,7 +14,8 @@
   else nerfstudio's interval split: frames sorted by file name, every 8th (0, 8, 16, ...) held
   out for val and test. With ``--downscale k``, images (and masks) come from the sibling folder
   ``images_k/`` (``masks_k/``) where it exists, as ``ns-process-data`` writes them, else they
-  are area-averaged in memory.
+  are area-averaged in memory. Frames whose image file is missing are skipped, with one warning
+  line that counts them (and left out of the split lists).
 * **instant-NGP** ``transforms.json`` (``colmap2nerf.py``): recognised by ``aabb_scale``,
   ``scale``, ``offset`` or ``aabb`` without ``camera_model``, and read as instant-NGP's loader
   reads it (:func:`ngp_frames`, :func:`_ngp_bound`): frames in its natural order of file_path,
@@ -29,7 +30,8 @@
   itself) holding ``cameras``, ``images`` and ``points3D`` (``.bin`` or ``.txt``) and the
   photos in ``images/`` (``images_k/`` with ``--downscale k``); masks, where present, in
   ``masks/`` as ``NAME.png`` or ``STEM.png``. Camera models SIMPLE_PINHOLE, PINHOLE,
-  SIMPLE_RADIAL, RADIAL and OPENCV. The split is the interval one above.
+  SIMPLE_RADIAL, RADIAL and OPENCV. The split is the interval one above. Registered images
+  whose file is missing are skipped, with one warning line that counts them.
 
 Every file a capture names (images, masks, ``images_k/`` and ``masks_k/`` siblings, sparse
 points, the COLMAP model's files) must lie inside its folder, the transforms.json's or the
@@ -254,12 +256,14 @@ def _distortion_params(listed, where: str) -> np.ndarray:
     return values
 
 
-def _split_lists(meta: dict, frames: list, path: Path) -> dict | None:
-    """Frame indices by split from train/val/test_filenames, or None where none is given."""
+def _split_lists(meta: dict, frames: list, path: Path, skipped=()) -> dict | None:
+    """Frame indices by split from train/val/test_filenames, or None where none is given; the
+    names of frames ``skipped`` (their file_paths: images missing) are left out of the lists."""
     given = {s: meta.get(f"{s}_filenames") for s in nerf_synthetic.SPLITS}
     if all(v is None for v in given.values()):
         return None
     index = {os.path.normpath(f.camera["_file_path"]): i for i, f in enumerate(frames)}
+    skipped = {os.path.normpath(name) for name in skipped}
     splits = {}
     for s, names in given.items():
         if names is None:
@@ -271,9 +275,14 @@ def _split_lists(meta: dict, frames: list, path: Path) -> dict | None:
         picked = []
         for j, name in enumerate(names):
             i = index.get(os.path.normpath(name))
+            if i is None and os.path.normpath(name) in skipped:
+                continue
             if i is None:
                 raise UserError(f"{path}: {s}_filenames[{j}] = {name!r} is no frame's file_path")
             picked.append(i)
+        if not picked:
+            raise UserError(f"{path}: every frame '{s}_filenames' names was skipped (its image "
+                            "file is missing)")
         splits[s] = picked
     if "train" not in splits:
         raise UserError(f"{path}: val/test_filenames are given but 'train_filenames' is not")
@@ -308,12 +317,17 @@ def _read_transforms(path: Path, kind: str, downscale: int) -> Capture:
     meta = _read_json(path)
     entries = _frame_entries(meta, path)
     if kind == "instant-ngp":
-        entries = ngp_frames(entries, meta, path)
+        entries, skipped = ngp_frames(entries, meta, path)
     else:
         entries.sort(key=lambda entry: entry[1]["file_path"])  # nerfstudio's order
+        missing = [i for i, (where, frame) in enumerate(entries)
+                   if find_image(path.parent, frame["file_path"], where) is None]
+        skipped = [entries[i][1]["file_path"] for i in missing]
+        report_skipped(path, len(entries), len(entries) - len(missing), [missing_reason(skipped)])
+        entries = [entry for i, entry in enumerate(entries) if i not in set(missing)]
     frames = [_transforms_frame(meta, frame, where, path.parent, kind, downscale)
               for where, frame in entries]
-    splits = _split_lists(meta, frames, path) or interval_split(len(frames), path)
+    splits = _split_lists(meta, frames, path, skipped) or interval_split(len(frames), path)
     points = _ply_points(path.parent, meta, path) if meta.get("ply_file_path") is not None else None
     extra, object_box = {}, None
     if kind == "instant-ngp":
@@ -380,7 +394,8 @@ def ngp_frames(entries: list, meta: dict, path: Path) -> list:
     ``sharpness_discard_threshold`` (default 0) times the mean of their neighbours'
     (:func:`blurry_frames`). A frame whose image file is missing is skipped (instant-NGP skips
     it where frames have a sharpness, nerfstudio's instant-NGP parser always), and one warning
-    line counts the frames skipped; none left is a UserError."""
+    line counts the frames skipped; none left is a UserError. Returns (the frames kept, the
+    file_paths of those skipped as missing)."""
     entries = [(where, {**frame, "file_path": frame["file_path"].replace("\\", "/")})
                for where, frame in entries]
     entries.sort(key=lambda entry: _natural_key(entry[1]["file_path"]))
@@ -393,20 +408,32 @@ def ngp_frames(entries: list, meta: dict, path: Path) -> list:
                if find_image(path.parent, frame["file_path"], where) is None}
     blurry = blurry_frames(entries, meta, path) - missing
     kept = [entry for i, entry in enumerate(entries) if i not in missing | blurry]
-    reasons = []
-    if missing:
-        first = entries[min(missing)][1]["file_path"]
-        reasons.append(f"{len(missing)} whose image file is missing ({first}"
-                       + (", ..." if len(missing) > 1 else "") + ")")
+    skipped = [entries[i][1]["file_path"] for i in sorted(missing)]
+    reasons = [missing_reason(skipped)]
     if blurry:
         reasons.append(f"{len(blurry)} whose sharpness is at most sharpness_discard_threshold times "
                        "their neighbours' mean")
+    report_skipped(path, len(entries), len(kept), reasons)
+    return kept, skipped
+
+
+def missing_reason(names: list) -> str | None:
+    """'N whose image file is missing (first, ...)' for the frames ``names``; None for none."""
+    if not names:
+        return None
+    return (f"{len(names)} whose image file is missing ({names[0]}"
+            + (", ..." if len(names) > 1 else "") + ")")
+
+
+def report_skipped(path, total: int, kept: int, reasons: list) -> None:
+    """One warning line on stderr for the ``total - kept`` frames of a capture skipped, for
+    ``reasons`` (None entries ignored); a UserError where none is ``kept``."""
+    reasons = [r for r in reasons if r]
     if not kept:
         raise UserError(f"{path}: no frame to train on: {'; '.join(reasons)}")
     if reasons:
-        print(f"warning: {path}: {len(entries) - len(kept)} of {len(entries)} frames skipped: "
-              f"{'; '.join(reasons)}", file=sys.stderr)
-    return kept
+        print(f"warning: {path}: {total - kept} of {total} frames skipped: {'; '.join(reasons)}",
+              file=sys.stderr)
 
 
 def _natural_key(name: str) -> list:
@@ -531,14 +558,15 @@ def _read_colmap(model_folder: Path, downscale: int) -> Capture:
     small_dir = root / f"images_{downscale}"
     use_small = downscale > 1 and small_dir.is_dir()
     masks_dir = root / "masks"
-    frames = []
+    frames, missing = [], []
     for image in model.images.values():
         where = f"{model_folder}: image {image.name!r}"
         cam = model.cameras[image.camera_id]
         (fx, fy, cx, cy), distortion = colmap.pinhole_and_distortion(cam, where)
         path = _in_folder(root, small_dir if use_small else images_dir, image.name, where)
         if not path.is_file():
-            raise UserError(f"{where}: image file {path} not found")
+            missing.append(os.path.relpath(path, root))
+            continue
         mask = None
         for name in (f"{image.name}.png", str(Path(image.name).with_suffix(".png"))):
             candidate = _in_folder(root, masks_dir, name, f"{where}: mask")
@@ -552,6 +580,7 @@ def _read_colmap(model_folder: Path, downscale: int) -> Capture:
                   "_file_path": image.name}
         frames.append(Frame(path, mask, colmap.camera_to_world(image), camera,
                             np.asarray(distortion, np.float64), where, downscaled=use_small))
+    report_skipped(model_folder, len(model.images), len(frames), [missing_reason(sorted(missing))])
     frames.sort(key=lambda f: f.camera["_file_path"])
     return Capture("colmap", model_folder, frames, interval_split(len(frames), model_folder),
                    model.points if len(model.points) else None)
