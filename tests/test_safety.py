@@ -4,11 +4,10 @@ one-line error by every command that reads one, and its code never runs."""
 import json
 import os
 import pickle
-import subprocess
-import sys
 
 import pytest
 import torch
+from commands import error_lines, run_command
 
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
@@ -42,14 +41,12 @@ def malicious_run(tmp_path):
     ["picawarp.extract", "{run}"],
     ["picawarp.report", "{run}"],
 ])
-def test_a_checkpoint_that_would_run_code_is_refused(malicious_run, command, tmp_path):
+def test_a_checkpoint_that_would_run_code_is_refused(malicious_run, command, tmp_path, capsys):
     run, marker = malicious_run
-    args = [a.format(run=run, tmp=tmp_path) for a in command]
-    r = subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True, timeout=120)
+    r = run_command(capsys, *[a.format(run=run, tmp=tmp_path) for a in command])
     assert not marker.exists(), "the checkpoint's code ran"
     assert r.returncode == 2, r.stderr
-    assert "Traceback" not in r.stderr
-    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+    lines = error_lines(r)
     assert len(lines) == 1 and "refused" in lines[0], r.stderr
 
 
@@ -190,7 +187,7 @@ MALFORMED = {
 
 @pytest.mark.parametrize("case", list(MALFORMED))
 @pytest.mark.parametrize("command", [["picawarp.extract", "{run}"], ["picawarp.train", "--resume", "--out", "{run}"]])
-def test_malformed_checkpoints_are_one_line_errors(good_checkpoint, case, command, tmp_path):
+def test_malformed_checkpoints_are_one_line_errors(good_checkpoint, case, command, tmp_path, capsys):
     import copy
 
     state = copy.deepcopy(good_checkpoint)
@@ -198,10 +195,9 @@ def test_malformed_checkpoints_are_one_line_errors(good_checkpoint, case, comman
     run = tmp_path / "run"
     run.mkdir()
     torch.save(state, run / "checkpoint.pt")
-    r = subprocess.run([sys.executable, "-m", *[a.format(run=run) for a in command]],
-                       capture_output=True, text=True, timeout=120)
-    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
-    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    r = run_command(capsys, *[a.format(run=run) for a in command])
+    lines = error_lines(r)
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
     assert "checkpoint" in lines[0]
 
 
@@ -310,12 +306,14 @@ HOSTILE = {  # name: (set-up(tmp) -> argv, words the one-line error must hold)
 
 
 @pytest.mark.parametrize("case", list(HOSTILE))
-def test_hostile_input_is_a_one_line_error(case, tmp_path):
+def test_hostile_input_is_a_one_line_error(case, tmp_path, capsys, monkeypatch):
+    from picawarp import checks
+
+    monkeypatch.setattr(checks, "memory_bytes", lambda: 8 << 30)  # the same on every host
     setup, words = HOSTILE[case]
-    argv = setup(tmp_path)
-    r = subprocess.run([sys.executable, "-m", *argv], capture_output=True, text=True, timeout=120)
-    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
-    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    r = run_command(capsys, *setup(tmp_path))
+    lines = error_lines(r)
+    assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and words in lines[0], r.stderr
 
 
@@ -548,28 +546,28 @@ def test_dataset_files_outside_the_dataset_are_one_line_errors(case, tmp_path, c
 
 
 @pytest.mark.parametrize("command", ["picawarp.report", "picawarp.stylize"])
-def test_report_and_stylize_refuse_a_huge_lattice_before_any_work(good_checkpoint, command, tmp_path):
+def test_report_and_stylize_refuse_a_huge_lattice_before_any_work(good_checkpoint, command, tmp_path,
+                                                                 capsys):
     run = tmp_path / "run"
     run.mkdir()
     torch.save(good_checkpoint, run / "checkpoint.pt")
     torch.save(good_checkpoint, run / "stage1.pt")
-    r = subprocess.run([sys.executable, "-m", command, str(run), "--res", "100000"],
-                       capture_output=True, text=True, timeout=120)
-    lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
-    assert r.returncode == 2 and "Traceback" not in r.stderr, r.stderr
+    r = run_command(capsys, command, run, "--res", "100000")
+    lines = error_lines(r)
+    assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and "a 100000^3 lattice would need" in lines[0] and "lower --res" in lines[0]
 
 
-def test_extract_refuses_a_huge_lattice_and_an_unwritable_output_before_any_work(good_checkpoint, tmp_path):
+def test_extract_refuses_a_huge_lattice_and_an_unwritable_output_before_any_work(good_checkpoint, tmp_path,
+                                                                                 capsys):
     run = tmp_path / "run"
     run.mkdir()
     torch.save(good_checkpoint, run / "checkpoint.pt")
     for argv, words in ((["--res", "100000"], "lower --res"),
                         (["--out", str(tmp_path / "file" / "mesh.ply")], "cannot write")):
         (tmp_path / "file").write_text("x")
-        r = subprocess.run([sys.executable, "-m", "picawarp.extract", str(run), *argv],
-                           capture_output=True, text=True, timeout=120)
-        lines = [line for line in r.stderr.strip().splitlines() if line.strip()]
+        r = run_command(capsys, "picawarp.extract", run, *argv)
+        lines = error_lines(r)
         assert r.returncode == 2 and len(lines) == 1 and words in lines[-1], r.stderr
 
 
