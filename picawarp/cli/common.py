@@ -40,6 +40,27 @@ class ArgumentParser(argparse.ArgumentParser):
         print(f"error: {message}", file=sys.stderr)
         raise SystemExit(2)
 
+    def parse_known_args(self, args=None, namespace=None):
+        """argparse's, except that an option followed by one of its choices that starts with
+        a dash (``--up -y``) takes it as its value, as ``--up=-y`` does: argparse alone reads
+        ``-y`` as an unknown option."""
+        args = list(sys.argv[1:] if args is None else args)
+        dashed = {flag: action.choices for action in self._actions if action.choices
+                  for flag in action.option_strings
+                  if any(isinstance(c, str) and c.startswith("-") for c in action.choices)}
+        joined, i = [], 0
+        while i < len(args):
+            if args[i] == "--":
+                joined += args[i:]
+                break
+            if args[i] in dashed and i + 1 < len(args) and args[i + 1] in dashed[args[i]]:
+                joined.append(f"{args[i]}={args[i + 1]}")
+                i += 2
+            else:
+                joined.append(args[i])
+                i += 1
+        return super().parse_known_args(joined, namespace)
+
 
 class DefaultsFormatter(argparse.ArgumentDefaultsHelpFormatter):
     """Each option's default after its help, except a default of None: there the help itself

@@ -12,17 +12,24 @@ import math
 
 from picawarp import checks
 from picawarp.cli import common
+from picawarp.data import up_axis
 
 EPILOG = """\
-The mesh is centred and scaled so that its largest half-extent is 1 (the scale and offset
-are stored as "picawarp_normalization" in every transforms_*.json, with the scene box as
-"picawarp_box"). Cameras lie on a Fibonacci sphere (or the upper hemisphere, +Z up) around
-it, looking at its centre; colours are the mesh's face or vertex colours (grey otherwise)
-under two fixed lights, so that they do not change with the view.
+The mesh is turned so that its --up axis points up (+Z), then centred and scaled so that its
+largest half-extent is 1 (the rotation, scale and offset are stored as
+"picawarp_normalization" in every transforms_*.json, the up axis and how it was chosen as
+"picawarp_up", the scene box as "picawarp_box"). --up auto takes the file format's
+convention (+y for OBJ, glTF and GLB, +z for the others) where the mesh stands on a base
+that way up, else the axis of the six along which it stands on the widest base (feet,
+legs, a flat bottom; picawarp.data.up_axis), else the convention. Cameras lie on a
+Fibonacci sphere (or the upper hemisphere, +Z up) around it, looking at its centre; colours
+are the mesh's face or vertex colours (grey otherwise) under two fixed lights, so that they
+do not change with the view.
 
 examples:
   python -m picawarp.make_dataset builtin data/builtin
   python -m picawarp.make_dataset bunny.obj data/bunny --views 200 --res 200 --hemisphere
+  python -m picawarp.make_dataset scan.ply data/scan --up -y
 """
 
 
@@ -46,6 +53,9 @@ def build_parser():
                    help="image size in pixels: W, or W H")
     p.add_argument("--fov", type=checks.positive_float, default=40.0, metavar="DEG",
                    help="horizontal field of view in degrees")
+    p.add_argument("--up", choices=up_axis.UP_CHOICES, default="auto", metavar="AXIS",
+                   help="the mesh's axis that points up, turned to +Z: +x -x +y -y +z -z, or "
+                        "auto (see below)")
     p.add_argument("--hemisphere", action="store_true", help="cameras on the upper hemisphere only (z > 0)")
     p.add_argument("--supersample", type=checks.positive_int, default=3, metavar="N",
                    help="N x N jittered rays per pixel (antialiased alpha edges)")
@@ -79,15 +89,16 @@ def main(argv=None):
         raise checks.UserError("--device cuda: no CUDA device is available to torch and Warp")
     W = args.res[0]
     H = args.res[1] if len(args.res) > 1 else W
-    mesh = scenes.builtin_scene_mesh() if args.mesh == "builtin" else scenes.load_mesh(args.mesh)
+    mesh = scenes.builtin_scene_mesh() if args.mesh == "builtin" else args.mesh  # a file: read there
     info = scenes.make_mesh_dataset(
         mesh, args.out, n_train=args.views, n_val=args.val, n_test=args.test, H=H, W=W,
         hemisphere=args.hemisphere, fov=args.fov, seed=args.seed, supersample=args.supersample,
-        overwrite=args.overwrite, progress=not args.quiet, device=device,
+        overwrite=args.overwrite, progress=not args.quiet, device=device, up=args.up,
     )
     n = args.views + args.val + args.test
     print(f"wrote {n} views of {W}x{H} to {info['out_dir']} in {info['seconds']:.1f} s "
-          f"(camera distance {info['radius']:.2f}, fov {math.degrees(info['camera_angle_x']):.1f} deg)")
+          f"(camera distance {info['radius']:.2f}, fov {math.degrees(info['camera_angle_x']):.1f} deg); "
+          f"up axis {info['up']} ({info['up_chosen']})")
     return 0
 
 

@@ -22,9 +22,12 @@ picawarp's own keys (written by ``picawarp.scenes``; optional, ignored by other 
 
 * ``"picawarp_box": [[x0, y0, z0], [x1, y1, z1]]``: the axis-aligned scene box (lo, hi) the
   scene lies in, in world units; without it :data:`DEFAULT_BOX` (NeRF-synthetic's [-1.5, 1.5]^3).
-* ``"picawarp_normalization": {"scale": s, "offset": [ox, oy, oz]}``: the similarity that
-  mapped the source mesh into the scene, ``x_scene = s * (x_mesh - offset)`` (so
-  ``x_mesh = x_scene / s + offset``).
+* ``"picawarp_normalization": {"scale": s, "offset": [ox, oy, oz]}``, optionally with
+  ``"rotation": [[...], [...], [...]]`` (R, by rows, a proper rotation; the identity without
+  it): the similarity that mapped the source mesh into the scene, ``x_scene = s R (x_mesh -
+  offset)`` (so ``x_mesh = R^T x_scene / s + offset``);
+* ``"picawarp_up": {"axis": "+y", "chosen": "..."}``: the source mesh's axis that R turned to
+  +Z, and how it was chosen (informative only).
 
 Images: PNG, JPEG, WebP or any other file Pillow reads, of up to 89,478,485 pixels, RGBA, RGB,
 grey, palette or CMYK (``picawarp.data.image_files``: how each is read). Colour is composited
@@ -53,6 +56,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".PNG", ".JPG", ".JPEG", ".webp")
 DEFAULT_BOX = ((-1.5, -1.5, -1.5), (1.5, 1.5, 1.5))
 BOX_KEY = "picawarp_box"
 NORMALIZATION_KEY = "picawarp_normalization"
+UP_KEY = "picawarp_up"
 
 
 @dataclass
@@ -70,7 +74,7 @@ class Split:
     transforms_path: Path  # the json actually read (val may fall back to test)
     background: tuple[float, float, float]
     box: torch.Tensor = field(default_factory=lambda: torch.tensor(DEFAULT_BOX))  # (2, 3) lo, hi
-    normalization: dict | None = None  # {"scale": s, "offset": [3]} or None
+    normalization: dict | None = None  # {"scale": s, "offset": [3], optionally "rotation"} or None
     distortion: torch.Tensor | None = None  # (N, 5) k1 k2 p1 p2 k3 (picawarp.data.distortion), or None
     capture: dict | None = None  # a capture's format and what bounded it (picawarp.data.captures)
 
@@ -323,7 +327,17 @@ def read_normalization(meta: dict, path: Path) -> dict | None:
         scale, offset = float("nan"), []
     if not (math.isfinite(scale) and scale > 0 and len(offset) == 3 and all(map(math.isfinite, offset))):
         raise UserError(f"{path}: '{NORMALIZATION_KEY}' must be {{\"scale\": s > 0, \"offset\": [x, y, z]}}")
-    return {"scale": scale, "offset": offset}
+    if norm.get("rotation") is None:
+        return {"scale": scale, "offset": offset}
+    try:
+        rotation = np.asarray(norm["rotation"], dtype=np.float64)
+    except (TypeError, ValueError):
+        rotation = np.zeros(0)
+    if rotation.shape != (3, 3) or not np.all(np.isfinite(rotation)) \
+            or not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or not np.linalg.det(rotation) > 0:
+        raise UserError(f"{path}: '{NORMALIZATION_KEY}' rotation must be a 3x3 rotation matrix "
+                        "(3 rows, orthonormal, determinant +1)")
+    return {"scale": scale, "offset": offset, "rotation": rotation.tolist()}
 
 
 # ---- writing -------------------------------------------------------------------------------

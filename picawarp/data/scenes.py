@@ -1,20 +1,24 @@
 """Synthetic NeRF datasets from triangle meshes, and the built-in scene.
 
-A mesh is first normalized into the scene (its bounding-box centre to the origin, its largest
-half-extent to ``box_half - margin``), ``x_scene = s (x_mesh - offset)``; cameras sit on a
-Fibonacci sphere (or upper hemisphere) around the origin, +Z up (Blender), looking at the
-origin; images are ray-cast with Warp (``kernels/raycast.py``) through the rays of
-``ops.camera_rays`` and shaded with Lambert under two fixed directional lights plus ambient,
-so that colour never depends on the view. Antialiasing: each pixel averages n x n stratified
-jittered rays (``supersample`` = n); the depth map is that of the rays through pixel centres.
+A mesh is first turned so that its up axis is +Z (``picawarp.data.up_axis``: given, or found
+from its format and where it stands) and normalized into the scene (its bounding-box centre to
+the origin, its largest half-extent to ``box_half - margin``), ``x_scene = s R (x_mesh -
+offset)``; cameras sit on a Fibonacci sphere (or upper hemisphere) around the origin, +Z up
+(Blender), looking at the origin; images are ray-cast with Warp (``kernels/raycast.py``)
+through the rays of ``ops.camera_rays`` and shaded with Lambert under two fixed directional
+lights plus ambient, so that colour never depends on the view. Antialiasing: each pixel
+averages n x n stratified jittered rays (``supersample`` = n); the depth map is that of the
+rays through pixel centres.
 
 A dataset folder written by :func:`make_mesh_dataset` is NeRF-synthetic (see ``picawarp.data``)
-with two extra top-level keys in every ``transforms_*.json``:
+with three extra top-level keys in every ``transforms_*.json``:
 
 * ``"picawarp_box"``: [[lo], [hi]], the axis-aligned scene box: the normalized mesh's bounds
   grown by ``margin`` on every side (inside [-box_half, box_half]^3);
-* ``"picawarp_normalization"``: {"scale": s, "offset": [..]} with x_scene = s (x_mesh - offset);
-  :func:`denormalize_points` / :func:`denormalize_mesh` undo it,
+* ``"picawarp_normalization"``: {"scale": s, "offset": [..]} and, where the mesh was turned,
+  "rotation": R (3 rows), with x_scene = s R (x_mesh - offset) (R the identity without it);
+  :func:`denormalize_points` / :func:`denormalize_mesh` undo it;
+* ``"picawarp_up"``: {"axis": the mesh's up axis (``+y``, ...), "chosen": how},
 
 and ``scene_mesh.ply``, the normalized mesh itself (scene coordinates, with its colours).
 """
@@ -33,7 +37,8 @@ import warp as wp
 from picawarp.checks import UserError, check_memory
 from picawarp.data.cameras import look_at
 from picawarp.data.images import to_uint8
-from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, write_split
+from picawarp.data import up_axis
+from picawarp.data.nerf_synthetic import BOX_KEY, NORMALIZATION_KEY, SPLITS, UP_KEY, write_split
 from picawarp.data.orientation import orient_faces
 from picawarp.files import prepare_output_dir
 from picawarp.kernels import raycast as raycast_kernels
@@ -52,28 +57,43 @@ IMAGE_BYTES_PER_PIXEL = 48  # a view in memory: RGBA and depth in float32, the P
 
 # ---- normalization -------------------------------------------------------------------------
 
-def normalize_mesh(mesh, box_half: float = 1.25, margin: float = 0.25):
-    """(normalized copy of ``mesh``, {"scale": s, "offset": [3]}) with x_scene = s (x_mesh - offset).
+def normalize_mesh(mesh, box_half: float = 1.25, margin: float = 0.25, rotation=None):
+    """(normalized copy of ``mesh``, {"scale": s, "offset": [3]} and, given a ``rotation`` R
+    other than the identity, "rotation": R's rows) with x_scene = s R (x_mesh - offset).
 
-    offset is the bounding-box centre, s maps the largest half-extent to ``box_half - margin``,
-    so that the mesh lies in [-box_half, box_half]^3 with at least ``margin`` to spare.
+    R (3, 3), a proper rotation (default the identity), turns the mesh's up axis to +Z
+    (:mod:`picawarp.data.up_axis`); offset is the centre of the turned mesh's bounding box (in
+    the mesh's own coordinates), s maps its largest half-extent to ``box_half - margin``, so
+    that the mesh lies in [-box_half, box_half]^3 with at least ``margin`` to spare.
     """
     if not 0 <= margin < box_half:
         raise ValueError(f"need 0 <= margin < box_half, got margin={margin}, box_half={box_half}")
-    lo, hi = mesh.bounds
-    offset = 0.5 * (lo + hi)
+    R = np.eye(3) if rotation is None else np.asarray(rotation, np.float64)
+    turned = np.asarray(mesh.vertices, np.float64)
+    if not np.array_equal(R, np.eye(3)):
+        turned = turned @ R.T
+    used = turned[mesh.referenced_vertices]  # the faces' bounds, as trimesh's mesh.bounds
+    lo, hi = used.min(0), used.max(0)
+    centre = 0.5 * (lo + hi)
     half_extent = 0.5 * float(np.max(hi - lo))
     if not half_extent > 0:
         raise UserError("the mesh has zero extent: all its vertices coincide")
     scale = (box_half - margin) / half_extent
     out = mesh.copy()
-    out.vertices = scale * (np.asarray(mesh.vertices) - offset)
-    return out, {"scale": float(scale), "offset": [float(v) for v in offset]}
+    out.vertices = scale * (turned - centre)
+    normalization = {"scale": float(scale), "offset": [float(v) for v in R.T @ centre]}
+    if not np.array_equal(R, np.eye(3)):
+        normalization["rotation"] = R.tolist()
+    return out, normalization
 
 
 def denormalize_points(points, normalization: dict) -> np.ndarray:
-    """Scene coordinates back to the source mesh's: x_mesh = x_scene / s + offset."""
-    return np.asarray(points) / normalization["scale"] + np.asarray(normalization["offset"])
+    """Scene coordinates back to the source mesh's: x_mesh = R^T x_scene / s + offset (R: the
+    normalization's "rotation", the identity without one)."""
+    points = np.asarray(points) / normalization["scale"]
+    if normalization.get("rotation") is not None:
+        points = points @ np.asarray(normalization["rotation"], np.float64)
+    return points + np.asarray(normalization["offset"])
 
 
 def denormalize_mesh(mesh, normalization: dict):
@@ -327,26 +347,34 @@ def as_mesh(obj, name: str = "the mesh", empty: str | None = None):
 def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10, n_test: int = 20,
                       H: int = 64, W: int = 64, hemisphere: bool = False, fov: float = 40.0,
                       seed: int = 0, supersample: int = 3, box_half: float = 1.25, margin: float = 0.25,
-                      overwrite: bool = False, progress: bool = True, device=None) -> dict:
+                      overwrite: bool = False, progress: bool = True, device=None,
+                      up: str = "auto") -> dict:
     """Write a NeRF-synthetic dataset of a mesh (a Trimesh or Scene, or a file) into ``out_dir``.
 
-    The mesh is normalized (:func:`normalize_mesh`), cameras of each split lie on a Fibonacci
+    The mesh is turned so that its ``up`` axis (``+x -x +y -y +z -z``, or ``auto``:
+    :func:`picawarp.data.up_axis.choose_up`) becomes +Z and normalized
+    (:func:`normalize_mesh`), cameras of each split lie on a Fibonacci
     sphere (hemisphere: z > 0) turned by a seeded azimuth, ``fov`` is the horizontal field of
     view in degrees. A non-empty ``out_dir`` is refused unless ``overwrite``, which replaces the
     dataset's own files only. Everything is rendered before anything is written, and
     ``transforms_train.json`` is written last: its presence marks a complete dataset.
-    Returns a summary (paths, box, normalization, radius, seconds).
+    Returns a summary (paths, box, normalization, the up axis and how it was chosen, radius,
+    seconds).
     """
     start = time.perf_counter()
-    mesh = load_mesh(mesh_or_path) if isinstance(mesh_or_path, (str, Path)) else as_mesh(mesh_or_path)
+    up_axis.check_up(up)
+    from_file = isinstance(mesh_or_path, (str, Path))
+    mesh = load_mesh(mesh_or_path) if from_file else as_mesh(mesh_or_path)
     check_memory(float(H) * float(W) * IMAGE_BYTES_PER_PIXEL, f"a {W}x{H} image", "--res")
     out = _prepare_dataset_dir(out_dir, overwrite)
-    mesh, normalization = normalize_mesh(mesh, box_half, margin)
+    up, up_chosen = up_axis.choose_up(mesh, up, mesh_or_path if from_file else None)
+    mesh, normalization = normalize_mesh(mesh, box_half, margin, up_axis.rotation_to_z(up))
     box = scene_box(mesh, margin)
     fov_x = math.radians(fov)
     radius = camera_radius(mesh, fov_x, W, H, box)
     K = pinhole_intrinsics(W, H, fov_x)
-    extra = {BOX_KEY: box.tolist(), NORMALIZATION_KEY: normalization}
+    extra = {BOX_KEY: box.tolist(), NORMALIZATION_KEY: normalization,
+             UP_KEY: {"axis": up, "chosen": up_chosen}}
     counts = dict(zip(SPLITS, (n_train, n_val, n_test)))
     renderer = MeshRenderer(mesh, device)
     bar = _progress_bar(sum(counts.values()), progress)
@@ -366,8 +394,9 @@ def make_mesh_dataset(mesh_or_path, out_dir, n_train: int = 100, n_val: int = 10
     for split in reversed(SPLITS):  # transforms_train.json last: it marks a complete dataset
         if counts[split]:
             paths[split] = write_split(out, split, *rendered[split], fov_x, extra)
-    return dict(out_dir=out, transforms=paths, box=box, normalization=normalization, radius=radius,
-                camera_angle_x=fov_x, seconds=time.perf_counter() - start)
+    return dict(out_dir=out, transforms=paths, box=box, normalization=normalization, up=up,
+                up_chosen=up_chosen, radius=radius, camera_angle_x=fov_x,
+                seconds=time.perf_counter() - start)
 
 
 def _prepare_dataset_dir(out_dir, overwrite: bool) -> Path:
@@ -432,5 +461,5 @@ def builtin_dataset(out_dir, res: int | tuple[int, int] = 64, n_train: int = 100
     keep CPU training short."""
     W, H = (res, res) if isinstance(res, int) else res
     return make_mesh_dataset(builtin_scene_mesh(), out_dir, n_train, n_val, n_test, H=H, W=W,
-                             seed=seed, overwrite=overwrite, progress=progress, **kw)
+                             seed=seed, overwrite=overwrite, progress=progress, **{"up": "+z", **kw})
 

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 
 from picawarp import checks
+from picawarp.data.up_axis import UP_CHOICES
 
 
 def option(default, help, type=None, choices=None, nargs=None, flag=None, metavar=None,
@@ -49,6 +50,12 @@ class TrainConfig:
                              "folder), or a COLMAP folder (sparse/0/ + images/); default: the "
                              "built-in scene", type=str, metavar="PATH")
     mesh: str = option(None, "a mesh file (OBJ/PLY/OFF/STL/GLB): rendered into OUT/dataset first", type=str)
+    up: str = option("auto", "--mesh's axis that points up, turned to +Z before it is rendered "
+                             "(every picture is +Z up): +x -x +y -y +z -z, or auto "
+                             "(the format's convention, +y for OBJ/glTF/GLB and +z for the "
+                             "others, where the mesh stands on a base that way up; else the "
+                             "axis along which it stands on the widest base)",
+                     choices=list(UP_CHOICES), metavar="AXIS")
     res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
                       type=checks.positive_int)
     downscale: int = option(1, "load --data images downscaled by this integer factor",
@@ -290,7 +297,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict) -> "TrainConfig":
         names = {f.name for f in dataclasses.fields(cls)}
-        d = {"background_model": "off", **d}  # (checkpoints from before it: none)
+        d = {"background_model": "off", "up": "+z", **d}  # (checkpoints from before them: none, +z)
         return cls(**{k: v for k, v in d.items() if k in names})
 
 
@@ -298,7 +305,7 @@ class TrainConfig:
 # setting (an experiment's knob): it is given in a JSON file with --config, and listed with
 # its meaning and default by --help-advanced.
 GROUPS = {
-    "data": ["data", "mesh", "res", "downscale", "background", "box", "capture_box"],
+    "data": ["data", "mesh", "up", "res", "downscale", "background", "box", "capture_box"],
     "model": ["field", "width", "depth", "density_activation"],
     "training": ["iters", "max_seconds", "lr", "sampler", "seed", "device"],
     "stylization (stage 2)": ["stage2", "guided_lambda", "lambda_regions", "pins", "cube_rotation",

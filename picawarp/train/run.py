@@ -43,10 +43,10 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     # transforms_train.json is written last (absent if unfinished); the stamp says what was
     # rendered, so that a run replaced with --overwrite never trains on the previous one's mesh
     if not (root / "transforms_train.json").exists() or not stamp.exists() or \
-            json.loads(stamp.read_text()) != source:
+            _stamped_source(stamp, cfg) != source:
         stamp.unlink(missing_ok=True)  # written again once the new dataset is complete
         if cfg.mesh:
-            scenes.make_mesh_dataset(cfg.mesh, root, H=cfg.res, W=cfg.res, overwrite=True)
+            scenes.make_mesh_dataset(cfg.mesh, root, H=cfg.res, W=cfg.res, overwrite=True, up=cfg.up)
         else:
             scenes.builtin_dataset(root, res=cfg.res, overwrite=True)
         with files.atomic_path(stamp) as tmp:
@@ -54,14 +54,21 @@ def dataset_root(cfg: config.TrainConfig, run: Path) -> Path:
     return root
 
 
-DATASET_SOURCE = "source.json"  # in RUN/dataset: the mesh (path and SHA-256) and size it renders
+DATASET_SOURCE = "source.json"  # in RUN/dataset: the mesh (path, SHA-256, up axis) and size it renders
 
 
 def dataset_source(cfg: config.TrainConfig) -> dict:
     if not cfg.mesh:
         return {"mesh": "builtin", "res": cfg.res}
     path = Path(cfg.mesh).resolve()
-    return {"mesh": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "res": cfg.res}
+    return {"mesh": str(path), "sha256": hashlib.sha256(path.read_bytes()).hexdigest(), "res": cfg.res,
+            "up": cfg.up}
+
+
+def _stamped_source(stamp: Path, cfg: config.TrainConfig) -> dict:
+    """What RUN/dataset was rendered from (a mesh's stamp without an up axis: +z, as rendered)."""
+    source = json.loads(stamp.read_text())
+    return {"up": "+z", **source} if cfg.mesh and isinstance(source, dict) else source
 
 
 def load_views(root: Path, split: str, cfg: config.TrainConfig, device) -> tuple[Views, nerf_synthetic.Split]:
