@@ -54,15 +54,41 @@ def test_orbit_of_recovers_the_radius_and_elevation_of_an_orbit():
 
 
 def test_turntable_about_z_matches_the_blender_convention():
-    """orbit_cameras (the turntables): frame 0 on +X at the cameras' radius, looking at 0."""
+    """orbit_cameras (the turntables): frame 0 on +X at the cameras' radius, looking at 0, at
+    their elevation clamped to 20-35 degrees (45 -> 35; a sphere of cameras, 0 -> 20)."""
     import torch
 
     eyes = torch.tensor([[0.0, 4.0, 4.0], [4.0, 0.0, 4.0]], dtype=torch.float64)
     c2w = torch.stack([torch.as_tensor(cameras.look_at(e)) for e in eyes])
     path = cameras.orbit_cameras(c2w, 4)
-    np.testing.assert_allclose(path[0, :3, 3].numpy(), [4 * math.sqrt(2) * math.cos(math.pi / 4), 0,
-                                                         4 * math.sqrt(2) * math.sin(math.pi / 4)],
-                               atol=1e-9)
+    e = math.radians(35)
+    np.testing.assert_allclose(path[0, :3, 3].numpy(), [4 * math.sqrt(2) * math.cos(e), 0,
+                                                         4 * math.sqrt(2) * math.sin(e)], atol=1e-9)
+    np.testing.assert_allclose(path[0, :3, 2].numpy(), path[0, :3, 3].numpy() / (4 * math.sqrt(2)),
+                               atol=1e-9)  # looking at the origin (down -Z)
+    around = torch.as_tensor(np.stack([cameras.look_at(3.0 * np.array(d)) for d in
+                                       [(1, 0, 0.02), (0, 1, -0.02), (-1, 0, 0.01), (0, -1, -0.01)]]))
+    eye = cameras.orbit_cameras(around, 8)[:, :3, 3].numpy()
+    np.testing.assert_allclose(np.degrees(np.arcsin(eye[:, 2] / np.linalg.norm(eye, axis=1))), 20.0,
+                               atol=1e-6)
+
+
+def test_photo_views_are_the_cameras_nearest_27_5_degrees_above_the_horizon():
+    """The report's pictures: of cameras at elevations -59..80 degrees (shuffled), the ones
+    nearest 27.5 degrees up, the nearest first; about another centre and up axis alike."""
+    rng = np.random.default_rng()
+    degrees = rng.permutation(np.arange(-59.0, 81.0, 7.0))
+    azimuths = rng.uniform(0, 2 * np.pi, len(degrees))
+    center, up = rng.normal(size=3), np.array([0.0, -1.0, 0.0])
+    u, a, b = cameras.orbit_axes(up)
+    el = np.radians(degrees)
+    eyes = center + 3.0 * (np.cos(el)[:, None] * (np.cos(azimuths)[:, None] * a + np.sin(azimuths)[:, None] * b)
+                           + np.sin(el)[:, None] * u)
+    c2w = np.stack([cameras.look_at(e, center, up) for e in eyes])
+    expected = sorted(range(len(degrees)), key=lambda i: abs(degrees[i] - 27.5))[:3]
+    assert cameras.photo_views(c2w, 3, center, up) == expected
+    assert list(degrees[expected]) == [25.0, 32.0, 18.0]
+    assert cameras.photo_views(c2w, 0, center, up) == []
 
 
 def write_camera_path(tmp_path, **changes):

@@ -57,7 +57,7 @@ def build_parser() -> common.ArgumentParser:
                        help="distance from the centre (default: the training cameras' mean)")
     orbit.add_argument("--elevation", type=checks.finite_float, default=None, metavar="DEGREES",
                        help="angle above the plane normal to --up (default: the training cameras' "
-                            "mean, clamped to 10-60)")
+                            "mean, clamped to 20-35)")
     p.add_argument("--out", default=None,
                    help="video file, .mp4 or .gif (default RUN/renders/<path>_<field>.mp4)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing video file")

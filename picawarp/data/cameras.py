@@ -125,21 +125,35 @@ def orbit_path(n: int, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0), radius: float
     return np.stack(frames)
 
 
-TURNTABLE_ELEVATION = (math.radians(10), math.radians(60))  # a turntable above the horizon
+PHOTO_ELEVATION = (math.radians(20), math.radians(35))  # pictures: modestly above the horizon
 
 
 def turntable_elevation(elevation: float) -> float:
-    """Cameras above the horizon: their elevation clamped to :data:`TURNTABLE_ELEVATION`."""
-    lo, hi = TURNTABLE_ELEVATION
-    return min(max(elevation, lo), hi) if elevation > 0 else elevation
+    """A turntable's elevation (radians): the cameras' ``elevation`` clamped to
+    :data:`PHOTO_ELEVATION`, as a person photographs an object standing on the ground."""
+    lo, hi = PHOTO_ELEVATION
+    return min(max(elevation, lo), hi)
 
 
 def orbit_cameras(c2w: torch.Tensor, n_frames: int) -> torch.Tensor:
     """Camera-to-world matrices on a circle about +Z (Blender's up) at the cameras' mean radius
-    and elevation (clamped to 10-60 degrees above the horizon), looking at the origin."""
+    and elevation (clamped to 20-35 degrees above the horizon), looking at the origin."""
     radius, elevation = orbit_of(c2w.double().numpy())
     path = orbit_path(n_frames, radius=radius, elevation=turntable_elevation(elevation))
     return torch.as_tensor(path, dtype=c2w.dtype)
+
+
+def photo_views(c2w, count: int, center=(0.0, 0.0, 0.0), up=(0.0, 0.0, 1.0)) -> list[int]:
+    """The indices of ``count`` of the cameras ``c2w`` (N, 4, 4) that show the scene as a person
+    photographs an object, ``up`` up: those whose elevation above the plane normal to ``up``
+    (about ``center``) is nearest the middle of :data:`PHOTO_ELEVATION` (27.5 degrees), the
+    nearest first (ties: the lower index)."""
+    u, _, _ = orbit_axes(up)
+    offsets = camera_positions(c2w) - np.asarray(center, np.float64)
+    dist = np.maximum(np.linalg.norm(offsets, axis=-1), 1e-12)
+    elevation = np.arcsin(np.clip(offsets @ u / dist, -1.0, 1.0))
+    order = np.argsort(np.abs(elevation - 0.5 * sum(PHOTO_ELEVATION)), kind="stable")
+    return [int(i) for i in order[:max(0, int(count))]]
 
 
 def pinhole(fov_y_degrees: float, height: int, width: int) -> tuple[float, float, float, float]:

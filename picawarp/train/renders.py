@@ -105,7 +105,7 @@ def camera_path(run, trained: TrainedField, path: str = "orbit", frames: int = N
     """The cameras of ``path``: ``orbit`` or ``spiral`` (:mod:`picawarp.data.cameras`) about
     ``center`` (default the scene box's centre) with axis ``up``, at ``radius`` and
     ``elevation`` (degrees; defaults: the training cameras' mean distance and elevation, the
-    latter clamped to 10-60 degrees above the horizon), ``frames`` of them, with the first
+    latter clamped to 20-35 degrees above the horizon), ``frames`` of them, with the first
     training camera's intrinsics; ``test``: the run's test cameras (the first ``frames``);
     else a nerfstudio camera_path.json, in the run's scene coordinates (those of its cameras).
     ``width``: images that many pixels wide (the height keeps the aspect). Sizes past what can

@@ -9,20 +9,26 @@ Writes RUN/report/ (or --out):
   mesh's against the before mesh (Chamfer/Hausdorff in units of the second one's bounding-box
   diagonal, volume/area ratios, components, watertight: ``picawarp.metrics``), and appearance
   on the test views (PSNR, SSIM, mean opacity);
-* ``views_{i}.png``: ground truth | before | after of test view i, the fields rendered at
-  ``--render-size`` (256) pixels whatever the dataset's size (the ground truth enlarged);
-* ``normals_{i}.png``: before | after normal maps of the rendered surface: x = o + (depth /
+* ``views_{k}.png``: ground truth | before | after of the k-th picture's test view, the fields
+  rendered at ``--render-size`` (256) pixels whatever the dataset's size (the ground truth
+  enlarged). The pictures (``--pictures``, 3; their test views listed as ``pictures`` in
+  metrics.json) are the test views that show the scene as a person photographs an object
+  standing on the ground (+Z up): those nearest 27.5 degrees above the horizon
+  (``cameras.photo_views``), the nearest first;
+* ``normals_{k}.png``: before | after normal maps of the rendered surface: x = o + (depth /
   opacity) d, each pixel's expected termination point, n = normalize(dx/du x dx/dv) (central
   differences over the image, turned to the camera);
-* ``grad_normals_{i}.png``: the same with n = -grad sigma / |grad sigma| at x, the normals the
+* ``grad_normals_{k}.png``: the same with n = -grad sigma / |grad sigma| at x, the normals the
   cubeness loss and the field cubeness see (noisy on a vanilla NeRF);
   both shown as (n + 1) / 2 in world axes, faded to white by the opacity;
 * ``turntable.gif`` and ``turntable.mp4``: both radiance fields rendered side by side (before |
-  after, ``--render-size`` each), orbiting the scene (the MP4 where imageio-ffmpeg is installed);
+  after, ``--render-size`` each), orbiting the scene about +Z at the test cameras' mean
+  distance and elevation, clamped to 20-35 degrees above the horizon (the MP4 where
+  imageio-ffmpeg is installed);
 * ``mesh_turntable.gif``: both meshes ray-cast (``scenes.MeshRenderer``, clay) side by side;
-* ``lambda_strip.png`` (a guided stylization): test view 0 of the field stylized again from the
-  before field at lambda 0 (the before field), 0.2, 0.5, 1 and 2, left to right, with the
-  after run's other settings.
+* ``lambda_strip.png`` (a guided stylization): the first picture's view of the field
+  stylized again from the before field at lambda 0 (the before field), 0.2, 0.5, 1 and 2,
+  left to right, with the after run's other settings.
 
 The two checkpoints default to RUN/stage1.pt and RUN/checkpoint.pt, the stage-1 and the final
 field of a two-stage run; any two checkpoints of a run's scene can be compared. The reference
@@ -113,10 +119,11 @@ def _view_pixels(split, i, H, W, K, c2w, device):
     return ray_pixels(H, W, K, split.distortion[i], device=device)
 
 
-def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep: int,
+def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep=(),
                desc: str = "test views", progress: bool = True):
-    """({psnr, ssim, opacity: means and per view}, the first ``keep`` renders)."""
-    psnrs, ssims, opacities, kept = [], [], [], []
+    """({psnr, ssim, opacity: means and per view}, the renders of the views ``keep``, in its
+    order)."""
+    psnrs, ssims, opacities, kept = [], [], [], {}
     sampler = trained.sampler(device)  # its occupancy grid is rebuilt once, not once a view
     for i in progress_bar(range(n_views), desc=desc, unit="view", enabled=progress):
         out = render_view(trained, split, i, device, sampler)
@@ -124,12 +131,12 @@ def appearance(trained, split: nerf_synthetic.Split, n_views: int, device, keep:
         psnrs.append(metrics.psnr(color, gt))
         ssims.append(metrics.ssim(color, gt) if min(split.H, split.W) >= 11 else None)
         opacities.append(float(out.opacity.mean()))
-        if i < keep:
-            kept.append(out)
+        if i in keep:
+            kept[i] = out
     valid = [s for s in ssims if s is not None]
     return {"psnr": float(np.mean(psnrs)), "ssim": float(np.mean(valid)) if valid else None,
             "mean_opacity": float(np.mean(opacities)), "psnr_per_view": psnrs,
-            "ssim_per_view": ssims, "opacity_per_view": opacities, "views": n_views}, kept
+            "ssim_per_view": ssims, "opacity_per_view": opacities, "views": n_views}, [kept[i] for i in keep]
 
 
 def surface_points(trained, split: nerf_synthetic.Split, i: int, rendered, device):
@@ -207,8 +214,8 @@ def field_turntable(fields, split: nerf_synthetic.Split, n_frames: int, device,
 
 
 def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int = RENDER_SIZE,
-                 lambdas=STRIP_LAMBDAS, progress: bool = True) -> np.ndarray | None:
-    """Test view 0 of ``before`` stylized by the guided method at each lambda (0: ``before``
+                 lambdas=STRIP_LAMBDAS, progress: bool = True, view: int = 0) -> np.ndarray | None:
+    """Test view ``view`` of ``before`` stylized by the guided method at each lambda (0: ``before``
     itself; ``after``'s own lambda: ``after``; the others on a lattice of at most
     :data:`STRIP_RES`), the other settings those of ``after``'s stylization; None unless
     ``after`` is a guided stylization."""
@@ -231,7 +238,7 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
                                              dataclasses.replace(cfg, lam=float(lam)), lattice=lattice,
                                              viewpoints=cameras.camera_positions(split.c2w))
             field = dataclasses.replace(before, field=styl.field.to(device))
-        panels.append(render_view(field, split, 0, device, field.sampler(device), size).color.cpu().numpy())
+        panels.append(render_view(field, split, view, device, field.sampler(device), size).color.cpu().numpy())
     return images.side_by_side(*panels)
 
 
@@ -263,20 +270,22 @@ def enlarge(image: np.ndarray, min_height: int = PICTURE_HEIGHT) -> np.ndarray:
 
 
 def write_pictures(out: Path, trained: dict, split, renders: dict, device,
-                   size: int = RENDER_SIZE) -> list[Path]:
-    """views_{i}.png (ground truth | before | after, the fields rendered at ``size``);
-    normals_{i}.png and grad_normals_{i}.png (before | after)."""
+                   size: int = RENDER_SIZE, shown=None) -> list[Path]:
+    """views_{k}.png (ground truth | before | after, the fields rendered at ``size``);
+    normals_{k}.png and grad_normals_{k}.png (before | after), of test view ``shown[k]``
+    (``renders[w][k]`` its render; default the first views)."""
     written = []
     samplers = {w: trained[w].sampler(device) for w in WHICH}
-    for i in range(len(renders["after"])):
+    shown = range(len(renders["after"])) if shown is None else shown
+    for k, i in enumerate(shown):
         views = [render_view(trained[w], split, i, device, samplers[w], size).color.cpu().numpy()
                  for w in WHICH]
         panels = [images.resize_nearest(split.images[i].numpy(), *views[0].shape[:2]), *views]
-        written.append(out / f"views_{i}.png")
+        written.append(out / f"views_{k}.png")
         images.write_png(written[-1], images.side_by_side(*panels))
         for name, normal_map in (("normals", depth_normal_map), ("grad_normals", gradient_normal_map)):
-            normals = [normal_map(trained[w], split, i, renders[w][i], device) for w in WHICH]
-            written.append(out / f"{name}_{i}.png")
+            normals = [normal_map(trained[w], split, i, renders[w][k], device) for w in WHICH]
+            written.append(out / f"{name}_{k}.png")
             images.write_png(written[-1], images.side_by_side(*map(enlarge, normals)))
     return written
 
@@ -385,21 +394,23 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
     with files.removed_on_failure(out, REPORT_OUTPUTS):
         viewpoints = cameras.camera_positions(split.c2w)  # the test cameras' positions
         n_views = len(split) if views == 0 else min(views, len(split))
-        keep = min(pictures, n_views)
-        report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device)}
+        # the pictures: the measured test views seen as a person photographs an object
+        shown = cameras.photo_views(split.c2w[:n_views], min(pictures, n_views))
+        report = {"run": str(run), "reference": ref_name, "res": int(res), "device": str(device),
+                  "pictures": shown}
         extractions, renders, written = {}, {}, []
         for w in WHICH:
             extractions[w] = _extract(trained[w], res, normalization, viewpoints, device, progress,
                                       f"{w}: density")
             written.append(out / f"{w}.ply")
             extraction.export_mesh(extractions[w].mesh, written[-1])
-            look, renders[w] = appearance(trained[w], split, n_views, device, keep,
+            look, renders[w] = appearance(trained[w], split, n_views, device, shown,
                                           desc=f"{w}: test views", progress=progress)
             report[w] = {"checkpoint": str(paths[w]), "step": trained[w].step,
                          "geometry": geometry_summary(extractions[w]), "appearance": look,
                          "vs_reference": compare_shapes(extractions[w].mesh, ref, samples) if ref else None}
         report["after_vs_before"] = compare_shapes(extractions["after"].mesh, extractions["before"].mesh, samples)
-        written += write_pictures(out, trained, split, renders, device, render_size)
+        written += write_pictures(out, trained, split, renders, device, render_size, shown)
         if turntable_frames:
             frames = field_turntable([trained[w] for w in WHICH], split, turntable_frames, device,
                                      render_size, progress)
@@ -412,7 +423,7 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
                                                      turntable_frames, device, progress=progress))
         if strip:
             panel = lambda_strip(trained["before"], trained["after"], split, device, render_size,
-                                 progress=progress)
+                                 progress=progress, view=(shown or cameras.photo_views(split.c2w, 1))[0])
             if panel is not None:
                 written.append(out / "lambda_strip.png")
                 images.write_png(written[-1], panel)
