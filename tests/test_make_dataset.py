@@ -231,7 +231,7 @@ def test_cli_writes_a_dataset_and_never_overwrites_without_flag(tmp_path, capsys
     meta = json.loads((out / "transforms_train.json").read_text())
     assert len(meta["frames"]) == 2 and nerf_synthetic.BOX_KEY in meta and nerf_synthetic.NORMALIZATION_KEY in meta
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*")}
-    _assert_one_line_error(_cli("builtin", out, *args), "not empty")  # a real process
+    _assert_one_line_error(_main(capsys, "builtin", out, *args), "not empty")
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*")} == before
     assert _main(capsys, "builtin", out, *args[:6], "--res", 8, "--overwrite", "--quiet").returncode == 0
     assert nerf_synthetic.load_split(out, "train").W == 8

@@ -11,6 +11,7 @@ import imageio_ffmpeg
 import numpy as np
 import pytest
 import trimesh
+from commands import run_command
 
 import picawarp
 from picawarp.cli import render
@@ -47,7 +48,7 @@ def video_frames(path):
     return meta, [np.frombuffer(b, np.uint8).reshape(h, w, 3) for b in reader]
 
 
-def test_piped_training_and_report_print_progress_lines_of_every_stage(piped_run, tmp_path):
+def test_piped_training_and_report_print_progress_lines_of_every_stage(piped_run, tmp_path, capsys):
     run, stderr = piped_run
     lines = stderr.splitlines()
     assert any(line.startswith("stage 1: 100/100 it (100%)") and "val_psnr=" in line
@@ -57,9 +58,9 @@ def test_piped_training_and_report_print_progress_lines_of_every_stage(piped_run
     assert any(line.startswith("test views: 2/2 view (100%)") for line in lines)
     assert "\r" not in stderr  # lines, not a bar redrawn in place
     # the report (what a two-stage run ends with), small
-    r = run_module("picawarp.report", run, "--res", "32", "--render-size", "16", "--pictures", "1",
-                   "--views", "1", "--turntable-frames", "2", "--strip", "no", "--samples", "2000",
-                   "--out", tmp_path / "report")
+    r = run_command(capsys, "picawarp.report", run, "--res", "32", "--render-size", "16",
+                    "--pictures", "1", "--views", "1", "--turntable-frames", "2", "--strip", "no",
+                    "--samples", "2000", "--out", tmp_path / "report")
     assert r.returncode == 0, r.stderr
     lines = r.stderr.splitlines()
     for field in ("before", "after"):
@@ -91,7 +92,7 @@ def test_log_csv_has_validation_psnr_and_curves_png_is_drawn(piped_run):
 def test_render_writes_a_decodable_mp4_of_the_frames_asked(piped_run, tmp_path, capsys):
     run, _ = piped_run
     out = tmp_path / "orbit.mp4"
-    r = run_module("picawarp.render", run, "--frames", "5", "--res", "24", "--compare", "--out", out)
+    r = run_command(capsys, "picawarp.render", run, "--frames", "5", "--res", "24", "--compare", "--out", out)
     assert r.returncode == 0, r.stderr
     meta, frames = video_frames(out)
     assert meta["codec"] == "h264" and meta["fps"] == 30

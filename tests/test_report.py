@@ -2,13 +2,13 @@
 
 import json
 import shutil
-import subprocess
-import sys
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
+import trimesh
+from commands import run_command
 
 from picawarp.checks import UserError
 from picawarp.cli import train
@@ -43,11 +43,6 @@ def tiny_run(tmp_path_factory, one_torch_thread):
     return run
 
 
-def run_module(module, *args):
-    return subprocess.run([sys.executable, "-m", module, *map(str, args)], capture_output=True,
-                          text=True, timeout=300)
-
-
 def test_report_writes_every_file_it_promises(tiny_run):
     r = report.write_report(tiny_run, res=32, views=2, pictures=2, turntable_frames=3, samples=5000,
                             render_size=64, progress=False)
@@ -61,7 +56,12 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert saved["before"]["step"] == 100 and saved["after"]["step"] == 120
     for w in ("before", "after"):
         g, a, ref = saved[w]["geometry"], saved[w]["appearance"], saved[w]["vs_reference"]
-        assert 1.0 <= g["mesh_cubeness"] <= 3 ** 0.5 and 1.0 <= g["field_cubeness"] <= 3 ** 0.5
+        # the written surface's own cubeness (area-weighted ||n||_1 of its faces, by trimesh),
+        # and the density gradient's at that surface close to it (one surface, two normals)
+        mesh = trimesh.load(out / f"{w}.ply", process=False)
+        by_faces = float((mesh.area_faces * np.abs(mesh.face_normals).sum(1)).sum() / mesh.area)
+        assert g["mesh_cubeness"] == pytest.approx(by_faces, abs=1e-4)
+        assert abs(g["field_cubeness"] - g["mesh_cubeness"]) < 0.1, g
         assert g["faces"] > 0 and g["components"] >= 1
         assert len(a["psnr_per_view"]) == 2 and np.isfinite(a["psnr"]) and 0 < a["ssim"] <= 1
         assert 0 < a["mean_opacity"] <= 1
@@ -84,17 +84,17 @@ def test_report_writes_every_file_it_promises(tiny_run):
     assert scenes.load_mesh(out / "before.ply").visual.kind == "vertex"  # field colours
 
 
-def test_stylize_command_restylizes_a_run_and_the_report_reads_it(tiny_run):
+def test_stylize_command_restylizes_a_run_and_the_report_reads_it(tiny_run, capsys):
     """`python -m picawarp.stylize RUN --lambda 1`: RUN/stylized/ holds a checkpoint of the
     stylized field, its mesh and metrics; the report compares it with stage 1 and draws the
     lambda strip (a guided stylization)."""
-    r = run_module("picawarp.stylize", tiny_run, "--lambda", "1", "--res", "32", "--iters", "30")
+    r = run_command(capsys, "picawarp.stylize", tiny_run, "--lambda", "1", "--res", "32", "--iters", "30")
     assert r.returncode == 0, r.stderr
     out = tiny_run / "stylized"
     m = json.loads((out / "metrics.json").read_text())
     assert m["method"] == "guided" and m["config"]["lam"] == 1.0 and (out / "mesh.ply").is_file()
-    r = run_module("picawarp.stylize", tiny_run, "--lambda", "1")
-    assert r.returncode == 2 and "already holds" in r.stderr and "Traceback" not in r.stderr
+    r = run_command(capsys, "picawarp.stylize", tiny_run, "--lambda", "1")
+    assert r.returncode == 2 and "already holds" in r.stderr
     rep = report.write_report(tiny_run, after=out / "checkpoint.pt", out=tiny_run / "rep2", res=24,
                               views=1, pictures=1, turntable_frames=0, render_size=32,
                               samples=2000, progress=False)
@@ -121,21 +121,21 @@ def test_report_without_a_dataset_is_a_user_error(tiny_run, tmp_path):
         report.write_report(lone, res=8, progress=False)
 
 
-def test_report_cli_bad_input_is_one_line(tmp_path):
-    r = run_module("picawarp.report", tmp_path / "missing", "--res", "16")
-    assert r.returncode == 2 and "Traceback" not in r.stderr
+def test_report_cli_bad_input_is_one_line(tmp_path, capsys):
+    r = run_command(capsys, "picawarp.report", tmp_path / "missing", "--res", "16")
+    assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error:") and "does not exist" in lines[0]
 
 
-def test_extract_cli_writes_a_mesh_once(tiny_run):
+def test_extract_cli_writes_a_mesh_once(tiny_run, capsys):
     out = tiny_run / "m.obj"
-    r = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out, "--largest", "--colors")
+    r = run_command(capsys, "picawarp.extract", tiny_run, "--res", "24", "--out", out, "--largest", "--colors")
     assert r.returncode == 0, r.stderr
     assert "vertices" in r.stdout and "cubeness" in r.stdout and "the source's own coordinates" in r.stdout
     mesh = scenes.load_mesh(out)
     assert metrics.connected_components(mesh)[0] == 1
-    again = run_module("picawarp.extract", tiny_run, "--res", "24", "--out", out)
+    again = run_command(capsys, "picawarp.extract", tiny_run, "--res", "24", "--out", out)
     assert again.returncode == 2 and "--overwrite" in again.stderr
     assert len(again.stderr.strip().splitlines()) == 1
 
