@@ -103,14 +103,15 @@ def test_auto_keeps_the_convention_for_a_mesh_with_no_base(tmp_path):
     assert up_axis.choose_up(ball, "-x", "ball.obj") == ("-x", "given")
 
 
-def test_auto_finds_a_base_turned_a_few_degrees(tmp_path):
-    """A pedestal stored Z-up in an OBJ and then tilted 4 degrees stands on no level plane;
-    auto finds its base on the hull facet it rests on."""
+def test_a_mesh_turned_off_the_axes_takes_the_convention():
+    """A pedestal stored Z-up and then tilted 4 degrees stands on no level ground plane: auto
+    takes the format's convention (+y for an OBJ, +z for a PLY), as for a mesh with no base."""
     mesh = pedestal("+z")
     c, s = np.cos(np.radians(4)), np.sin(np.radians(4))
     mesh.vertices = mesh.vertices @ np.array([[1, 0, 0], [0, c, -s], [0, s, c]]).T
-    chosen, how = up_axis.choose_up(mesh, "auto", "tilted.obj")
-    assert chosen == "+z" and "leaning" in how
+    for name, expected in (("tilted.obj", "+y"), ("tilted.ply", "+z")):
+        chosen, how = up_axis.choose_up(mesh, "auto", name)
+        assert chosen == expected and "no axis" in how
 
 
 def test_rotations_are_proper_and_take_each_axis_to_plus_z():

@@ -12,10 +12,10 @@ format's. ``up`` is one of ``+x -x +y -y +z -z``, the mesh's axis that points up
    bounding box's footprint, with its centroid (of area) strictly inside: a flat base, feet,
    legs or wheels do, a rounded side or top does not;
 3. otherwise the axis (of the six) with the largest support polygon it stands on;
-4. where it stands on no level ground plane (a mesh turned a few degrees), the same with the
-   plane of the convex hull's facet it rests on instead, the facet below the centroid, where
-   that leans at most ``BASE_TILT`` (6 degrees) from the axis;
-5. where it stands along no axis at all (a head, a ball), the format's convention.
+4. where it stands along no axis (a head, a ball, or a mesh turned a few degrees off the
+   axes), the format's convention. A ground plane allowed to lean (the convex hull's facet
+   under the centroid) would find a turned mesh's base, but it stands heads on their backs
+   too.
 
 The rotation R is the proper rotation (det +1, a signed permutation of the axes) that takes
 the up axis to +Z: for +y it is the one Blender's OBJ and glTF importers apply,
@@ -38,7 +38,6 @@ UP_CHOICES = ("auto", *UP_AXES)
 Y_UP_SUFFIXES = (".obj", ".gltf", ".glb")
 BASE_DEPTH = 0.02  # of the height: how far above the ground plane a vertex still touches it
 BASE_SHARE = 0.10  # of the bounding box's footprint: the smallest support polygon that stands
-BASE_TILT = math.radians(6)  # the most a resting facet may lean from the ground plane of an axis
 
 # R for each up axis, by rows: x_rotated = R x
 ROTATIONS = {
@@ -69,36 +68,6 @@ def rotation_to_z(up: str) -> np.ndarray:
 def format_up(path=None) -> str:
     """The up axis of a mesh file's format by convention (+y for OBJ, glTF, GLB; else +z)."""
     return "+y" if path is not None and Path(path).suffix.lower() in Y_UP_SUFFIXES else "+z"
-
-
-def resting_planes(vertices):
-    """(K, 4) outward facet planes (n, offset: n . x + offset <= 0 inside) of the vertices'
-    convex hull (joggled for a flat mesh), or None where there is no hull."""
-    from scipy.spatial import ConvexHull, QhullError
-
-    for options in (None, "QJ"):
-        try:
-            return ConvexHull(np.asarray(vertices, np.float64), qhull_options=options).equations
-        except (QhullError, ValueError):
-            continue
-    return None
-
-
-def resting_normal(planes, centroid, down) -> np.ndarray | None:
-    """The outward unit normal of the hull facet (``planes``: :func:`resting_planes`) that the
-    ray from ``centroid`` along ``down`` leaves the hull through, where it leans at most
-    BASE_TILT from ``down``; else None."""
-    if planes is None:
-        return None
-    normals, offsets = planes[:, :3], planes[:, 3]
-    facing = normals @ down
-    ahead = facing > 1e-12
-    if not ahead.any():
-        return None
-    exits = np.where(ahead, -(normals @ centroid + offsets) / np.where(ahead, facing, 1.0), np.inf)
-    n = normals[int(np.argmin(exits))]
-    n = n / np.linalg.norm(n)
-    return n if n @ down >= math.cos(BASE_TILT) else None
 
 
 def support(vertices, centroid, down, footprint: float) -> tuple[float, float]:
@@ -156,16 +125,10 @@ def choose_up(mesh, up: str = "auto", path=None) -> tuple[str, str]:
     extent = v.max(0) - v.min(0)
     footprints = {axis: float(np.prod(np.delete(extent, np.flatnonzero(d)[0]))) for axis, d in UP_AXES.items()}
     downs = {axis: -np.asarray(d, np.float64) for axis, d in UP_AXES.items()}
-    level = {axis: support(v, centroid, downs[axis], footprints[axis]) for axis in UP_AXES}
-    best, how = _standing(level, convention), "a base"
-    if best is None:  # no level base: a base within BASE_TILT
-        planes = resting_planes(v)
-        normals = {axis: resting_normal(planes, centroid, downs[axis]) for axis in UP_AXES}
-        leaning = {axis: support(v, centroid, n, footprints[axis]) if n is not None else (0.0, -1.0)
-                   for axis, n in normals.items()}
-        best, how = _standing(leaning, convention), "a leaning base"
+    measured = {axis: support(v, centroid, downs[axis], footprints[axis]) for axis in UP_AXES}
+    best = _standing(measured, convention)
     if best is None:
         return convention, f"auto: {convention_text} (the mesh stands on a base along no axis)"
     if best == convention:
-        return convention, f"auto: {convention_text}, and the mesh stands on {how} that way"
-    return best, f"auto: the mesh stands on {how} with {best} up ({convention_text}, but it has no base that way)"
+        return convention, f"auto: {convention_text}, and the mesh stands on a base that way"
+    return best, f"auto: the mesh stands on a base with {best} up ({convention_text}, but it has no base that way)"
