@@ -51,3 +51,14 @@ def test_wheel_holds_every_module_and_imports_from_another_folder(tmp_path):
     site = (tmp_path / "site").resolve()
     assert [Path(line).resolve() for line in shown.split()] == [
         site / "picawarp" / "kernels" / "__init__.py", site / "picawarp" / "warp_ops" / "ops.py"]
+
+
+def test_ci_runs_the_readmes_set_up_and_test_commands():
+    """.ci/run installs and tests with README's own lines (CI checks what a reader types), with
+    the tests' random inputs pinned by PICAWARP_TEST_SEED (tests/conftest.py)."""
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    readme = (ROOT / "README.md").read_text().splitlines()
+    for marker in ('pip install -e ".[test]"', "python -m pytest -n 2 tests"):
+        (line,) = [line for line in readme if line.startswith(("pip ", "python ")) and marker in line]
+        assert line in ci, line
+    assert any(line.startswith("export PICAWARP_TEST_SEED=") for line in ci)
