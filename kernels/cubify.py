@@ -1,4 +1,5 @@
-"""The local step of cubic stylization (Liu & Jacobson 2019): one rotation per vertex.
+"""The local step of cubic stylization (Liu & Jacobson 2019): one rotation per vertex; and the
+global step's conjugate-gradient pieces on a device (the end of this file).
 
 Vertex i owns the half-edges (j -> k) of its incident faces ("spokes and rims"), rest edge
 vectors d_jk, deformed ones d~_jk, weights W_jk (libigl's ``cotmatrix`` entry of the edge:
@@ -160,3 +161,125 @@ overload_floats(spokes_rims_covariance, lambda T: {
 overload_floats(admm_rotations, lambda T: {
     "covariance": _mat33(T), "normals": _vec3(T), "z_state": _vec3(T), "u_state": _vec3(T),
     "rotations": _mat33(T)})
+
+
+# ---- the global step on a device: conjugate gradients on L_ff U_f = (K R)_f - L_fp V_p -------
+#
+# Rows r are the free vertices f_r. From the last positions U_f, the residual b - L_ff U_f is
+# solved for a correction (its tolerance relative to that residual: to the step), added to U_f. L_ff (CSR) and the right-hand side's coefficients c_ri
+# (CSR of vec3: (K R)_k = sum_i R_i c_ki, c_ki[a] = K[k, 3 i + a]) are float64, and so are
+# the positions (one vec3 per vertex: x, y and z solved together, L_ff (x) I_3).
+
+
+@wp.kernel
+def free_rotated_rhs(
+    offsets: wp.array(dtype=wp.int32),  # (n + 1,): row r's coefficients are [offsets[r], offsets[r + 1])
+    vertices: wp.array(dtype=wp.int32),  # the vertex i of each coefficient
+    coefficients: wp.array(dtype=wp.vec3d),  # c_ri
+    rotations: wp.array(dtype=wp.mat33d),  # (V,) R_i
+    pinned_rhs: wp.array(dtype=wp.vec3d),  # (n,) (L_fp V_p)_r
+    b: wp.array(dtype=wp.vec3d),  # out (n,): b_r = sum_i R_i c_ri - (L_fp V_p)_r
+):
+    r = wp.tid()
+    s = wp.vec3d()
+    for p in range(offsets[r], offsets[r + 1]):
+        s += rotations[vertices[p]] * coefficients[p]
+    b[r] = s - pinned_rhs[r]
+
+
+@wp.kernel
+def csr_product(
+    offsets: wp.array(dtype=wp.int32),  # (n + 1,)
+    columns: wp.array(dtype=wp.int32),
+    values: wp.array(dtype=wp.float64),
+    x: wp.array(dtype=wp.vec3d),
+    y: wp.array(dtype=wp.vec3d),
+    alpha: wp.float64,
+    beta: wp.float64,
+    z: wp.array(dtype=wp.vec3d),  # out: z = alpha A x + beta y (z may be y)
+):
+    r = wp.tid()
+    s = wp.vec3d()
+    for p in range(offsets[r], offsets[r + 1]):
+        s += values[p] * x[columns[p]]
+    if beta == wp.float64(0.0):
+        z[r] = alpha * s
+    else:
+        z[r] = alpha * s + beta * y[r]
+
+
+@wp.kernel
+def jacobi_product(
+    inverse_diagonal: wp.array(dtype=wp.float64),  # 1 / L_rr
+    x: wp.array(dtype=wp.vec3d),
+    y: wp.array(dtype=wp.vec3d),
+    alpha: wp.float64,
+    beta: wp.float64,
+    z: wp.array(dtype=wp.vec3d),  # out: z = alpha D^-1 x + beta y (z may be y)
+):
+    r = wp.tid()
+    if beta == wp.float64(0.0):
+        z[r] = alpha * inverse_diagonal[r] * x[r]
+    else:
+        z[r] = alpha * inverse_diagonal[r] * x[r] + beta * y[r]
+
+
+@wp.func
+def max_abs(v: wp.vec3d):
+    return wp.max(wp.max(wp.abs(v[0]), wp.abs(v[1])), wp.abs(v[2]))
+
+
+@wp.kernel
+def place_free_vertices(
+    free: wp.array(dtype=wp.int32),  # (n,) f_r
+    correction: wp.array(dtype=wp.vec3d),  # (n,) the conjugate gradients' step of U_f
+    rest: wp.array(dtype=wp.vec3d),  # (V,)
+    energy: wp.array(dtype=wp.float64),  # (V,) E_i of the local step
+    iterations: wp.array(dtype=wp.int32),  # (V,) its ADMM iterations
+    threads: int,
+    solution: wp.array(dtype=wp.vec3d),  # in/out (n,): U_f -> U_f + correction
+    positions: wp.array(dtype=wp.vec3d),  # in/out (V,): U_prev -> U (U[f_r] = U_f[r])
+    partial: wp.array2d(dtype=wp.float64),  # out (threads, 4): this thread's share of the stats
+):
+    """U_f += correction and U[f_r] = U_f[r], each of ``threads`` threads taking every
+    threads-th row and vertex, with its share of (sum E_i, sum of ADMM iterations,
+    max |U - U_prev|, max |U - V|)."""
+    t = wp.tid()
+    moved = wp.float64(0.0)
+    total = wp.float64(0.0)
+    for r in range(t, free.shape[0], threads):
+        v = free[r]
+        new = solution[r] + correction[r]
+        moved = wp.max(moved, max_abs(new - positions[v]))
+        total = wp.max(total, max_abs(new - rest[v]))
+        solution[r] = new
+        positions[v] = new
+    e = wp.float64(0.0)
+    taken = wp.float64(0.0)
+    for i in range(t, energy.shape[0], threads):
+        e += energy[i]
+        taken += wp.float64(iterations[i])
+    partial[t, 0] = e
+    partial[t, 1] = taken
+    partial[t, 2] = moved
+    partial[t, 3] = total
+
+
+@wp.kernel
+def iteration_stats(
+    partial: wp.array2d(dtype=wp.float64),  # (threads, 4) of place_free_vertices
+    stats: wp.array(dtype=wp.float64),  # out (4,): sums of columns 0, 1 and maxima of 2, 3
+):
+    s = wp.float64(0.0)
+    taken = wp.float64(0.0)
+    moved = wp.float64(0.0)
+    total = wp.float64(0.0)
+    for t in range(partial.shape[0]):
+        s += partial[t, 0]
+        taken += partial[t, 1]
+        moved = wp.max(moved, partial[t, 2])
+        total = wp.max(total, partial[t, 3])
+    stats[0] = s
+    stats[1] = taken
+    stats[2] = moved
+    stats[3] = total

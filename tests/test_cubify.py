@@ -296,6 +296,76 @@ def test_icosphere_on_cuda():
     assert result.energies[-1] < result.initial_energy
 
 
+# ---- one system for several lambdas; the global step by conjugate gradients ------------------
+
+def test_a_shared_system_gives_the_vertices_of_a_fresh_one():
+    """The lambda-independent part (weights, pins, L, K and L's factor) made once serves
+    several lambdas: each result is the one a stylization of its own gives (to 1e-10), with
+    pins and turned axes too; a system of another mesh, other pins or axes is refused."""
+    rng = np.random.default_rng()
+    vertices, faces = random_mesh(rng, subdivisions=3)
+    pinned = np.nonzero(vertices[:, 0] > np.quantile(vertices[:, 0], 0.95))[0]
+    axes = cubify.rotation_from_degrees(*rng.uniform(-30, 30, 3))
+    system = cubify.CubifySystem(vertices, faces, pinned=pinned, axes_rotation=axes)
+    lambdas = rng.permutation([0.1, 0.5, 1.0])
+    for lam in lambdas:
+        shared = cubify.cubify(vertices, faces, lam, pinned=pinned, axes_rotation=axes, system=system)
+        fresh = cubify.cubify(vertices, faces, lam, pinned=pinned, axes_rotation=axes)
+        assert shared.iterations == fresh.iterations
+        assert np.abs(shared.vertices - fresh.vertices).max() < 1e-10
+    assert system.factor is system.factor  # factored once
+    moved = vertices.copy()
+    moved[0] += 1e-3
+    for bad in (dict(vertices=moved), dict(pinned=pinned[1:]), dict(axes_rotation=None)):
+        args = {**dict(vertices=vertices, pinned=pinned, axes_rotation=axes), **bad}
+        with pytest.raises(ValueError, match="CubifySystem"):
+            cubify.CubicStylizer(args["vertices"], faces, 0.2, pinned=args["pinned"],
+                                 axes_rotation=args["axes_rotation"], system=system)
+
+
+def test_device_global_step_pieces_against_scipy():
+    """The conjugate-gradient global step's right-hand side and product, from their own
+    arrays, against the CPU step's: sum_i R_i c_ri - L_fp V_p = (K R)_f - L_fp V_p for random
+    rotations, and L_ff x for a random x."""
+    rng = np.random.default_rng()
+    vertices, faces = random_mesh(rng, open_cap=bool(rng.integers(2)))
+    solver = cubify.CubicStylizer(vertices, faces, 0.2, global_solve="cg")
+    step = solver.system.device_step("cpu")
+    R = Rotation.random(len(vertices), random_state=rng.integers(1 << 31)).as_matrix()
+    rotations = wp.array(R, dtype=wp.mat33d)
+    n = len(solver.free)
+    b = wp.zeros(n, dtype=wp.vec3d)
+    wp.launch(kernels.free_rotated_rhs, dim=n, inputs=[step.rhs_offsets, step.rhs_vertices, step.rhs_coefficients,
+                                                      rotations, step.pinned_rhs], outputs=[b])
+    expected = solver.rotated_rhs(R)[solver.free] - solver.pinned_rhs
+    np.testing.assert_allclose(b.numpy(), expected, rtol=1e-12, atol=1e-12 * np.abs(expected).max())
+    x = rng.normal(size=(n, 3))
+    y = rng.normal(size=(n, 3))
+    z = wp.zeros(n, dtype=wp.vec3d)
+    step.product(wp.array(x, dtype=wp.vec3d), wp.array(y, dtype=wp.vec3d), z, -2.0, 0.5)
+    L = solver.L[solver.free][:, solver.free]
+    np.testing.assert_allclose(z.numpy(), -2.0 * (L @ x) + 0.5 * y, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_conjugate_gradient_global_step_matches_the_factor(device):
+    """The whole iteration on the device (conjugate gradients from the last positions)
+    stylizes as SuperLU's factor on the CPU does: cubeness within 0.005 and the vertices
+    within 0.2% of the bounding box's diagonal, in as many iterations to within 10%."""
+    rng = np.random.default_rng()
+    vertices, faces = random_mesh(rng, subdivisions=3)
+    lam = float(rng.uniform(0.2, 1.0))
+    factor = cubify.cubify(vertices, faces, lam, global_solve="factor")
+    cg = cubify.cubify(vertices, faces, lam, device=device, global_solve="cg")
+    assert factor.converged and cg.converged
+    assert abs(cg.iterations - factor.iterations) <= max(2, 0.1 * factor.iterations)
+    diagonal = np.linalg.norm(np.ptp(vertices, axis=0))
+    assert np.linalg.norm(cg.vertices - factor.vertices, axis=1).max() < 2e-3 * diagonal
+    assert abs(metrics.mesh_cubeness((cg.vertices, faces)) - metrics.mesh_cubeness((factor.vertices, faces))) < 0.005
+    np.testing.assert_allclose(cg.energies[:3], factor.energies[:3], rtol=1e-3)
+    assert cubify.default_global_solve(device) == ("cg" if device == "cuda" else "factor")
+
+
 def test_finely_tessellated_cube_stays_a_cube():
     box = trimesh.creation.box()
     for _ in range(4):

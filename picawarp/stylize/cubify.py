@@ -23,8 +23,13 @@ Local-global iterations, alternately:
   ``cotmatrix``). An edge e of face f lies in the sets of f's three corners, so with
   R_f = R_f0 + R_f1 + R_f2, dE/dU = 0 at every free vertex is L U = K R: L the cotangent
   Laplacian sum_f w_fe (positive semi-definite), K R = G b / 3 with b_fe = w_fe R_f d_e and G the
-  edge incidence (+1 at the head, -1 at the tail of an edge). L restricted to the free vertices
-  is factored once (SuperLU) and solved for x, y and z every iteration.
+  edge incidence (+1 at the head, -1 at the tail of an edge). L restricted to the free vertices,
+  L_ff, is factored once (SuperLU) and solved for x, y and z every iteration; or (on a GPU,
+  ``global_solve="cg"``) the whole iteration stays on the device: from the last positions U_f,
+  Jacobi-preconditioned conjugate gradients solve L_ff dU = b - L_ff U_f until the residual is
+  CG_TOL of where it started (the solve's error a small part of the step), one CUDA graph an
+  iteration. Neither L, K nor the factor depend on lambda: a :class:`CubifySystem` made once
+  serves stylizations at several lambdas.
 - stop when max |U - U_prev| < tol max |U - V| (relative displacement, tol 1e-3), at most 1000
   iterations.
 
@@ -47,6 +52,7 @@ import scipy.sparse as sp
 import scipy.sparse.csgraph
 import scipy.sparse.linalg
 import warp as wp
+import warp.optim.linear
 
 from picawarp.data.orientation import orient_faces
 from picawarp.geometry.extraction import vertex_normals
@@ -57,6 +63,8 @@ DEFAULT_LAMBDA = 0.2
 DEFAULT_TOL = 1e-3
 DEFAULT_MAX_ITERS = 1000
 TINY_DISPLACEMENT = 1e-9  # floor of the displacement's denominator, in unit-box lengths
+CG_TOL = 1e-3  # the conjugate-gradient global step: |residual| reduced by this factor (from the last U)
+STATS_THREADS = 1024  # threads that place the solved vertices and sum an iteration's statistics
 
 
 @dataclass(frozen=True)
@@ -288,6 +296,129 @@ def vertex_face_csr(faces, n_vertices):
     return offsets.astype(np.int32), (order // 3).astype(np.int32)
 
 
+# ---- the mesh's part: everything but lambda ------------------------------------------------
+
+GLOBAL_SOLVES = ("auto", "factor", "cg")
+
+
+class CubifySystem:
+    """What the iterations need of one mesh that does not depend on lambda: the mesh in the
+    unit box of the cube's frame, its weights, normals, areas and pins, and the global step's
+    matrices L and K with the factor of L over the free vertices (made on first use) and its
+    conjugate-gradient form on a device (:class:`DeviceGlobalStep`, one per device). Made once
+    per mesh, it serves :func:`cubify` at any number of lambdas (the report's lambda strip):
+    neither L, K nor the factor depend on lambda or on the iteration.
+
+    vertices, faces, pinned, axes_rotation: as :class:`CubicStylizer` takes them.
+    """
+
+    def __init__(self, vertices, faces, *, pinned=(), axes_rotation=None):
+        vertices = np.asarray(vertices, dtype=np.float64)
+        given_faces = np.asarray(faces, dtype=np.int64)
+        check_mesh(vertices, given_faces)
+        self.faces = faces = oriented_faces(vertices, given_faces)  # vertex normals need one winding per component
+        self.axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
+        if not np.allclose(self.axes @ self.axes.T, np.eye(3), atol=1e-9) or np.linalg.det(self.axes) < 0:
+            raise ValueError("axes_rotation must be a rotation matrix")
+        pinned = np.asarray(pinned, dtype=np.int64).reshape(-1)
+        if len(pinned) and (pinned.min() < 0 or pinned.max() >= len(vertices)):
+            raise ValueError("a pinned vertex index is out of range")
+        self.user_pins = np.unique(pinned)
+        self.source = (vertices.copy(), given_faces.copy())  # what it was made from (:meth:`matches`)
+        self.rest, self.centre, self.scale = normalize_to_unit_box(vertices @ self.axes)
+        V = len(vertices)
+
+        self.rest_edges = edge_vectors(self.rest, faces)
+        self.weights = cotangent_weights(self.rest, faces)  # w_fe: the global step
+        self.local_weights = cotmatrix_weights(faces, self.weights, V)  # W_jk: the local step
+        self.normals = vertex_normals(self.rest, faces)
+        self.areas = barycentric_areas(self.rest, faces)
+
+        self.labels = component_labels(faces, V)
+        self.pins = component_pins(given_faces, V, self.user_pins, self.labels)
+        self.L = L = arap_laplacian(faces, self.weights, V).tocsc()
+        self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
+        self.free = np.setdiff1d(np.arange(V), self.pins)
+        self.L_free = L[self.free][:, self.free].tocsc()
+        self.pinned_rhs = L[self.free][:, self.pins] @ self.rest[self.pins]  # moved to the right
+        self._factor = None
+        self._device_steps = {}
+
+    def matches(self, vertices, faces, pinned=(), axes_rotation=None) -> bool:
+        """Whether this system was made from these vertices, faces, pins and axes."""
+        axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
+        pinned = np.unique(np.asarray(pinned, dtype=np.int64).reshape(-1))
+        v, f = np.asarray(vertices), np.asarray(faces)
+        return (v.shape == self.source[0].shape and f.shape == self.source[1].shape
+                and np.array_equal(v, self.source[0]) and np.array_equal(f, self.source[1])
+                and np.array_equal(pinned, self.user_pins) and np.array_equal(axes, self.axes))
+
+    @property
+    def factor(self):
+        """SuperLU's factor of L over the free vertices (made on first use, then kept)."""
+        if self._factor is None:
+            self._factor = scipy.sparse.linalg.splu(self.L_free, permc_spec="MMD_AT_PLUS_A",
+                                                    options={"SymmetricMode": True})
+        return self._factor
+
+    def device_step(self, device) -> "DeviceGlobalStep":
+        """The global step's arrays and conjugate-gradient solver on a Warp device (made on
+        first use per device, then kept)."""
+        key = str(wp.get_device(device))
+        if key not in self._device_steps:
+            self._device_steps[key] = DeviceGlobalStep(self, device)
+        return self._device_steps[key]
+
+
+def default_global_solve(device, dtype="float64") -> str:
+    """The global step's solver that is the faster on ``device``: SuperLU's factor on the CPU
+    (also for a float32 local step), conjugate gradients on CUDA (docs/stylization.md)."""
+    return "cg" if wp.get_device(device).is_cuda and dtype == "float64" else "factor"
+
+
+class DeviceGlobalStep:
+    """The global step's constant arrays on a Warp device, float64: L_ff (CSR) as a
+    ``warp.optim.linear.LinearOperator`` with its Jacobi preconditioner, the right-hand side's
+    coefficients (``kernels.free_rotated_rhs``), L_fp V_p, the free vertices and the rest
+    positions."""
+
+    def __init__(self, system: CubifySystem, device):
+        d = self.device = wp.get_device(device)
+        L = system.L_free.tocsr()
+        L.sort_indices()
+        n = L.shape[0]
+        self.offsets = wp.array(L.indptr.astype(np.int32), dtype=wp.int32, device=d)
+        self.columns = wp.array(L.indices.astype(np.int32), dtype=wp.int32, device=d)
+        self.values = wp.array(L.data.astype(np.float64), dtype=wp.float64, device=d)
+        self.inverse_diagonal = wp.array(1.0 / L.diagonal(), dtype=wp.float64, device=d)
+        # (K R)_r = sum_i R_i c_ri with c_ri[a] = K[f_r, 3 i + a]
+        K = system.K[system.free].tocoo()
+        V = len(system.rest)
+        pair, slot = np.unique(K.row.astype(np.int64) * V + K.col // 3, return_inverse=True)
+        coefficients = np.zeros((len(pair), 3))
+        np.add.at(coefficients, (slot.reshape(-1), K.col % 3), K.data)
+        counts = np.bincount(pair // V, minlength=n)
+        self.rhs_offsets = wp.array(np.r_[0, np.cumsum(counts)].astype(np.int32), dtype=wp.int32, device=d)
+        self.rhs_vertices = wp.array((pair % V).astype(np.int32), dtype=wp.int32, device=d)
+        self.rhs_coefficients = wp.array(coefficients, dtype=wp.vec3d, device=d)
+        self.pinned_rhs = wp.array(np.asarray(system.pinned_rhs, dtype=np.float64), dtype=wp.vec3d, device=d)
+        self.free = wp.array(system.free.astype(np.int32), dtype=wp.int32, device=d)
+        self.rest = wp.array(system.rest, dtype=wp.vec3d, device=d)
+        self.operator = warp.optim.linear.LinearOperator((n, n), wp.float64, d, self.product)
+        self.preconditioner = warp.optim.linear.LinearOperator((n, n), wp.float64, d, self.jacobi)
+
+    def product(self, x, y, z, alpha, beta):
+        """z = alpha L_ff x + beta y."""
+        wp.launch(kernels.csr_product, dim=x.shape[0], device=self.device,
+                  inputs=[self.offsets, self.columns, self.values, x, y, wp.float64(alpha), wp.float64(beta)],
+                  outputs=[z])
+
+    def jacobi(self, x, y, z, alpha, beta):
+        """z = alpha D^-1 x + beta y, D the diagonal of L_ff."""
+        wp.launch(kernels.jacobi_product, dim=x.shape[0], device=self.device,
+                  inputs=[self.inverse_diagonal, x, y, wp.float64(alpha), wp.float64(beta)], outputs=[z])
+
+
 # ---- the solver ----------------------------------------------------------------------------
 
 class CubicStylizer:
@@ -301,60 +432,53 @@ class CubicStylizer:
         frame (normalized there too) and turned back. None: the coordinate axes.
     keep_centroid: move each component without user pins so that its area-weighted centroid
         stays where it was (the result's shape is the same).
-    device: Warp device of the local step ("cpu", "cuda", "cuda:0"); the global step is scipy.
+    device: Warp device of the local step ("cpu", "cuda", "cuda:0").
     dtype: "float64" (default) or "float32" for the local step; the global step is float64.
     start_ids: (V,) each vertex's index in the file it was read from, where vertices were
         merged or dropped since (the authors' ADMM start is drawn per file vertex).
+    system: a :class:`CubifySystem` of the same vertices, faces, pins and axes, shared by
+        several stylizations (None: made here).
+    global_solve: "factor" (SuperLU's factor on the CPU, the rotations copied there and the
+        positions back every iteration), "cg" (conjugate gradients on ``device``, warm-started
+        from the last positions: every iteration stays there; float64 only), or "auto": the
+        faster on the device (:func:`default_global_solve`).
     """
 
     def __init__(self, vertices, faces, lam=DEFAULT_LAMBDA, *, pinned=(), axes_rotation=None,
                  keep_centroid=False, device="cpu", dtype="float64", admm: ADMMSettings = ADMMSettings(),
-                 start_ids=None):
+                 start_ids=None, system: CubifySystem | None = None, global_solve="auto"):
         bridge.init_warp()
-        vertices = np.asarray(vertices, dtype=np.float64)
-        given_faces = np.asarray(faces, dtype=np.int64)
-        check_mesh(vertices, given_faces)
-        faces = oriented_faces(vertices, given_faces)  # vertex normals need one winding per component
-        lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (len(vertices),)).copy()
+        if system is None:
+            system = CubifySystem(vertices, faces, pinned=pinned, axes_rotation=axes_rotation)
+        elif not system.matches(vertices, faces, pinned, axes_rotation):
+            raise ValueError("the CubifySystem was made from other vertices, faces, pins or axes")
+        V = len(system.rest)
+        lam = np.broadcast_to(np.asarray(lam, dtype=np.float64), (V,)).copy()
         if not np.all(np.isfinite(lam)) or lam.min() < 0:
             raise ValueError("lambda must be finite and >= 0")
-        self.faces, self.admm, self.device = faces, admm, device
+        if global_solve not in GLOBAL_SOLVES:
+            raise ValueError(f"global_solve must be one of {', '.join(GLOBAL_SOLVES)}, not {global_solve!r}")
+        if global_solve == "auto":
+            global_solve = default_global_solve(device, dtype)
+        if global_solve == "cg" and dtype != "float64":
+            raise ValueError("the conjugate-gradient global step runs in float64 only")
+        self.system, self.admm, self.device = system, admm, device
+        self.global_solve = global_solve
         self.keep_centroid = bool(keep_centroid)
-        self.axes = np.eye(3) if axes_rotation is None else np.asarray(axes_rotation, dtype=np.float64)
-        if not np.allclose(self.axes @ self.axes.T, np.eye(3), atol=1e-9) or np.linalg.det(self.axes) < 0:
-            raise ValueError("axes_rotation must be a rotation matrix")
-        pinned = np.asarray(pinned, dtype=np.int64).reshape(-1)
-        if len(pinned) and (pinned.min() < 0 or pinned.max() >= len(vertices)):
-            raise ValueError("a pinned vertex index is out of range")
-        self.user_pins = np.unique(pinned)
-        self.rest, self.centre, self.scale = normalize_to_unit_box(vertices @ self.axes)
-        self.U = self.rest.copy()
-        V = len(vertices)
-
-        self.rest_edges = edge_vectors(self.rest, faces)
-        self.weights = cotangent_weights(self.rest, faces)  # w_fe: the global step
-        self.local_weights = cotmatrix_weights(faces, self.weights, V)  # W_jk: the local step
-        self.normals = vertex_normals(self.rest, faces)
-        self.areas = barycentric_areas(self.rest, faces)
+        for name in ("faces", "axes", "user_pins", "rest", "centre", "scale", "rest_edges", "weights",
+                     "local_weights", "normals", "areas", "labels", "pins", "L", "K", "free", "pinned_rhs"):
+            setattr(self, name, getattr(system, name))
         self.penalty = lam * self.areas
-
-        self.labels = component_labels(faces, V)
-        self.pins = component_pins(given_faces, V, self.user_pins, self.labels)
-        self._init_global_step()
+        self._U = self.rest.copy()
         self._init_device_state(dtype, start_ids)
-        self.last_rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
+        self._rotations = np.broadcast_to(np.eye(3), (V, 3, 3)).copy()
         self.last_admm_iterations = 0.0
         self.last_energy = self.energy()
 
-    def _init_global_step(self):
-        """L and K of the global step and one factorization of L over the free vertices."""
-        V, faces = len(self.rest), self.faces
-        self.L = L = arap_laplacian(faces, self.weights, V).tocsc()
-        self.K = rotation_rhs_matrix(faces, self.rest_edges, self.weights, V)
-        self.free = np.setdiff1d(np.arange(V), self.pins)
-        self.pinned_rhs = L[self.free][:, self.pins] @ self.rest[self.pins]  # moved to the right
-        self.solver = scipy.sparse.linalg.splu(L[self.free][:, self.free].tocsc(),
-                                               permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+    @property
+    def solver(self):
+        """SuperLU's factor of the global step (the system's)."""
+        return self.system.factor
 
     def _init_device_state(self, dtype, start_ids=None):
         """Warp arrays of the local step: mesh constants and the warm-started ADMM state."""
@@ -384,14 +508,38 @@ class CubicStylizer:
         self.wp_rotations = wp.zeros(V, dtype=self.mat33, device=d)
         self.wp_iterations = wp.zeros(V, dtype=wp.int32, device=d)
         self.wp_energy = wp.zeros(V, dtype=T, device=d)
+        if self.global_solve == "cg":
+            self._init_device_iteration()
+
+    # -- the positions and rotations, wherever they are kept --
+
+    @property
+    def U(self) -> np.ndarray:
+        """(V, 3) float64 current positions (unit box, the cube's frame); with the
+        conjugate-gradient global step they live on the device and are copied when asked for."""
+        if self._U is None:
+            self._U = self.wp_positions.numpy().astype(np.float64)
+        return self._U
+
+    @U.setter
+    def U(self, value):
+        self._U = np.array(value, dtype=np.float64)
+        if self.global_solve == "cg":
+            self.wp_positions.assign(self._U)
+            self.wp_solution.assign(self._U[self.free])
+
+    @property
+    def last_rotations(self) -> np.ndarray:
+        """(V, 3, 3) float64 rotations of the last local step (I before any)."""
+        if self._rotations is None:
+            self._rotations = self.wp_rotations.numpy().astype(np.float64)
+        return self._rotations
 
     # -- the two steps --
 
-    def local_step(self) -> np.ndarray:
-        """(V, 3, 3) float64: every vertex's rotation for the current U (one ADMM launch);
-        ``last_energy``: the local energy sum_i E_i(R_i) at U."""
+    def _launch_local_step(self):
+        """The covariance and ADMM launches of the local step at wp_positions."""
         V, T, a = len(self.rest), self.T, self.admm
-        self.wp_positions.assign(self.U.astype(self.np_dtype))
         wp.launch(kernels.spokes_rims_covariance, dim=V, device=self.device,
                   inputs=[self.wp_faces, self.wp_rest_edges, self.wp_weights, self.wp_positions,
                           self.wp_offsets, self.wp_vf, self.wp_covariance, self.wp_spread])
@@ -400,10 +548,16 @@ class CubicStylizer:
                           self.wp_u, self.wp_rho, int(a.max_iters), T(a.abstol), T(a.reltol), T(a.mu),
                           T(a.tau), int(a.keep_unconverged), self.wp_rotations, self.wp_iterations,
                           self.wp_energy])
+
+    def local_step(self) -> np.ndarray:
+        """(V, 3, 3) float64: every vertex's rotation for the current U (one ADMM launch);
+        ``last_energy``: the local energy sum_i E_i(R_i) at U."""
+        self.wp_positions.assign(self.U.astype(self.np_dtype))
+        self._launch_local_step()
         self.last_admm_iterations = float(self.wp_iterations.numpy().mean())
         self.last_energy = float(self.wp_energy.numpy().sum(dtype=np.float64))
-        self.last_rotations = self.wp_rotations.numpy().astype(np.float64)
-        return self.last_rotations
+        self._rotations = self.wp_rotations.numpy().astype(np.float64)
+        return self._rotations
 
     def global_step(self, R: np.ndarray) -> np.ndarray:
         """(V, 3): the minimizer of energy(., R, self.weights) with the pins at rest (three solves,
@@ -420,12 +574,72 @@ class CubicStylizer:
     def step(self) -> tuple[float, float]:
         """One local-global iteration: (the local energy sum_i E_i(R_i) at its start, with the
         rotations it found (the authors' ``objVal``), relative displacement)."""
+        if self.global_solve == "cg":
+            return self._device_step()
         R = self.local_step()
         U = self.global_step(R)
         moved = np.abs(U - self.U).max()
         total = max(np.abs(U - self.rest).max(), TINY_DISPLACEMENT)
         self.U = U
         return self.last_energy, float(moved / total)
+
+    # -- the whole iteration on the device (global_solve "cg") --
+
+    def _init_device_iteration(self):
+        """The conjugate-gradient state of the global step (warm-started from the positions:
+        the free ones are its unknowns) and the iteration's statistics."""
+        d = self.device
+        self._global = step = self.system.device_step(d)
+        self.wp_positions.assign(self.rest)
+        self.wp_solution = wp.array(self.rest[self.free], dtype=wp.vec3d, device=d)
+        self.wp_rhs = wp.zeros(len(self.free), dtype=wp.vec3d, device=d)
+        self.wp_residual = wp.zeros(len(self.free), dtype=wp.vec3d, device=d)
+        self.wp_correction = wp.zeros(len(self.free), dtype=wp.vec3d, device=d)
+        self.wp_partial = wp.zeros((STATS_THREADS, 4), dtype=wp.float64, device=d)
+        self.wp_stats = wp.zeros(4, dtype=wp.float64, device=d)
+        self._graph = None
+        self._iterations_run = 0
+        self._capture = wp.get_device(d).is_cuda and wp.is_conditional_graph_supported()
+        # on CUDA without conditional graph nodes the solver checks its residual on the host
+        self._cg = wp.optim.linear.CG(step.operator, self.wp_residual, self.wp_correction, tol=CG_TOL, atol=0.0,
+                                      M=step.preconditioner, check_every=0 if self._capture or
+                                      not wp.get_device(d).is_cuda else 10, use_graph=self._capture)
+
+    def _launch_iteration(self):
+        """Every launch of one iteration: local step, right-hand side b, its residual at the
+        last positions, conjugate gradients for the correction, the new positions and the
+        statistics."""
+        g, d = self._global, self.device
+        self._launch_local_step()
+        wp.launch(kernels.free_rotated_rhs, dim=len(self.free), device=d,
+                  inputs=[g.rhs_offsets, g.rhs_vertices, g.rhs_coefficients, self.wp_rotations,
+                          g.pinned_rhs], outputs=[self.wp_rhs])
+        g.product(self.wp_solution, self.wp_rhs, self.wp_residual, -1.0, 1.0)  # b - L_ff U_f
+        self.wp_correction.zero_()
+        self._cg()
+        wp.launch(kernels.place_free_vertices, dim=STATS_THREADS, device=d,
+                  inputs=[g.free, self.wp_correction, g.rest, self.wp_energy, self.wp_iterations,
+                          STATS_THREADS], outputs=[self.wp_solution, self.wp_positions, self.wp_partial])
+        wp.launch(kernels.iteration_stats, dim=1, device=d, inputs=[self.wp_partial],
+                  outputs=[self.wp_stats])
+
+    def _device_step(self) -> tuple[float, float]:
+        """:meth:`step` with every array on the device: one CUDA graph per iteration after the
+        first (which loads the modules), and four numbers copied back."""
+        if self._graph is None and self._capture and self._iterations_run > 0:
+            with wp.ScopedCapture(device=self.device) as capture:
+                self._launch_iteration()
+            self._graph = capture.graph
+        if self._graph is not None:
+            wp.capture_launch(self._graph)
+        else:
+            self._launch_iteration()
+        self._iterations_run += 1
+        energy, taken, moved, total = self.wp_stats.numpy()
+        self._U = self._rotations = None  # on the device now
+        self.last_energy = float(energy)
+        self.last_admm_iterations = float(taken) / len(self.rest)
+        return self.last_energy, float(moved / max(total, TINY_DISPLACEMENT))
 
     # -- energy and output --
 
@@ -468,16 +682,19 @@ class CubicStylizer:
 
 def cubify(vertices, faces, lam=DEFAULT_LAMBDA, *, max_iters=DEFAULT_MAX_ITERS, tol=DEFAULT_TOL,
            pinned=(), axes_rotation=None, keep_centroid=False, device="cpu", dtype="float64",
-           admm: ADMMSettings = ADMMSettings(), start_ids=None, callback=None) -> CubifyResult:
+           admm: ADMMSettings = ADMMSettings(), start_ids=None, callback=None,
+           system: CubifySystem | None = None, global_solve="auto") -> CubifyResult:
     """Stylize (vertices, faces) until the relative displacement is < tol or max_iters.
 
     callback(iteration, energy, displacement, admm_iterations), if given, runs after each
-    iteration (a progress bar). See :class:`CubicStylizer` for the other arguments.
+    iteration (a progress bar). ``system``: a :class:`CubifySystem` of the same mesh, pins and
+    axes, to share its factorization between calls at several lambdas. See
+    :class:`CubicStylizer` for the other arguments.
     """
     start, cpu_start = time.perf_counter(), time.process_time()
     solver = CubicStylizer(vertices, faces, lam, pinned=pinned, axes_rotation=axes_rotation,
                            keep_centroid=keep_centroid, device=device, dtype=dtype, admm=admm,
-                           start_ids=start_ids)
+                           start_ids=start_ids, system=system, global_solve=global_solve)
     result = CubifyResult(vertices=None, faces=solver.faces, pins=solver.pins, iterations=0, converged=False,
                           initial_energy=solver.energy())
     for it in range(1, max_iters + 1):
