@@ -754,7 +754,7 @@ def test_dataset_format_refusals(tmp_path):
     one_line_error(lambda: captures.dataset_format(tmp_path / "notes.txt"), "not a transforms.json")
     path, _, _ = nerfstudio_capture(tmp_path / "c")
     one_line_error(lambda: captures.load_split(path, "train", object_box=[0, 0, 0, 1, -1, 1]),
-                   "--capture-box", "lo < hi")
+                   "--capture-box 0 0 0 1 -1 1: a box is", "each lo below its hi")
 
 
 @pytest.mark.slow

@@ -69,7 +69,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_box
 from picawarp.data import colmap, nerf_synthetic
 from picawarp.data.distortion import DISTORTION_KEYS, distort
 from picawarp.data.image_files import image_size, inside_dataset, load_images, read_mask
@@ -616,10 +616,7 @@ def capture_normalization(capture: Capture, object_box=None, background_model: s
 
 
 def _box_array(box) -> np.ndarray:
-    b = np.asarray(box, np.float64).reshape(-1)
-    if b.shape != (6,) or not np.all(np.isfinite(b)) or np.any(b[:3] >= b[3:]):
-        raise UserError(f"--capture-box {list(box)}: expected lo_x lo_y lo_z hi_x hi_y hi_z with lo < hi")
-    return np.stack([b[:3], b[3:]])
+    return np.array(check_box(box, "--capture-box"), np.float64)
 
 
 def point_bounds(points: np.ndarray) -> np.ndarray:

@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from picawarp.checks import UserError
+from picawarp.checks import UserError, check_box
 from picawarp.data.cameras import CameraPath
 from picawarp.data.image_files import image_size, inside_dataset, load_images
 from picawarp.files import atomic_path
@@ -311,9 +311,9 @@ def _box(meta: dict, path: Path) -> torch.Tensor:
         box = np.asarray(meta[BOX_KEY], dtype=np.float64)
     except (TypeError, ValueError):
         box = None
-    if box is None or box.shape != (2, 3) or not np.all(np.isfinite(box)) or not np.all(box[0] < box[1]):
-        raise UserError(f"{path}: '{BOX_KEY}' must be [[x0, y0, z0], [x1, y1, z1]] with lo < hi")
-    return torch.tensor(box, dtype=torch.float32)
+    if box is None or box.shape != (2, 3):
+        raise UserError(f"{path}: '{BOX_KEY}' must be [[x0, y0, z0], [x1, y1, z1]]")
+    return torch.tensor(check_box(box.reshape(-1), f"{path}: '{BOX_KEY}'"), dtype=torch.float32)
 
 
 def read_normalization(meta: dict, path: Path) -> dict | None:
