@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from picawarp.nerf.field import compute_precision
 from picawarp.warp_ops import bridge, ops
 
 
@@ -183,7 +184,7 @@ def render_rays(field_fn, rays: ops.Rays, sampler, background,
 
 @torch.no_grad()
 def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, background,
-                 chunk: int = None, device=None, pixels=None) -> RenderOutput:
+                 chunk: int = None, device=None, pixels=None, precision: str = "fp32") -> RenderOutput:
     """Render one full image (H, W) of the camera ``c2w`` (4, 4), ``chunk`` rays at a time
     (default: 4096 on the CPU, 65536 on a GPU, where small launches would dominate), on
     ``device`` (None: the field's, ``bridge.device_of``).
@@ -191,7 +192,9 @@ def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, backgro
     camera's, ``picawarp.data.distortion.ray_pixels``); default the pixel centres.
 
     Samples are not jittered (bin centres, or steps from near + dt/2), so a render is
-    deterministic. ``background``: as in :func:`render_rays`.
+    deterministic. ``background``: as in :func:`render_rays`. ``precision``: the field's
+    arithmetic (``field.compute_precision``): a field trained in bf16 renders in bf16 at a
+    third of the CPU time of fp32, within 0.01 dB (docs/benchmarks.md, render precision).
     """
     device = bridge.device_of(field_fn) if device is None else torch.device(device)
     chunk = chunk or (1 << 16 if device.type == "cuda" else 4096)
@@ -204,11 +207,12 @@ def render_image(field_fn, c2w, intrinsics, height, width, box, sampler, backgro
     intrinsics = intrinsics.reshape(1, 4).to(device)
     background = background if callable(background) else background.to(device)
     parts = []
-    for start in range(0, pixels.shape[0], chunk):
-        px = pixels[start:start + chunk]
-        cam = torch.zeros(px.shape[0], dtype=torch.int32, device=device)
-        rays = ops.camera_rays(c2w, intrinsics, cam, px, box)
-        parts.append(render_rays(field_fn, rays, sampler, background, jitter=False))
+    with compute_precision(device, precision):
+        for start in range(0, pixels.shape[0], chunk):
+            px = pixels[start:start + chunk]
+            cam = torch.zeros(px.shape[0], dtype=torch.int32, device=device)
+            rays = ops.camera_rays(c2w, intrinsics, cam, px, box)
+            parts.append(render_rays(field_fn, rays, sampler, background, jitter=False))
     color = torch.cat([p.color for p in parts]).reshape(height, width, 3)
     opacity = torch.cat([p.opacity for p in parts]).reshape(height, width)
     depth = torch.cat([p.depth for p in parts]).reshape(height, width)

@@ -14,6 +14,7 @@ import torch
 from picawarp import checks
 from picawarp.data import captures, nerf_synthetic
 from picawarp.nerf.background import background_from_state
+from picawarp.nerf.field import bf16_is_fast
 from picawarp.nerf.fields import build_field
 from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
 from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler,
@@ -78,6 +79,11 @@ class TrainedField:
         """Where the field's weights are (``load_field``'s device)."""
         return bridge.device_of(self.field)
 
+    def render_precision(self, device) -> str:
+        """The arithmetic its renders use on ``device``: bf16 for a field trained in bf16 where
+        bfloat16 is fast there, else fp32."""
+        return "bf16" if self.config.precision == "bf16" and bf16_is_fast(torch.device(device)) else "fp32"
+
     def sampler(self, device=None):
         """The sampler the run renders its test views with, so that every PSNR of a run comes
         from one renderer: the occupancy grid of a stage-1 field trained with it (rebuilt from
@@ -114,7 +120,7 @@ class TrainedField:
         return render_image(self.field, torch.as_tensor(c2w, dtype=torch.float32),
                             torch.as_tensor(intrinsics, dtype=torch.float32), height, width,
                             self.box, sampler, self.render_background,
-                            device=device, pixels=pixels)
+                            device=device, pixels=pixels, precision=self.render_precision(device))
 
 
 def load_field(path, device="cpu") -> TrainedField:

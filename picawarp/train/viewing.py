@@ -223,7 +223,8 @@ class RunFields:
             band_K = K.clone()
             band_K[3] -= top  # the rows [top, top + h) of the frame: the same camera, cy - top
             out = render_image(trained.field, c2w, band_K, h, W, trained.box, sampler,
-                               trained.render_background, device=self.device)
+                               trained.render_background, device=self.device,
+                               precision=trained.render_precision(self.device))
             bands.append(out.color.detach().cpu())
         return images.to_uint8(torch.cat(bands).numpy())
 
