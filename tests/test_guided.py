@@ -198,12 +198,30 @@ def test_sphere_is_carried_onto_the_cubified_mesh(sphere_result):
     assert abs(metrics.mesh_cubeness(after) - target) < 0.03  # and the field is that surface
     assert metrics.chamfer_distance(after, result.stylized_mesh) < 0.005
     assert metrics.connected_components(after)[0] == 1
-    # the profile is the stage-1 field's: its density inside, its wall's width
-    assert result.field.profile.sigma_inside == pytest.approx(50.0, rel=0.02)
+    # the profile: the stage-1 field's wall width, at most half a lattice step h = 2 / 39, and
+    # a density inside that makes the wall opaque within two widths (at least 4 / width)
+    profile = result.field.profile
     slope = 50.0 * 0.25 / 0.02  # the sigmoid's slope at its level 25 (= sigma_in / 2)
     # (measured at the lattice's nodes nearest the surface, up to sqrt(3) h / 2 = 0.04 off a
     # wall 0.02 wide, where the slope is lower: the estimate is wider by up to a third)
-    assert result.field.profile.width == pytest.approx(25.0 * (1 - 25.0 / 50.0) / slope, rel=0.35)
+    assert profile.width == pytest.approx(25.0 * (1 - 25.0 / 50.0) / slope, rel=0.35)
+    assert profile.width <= 0.5 * 2.0 / 39 + 1e-12
+    assert profile.sigma_inside == pytest.approx(max(50.0, 4.0 / profile.width), rel=1e-6)
+    assert profile.sigma_inside > 150.0  # not the stage-1 field's 50: a sharp silhouette
+
+
+def test_surface_profile_is_half_a_lattice_step_at_most_for_a_soft_field():
+    """A field softer than the lattice (a wall 0.2 wide, four lattice steps) gets a profile of
+    half a step, and a density inside of 4 / width."""
+    lattice = extraction.density_lattice(
+        lambda x: 50.0 * torch.sigmoid((0.6 - x.norm(dim=-1)) / 0.2), BOX, 40)
+    mesh = extraction.extract_mesh(lambda x: 50.0 * torch.sigmoid((0.6 - x.norm(dim=-1)) / 0.2),
+                                   BOX, 25.0, 40).scene_mesh
+    profile = guided.surface_profile(lattice, BOX, 25.0, np.asarray(mesh.vertices))
+    h = 2.0 / 39
+    assert profile.width == pytest.approx(0.5 * h, rel=1e-9)
+    assert profile.sigma_inside == pytest.approx(4.0 / (0.5 * h), rel=1e-9)
+    assert profile(torch.tensor([0.0])).item() == pytest.approx(25.0, rel=1e-5)
 
 
 def test_pinned_region_does_not_move_and_lambda_regions_apply():

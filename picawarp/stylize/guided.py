@@ -19,7 +19,8 @@ The stage-1 field F0 = (sigma0, rgb0) stays frozen:
    c0(x) where that point was on S, both on the res^3 lattice (one Warp pass,
    ``warp_ops.meshes``);
 5. sigma'(x) = sigma_in sigmoid(logit(tau / sigma_in) - d(x) / w) (``deformed.SurfaceProfile``:
-   tau on S' exactly, sigma_in and the step width w those of the stage-1 field across S), and
+   tau on S' exactly, w at most half a lattice step and sigma_in >= 4 / w: as sharp as the
+   lattice holding d allows, whatever the stage-1 field's softness; ``surface_profile``), and
    rgb'(x, v) = rgb0(x + D(x), v) (``deformed.StylizedField``).
 
 The stylized field's level set is S' itself, up to the lattice's trilinear interpolation of
@@ -105,12 +106,23 @@ def rest_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig
     return rest, filled
 
 
+SHARPEST_WIDTH, SOFTEST_WIDTH = 0.25, 0.5  # the profile's width w, in lattice steps
+OPAQUE_DEPTH = 4.0  # sigma_in w: optical depth per width inside the surface
+
+
 def surface_profile(lattice: torch.Tensor, box, threshold: float, vertices: np.ndarray) -> SurfaceProfile:
-    """The stage-1 field's density across its surface: sigma_in the median density of the
-    lattice's nodes above the threshold, and the width that gives the profile the stage-1
-    field's median |grad sigma| at the surface's vertices (central differences on the
-    lattice), sigma_in sigmoid'(c) / w = tau (1 - tau / sigma_in) / w; at least a quarter and
-    at most two lattice steps."""
+    """The density across the stylized surface, as sharp as the lattice that holds d allows:
+
+    w: the width that gives the profile the stage-1 field's median |grad sigma| at the
+    surface's vertices (central differences on the lattice), sigma_in sigmoid'(c) / w =
+    tau (1 - tau / sigma_in) / w, within a quarter and half a lattice step h. A NeRF trained
+    on small images is softer than that (w of one to two steps at 64 px), and a profile as
+    soft renders a fringe around every silhouette: a ray passing a surface of radius R at
+    distance d0 collects tau sqrt(2 pi R w) exp(-d0 / w) of optical depth, which stays
+    visible over several w (docs/stylization.md, sharpness).
+    sigma_in: the median density of the lattice's nodes above tau, and at least 4 / w, so
+    that a ray is opaque within two widths of crossing the surface (optical depth >= 4 x
+    0.8) rather than semi-transparent where it cuts a thin chord near a silhouette."""
     values = lattice.cpu().numpy().astype(np.float64)
     lo, hi = extraction.box_arrays(box)
     h = (hi - lo) / (values.shape[0] - 1)
@@ -121,8 +133,9 @@ def surface_profile(lattice: torch.Tensor, box, threshold: float, vertices: np.n
     grads = np.stack(np.gradient(values, *h), -1)[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
     slope = float(np.median(np.linalg.norm(grads, axis=1)))
     step = float(h.max())
-    width = threshold * (1.0 - threshold / sigma_in) / max(slope, 1e-12)
-    return SurfaceProfile(sigma_in, float(threshold), float(np.clip(width, 0.25 * step, 2.0 * step)))
+    width = float(np.clip(threshold * (1.0 - threshold / sigma_in) / max(slope, 1e-12),
+                          SHARPEST_WIDTH * step, SOFTEST_WIDTH * step))
+    return SurfaceProfile(max(sigma_in, OPAQUE_DEPTH / width), float(threshold), width)
 
 
 # ---- the controls --------------------------------------------------------------------------
