@@ -17,7 +17,12 @@ surface):
 - Chamfer(stylized extraction, reference) / Chamfer(source, reference) (bar: <= 0.5: the field
   moved most of the way to where Liu & Jacobson go); units: the reference's diagonal;
 - silhouette IoU of the field's renders against ray-cast renders of the reference from the same
-  test cameras (bar: >= 0.9), and the PSNR between those renders (colour included);
+  test cameras (bar: >= 0.9), and the PSNR and SSIM between those renders (colour included);
+  stage 1 is measured the same way against renders of the source mesh, and the stylized
+  field's PSNR must be within 1.5 dB of stage 1's (bar);
+- sharpness: the mean image-gradient magnitude |I(u+1, v) - I(u, v)| + |I(u, v+1) - I(u, v)| of
+  the field's renders over that of the reference's renders (bar: >= 0.9 for the stylized
+  field; stage 1's against the source says how sharp the NeRF itself is);
 - components of the extraction and its largest one's area share; the field's mean test-view
   opacity against stage 1's (bar: within 10%);
 - the stage-2 wall time.
@@ -48,7 +53,6 @@ sys.path.insert(0, str(ROOT))
 
 from picawarp.data import images, nerf_synthetic, scenes  # noqa: E402
 from picawarp.geometry import extraction, metrics  # noqa: E402
-from picawarp.nerf.render import background_color, render_image  # noqa: E402
 from picawarp.stylize import cubify, guided  # noqa: E402
 from picawarp.train.checkpoint import TrainedField, load_field  # noqa: E402
 from picawarp.warp_ops import bridge  # noqa: E402
@@ -134,9 +138,9 @@ class Scene:
         self.stage1_renders = self.render_field(self.trained)
 
     def render_field(self, trained: TrainedField) -> list:
-        sampler, bg = trained.sampler(), background_color("white")
-        return [render_image(trained.field, self.test.c2w[i], self.test.intrinsics[i], self.test.H,
-                             self.test.W, torch.tensor(self.box), sampler, bg) for i in self.views]
+        sampler = trained.sampler()
+        return [trained.render(self.test.c2w[i], self.test.intrinsics[i], self.test.H, self.test.W,
+                               sampler) for i in self.views]
 
     def render_mesh(self, mesh) -> list:
         renderer = scenes.MeshRenderer(mesh, "cpu")
@@ -157,12 +161,36 @@ def silhouette_iou(field_renders, mesh_renders) -> float:
     return inter / max(union, 1)
 
 
+def on_white(mesh_render: torch.Tensor) -> torch.Tensor:
+    return mesh_render[..., :3] * mesh_render[..., 3:] + (1 - mesh_render[..., 3:])
+
+
 def render_psnr(field_renders, mesh_renders) -> float:
-    values = []
-    for f, m in zip(field_renders, mesh_renders):
-        rgb = m[..., :3] * m[..., 3:] + (1 - m[..., 3:])
-        values.append(metrics.psnr(f.color.clamp(0, 1), rgb))
-    return float(np.mean(values))
+    return float(np.mean([metrics.psnr(f.color.clamp(0, 1), on_white(m))
+                          for f, m in zip(field_renders, mesh_renders)]))
+
+
+def render_ssim(field_renders, mesh_renders) -> float:
+    return float(np.mean([metrics.ssim(f.color.clamp(0, 1), on_white(m))
+                          for f, m in zip(field_renders, mesh_renders)]))
+
+
+def edge_strength(image: torch.Tensor) -> float:
+    """Mean |I(u+1, v) - I(u, v)| + |I(u, v+1) - I(u, v)| over the pixels and channels."""
+    image = image.double()
+    return float((image[1:] - image[:-1]).abs().mean() + (image[:, 1:] - image[:, :-1]).abs().mean())
+
+
+def sharpness_ratio(field_renders, mesh_renders) -> float:
+    """Edge strength of the field's renders over that of the mesh's (1: as sharp)."""
+    field = sum(edge_strength(f.color.clamp(0, 1)) for f in field_renders)
+    return field / max(sum(edge_strength(on_white(m)) for m in mesh_renders), 1e-12)
+
+
+def appearance(field_renders, mesh_renders) -> dict:
+    return {"psnr_to_reference": render_psnr(field_renders, mesh_renders),
+            "ssim_to_reference": render_ssim(field_renders, mesh_renders),
+            "sharpness_ratio": sharpness_ratio(field_renders, mesh_renders)}
 
 
 def measure(scene: Scene, cfg: guided.GuidedConfig, reference: trimesh.Trimesh, ref_renders) -> tuple[dict, TrainedField]:
@@ -179,7 +207,7 @@ def measure(scene: Scene, cfg: guided.GuidedConfig, reference: trimesh.Trimesh, 
         "cubeness": metrics.mesh_cubeness(mesh),
         "chamfer_to_reference": metrics.chamfer_distance(mesh, reference),
         "silhouette_iou": silhouette_iou(renders, ref_renders),
-        "psnr_to_reference": render_psnr(renders, ref_renders),
+        **appearance(renders, ref_renders),
         "components": components, "largest_area": largest,
         "opacity_ratio": float(opacity / stage1_opacity), "seconds": seconds,
         "cubeness_stylized_mesh": summary["cubeness_stylized_mesh"],
@@ -194,11 +222,9 @@ def picture(scene: Scene, fields, reference: trimesh.Trimesh, path: Path) -> Non
     size = 256
     k = size / scene.test.W
     K = scene.test.intrinsics[0] * k
-    bg = background_color("white")
     panels = [images.resize_nearest(scene.test.images[0].numpy(), size, size)]
     for f in fields:
-        out = render_image(f.field, scene.test.c2w[0], K, size, size, torch.tensor(scene.box), f.sampler(), bg)
-        panels.append(out.color.clamp(0, 1).numpy())
+        panels.append(f.render(scene.test.c2w[0], K, size, size).color.clamp(0, 1).numpy())
     rgba, _ = scenes.MeshRenderer(reference, "cpu").render(scene.test.c2w[0].numpy(), K.numpy(), size, size)
     rgba = rgba[0] if rgba.dim() == 4 else rgba
     panels.append((rgba[..., :3] * rgba[..., 3:] + (1 - rgba[..., 3:])).numpy())
@@ -223,12 +249,13 @@ def parse_args(argv=None):
 
 
 BARS = ("cubeness within 0.03", "Chamfer ratio <= 0.5", "IoU >= 0.9", "one component",
-        "opacity within 10%")
+        "opacity within 10%", "PSNR within 1.5 dB of stage 1's", "sharpness >= 0.9")
 
 
-def bars(r: dict) -> list[bool]:
+def bars(r: dict, stage1: dict) -> list[bool]:
     return [abs(r["cubeness"] - r["reference_cubeness"]) <= 0.03, r["chamfer_ratio"] <= 0.5,
-            r["silhouette_iou"] >= 0.9, r["largest_area"] >= 0.99, abs(r["opacity_ratio"] - 1) <= 0.1]
+            r["silhouette_iou"] >= 0.9, r["largest_area"] >= 0.99, abs(r["opacity_ratio"] - 1) <= 0.1,
+            r["psnr_to_reference"] >= stage1["psnr_to_reference"] - 1.5, r["sharpness_ratio"] >= 0.9]
 
 
 def main(argv=None):
@@ -244,7 +271,8 @@ def main(argv=None):
         entry["stage1"] = {"cubeness": metrics.mesh_cubeness(stage1_mesh),
                            "source_cubeness": metrics.mesh_cubeness(scene.source),
                            "chamfer_to_source": metrics.chamfer_distance(stage1_mesh, scene.source),
-                           "test_psnr": json.loads((run / "metrics.json").read_text())["test_psnr"]}
+                           "test_psnr": json.loads((run / "metrics.json").read_text())["test_psnr"],
+                           **appearance(scene.stage1_renders, scene.render_mesh(scene.source))}
         print(f"{name}: stage 1 {entry['stage1']}", flush=True)
         pictures = []
         for lam in args.lambdas:
@@ -260,7 +288,7 @@ def main(argv=None):
                                "reference_chamfer_to_source": ref_chamfer,
                                "chamfer_ratio": record["chamfer_to_reference"] / ref_chamfer,
                                "reference_seconds": ref_seconds})
-                record["bars"] = dict(zip(BARS, bars(record)))
+                record["bars"] = dict(zip(BARS, bars(record, entry["stage1"])))
                 entry[f"{variant} lambda {lam:g}"] = record
                 print(f"  {variant} lambda {lam:g}: " + " ".join(
                     f"{k}={v:.4g}" for k, v in record.items() if isinstance(v, float)), flush=True)
@@ -276,19 +304,21 @@ def main(argv=None):
 
 
 def print_table(results: dict) -> None:
-    print("\n| scene | stylization | cubeness (reference) | Chamfer ratio | silhouette IoU | PSNR to reference "
-          "| components (largest share) | opacity ratio | seconds | bars met |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| scene | stylization | cubeness (reference) | Chamfer ratio | silhouette IoU | PSNR / SSIM to reference "
+          "| sharpness | components (largest share) | opacity ratio | seconds | bars met |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name, entry in results.items():
         s = entry["stage1"]
-        print(f"| {name} | stage 1 | {s['cubeness']:.3f} (source {s['source_cubeness']:.3f}) | - | - | - | - | 1 "
-              f"| - | test PSNR {s['test_psnr']:.2f} dB, Chamfer to source {s['chamfer_to_source']:.4f} |")
+        print(f"| {name} | stage 1 (against the source) | {s['cubeness']:.3f} (source {s['source_cubeness']:.3f}) "
+              f"| - | - | {s['psnr_to_reference']:.2f} / {s['ssim_to_reference']:.3f} | {s['sharpness_ratio']:.2f} "
+              f"| - | 1 | - | test PSNR {s['test_psnr']:.2f} dB, Chamfer to source {s['chamfer_to_source']:.4f} |")
         for variant, r in entry.items():
             if variant == "stage1":
                 continue
             met = sum(r["bars"].values())
             print(f"| {name} | {variant} | {r['cubeness']:.3f} ({r['reference_cubeness']:.3f}) | "
-                  f"{r['chamfer_ratio']:.2f} | {r['silhouette_iou']:.3f} | {r['psnr_to_reference']:.2f} | "
+                  f"{r['chamfer_ratio']:.2f} | {r['silhouette_iou']:.3f} | {r['psnr_to_reference']:.2f} / "
+                  f"{r['ssim_to_reference']:.3f} | {r['sharpness_ratio']:.2f} | "
                   f"{r['components']} ({r['largest_area']:.3f}) | {r['opacity_ratio']:.3f} | "
                   f"{r['seconds']:.0f} | {met} of {len(BARS)}"
                   + ("" if met == len(BARS) else " (not: " + ", ".join(k for k, v in r["bars"].items() if not v) + ")")
