@@ -49,7 +49,7 @@ def build_parser():
     p.add_argument("--views", type=checks.positive_int, default=100, metavar="N", help="training views")
     p.add_argument("--val", type=checks.nonnegative_int, default=10, metavar="N", help="validation views")
     p.add_argument("--test", type=checks.nonnegative_int, default=20, metavar="N", help="test views")
-    p.add_argument("--res", type=checks.positive_int, nargs="+", default=[64], metavar="PX",
+    p.add_argument("--res", type=checks.positive_int, nargs="+", default=[128], metavar="PX",
                    help="image size in pixels: W, or W H")
     p.add_argument("--fov", type=checks.positive_float, default=40.0, metavar="DEG",
                    help="horizontal field of view in degrees")

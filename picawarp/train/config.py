@@ -56,7 +56,7 @@ class TrainConfig:
                              "others, where the mesh stands on a base that way up; else the "
                              "axis along which it stands on the widest base)",
                      choices=list(UP_CHOICES), metavar="AXIS")
-    res: int = option(64, "image width and height of the built-in scene or of --mesh renders",
+    res: int = option(128, "image width and height of the built-in scene or of --mesh renders",
                       type=checks.positive_int)
     downscale: int = option(1, "load --data images downscaled by this integer factor",
                             type=checks.positive_int)
