@@ -3,6 +3,7 @@ distances, the bilateral normal filter on a noisy sphere and a noisy cube, the s
 profile, flat faces rendered flat, a sphere carried onto Liu & Jacobson's cube, the controls
 (pins, per-region lambda, the cube's rotation), floaters, and the checkpoint round trip."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -222,6 +223,31 @@ def test_surface_profile_is_half_a_lattice_step_at_most_for_a_soft_field():
     assert profile.width == pytest.approx(0.5 * h, rel=1e-9)
     assert profile.sigma_inside == pytest.approx(4.0 / (0.5 * h), rel=1e-9)
     assert profile(torch.tensor([0.0])).item() == pytest.approx(25.0, rel=1e-5)
+
+
+def test_one_prepared_surface_serves_several_lambdas():
+    """The surface, its denoising and Liu & Jacobson's system made once, then stylized at two
+    lambdas (with a region of its own): each stylized mesh and field the one a stylization from
+    scratch gives; settings other than lambda's, or another threshold, are refused."""
+    rng = np.random.default_rng()
+    lattice = extraction.density_lattice(Sphere().sigma, BOX, 32)
+    region = [-1.0, -1.0, float(rng.uniform(-0.3, 0.3)), 1.0, 1.0, 1.0, 0.0]
+    cfg = guided.GuidedConfig(res=32, lam=0.5, pins=[[-1.0, -1.0, -1.0, 1.0, 1.0, -0.5]])
+    prepared = guided.prepare_surface(lattice, BOX, 25.0, cfg)
+    x = torch.rand(2000, 3, generator=torch.Generator().manual_seed(int(rng.integers(1 << 31)))) * 1.6 - 0.8
+    for changes in (dict(lam=1.5), dict(lam=0.3, regions=[region]), dict(max_cubify_iters=5)):
+        at = dataclasses.replace(cfg, **changes)
+        shared = guided.guided_stylization(Sphere(), BOX, 25.0, at, lattice=lattice, prepared=prepared)
+        fresh = guided.guided_stylization(Sphere(), BOX, 25.0, at, lattice=lattice)
+        assert np.abs(shared.stylized_mesh.vertices - fresh.stylized_mesh.vertices).max() < 1e-10
+        assert torch.equal(shared.field.sigma(x), fresh.field.sigma(x))
+        assert shared.summary["cubify_iterations"] == fresh.summary["cubify_iterations"]
+    for changes in (dict(denoise_iters=3), dict(res=40), dict(pins=[]), dict(rotation=[0, 0, 10])):
+        with pytest.raises(ValueError, match="prepared surface"):
+            guided.guided_stylization(Sphere(), BOX, 25.0, dataclasses.replace(cfg, **changes),
+                                      lattice=lattice, prepared=prepared)
+    with pytest.raises(ValueError, match="prepared surface"):
+        guided.guided_stylization(Sphere(), BOX, 24.0, cfg, lattice=lattice, prepared=prepared)
 
 
 def test_pinned_region_does_not_move_and_lambda_regions_apply():

@@ -15,6 +15,7 @@ The stage-1 field F0 = (sigma0, rgb0) stays frozen:
    rotations on the bumps);
 3. S -> S' by Liu & Jacobson (``stylize.cubify``) at lambda (a number, or per region of the
    scene box), about the cube axes given by a rotation, with pinned regions kept in place;
+   on the stage-1 field's device (on a GPU the whole iteration stays there);
 4. d(x), the signed distance to S', and D(x) = c0(x) - c(x), c(x) the point of S' nearest x and
    c0(x) where that point was on S, both on the res^3 lattice (one Warp pass,
    ``warp_ops.meshes``);
@@ -26,6 +27,11 @@ The stage-1 field F0 = (sigma0, rgb0) stays frozen:
 The stylized field's level set is S' itself, up to the lattice's trilinear interpolation of
 the distance (exact on flat faces): it can neither vaporize nor crumple, and it is exactly as
 cubic as the mesh stylization.
+
+Everything but steps 3-4 is the same at every lambda: :func:`prepare_surface` makes it once
+(:class:`PreparedSurface`: S, S denoised, its pins, Liu & Jacobson's system with its
+factorization, the density profile) for :func:`guided_stylization` at several lambdas (the
+report's lambda strip, the viewer's Apply lambda).
 """
 
 from __future__ import annotations
@@ -171,56 +177,134 @@ class GuidedResult:
     summary: dict
 
 
-def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None,
-                    device="cpu") -> tuple[trimesh.Trimesh, dict]:
-    """Steps 2-3: (S denoised, S' = Liu & Jacobson's stylization of it) and a summary; the
-    local step's Warp kernel runs on ``device`` (a Warp device name), the global solve on the CPU."""
-    t0 = time.perf_counter()
+LAMBDA_SETTINGS = ("lam", "regions", "max_cubify_iters", "band")  # what a PreparedSurface is made without
+
+
+@dataclass
+class PreparedSurface:
+    """The part of a guided stylization that lambda does not change, for one stage-1 lattice
+    and threshold: S (step 1), S denoised (step 2), its pinned vertices, Liu & Jacobson's
+    ``cubify.CubifySystem`` on it (step 3 but lambda) and the density profile (step 5)."""
+
+    rest: trimesh.Trimesh
+    denoised: trimesh.Trimesh
+    filled: int  # cavity nodes filled
+    pinned: np.ndarray
+    system: cubify.CubifySystem
+    profile: SurfaceProfile | None  # None: made from no lattice (:func:`stylize_surface`)
+    threshold: float
+    settings: dict  # the GuidedConfig it was made with, but LAMBDA_SETTINGS
+    seconds: dict = field(default_factory=dict)  # surface, denoise, system, profile
+
+    def fits(self, cfg: GuidedConfig, threshold: float) -> bool:
+        """Whether a stylization with ``cfg`` at ``threshold`` can start from this surface."""
+        return float(threshold) == self.threshold and _lambda_free(cfg) == self.settings
+
+
+def _lambda_free(cfg: GuidedConfig) -> dict:
+    return {k: v for k, v in cfg.to_dict().items() if k not in LAMBDA_SETTINGS}
+
+
+def denoised_surface(rest: trimesh.Trimesh, cfg: GuidedConfig) -> trimesh.Trimesh:
+    """Step 2: S denoised by bilateral normal filtering (S itself where cfg.denoise_iters is 0)."""
     vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
     if cfg.denoise_iters > 0:
         vertices = denoise.bilateral_normal_filter(vertices, faces, sigma_normal=cfg.denoise_sigma,
                                                    normal_iters=cfg.denoise_iters,
                                                    vertex_iters=cfg.denoise_iters)
-    denoised = trimesh.Trimesh(vertices, faces, process=False)
+    return trimesh.Trimesh(vertices, faces, process=False)
+
+
+def prepared_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, threshold: float = 0.0, filled: int = 0,
+                     profile: SurfaceProfile | None = None, seconds=None) -> PreparedSurface:
+    """Step 2 and Liu & Jacobson's system on S (the rest of :func:`prepare_surface`)."""
+    seconds = dict(seconds or {})
+    t0 = time.perf_counter()
+    denoised = denoised_surface(rest, cfg)
     t1 = time.perf_counter()
-    axes = None if cfg.rotation is None else cubify.rotation_from_degrees(*cfg.rotation)
+    vertices, faces = np.asarray(denoised.vertices), np.asarray(denoised.faces)
     pinned = pinned_vertices(vertices, cfg)
+    axes = None if cfg.rotation is None else cubify.rotation_from_degrees(*cfg.rotation)
+    system = cubify.CubifySystem(vertices, faces, pinned=pinned, axes_rotation=axes)
+    seconds.update(denoise=t1 - t0, system=time.perf_counter() - t1)
+    return PreparedSurface(rest, denoised, filled, pinned, system, profile, float(threshold),
+                           _lambda_free(cfg), seconds)
+
+
+def prepare_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedConfig,
+                    viewpoints=None) -> PreparedSurface:
+    """Steps 1-2, Liu & Jacobson's system and the density profile from the stage-1 lattice:
+    everything of a guided stylization with ``cfg`` but what depends on lambda."""
+    t0 = time.perf_counter()
+    rest, filled = rest_surface(lattice, box, threshold, cfg, viewpoints)
+    t1 = time.perf_counter()
+    profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
+    t2 = time.perf_counter()
+    return prepared_surface(rest, cfg, threshold, filled, profile, {"surface": t1 - t0, "profile": t2 - t1})
+
+
+def cubify_prepared(prepared: PreparedSurface, cfg: GuidedConfig, progress=None,
+                    device="cpu") -> tuple[trimesh.Trimesh, dict]:
+    """Step 3: S' = Liu & Jacobson's stylization of the prepared S at cfg's lambda, on ``device``
+    (a Warp device name), and a summary."""
+    t0 = time.perf_counter()
+    vertices, faces = np.asarray(prepared.denoised.vertices), np.asarray(prepared.denoised.faces)
     callback = None if progress is None else (lambda it, *_: progress(it, cfg.max_cubify_iters))
     # keep_centroid: the stylized surface stays where the field's was (with no pins, Liu &
     # Jacobson's one pinned vertex would put it wherever the first face happens to be)
+    system = prepared.system
     styl = cubify.cubify(vertices, faces, vertex_lambdas(vertices, cfg), max_iters=cfg.max_cubify_iters,
-                         pinned=pinned, axes_rotation=axes, keep_centroid=True, callback=callback,
-                         device=device)
-    summary = {"denoise_seconds": t1 - t0, "cubify_seconds": time.perf_counter() - t1,
-               "cubify_iterations": styl.iterations, "pinned_vertices": int(len(pinned))}
-    return denoised, trimesh.Trimesh(styl.vertices, faces, process=False), summary
+                         pinned=prepared.pinned, axes_rotation=system.axes,
+                         keep_centroid=True, callback=callback, device=device, system=system)
+    summary = {"denoise_seconds": prepared.seconds.get("denoise", 0.0),
+               "cubify_seconds": time.perf_counter() - t0, "cubify_iterations": styl.iterations,
+               "pinned_vertices": int(len(prepared.pinned))}
+    return trimesh.Trimesh(styl.vertices, faces, process=False), summary
+
+
+def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None,
+                    device="cpu") -> tuple[trimesh.Trimesh, dict]:
+    """Steps 2-3 on a mesh: (S denoised, S' = Liu & Jacobson's stylization of it) and a
+    summary, on ``device`` (a Warp device name)."""
+    prepared = prepared_surface(rest, cfg)
+    stylized, summary = cubify_prepared(prepared, cfg, progress, device)
+    return prepared.denoised, stylized, summary
 
 
 def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedConfig(),
                        progress=None, lattice: torch.Tensor | None = None,
-                       viewpoints=None) -> GuidedResult:
+                       viewpoints=None, prepared: PreparedSurface | None = None) -> GuidedResult:
     """Steps 1-5 of the module docstring for the field ``base`` (``.sigma(x)``, ``base(x, d)``)
     over ``box``; ``lattice``: its cfg.res^3 density lattice, if already evaluated;
-    ``viewpoints`` (N, 3): the cameras' positions (a cavity holding one is not filled)."""
+    ``viewpoints`` (N, 3): the cameras' positions (a cavity holding one is not filled);
+    ``prepared``: :func:`prepare_surface` of that lattice with cfg's settings but lambda (made
+    here if None), to stylize one surface at several lambdas."""
     t0 = time.perf_counter()
-    if lattice is None:
-        lattice = extraction.density_lattice(base.sigma, box, cfg.res)
-    rest, filled = rest_surface(lattice, box, threshold, cfg, viewpoints)
-    denoised, stylized, summary = stylize_surface(rest, cfg, progress, bridge.warp_device(lattice))
+    device = lattice.device if lattice is not None else bridge.device_of(base.sigma)
+    if prepared is None:
+        if lattice is None:
+            lattice = extraction.density_lattice(base.sigma, box, cfg.res)
+        prepared = prepare_surface(lattice, box, threshold, cfg, viewpoints)
+    elif not prepared.fits(cfg, threshold):
+        raise ValueError("the prepared surface was made with other settings or another threshold")
+    rest, denoised, filled, profile = prepared.rest, prepared.denoised, prepared.filled, prepared.profile
+    t_cubify = time.perf_counter()
+    stylized, summary = cubify_prepared(prepared, cfg, progress, bridge.warp_device(device))
     t1 = time.perf_counter()
     lo, hi = extraction.box_arrays(box)
     band = cfg.band * float(np.max(hi - lo)) / (cfg.res - 1)
     distance, displacement = closest_point_lattices(stylized.vertices, stylized.faces, box, cfg.res,
                                                     band, rest_vertices=denoised.vertices, winding=True,
-                                                    device=lattice.device)
-    profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
+                                                    device=device)
     deformation = GridDeformation(box, cfg.res, displacement)
     # (its box and lattice buffers are made where the lattices are: on the stage-1 field's device)
-    styled = StylizedField(base, deformation, distance, box, profile).to(lattice.device).eval()
+    styled = StylizedField(base, deformation, distance, box, profile).to(device).eval()
     moved = np.linalg.norm(np.asarray(stylized.vertices) - np.asarray(denoised.vertices), axis=1)
     areas = cubify.barycentric_areas(np.asarray(denoised.vertices), np.asarray(denoised.faces))
     summary.update({
         "threshold": float(threshold), "lambda": float(cfg.lam), "seconds": time.perf_counter() - t0,
+        "prepare_seconds": t_cubify - t0, "surface_seconds": prepared.seconds.get("surface", 0.0),
+        "system_seconds": prepared.seconds.get("system", 0.0),
         "field_seconds": time.perf_counter() - t1, "cavity_nodes_filled": filled,
         "profile_sigma_inside": profile.sigma_inside, "profile_width": profile.width,
         "cubeness_rest": metrics.mesh_cubeness(rest), "cubeness_denoised": metrics.mesh_cubeness(denoised),

@@ -228,15 +228,19 @@ def lambda_strip(before, after, split: nerf_synthetic.Split, device, size: int =
     threshold = after.field.profile.threshold
     cfg = dataclasses.replace(cfg, res=min(cfg.res, STRIP_RES))
     lattice = extraction.density_lattice(before.field.sigma, before.box, cfg.res, device=device)
+    prepared = None  # the surface, its denoising and Liu & Jacobson's factorization: one for all lambdas
     panels = []
     for lam in progress_bar(lambdas, desc="lambda strip", unit="lambda", enabled=progress):
         field = before
         if lam == after.stylize_config.get("lam"):
             field = after
         elif lam > 0:
+            if prepared is None:
+                prepared = guided.prepare_surface(lattice, before.box, threshold, cfg,
+                                                  cameras.camera_positions(split.c2w))
             styl = guided.guided_stylization(before.field, before.box, threshold,
                                              dataclasses.replace(cfg, lam=float(lam)), lattice=lattice,
-                                             viewpoints=cameras.camera_positions(split.c2w))
+                                             prepared=prepared)
             field = dataclasses.replace(before, field=styl.field.to(device))
         panels.append(render_view(field, split, view, device, field.sampler(device), size).color.cpu().numpy())
     return images.side_by_side(*panels)

@@ -156,6 +156,7 @@ class RunFields:
         self._fields = {STAGE1: stage1}
         self._samplers = {STAGE1: stage1.sampler(self.device)}
         self._lattice = None  # (res, stage 1's density lattice), kept between restylizations
+        self._prepared = None  # guided.PreparedSurface of that lattice: all but lambda, kept too
         self._lock = threading.Lock()  # guards the swap of the stylized field
         if stylized is not None:
             self._set_stylized(stylized)
@@ -255,8 +256,10 @@ class RunFields:
         if self._lattice is None or self._lattice[0] != cfg.res:
             self._lattice = (cfg.res, extraction.density_lattice(self.stage1.field.sigma, self.box,
                                                                  cfg.res, device=self.device))
+        if self._prepared is None or not self._prepared.fits(cfg, threshold):
+            self._prepared = guided.prepare_surface(self._lattice[1], self.box, threshold, cfg)
         result = guided.guided_stylization(self.stage1.field, self.box, threshold, cfg, progress,
-                                           lattice=self._lattice[1])
+                                           lattice=self._lattice[1], prepared=self._prepared)
         field = result.field.to(self.device).eval()
         self._set_stylized(dataclasses.replace(self.stage1, field=field, stylize_config=cfg.to_dict()))
         return result.summary

@@ -78,9 +78,11 @@ def device_of(obj) -> torch.device:
     return torch.device("cpu")
 
 
-def warp_device(tensor: torch.Tensor) -> str:
-    if tensor.device.type == "cuda":
-        return f"cuda:{tensor.device.index if tensor.device.index is not None else torch.cuda.current_device()}"
+def warp_device(where) -> str:
+    """The Warp device name of a tensor's torch device, or of a torch device."""
+    device = where.device if isinstance(where, torch.Tensor) else torch.device(where)
+    if device.type == "cuda":
+        return f"cuda:{device.index if device.index is not None else torch.cuda.current_device()}"
     return "cpu"
 
 
