@@ -32,6 +32,7 @@ import field_paths  # beside this script
 from picawarp.data import scenes
 from picawarp.geometry import metrics
 from picawarp.nerf import torch_reference  # noqa: E402
+from picawarp.nerf.field import compute_precision
 from picawarp.nerf import planner, render
 from picawarp.train import config
 from picawarp.train.run import dataset_box, load_views  # noqa: E402
@@ -40,16 +41,26 @@ from picawarp.warp_ops import bridge
 
 
 class SeedTrainer(Trainer):
-    """The trainer with the seed's pure-torch rendering in place of the Warp kernels."""
+    """The trainer with the seed's pure-torch rendering in place of the Warp kernels: its step
+    draws the same batches, renders them with ``torch_reference`` and takes the same Adam step."""
 
-    def photometric_loss(self):
-        rays, target, background = self._batch()  # background: one colour, or one a ray
-        o, d, near, far = rays.origins, rays.dirs, rays.near, rays.far  # same rays as picawarp
-        color, _, _ = torch_reference.render_rays(self.field, o, d, near, far, self.cfg.samples,
-                                                  background, generator=self.generator)
+    def train_step(self):
+        lr = self.learning_rate()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        self.optimizer.zero_grad(set_to_none=True)
+        with compute_precision(self.device, self.cfg.precision):
+            rays, target, background = self._batch()  # background: one colour, or one a ray
+            o, d, near, far = rays.origins, rays.dirs, rays.near, rays.far  # same rays as picawarp
+            color, _, _ = torch_reference.render_rays(self.field, o, d, near, far, self.cfg.samples,
+                                                      background, generator=self.generator)
+            loss = torch.mean((color - target) ** 2)
+        loss.backward()
+        self.optimizer.step()
         self.samples_seen += o.shape[0] * self.cfg.samples
         self.rays_seen += o.shape[0]
-        return torch.mean((color - target) ** 2)
+        self.step += 1
+        return loss.detach()
 
 
 PIPELINES = {"torch": (SeedTrainer, {"sampler": "stratified", "field": "mlp"}),

@@ -8,7 +8,7 @@ import torch
 
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
-from picawarp.train.trainer import make_grid, make_planner
+from picawarp.train.sampling import make_grid, make_planner, make_sampler
 
 CPU, CUDA = torch.device("cpu"), torch.device("cuda")
 
@@ -90,10 +90,15 @@ def test_the_trainers_parts_read_the_resolved_values():
     grid = make_grid(cfg, box, CPU)
     assert grid.config.update_every == 5 and grid.config.warmup_steps == 0
     assert grid.config.resolution == 48 and grid.step_size == pytest.approx(2 * 3 ** 0.5 / 128)
-    planner = make_planner(cfg, CPU)
-    assert planner.prefix_factor == 3.0 and not planner.density_pass  # the grid's stop on the CPU
+    sampler = make_sampler(cfg, None, grid)
+    assert sampler.stop_by == "grid" and sampler.min_transmittance == 1e-4  # the CPU's defaults
+    planner = make_planner(cfg, CPU, sampler)
+    assert planner.prefix_factor == 3.0 and not planner.density_pass  # the grid's stop
     assert planner.target == 8192 and planner.max_per_ray == 129
-    assert make_planner(resolve(TrainConfig(early_stop_from="field"), CPU, 64), CPU).density_pass
+    by_field = resolve(TrainConfig(early_stop_from="field"), CPU, 64)
+    assert make_planner(by_field, CPU, make_sampler(by_field, None, grid)).density_pass
+    never = resolve(TrainConfig(early_stop_from="field", early_stop=0.0), CPU, 64)
+    assert not make_planner(never, CPU, make_sampler(never, None, grid)).density_pass
 
 
 @pytest.mark.slow

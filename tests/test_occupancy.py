@@ -379,6 +379,15 @@ def _ball_field(x, d=None):
     return sigma if d is None else (sigma, torch.sigmoid(x + 0.3 * d))
 
 
+def _render_batch(field_fn, rays, sampler, background, seed, budget):
+    """(RenderOutput, counts) of a training batch as the trainer's step renders it."""
+    from picawarp.nerf.render import composite
+
+    samples, counts = sampler.batch(rays, seed, budget)
+    sigma, rgb = field_fn(samples.positions, samples.directions)
+    return composite(sigma, rgb, samples, rays, background, seed=seed), counts
+
+
 def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     """Training's fixed buffers change nothing for the rays they hold; the others are flagged."""
     from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
@@ -393,11 +402,11 @@ def test_a_fixed_sample_budget_renders_the_rays_that_fit_exactly(rng):
     exact = render_rays(_ball_field, rays, sampler, bg, seed=5)
     assert exact.complete.all() and 0.2 < exact.opacity.gt(0.5).float().mean() < 0.9
     budget = SampleBudget(marched=int(exact.n_samples) * 4, kept=int(exact.n_samples) * 2 // 3)
-    cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=budget)
+    cut, batch_counts = _render_batch(_ball_field, rays, sampler, bg, 5, budget)
     ok = cut.complete
     assert 0.3 < ok.float().mean() < 0.95  # some rays fit, some did not
     torch.testing.assert_close(cut.color[ok], exact.color[ok], rtol=0, atol=0)
-    rays_ok, hit, marched, kept, evaluated, cut_short = sampler.last_counts.tolist()
+    rays_ok, hit, marched, kept, evaluated, cut_short = batch_counts.tolist()
     assert rays_ok == ok.sum() and 0 < kept <= int(cut.n_samples) < marched and evaluated == marched and cut_short == 0
     assert 0 < hit < rays_ok  # some rays miss the ball's cells
     assert marched > kept > 0
@@ -415,13 +424,15 @@ def test_a_budget_without_early_stop_trains_on_every_marched_sample(rng):
     d = torch.nn.functional.normalize(torch.randn(200, 3, generator=rng) * 0.4 - o, dim=-1)
     rays = ops.Rays(o, d, torch.full((200,), 1.5), torch.full((200,), 4.5), torch.ones(200, dtype=torch.bool))
     marched = grid.march(rays, seed=3)
-    out = sampler(rays, 3, True, SampleBudget(marched=1, kept=int(marched.count) + 100, early_stop=False))
+    out, batch_counts = sampler.batch(rays, 3, SampleBudget(marched=1, kept=int(marched.count) + 100,
+                                                            early_stop=False))
     assert not calls and out.complete.all()
     torch.testing.assert_close(out.t[:int(out.count)], marched.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, marched.offsets, rtol=0, atol=0)
-    rays_ok, _, n_marched, n_kept, n_evaluated, _ = sampler.last_counts.tolist()
+    rays_ok, _, n_marched, n_kept, n_evaluated, _ = batch_counts.tolist()
     assert rays_ok == 200 and n_marched == n_kept == int(marched.count) and n_evaluated == 0
-    with_stop = sampler(rays, 3, True, SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count)))
+    with_stop, _ = sampler.batch(rays, 3, SampleBudget(marched=int(marched.count) + 100,
+                                                       kept=int(marched.count)))
     assert len(calls) == 1 and int(with_stop.count) < int(marched.count)  # the ball stops rays
 
 
@@ -434,7 +445,7 @@ def counts(rays, marched, kept, evaluated=None, hit=None, cut=0.0):
 def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rng):
     """A budget's prefix: the density pass sees far fewer samples, and what is kept differs
     only behind the point where T fell below the threshold (a remainder under it)."""
-    from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
+    from picawarp.nerf.render import OccupancySampler, SampleBudget
 
     grid = OccupancyGrid(((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)), OccupancyConfig(resolution=8), 0.02, "cpu")
     grid.update(_ball_field, step=0, generator=rng)
@@ -446,11 +457,11 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
     bg = torch.ones(3)
     marched = int(grid.march(rays, seed=5).count)
     roomy = SampleBudget(marched=marched + 1000, kept=marched + 1000)
-    exact = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept_exact, evaluated_exact, short_exact = sampler.last_counts.tolist()
+    exact, exact_counts = _render_batch(_ball_field, rays, sampler, bg, 5, roomy)
+    _, _, _, kept_exact, evaluated_exact, short_exact = exact_counts.tolist()
     roomy.prefix, roomy.density_buffer = 16, marched
-    cut = render_rays(_ball_field, rays, sampler, bg, seed=5, budget=roomy)
-    _, _, _, kept, evaluated, cut_short = sampler.last_counts.tolist()
+    cut, cut_counts = _render_batch(_ball_field, rays, sampler, bg, 5, roomy)
+    _, _, _, kept, evaluated, cut_short = cut_counts.tolist()
     assert exact.complete.all() and cut.complete.all()
     assert evaluated_exact == marched and evaluated < 0.8 * marched  # a cheaper pass
     assert seen == [marched + 1000, marched]  # the buffers it ran on, padding included
@@ -461,8 +472,8 @@ def test_a_density_pass_over_each_rays_first_samples_renders_the_same_colours(rn
 
 
 def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
-    """A budget's grid_stop: a step never calls the field for early termination and keeps
-    what marching with the grid's stop gives; the ball's opaque cells stop rays with a colour
+    """A sampler that stops by the grid: a step never calls the field for early termination
+    (whatever the budget asks) and keeps what marching with the grid's stop gives; the ball's opaque cells stop rays with a colour
     within the threshold of the field's own stop. A render (no budget) still stops by the field."""
     from picawarp.nerf.render import OccupancySampler, SampleBudget, render_rays
 
@@ -470,7 +481,8 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     grid.update(_ball_field, step=0, generator=rng)
     calls = []
     field_stop = OccupancySampler(grid, _ball_field, 1e-3)
-    grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3)
+    grid_stop = OccupancySampler(grid, lambda x: calls.append(x) or _ball_field(x), 1e-3, stop_by="grid")
+    assert field_stop.density_pass and not grid_stop.density_pass
     o = torch.randn(300, 3, generator=rng) * 0.1 + torch.tensor([0.0, 0.0, 3.0])
     # aimed within 0.2 of the ball's centre, so that most rays meet it (at 0.4 about 40% did,
     # and the share of marched samples the stop removes drifted to the bound below)
@@ -482,16 +494,15 @@ def test_a_grid_stop_trains_without_a_density_pass_and_renders_stay_exact(rng):
     assert grid.stop_margin == 11  # a cell's diagonal, 0.2165, over steps of 0.02
     assert int(stopped.count) < 0.8 * int(marched.count)  # the ball's cells stop rays
     budget = SampleBudget(marched=int(marched.count) + 100, kept=int(marched.count) + 100)
-    by_grid_budget = dataclasses.replace(budget, grid_stop=True)
-    out = grid_stop(rays, 5, True, by_grid_budget)
+    out, batch_counts = grid_stop.batch(rays, 5, budget)
     assert not calls and out.complete.all()
     n = int(out.count)
     torch.testing.assert_close(out.t[:n], stopped.t, rtol=0, atol=0)
     torch.testing.assert_close(out.offsets, stopped.offsets, rtol=0, atol=0)
-    rays_ok, _, n_marched, n_kept, n_evaluated, _ = grid_stop.last_counts.tolist()
+    rays_ok, _, n_marched, n_kept, n_evaluated, _ = batch_counts.tolist()
     assert rays_ok == 300 and n_marched == n_kept == n and n_evaluated == 0
-    by_grid = render_rays(_ball_field, rays, grid_stop, bg, seed=5, budget=by_grid_budget)
-    by_field = render_rays(_ball_field, rays, field_stop, bg, seed=5, budget=budget)
+    by_grid, _ = _render_batch(_ball_field, rays, grid_stop, bg, 5, budget)
+    by_field, _ = _render_batch(_ball_field, rays, field_stop, bg, 5, budget)
     assert by_grid.complete.all() and by_field.complete.all()
     torch.testing.assert_close(by_grid.color, by_field.color, rtol=0, atol=2e-3)
     render = render_rays(_ball_field, rays, grid_stop, bg, seed=5)  # no budget: the field stops it
@@ -506,7 +517,7 @@ def test_a_planner_without_a_density_pass_never_runs_one():
     p = BatchPlanner(target=10_000, max_per_ray=101, n_rays=200, multiple=1000, every=1,
                      probe_every=1, density_pass=False)
     for kept in (40, 10, 10, 10):  # of 40 marched a ray: early termination would pay
-        assert p.budget().early_stop is False and p.budget().prefix is None and p.budget().grid_stop
+        assert p.budget().early_stop is False and p.budget().prefix is None
         p.record(counts(100.0, 100.0 * kept, 100.0 * kept, evaluated=0.0))
     assert p.n_rays == int(0.94 * 10_000 / 10)  # the marched samples (stopped by the grid) are the batch
 

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import torch
+from commands import run_command
 
 from picawarp.cli import train
 from picawarp.data import scenes
@@ -32,9 +33,9 @@ def tiny_dataset(tmp_path_factory):
     return root
 
 
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "picawarp.train", *args], capture_output=True,
-                          text=True, timeout=300)
+def run_cli(capsys, *args):
+    """The train command in this process (``commands.run_command``)."""
+    return run_command(capsys, "picawarp.train", *args)
 
 
 def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, tmp_path, tiny):
@@ -55,14 +56,13 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     assert m["test_psnr"] > before + 4.0, (before, m["test_psnr"])
     # one renderer for every PSNR: the checkpoint's own sampler (its occupancy grid) renders
     # the test view the run measured to the same PSNR (stratified bins give another)
-    from picawarp.nerf.render import OccupancySampler, background_color, render_image
+    from picawarp.nerf.render import OccupancySampler
     from picawarp.train.checkpoint import load_field
     trained = load_field(out / "checkpoint.pt")
     sampler = trained.sampler()
     assert isinstance(sampler, OccupancySampler)
-    again = render_image(trained.field, test_views.c2w[0], test_views.intrinsics[0],
-                         test_views.height, test_views.width, trained.box, sampler,
-                         background_color(cfg.background))
+    again = trained.render(test_views.c2w[0], test_views.intrinsics[0], test_views.height,
+                           test_views.width, sampler)
     psnr = psnr_from_mse(((again.color - test_views.images[0]) ** 2).mean().item())
     assert psnr == pytest.approx(m["test_psnr_per_view"][0], abs=1e-3)
     assert len(m["test_psnr_per_view"]) == 3 and all(math.isfinite(p) for p in m["test_psnr_per_view"])
@@ -78,15 +78,15 @@ def test_short_training_raises_test_psnr_and_writes_every_output(tiny_dataset, t
     assert all(r["stage"] == "1" and 0 < float(r["lr"]) <= 3e-3 for r in rows)
 
 
-def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, settings):
+def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, settings, capsys):
     out = tmp_path / "run"
     args = ["--data", str(tiny_dataset), "--out", str(out), "--test-views", "1", "--stage2", "off", *TINY]
     train.main([*args, "--iters", "20", *settings(**TINY_SETTINGS, ckpt_every=10)])
     first = (out / "checkpoint.pt").read_bytes()
-    r = run_cli(*args, "--iters", "20")
+    r = run_cli(capsys, *args, "--iters", "20")
     assert r.returncode == 2 and "already holds a run" in r.stderr and "Traceback" not in r.stderr
     assert (out / "checkpoint.pt").read_bytes() == first  # nothing overwritten
-    r = run_cli("--out", str(out), "--resume", "--lr", "1e-3", "--iters", "40")
+    r = run_cli(capsys, "--out", str(out), "--resume", "--lr", "1e-3", "--iters", "40")
     assert r.returncode == 2 and "--lr 0.001 (the run has 0.003)" in r.stderr, r.stderr
     assert (out / "checkpoint.pt").read_bytes() == first
     train.main(["--out", str(out), "--resume", "--iters", "30", "--lr", "3e-3"])  # the same: fine
@@ -108,8 +108,8 @@ def test_resume_continues_and_refuses_to_overwrite(tiny_dataset, tmp_path, setti
     ([], {"lambda_regions": [[0, 0, 0, 1, 1, 1]]}, "lambda_regions: expected a list of 7 values"),
     (["--lambda", "-1"], None, "--lambda"),
 ])
-def test_bad_options_give_one_line_errors(bad, values, message, tmp_path, settings):
-    r = run_cli("--out", str(tmp_path / "run"), *bad, *(settings(**values) if values else []))
+def test_bad_options_give_one_line_errors(bad, values, message, tmp_path, settings, capsys):
+    r = run_cli(capsys, "--out", str(tmp_path / "run"), *bad, *(settings(**values) if values else []))
     assert r.returncode == 2
     assert message in r.stderr and "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines()[-1].startswith(("error:", "python -m picawarp.train: error"))
@@ -124,9 +124,11 @@ def test_warm_cache_names_an_unknown_device(capsys):
     assert "no Warp device 'cuda:7' here (have: cpu" in last
 
 
-def test_missing_transforms_is_a_one_line_error(tmp_path):
+def test_missing_transforms_is_a_one_line_error_of_python_m(tmp_path):
+    """Through ``python -m picawarp.train`` in a process of its own (the entry point itself)."""
     (tmp_path / "data").mkdir()
-    r = run_cli("--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"))
+    r = subprocess.run([sys.executable, "-m", "picawarp.train", "--data", str(tmp_path / "data"),
+                        "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300)
     assert r.returncode == 2 and "transforms_train.json" in r.stderr and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1
 
@@ -157,8 +159,8 @@ def test_two_stage_run_lowers_the_cubeness_loss(tiny_dataset, tmp_path, settings
     ({"grad_threshold": -1}, []), ({"grid_chunk": 0}, []), ({"grad_mode": "spline"}, []),
     ({"grid_cells": "occupied"}, ["--sampler", "stratified"]),
     ({"adam_beta2": 1}, []), ({"adam_beta2": 0}, [])])
-def test_bad_stage2_settings_give_one_line_errors(values, argv, tmp_path, settings):
-    r = run_cli("--out", str(tmp_path / "run"), "--stage2-iters", "5", *argv, *settings(**values))
+def test_bad_stage2_settings_give_one_line_errors(values, argv, tmp_path, settings, capsys):
+    r = run_cli(capsys, "--out", str(tmp_path / "run"), "--stage2-iters", "5", *argv, *settings(**values))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and next(iter(values)) in r.stderr
 
@@ -206,11 +208,19 @@ def test_the_default_run_stylizes_and_writes_the_report(tmp_path, settings):
     strip = iio.imread(report / "lambda_strip.png")
     assert strip.shape[1] == 5 * 256 + 4 * 2  # five panels and their gaps
     assert (report / "turntable.mp4").stat().st_size > 1000
+    # the report's turntable shows both fields: the run's own is not made as well
+    assert not (out / "turntable.gif").exists()
+    wall = m["wall_seconds"]  # by part, in the order they ran
+    assert list(wall) == ["dataset and setup", "stage 1", "stage 2", "test views", "report"]
+    assert all(s > 0 for s in wall.values())
+    assert wall["stage 2"] >= guided["seconds"] * 0.99  # the stylization is part of stage 2
 
 
-def test_progress_is_plain_lines_when_stderr_is_not_a_terminal(tiny_dataset, tmp_path, settings):
-    """Under `> log` (here: a pipe) the bars are lines ending in newlines: the last says 100%."""
-    r = run_cli("--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--iters", "30",
+def test_progress_is_plain_lines_when_stderr_is_not_a_terminal(tiny_dataset, tmp_path, settings,
+                                                               capsys):
+    """Under `> log` (here: pytest's capture; test_render pipes a process's) the bars are lines
+    ending in newlines: the last says 100%."""
+    r = run_cli(capsys, "--data", str(tiny_dataset), "--out", str(tmp_path / "run"), "--iters", "30",
                 "--stage2", "off", "--test-views", "1", "--turntable-frames", "0", *TINY,
                 *settings(**TINY_SETTINGS))
     assert r.returncode == 0, r.stderr
@@ -279,7 +289,7 @@ def test_occupancy_steps_read_no_tensor_value_back_to_the_host(tiny_dataset, pre
     if prefix:
         assert trainer.planner.prefix is not None and trainer.planner.early_stop
     if stop_from == "grid":
-        assert trainer.planner.budget().grid_stop and not trainer.planner.early_stop
+        assert trainer.sampler.stop_by == "grid" and not trainer.planner.early_stop
         assert not trainer.planner.density_pass
     reads = {torch.ops.aten._local_scalar_dense.default, torch.ops.aten.nonzero.default,
              torch.ops.aten.masked_select.default, torch.ops.aten.unique_consecutive.default,

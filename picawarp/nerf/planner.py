@@ -64,8 +64,8 @@ class BatchPlanner:
     keeps under ``early_stop_below`` of the marched samples, counting the density pass's
     samples at :data:`DENSITY_PASS_COST` beyond those of a pass over every marched one (measured
     in the last window that ran it; while it is off, one window in ``probe_every`` runs it to
-    measure again; never with ``density_pass=False``, where the sampler stops rays by the
-    grid as it marches). With ``prefix_factor`` F > 0 the density pass sees each ray's first
+    measure again; never with ``density_pass=False``, that of a sampler without one:
+    ``OccupancySampler.density_pass``). With ``prefix_factor`` F > 0 the density pass sees each ray's first
     F x (kept samples per ray that marched any), at least :data:`MIN_PREFIX`, and twice the
     last prefix while more than :data:`MAX_CUT_SHORT` of those rays did not stop within it: the
     budget's ``prefix`` (None in the first window, which measures with all of them).
@@ -84,7 +84,7 @@ class BatchPlanner:
         self.n_rays = int(n_rays)  # to begin with, and a marched buffer that every ray fits
         self.marched = self._round(self.n_rays * self.max_per_ray)
         self.prefix = self.density_buffer = None  # the density pass sees all marched samples
-        self.density_pass = bool(density_pass)  # False: rays stop by the grid, never a pass
+        self.density_pass = bool(density_pass)  # False: the sampler never runs one
         self.early_stop = self.density_pass  # of the current window (the first one measures it)
         self.windows_without = 0  # adaptations since early termination last ran
         self.totals = None
@@ -119,8 +119,7 @@ class BatchPlanner:
 
     def budget(self) -> SampleBudget:
         return SampleBudget(marched=self.marched, kept=self.target, early_stop=self.early_stop,
-                            prefix=self.prefix, density_buffer=self.density_buffer,
-                            grid_stop=not self.density_pass)
+                            prefix=self.prefix, density_buffer=self.density_buffer)
 
     def record(self, counts: torch.Tensor) -> None:
         """Add one batch's :data:`COUNTS` and adapt when it is time."""

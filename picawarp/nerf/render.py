@@ -18,14 +18,13 @@ from picawarp.warp_ops import bridge, ops
 
 @dataclass
 class SampleBudget:
-    """Fixed buffer sizes of a training step, so that it needs no host sync to size them."""
+    """Fixed buffer sizes of a training batch, so that it needs no host sync to size them."""
 
     marched: int  # samples marched
     kept: int  # samples kept after early termination (the field's training batch)
-    early_stop: bool = True  # run early termination (else the marched samples are the batch)
-    prefix: int = None  # the no-grad density pass sees each ray's first this many (None: all)
+    early_stop: bool = True  # run the density pass (else the marched samples are the batch)
+    prefix: int = None  # the density pass sees each ray's first this many (None: all)
     density_buffer: int = None  # ... in a buffer of this size (with prefix)
-    grid_stop: bool = False  # stop rays by the grid's opacity as they march (no density pass)
 
 
 @dataclass
@@ -34,53 +33,65 @@ class StratifiedSampler:
 
     n_samples: int
 
-    def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
+    def __call__(self, rays: ops.Rays, seed: int, jitter: bool) -> ops.Samples:
         return ops.stratified_samples(rays, self.n_samples, seed=seed, jitter=jitter)
+
+    def batch(self, rays: ops.Rays, seed: int, budget: SampleBudget = None):
+        """(samples, None) of a training batch: every ray has all its samples, nothing to count."""
+        return self(rays, seed, True), None
 
 
 @dataclass
 class OccupancySampler:
-    """Fixed steps through occupied cells of ``grid``; then, from a no-grad density pass,
-    only the samples in front of where transmittance drops below ``min_transmittance``.
+    """Fixed steps through occupied cells of ``grid``, each ray stopped once its transmittance
+    falls below ``min_transmittance`` (0: never).
 
-    With a :class:`SampleBudget` the buffers have its sizes (rays that do not fit are marked
-    incomplete) and ``last_counts`` holds, as a device tensor, the :data:`COUNTS` of the last
-    call, from which the budget is adapted. A budget with ``early_stop=False`` skips the density
-    pass: the marched samples are the batch. One with a ``prefix`` runs the density pass on each
-    ray's first ``prefix`` marched samples only: a ray that does not stop within them keeps all
-    its samples (more work for the training pass, never a sample that should have stayed).
-
-    A budget with ``grid_stop`` stops its rays by the grid's own opacity while marching
-    (:meth:`OccupancyGrid.march`): no density pass, and the marched samples are the batch.
-    Renders (no budget) always stop by the field's density.
+    Renders (``sampler(rays, seed, jitter)``) stop rays by the field's density
+    (:func:`early_stop_in_rounds`). A training batch (:meth:`batch`) has fixed buffer sizes (a
+    :class:`SampleBudget`) and stops its rays as ``stop_by`` says, chosen once here:
+    ``"field"``, by a no-grad density pass (``sigma_fn``) over the marched samples, in the
+    windows of steps whose budget asks for it (``early_stop``), over each ray's first
+    ``prefix`` samples where it gives one (a ray that does not stop within them keeps all its
+    samples: more work for the training pass, never a sample that should have stayed); or
+    ``"grid"``, by the grid's own opacity while marching (:meth:`OccupancyGrid.march`): no
+    density pass, and the marched samples are the batch.
     """
 
-    grid: "object"  # picawarp.occupancy.OccupancyGrid
+    grid: "object"  # picawarp.nerf.occupancy.OccupancyGrid
     sigma_fn: "object"  # points (N, 3) -> sigma (N,)
     min_transmittance: float = 1e-4
-    last_counts: torch.Tensor = None
+    stop_by: str = "field"  # a training batch's early termination: "field" or "grid"
 
-    def __call__(self, rays: ops.Rays, seed: int, jitter: bool, budget: SampleBudget = None) -> ops.Samples:
-        grid_stop = budget is not None and budget.grid_stop and self.min_transmittance > 0
-        early_stop = self.min_transmittance > 0 and (budget is None or budget.early_stop) and not grid_stop
-        capacity = None if budget is None else (budget.marched if early_stop else budget.kept)
-        marched = self.grid.march(rays, seed=seed, jitter=jitter, capacity=capacity,
-                                  min_transmittance=self.min_transmittance if grid_stop else 0.0)
-        samples, evaluated = marched, None  # evaluated: the density pass's samples
-        if early_stop and budget is None:
-            return early_stop_in_rounds(marched, self.sigma_fn, self.min_transmittance)
-        if early_stop:
-            evaluated = marched
-            if budget.prefix:
-                first = marched.offsets.diff().clamp(max=budget.prefix)
-                evaluated = ops.pack_prefixes(marched, first, capacity=budget.density_buffer)
-            with torch.no_grad():
-                sigma = self.sigma_fn(evaluated.positions)
-            samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=evaluated,
-                                     capacity=budget.kept)
-        if budget is not None:
-            self.last_counts = _complete_ray_counts(marched, samples, evaluated)
-        return samples
+    @property
+    def density_pass(self) -> bool:
+        """Whether a training batch may run the density pass (the planner decides when)."""
+        return self.min_transmittance > 0 and self.stop_by != "grid"
+
+    def __call__(self, rays: ops.Rays, seed: int, jitter: bool) -> ops.Samples:
+        marched = self.grid.march(rays, seed=seed, jitter=jitter)
+        if self.min_transmittance <= 0:
+            return marched
+        return early_stop_in_rounds(marched, self.sigma_fn, self.min_transmittance)
+
+    def batch(self, rays: ops.Rays, seed: int, budget: SampleBudget):
+        """(samples, counts) of a training batch (jittered) in buffers of ``budget``'s sizes: rays
+        that do not fit are marked incomplete; ``counts``, the :data:`COUNTS` of its complete
+        rays as a device tensor, tell the batch planner how to size the next ones."""
+        if not (self.density_pass and budget.early_stop):  # the marched samples are the batch
+            grid_stop = self.min_transmittance if self.stop_by == "grid" else 0.0
+            samples = self.grid.march(rays, seed=seed, jitter=True, capacity=budget.kept,
+                                      min_transmittance=grid_stop)
+            return samples, _complete_ray_counts(samples, samples)
+        marched = self.grid.march(rays, seed=seed, jitter=True, capacity=budget.marched)
+        evaluated = marched  # the density pass's samples
+        if budget.prefix:
+            first = marched.offsets.diff().clamp(max=budget.prefix)
+            evaluated = ops.pack_prefixes(marched, first, capacity=budget.density_buffer)
+        with torch.no_grad():
+            sigma = self.sigma_fn(evaluated.positions)
+        samples = ops.early_stop(marched, sigma, self.min_transmittance, evaluated=evaluated,
+                                 capacity=budget.kept)
+        return samples, _complete_ray_counts(marched, samples, evaluated)
 
 
 # Renders (no budget) run the density pass in rounds: each ray's first FIRST_ROUND marched
@@ -158,20 +169,27 @@ class RenderOutput:
 
 
 def render_rays(field_fn, rays: ops.Rays, sampler, background,
-                seed: int = 0, jitter: bool = True, budget: SampleBudget = None) -> RenderOutput:
-    """Volume rendering of ``rays`` (differentiable through the field's outputs).
+                seed: int = 0, jitter: bool = True) -> RenderOutput:
+    """Volume rendering of ``rays`` (differentiable through the field's outputs): ``sampler``'s
+    samples (a sampler above, or an int: that many stratified samples per ray), the field
+    ``field_fn(positions, directions) -> (sigma, rgb)`` at them, :func:`composite`."""
+    if isinstance(sampler, int):
+        sampler = StratifiedSampler(sampler)
+    samples = sampler(rays, seed, jitter)
+    sigma, rgb = field_fn(samples.positions, samples.directions)
+    return composite(sigma, rgb, samples, rays, background, seed=seed, jitter=jitter)
 
-    ``sampler``: a sampler above, or an int (that many stratified samples per ray).
+
+def composite(sigma, rgb, samples: ops.Samples, rays: ops.Rays, background, seed: int = 0,
+              jitter: bool = True) -> RenderOutput:
+    """The colour, opacity and depth of ``rays`` from the field's ``sigma`` and ``rgb`` at their
+    ``samples`` (differentiable in both).
+
     ``background``: a colour (3,) or (R, 3) behind the box, or a background model, a callable
     ``background(rays, seed=, jitter=) -> (R, 3)`` (``picawarp.nerf.background``): the box is
     composited on 0 and each ray's C_bg put behind it, C = C_box + (1 - A_box) C_bg,
     differentiable in both (the opacity and depth stay the box's).
-    ``budget``: fixed sample buffers (occupancy sampler; see :class:`SampleBudget`).
     """
-    if isinstance(sampler, int):
-        sampler = StratifiedSampler(sampler)
-    samples = sampler(rays, seed, jitter, budget)
-    sigma, rgb = field_fn(samples.positions, samples.directions)
     model = callable(background)
     behind = sigma.new_zeros(3) if model else background
     out = ops.composite(sigma, rgb, samples.t, samples.delta, samples.offsets, behind)

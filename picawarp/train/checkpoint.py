@@ -16,11 +16,10 @@ from picawarp.data import captures, nerf_synthetic
 from picawarp.nerf.background import background_from_state
 from picawarp.nerf.field import bf16_is_fast
 from picawarp.nerf.fields import build_field
-from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.nerf.render import (OccupancySampler, RenderOutput, StratifiedSampler,
-                                  background_color, render_image)
+from picawarp.nerf.render import OccupancySampler, RenderOutput, background_color, render_image
 from picawarp.stylize.deformed import DeformedField, StylizedField, deformed_from_state
 from picawarp.train.config import TrainConfig
+from picawarp.train.sampling import make_grid, make_sampler
 from picawarp.warp_ops import bridge
 
 CHECKPOINT = "checkpoint.pt"  # a run's latest state: RUN/checkpoint.pt
@@ -98,15 +97,11 @@ class TrainedField:
             step = min(diagonal / (cfg.march_steps or 128), self.field.profile.width)
             grid = self.field.occupancy_grid(STYLIZED_GRID, step, device)
             return OccupancySampler(grid, self.field.sigma, cfg.early_stop or 1e-4)
-        if (self.occupancy is None or cfg.sampler != "occupancy" or not cfg.march_steps
-                or cfg.early_stop is None or isinstance(self.field, DeformedField)):
-            return StratifiedSampler(cfg.samples)
-        resolution = round(self.occupancy["occupied"].numel() ** (1 / 3))
-        step = math.dist(self.box[0], self.box[1]) / cfg.march_steps
-        grid = OccupancyGrid(self.box, OccupancyConfig(resolution=resolution), step, device)
-        grid.load_state_dict(self.occupancy)
-        return OccupancySampler(grid, self.field.sigma, cfg.early_stop)
-
+        grid = None
+        if (self.occupancy is not None and cfg.sampler == "occupancy" and cfg.march_steps
+                and cfg.early_stop is not None and not isinstance(self.field, DeformedField)):
+            grid = make_grid(cfg, self.box, device, state=self.occupancy)
+        return make_sampler(cfg, self.field.sigma, grid)
 
     def render(self, c2w, intrinsics, height: int, width: int, sampler=None,
                device=None, pixels=None) -> RenderOutput:
@@ -121,6 +116,15 @@ class TrainedField:
                             torch.as_tensor(intrinsics, dtype=torch.float32), height, width,
                             self.box, sampler, self.render_background,
                             device=device, pixels=pixels, precision=self.render_precision(device))
+
+    def render_view(self, views, i: int = None, c2w=None, sampler=None) -> RenderOutput:
+        """View i of ``views`` (``picawarp.train.trainer.Views``) as its photo was taken (its
+        lens distortion too), or, with ``c2w``, a pinhole camera of view i's intrinsics (view
+        0's without i) at that pose; ``sampler`` as in :meth:`render`."""
+        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
+        c2w = views.c2w[i] if c2w is None else c2w
+        return self.render(c2w, views.intrinsics[0 if i is None else i], views.height,
+                           views.width, sampler, pixels=pixels)
 
 
 def load_field(path, device="cpu") -> TrainedField:

@@ -18,7 +18,7 @@ import torch
 from picawarp import checks, files
 from picawarp.data import cameras, captures, images, nerf_synthetic, scenes
 from picawarp.geometry.metrics import psnr_from_mse
-from picawarp.nerf.render import background_color, render_image
+from picawarp.nerf.render import background_color
 from picawarp.progress import bar as progress_bar
 from picawarp.stylize.deformed import deformation_state, deformed_from_state
 from picawarp.stylize.guided import run_guided_stage2
@@ -221,23 +221,34 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
         root = dataset_root(cfg, run)
         train_views, train_split = load_views(root, "train", cfg, device)
         record_capture(run, train_split)
-        box = dataset_box(cfg, train_split)
-        trainer = Trainer(cfg, train_views, box, device)
+        trainer = Trainer(cfg, train_views, dataset_box(cfg, train_split), device)
         test_views, _ = load_views(root, "test", cfg, device)
         val_views = validation_views(root, trainer.cfg, device,
                                      max(train_views.height, train_views.width))
         log = RunLog(run, cfg.tensorboard)
         try:
-            return _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box,
-                          root, device, log)
+            return _train(trainer, RunViews(root, test_views, val_views), run, log, state=state,
+                          init=init)
         finally:
             log.close()
             write_curves(run)
 
 
-def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, box, root, device,
-           log) -> dict:
-    two_stages = trainer.cfg.stage2 != "off"
+@dataclasses.dataclass
+class RunViews:
+    """A run's dataset: its folder, and the views that measure the run on its device (the
+    trainer holds the training views)."""
+
+    root: Path
+    test: Views
+    val: Views | None  # None with --val-every 0
+
+
+def _train(trainer: Trainer, data: RunViews, run: Path, log: RunLog, state: dict = None,
+           init: dict = None) -> dict:
+    """:func:`train` with its trainer made (``trainer.cfg``, the resolved configuration, says
+    what to do): from the checkpoint ``state`` to resume, or the stage-1 checkpoint ``init``."""
+    cfg = trainer.cfg
     if state is not None:
         trainer.load(state)
         trim_log(run, trainer.step)
@@ -248,31 +259,32 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
                                                 checkpoint=str(Path(cfg.init).resolve()))}
         trainer.begin_stage2()
     if trainer.stage == 1:
-        trainer = optimize_stage1(trainer, run, train_views, box, device, val_views, log)
+        trainer = optimize_stage1(trainer, run, data.val, log)
+        cfg = trainer.cfg  # a fresh start changed the learning rate and the seed
         trainer.save(run / CHECKPOINT)
-        if two_stages:
-            end_stage(trainer, "stage1", test_views, cfg)
+        if cfg.stage2 != "off":
+            end_stage(trainer, "stage1", data.test)
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
 
     stylized = None  # the stylized field of a guided or deform stage 2 (a TrainedField)
-    if trainer.stage == 2 and trainer.cfg.stage2 in ("guided", "deform"):
+    if trainer.stage == 2 and cfg.stage2 in ("guided", "deform"):
         fresh = trainer.stylization is None  # (a resumed run may have finished it already)
         if fresh:
-            stylize_stage(trainer, run, viewpoints=cameras.camera_positions(train_views.c2w))
+            stylize_stage(trainer, run, viewpoints=cameras.camera_positions(trainer.train.c2w))
         stylized = stylized_field(trainer)
-        if fresh and val_views is not None:  # the stylized field against the val views
-            psnr = validation_psnr(view_renderer(trainer, stylized), val_views)
+        if fresh and data.val is not None:  # the stylized field against the val views
+            psnr = validation_psnr(view_renderer(trainer, stylized), data.val)
             log.append({"stage": 2, "step": trainer.step, "seconds": f"{trainer.train_seconds:.3f}",
                         "val_psnr": f"{psnr:.4f}"})
     elif trainer.stage == 2:  # original: stage 1's training goes on with the regularizer
-        trainer.regularizer = pica_regularizer(trainer.cfg, box)
-        optimize(trainer, run, val=val_views, log=log)
+        trainer.regularizer = pica_regularizer(cfg, trainer.box_corners)
+        optimize(trainer, run, val=data.val, log=log)
         trainer.save(run / CHECKPOINT)
 
-    metrics = evaluate(view_renderer(trainer, stylized), test_views, run, trainer.cfg)
+    metrics = evaluate(view_renderer(trainer, stylized), data.test, run, cfg)
     if trainer.stage == 2:
-        end_stage(trainer, "stage2", test_views, cfg, psnrs=metrics["test_psnr_per_view"])
+        end_stage(trainer, "stage2", data.test, psnrs=metrics["test_psnr_per_view"])
         trainer.save(run / CHECKPOINT)
     metrics.update({
         "iterations": trainer.step,
@@ -283,12 +295,12 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
         "rays_per_second": trainer.rays_seen / max(trainer.train_seconds, 1e-9),
         "samples_per_second": trainer.samples_seen / max(trainer.train_seconds, 1e-9),
         "sampler": cfg.sampler,
-        "device": _device_name(device),
-        "dataset": str(root),
-        "scene_box": [list(box[0]), list(box[1])],
+        "device": _device_name(trainer.device),
+        "dataset": str(data.root),
+        "scene_box": [list(corner) for corner in trainer.box_corners],
         "background": cfg.background,
         "stages": trainer.stage_metrics,
-        "config": trainer.cfg.to_dict(),  # resolved: the values this run used
+        "config": cfg.to_dict(),  # resolved: the values this run used
     })
     with files.atomic_path(run / "metrics.json") as tmp:
         tmp.write_text(json.dumps(metrics, indent=2))
@@ -296,7 +308,7 @@ def _train(cfg, run, state, init, trainer, train_views, test_views, val_views, b
     if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
         before = Path(cfg.init)
     if trainer.stage == 2 and before.exists() and cfg.report:
-        write_report(run, before, run / CHECKPOINT, device=str(device), overwrite=True,
+        write_report(run, before, run / CHECKPOINT, device=str(trainer.device), overwrite=True,
                      turntable_frames=min(cfg.turntable_frames, REPORT_TURNTABLE_FRAMES))
     return metrics
 
@@ -305,8 +317,7 @@ REPORT_TURNTABLE_FRAMES = 24  # the report's turntable: at most this many frames
 MAX_RESTARTS = 2  # fresh starts of stage 1 after it settled into the empty field
 
 
-def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device,
-                    val: Views = None, log: RunLog = None) -> Trainer:
+def optimize_stage1(trainer: Trainer, run: Path, val: Views = None, log: RunLog = None) -> Trainer:
     """Stage 1 to its end. Should the field become empty (every ray the background, no gradient
     left to bring density back), stage 1 starts again from a fresh initialization at half the
     learning rate, at most :data:`MAX_RESTARTS` times; the configuration the run records is the
@@ -330,7 +341,7 @@ def optimize_stage1(trainer: Trainer, run: Path, train_views: Views, box, device
                   f"({len(restarts)} of {MAX_RESTARTS})", file=sys.stderr)
             cfg.lr, cfg.lr_final = lr, min(cfg.lr_final, lr)
             cfg.seed += 1  # a fresh initialization too
-            trainer = Trainer(cfg, train_views, box, device)
+            trainer = Trainer(cfg, trainer.train, trainer.box_corners, trainer.device)
             trainer.stage_metrics["restarts"] = list(restarts)
 
 
@@ -391,9 +402,9 @@ def stylized_field(trainer: Trainer) -> TrainedField:
                         background=trainer.background_model)
 
 
-def end_stage(trainer: Trainer, name: str, views: Views, cfg: config.TrainConfig, psnrs=None):
+def end_stage(trainer: Trainer, name: str, views: Views, psnrs=None):
     """Record a stage's end in the run's metrics: test PSNR, L_n, steps, seconds."""
-    psnrs = psnrs if psnrs is not None else test_psnrs(trainer.render, views, cfg)
+    psnrs = psnrs if psnrs is not None else test_psnrs(trainer.render, views, trainer.cfg)
     record = {"test_psnr": sum(psnrs) / len(psnrs), "iterations": trainer.step,
               "train_seconds": trainer.train_seconds}
     if trainer.last_regularizer is not None:
@@ -511,16 +522,7 @@ def view_renderer(trainer: Trainer, stylized: TrainedField | None = None):
     if stylized is None:
         return trainer.render
     sampler = stylized.sampler(trainer.device)
-
-    def render(views: Views, i: int = None, c2w=None):
-        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
-        c2w = views.c2w[i] if c2w is None else c2w
-        return render_image(stylized.field, c2w, views.intrinsics[0 if i is None else i],
-                            views.height, views.width, trainer.box, sampler,
-                            trainer.render_background,
-                            device=trainer.device, pixels=pixels)
-
-    return render
+    return lambda views, i=None, c2w=None: stylized.render_view(views, i, c2w, sampler)
 
 
 def test_psnrs(render, views: Views, cfg: config.TrainConfig, run: Path = None) -> list:

@@ -21,13 +21,11 @@ from picawarp.nerf.background import BackgroundConfig, BackgroundModel, backgrou
 from picawarp.nerf.field import FieldConfig, RadianceField, compute_precision, initial_density
 from picawarp.nerf.graphs import GraphedField, compile_available
 from picawarp.nerf.hash_field import HashField, HashFieldConfig
-from picawarp.nerf.occupancy import OccupancyConfig, OccupancyGrid
-from picawarp.nerf.planner import BatchPlanner
-from picawarp.nerf.render import (OccupancySampler, StratifiedSampler, background_color,
-                                  render_image, render_rays)
+from picawarp.nerf.render import background_color, composite
 from picawarp.train.checkpoint import TrainedField
 from picawarp.train.config import TrainConfig
 from picawarp.train.defaults import resolve
+from picawarp.train.sampling import make_grid, make_planner, make_sampler
 from picawarp.warp_ops import ops
 
 
@@ -149,26 +147,6 @@ def learning_rate(cfg: TrainConfig, step: int, progress: float, start: float,
     return decay
 
 
-def make_grid(cfg: TrainConfig, box, device: torch.device) -> OccupancyGrid:
-    """The occupancy grid of the occupancy sampler (``cfg`` resolved); its marching step is the
-    box diagonal / march steps."""
-    step = math.dist(box[0], box[1]) / cfg.march_steps
-    chunk = 1 << 18 if device.type == "cuda" else 1 << 16  # points per density pass of an update
-    grid_config = OccupancyConfig(resolution=cfg.occ_res, eval_chunk=chunk,
-                                  warmup_steps=cfg.occ_warmup, update_every=cfg.occ_update_every)
-    return OccupancyGrid(box, grid_config, step, device)
-
-
-def make_planner(cfg: TrainConfig, device: torch.device) -> BatchPlanner:
-    """Rays and sample buffers of the occupancy sampler for ``cfg.batch_samples`` kept samples
-    (``cfg`` resolved); a ray marches at most --march-steps + 1 samples."""
-    buffers = (dict(multiple=8192, buckets_per_octave=4) if device.type == "cuda"  # few distinct
-               else dict(multiple=1024))  # buffer sizes on CUDA: each is a CUDA graph to capture
-    return BatchPlanner(cfg.batch_samples, cfg.march_steps + 1, cfg.rays,
-                        prefix_factor=cfg.early_stop_prefix,
-                        density_pass=cfg.early_stop_from == "field", **buffers)
-
-
 class Trainer:
     def __init__(self, cfg: TrainConfig, train: Views, box, device: torch.device, regularizer=None):
         """``cfg``'s device- and data-dependent defaults are resolved here (``self.cfg`` holds
@@ -178,6 +156,7 @@ class Trainer:
         alpha = train.alpha is not None and bool((train.alpha < 1).any())
         cfg = resolve(cfg, torch.device(device), max(train.height, train.width), alpha=alpha)
         self.cfg, self.train, self.device = cfg, train, device
+        self.box_corners = box  # ((lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z)) as given
         self.box = torch.tensor(box, dtype=torch.float32, device=device)
         self.background = background_color(cfg.background).to(device)
         torch.manual_seed(cfg.seed)
@@ -216,15 +195,11 @@ class Trainer:
             raise checks.UserError("--compile needs Triton (torch.compile's GPU code generator), "
                                 "which is not installed here")
         self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field
-        self.grid = self.planner = None
-        if cfg.sampler == "occupancy":
-            self.grid = make_grid(cfg, box, device)
-            stop = cfg.early_stop
-            self.sampler = OccupancySampler(self.grid, self.training_field.sigma, stop)
-            self.render_sampler = OccupancySampler(self.grid, self.field.sigma, stop)  # no graphs
-            self.planner = make_planner(cfg, device)
-        else:
-            self.sampler = self.render_sampler = StratifiedSampler(cfg.samples)
+        # the samples: the occupancy grid's (None: stratified), the planner sizing its batches
+        self.grid = make_grid(cfg, box, device) if cfg.sampler == "occupancy" else None
+        self.sampler = make_sampler(cfg, self.training_field.sigma, self.grid)
+        self.render_sampler = make_sampler(cfg, self.field.sigma, self.grid)  # no CUDA graphs
+        self.planner = None if self.grid is None else make_planner(cfg, device, self.sampler)
         self.hit_pixels, self.miss_pixels = self._pixels_that_see_the_box()
         # with a background model, the rays that miss the box train it too (MISS_RATIO)
         self.miss_ratio = min(MISS_RATIO, self.miss_pixels.numel() / max(self.hit_pixels.numel(), 1))
@@ -321,34 +296,6 @@ class Trainer:
         return pixels[pick]
 
     # ---- one step -----------------------------------------------------------------------
-    def photometric_loss(self):
-        """Mean squared error of a batch's colours (over the rays that had all their samples),
-        with a background model also over rays that miss the box (the background alone)."""
-        rays, target, background = self._batch()
-        budget = None if self.planner is None else self.planner.budget()
-        seed = self.cfg.seed * 1_000_003 + self.step
-        out = render_rays(self.training_field, rays, self.sampler, background, seed=seed,
-                          budget=budget)
-        self._samples_seen = self._samples_seen + out.n_samples
-        self.rays_seen += len(rays)
-        self._opacity_sum = self._opacity_sum + out.opacity.detach().mean()
-        self._opacity_steps += 1
-        error = ((out.color - target) ** 2).mean(-1)
-        if out.complete is None:  # stratified: every ray has all its samples
-            total, count = error.sum(), error.new_tensor(float(error.shape[0]))
-        else:
-            self.planner.record(self.sampler.last_counts)
-            ok = out.complete.to(error.dtype)
-            total, count = (error * ok).sum(), ok.sum()
-        if self.stage == 1 and self.background_model is not None and self.miss_pixels.numel():
-            n = max(MIN_MISS_RAYS, round(len(rays) * self.miss_ratio))
-            flat = self._draw(self.miss_pixels, n)
-            color = self.background_model(self._rays(flat), seed=seed + 7, jitter=True)
-            miss = ((color - self.train.images.reshape(-1, 3)[flat]) ** 2).mean(-1)
-            self.rays_seen += n
-            total, count = total + miss.sum(), count + n
-        return total / count.clamp(min=1.0)
-
     def mean_opacity(self) -> float:
         """The batches' mean ray opacity since the last call (reading it syncs with the device)."""
         mean = float(self._opacity_sum) / max(self._opacity_steps, 1)
@@ -386,21 +333,49 @@ class Trainer:
         return learning_rate(self.cfg, self.step, self.progress(), start=self.cfg.lr)  # stage 1's
 
     def train_step(self) -> torch.Tensor:
-        """One Adam step: L_NeRF, plus the regularizer's gradient in stage 2."""
+        """One Adam step: a batch of rays, their samples, the field at them, the composited
+        colours, L_NeRF (the mean squared error of the rays that had all their samples; with a
+        background model also of rays that miss the box, the background alone), its gradient
+        (in stage 2 with the regularizer's), the update. Returns L_NeRF (no host sync)."""
+        lr = self.learning_rate()
         for group in self.optimizer.param_groups:
-            group["lr"] = self.learning_rate()
+            group["lr"] = lr
         self.optimizer.zero_grad(set_to_none=True)
         train_background = self.background_optimizer is not None and self.stage == 1
         if train_background:
-            lr = self.learning_rate() * self.cfg.background_lr / self.cfg.lr  # the same schedule
             for group in self.background_optimizer.param_groups:
-                group["lr"] = lr
+                group["lr"] = lr * self.cfg.background_lr / self.cfg.lr  # the same schedule
             self.background_optimizer.zero_grad(set_to_none=True)
+        seed = self.cfg.seed * 1_000_003 + self.step
         # stage 2 (a regularizer's derivatives of sigma) stays in float32
         with compute_precision(self.device, self.cfg.precision if self.stage == 1 else "fp32"):
             if self.grid is not None:
                 self.grid.maybe_update(self.training_field.sigma, self.step, self.generator)
-            loss = self.photometric_loss()
+            rays, target, background = self._batch()
+            budget = None if self.planner is None else self.planner.budget()
+            samples, counts = self.sampler.batch(rays, seed, budget)
+            sigma, rgb = self.training_field(samples.positions, samples.directions)
+            out = composite(sigma, rgb, samples, rays, background, seed=seed)
+            if counts is not None:
+                self.planner.record(counts)
+            self._samples_seen = self._samples_seen + samples.count
+            self.rays_seen += len(rays)
+            self._opacity_sum = self._opacity_sum + out.opacity.detach().mean()
+            self._opacity_steps += 1
+            error = ((out.color - target) ** 2).mean(-1)
+            if samples.complete is None:  # stratified: every ray has all its samples
+                total, count = error.sum(), error.new_tensor(float(error.shape[0]))
+            else:
+                ok = samples.complete.to(error.dtype)
+                total, count = (error * ok).sum(), ok.sum()
+            if self.stage == 1 and self.background_model is not None and self.miss_pixels.numel():
+                n = max(MIN_MISS_RAYS, round(len(rays) * self.miss_ratio))
+                flat = self._draw(self.miss_pixels, n)
+                color = self.background_model(self._rays(flat), seed=seed + 7, jitter=True)
+                miss = ((color - self.train.images.reshape(-1, 3)[flat]) ** 2).mean(-1)
+                self.rays_seen += n
+                total, count = total + miss.sum(), count + n
+            loss = total / count.clamp(min=1.0)
         loss.backward()
         if self.stage == 2 and self.regularizer is not None:
             value = self.regularizer(self.field, self.step - self.stage_start, self.grid)
@@ -481,24 +456,15 @@ class Trainer:
 
     # ---- evaluation ---------------------------------------------------------------------
     def render(self, views: Views, i: int = None, c2w=None):
-        """Render a view of the field being trained (its own sampler: the live occupancy grid);
-        view i as its photo was taken (lens distortion too), or, with ``c2w``, a pinhole camera
-        of view i's intrinsics at another pose."""
-        pixels = views.ray_pixels(i) if c2w is None and i is not None else None
-        c2w = views.c2w[i] if c2w is None else c2w
+        """Render a view of the field being trained (:meth:`TrainedField.render_view`) with its
+        live occupancy grid."""
+        live = TrainedField(self.field, self.box_corners, self.cfg, self.step,
+                            background=self.background_model)
         self.field.eval()
         try:
-            return render_image(self.field, c2w, views.intrinsics[0 if i is None else i],
-                                views.height, views.width, self.box, self.render_sampler,
-                                self.render_background, device=self.device,
-                                pixels=pixels)
+            return live.render_view(views, i, c2w, sampler=self.render_sampler)
         finally:
             self.field.train()
-
-    @property
-    def render_background(self):
-        """What renders put behind the box: the background model, else the run's colour."""
-        return self.background if self.background_model is None else self.background_model
 
     def trained_field(self) -> "TrainedField":
         occupancy = self.grid.state_dict() if self.grid is not None else None
