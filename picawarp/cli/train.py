@@ -126,7 +126,15 @@ def main(argv=None):
     else:
         print(f"test PSNR {metrics['test_psnr']:.2f} dB after {metrics['iterations']} steps "
               f"({metrics['train_seconds']:.0f} s on {metrics['device']}); run in {run}")
+    print(wall_time_line(metrics.get("wall_seconds", {})))
     return 0
+
+
+def wall_time_line(seconds: dict) -> str:
+    """'wall time: dataset and setup 4 s, stage 1 85 s, ...; total 3 min 12 s'."""
+    total = sum(seconds.values())
+    parts = ", ".join(f"{part} {s:.0f} s" for part, s in seconds.items())
+    return f"wall time: {parts}; total {int(total // 60)} min {total % 60:.0f} s"
 
 
 if __name__ == "__main__":

@@ -215,6 +215,7 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
     """The whole run: stage 1 (unless ``init`` gives it), stage 2 (cfg.stage2), the test
     renders, metrics.json and, after two stages, the report. ``state``: a checkpoint to resume.
     A run that fails before it writes anything leaves no empty folder behind."""
+    clock = WallClock()
     with files.removed_on_failure(run, ()):
         device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
@@ -226,12 +227,26 @@ def train(cfg: config.TrainConfig, run: Path, state: dict | None, init: dict | N
         val_views = validation_views(root, trainer.cfg, device,
                                      max(train_views.height, train_views.width))
         log = RunLog(run, cfg.tensorboard)
+        clock.lap("dataset and setup")
         try:
             return _train(trainer, RunViews(root, test_views, val_views), run, log, state=state,
-                          init=init)
+                          init=init, clock=clock)
         finally:
             log.close()
             write_curves(run)
+
+
+class WallClock:
+    """Wall seconds of each part of a run (``seconds``: {part: seconds}, in the order they ran):
+    ``lap(part)`` adds the time since the last lap to that part."""
+
+    def __init__(self):
+        self.seconds, self._last = {}, time.perf_counter()
+
+    def lap(self, part: str) -> None:
+        now = time.perf_counter()
+        self.seconds[part] = self.seconds.get(part, 0.0) + now - self._last
+        self._last = now
 
 
 @dataclasses.dataclass
@@ -245,10 +260,12 @@ class RunViews:
 
 
 def _train(trainer: Trainer, data: RunViews, run: Path, log: RunLog, state: dict = None,
-           init: dict = None) -> dict:
+           init: dict = None, clock: WallClock = None) -> dict:
     """:func:`train` with its trainer made (``trainer.cfg``, the resolved configuration, says
-    what to do): from the checkpoint ``state`` to resume, or the stage-1 checkpoint ``init``."""
+    what to do): from the checkpoint ``state`` to resume, or the stage-1 checkpoint ``init``;
+    the wall time of each part on ``clock`` (metrics.json's ``wall_seconds``)."""
     cfg = trainer.cfg
+    clock = clock or WallClock()
     if state is not None:
         trainer.load(state)
         trim_log(run, trainer.step)
@@ -266,6 +283,7 @@ def _train(trainer: Trainer, data: RunViews, run: Path, log: RunLog, state: dict
             end_stage(trainer, "stage1", data.test)
             shutil.copyfile(run / CHECKPOINT, run / STAGE1_CHECKPOINT)
             trainer.begin_stage2()
+        clock.lap("stage 1")
 
     stylized = None  # the stylized field of a guided or deform stage 2 (a TrainedField)
     if trainer.stage == 2 and cfg.stage2 in ("guided", "deform"):
@@ -281,11 +299,19 @@ def _train(trainer: Trainer, data: RunViews, run: Path, log: RunLog, state: dict
         trainer.regularizer = pica_regularizer(cfg, trainer.box_corners)
         optimize(trainer, run, val=data.val, log=log)
         trainer.save(run / CHECKPOINT)
+    if trainer.stage == 2:
+        clock.lap("stage 2")
 
-    metrics = evaluate(view_renderer(trainer, stylized), data.test, run, cfg)
+    before = run / STAGE1_CHECKPOINT
+    if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
+        before = Path(cfg.init)
+    report = trainer.stage == 2 and before.exists() and cfg.report
+    # (the report's turntable shows both fields: the run's own would repeat its second half)
+    metrics = evaluate(view_renderer(trainer, stylized), data.test, run, cfg, turntable=not report)
     if trainer.stage == 2:
         end_stage(trainer, "stage2", data.test, psnrs=metrics["test_psnr_per_view"])
         trainer.save(run / CHECKPOINT)
+    clock.lap("test views")
     metrics.update({
         "iterations": trainer.step,
         "train_seconds": trainer.train_seconds,
@@ -301,16 +327,20 @@ def _train(trainer: Trainer, data: RunViews, run: Path, log: RunLog, state: dict
         "background": cfg.background,
         "stages": trainer.stage_metrics,
         "config": cfg.to_dict(),  # resolved: the values this run used
+        "wall_seconds": clock.seconds,  # this process's, by part (a resumed run: since it resumed)
     })
-    with files.atomic_path(run / "metrics.json") as tmp:
-        tmp.write_text(json.dumps(metrics, indent=2))
-    before = run / STAGE1_CHECKPOINT
-    if not before.exists() and cfg.init:  # stage 2 started from another run's stage 1
-        before = Path(cfg.init)
-    if trainer.stage == 2 and before.exists() and cfg.report:
+    write_metrics(run, metrics)
+    if report:
         write_report(run, before, run / CHECKPOINT, device=str(trainer.device), overwrite=True,
                      turntable_frames=min(cfg.turntable_frames, REPORT_TURNTABLE_FRAMES))
+        clock.lap("report")
+        write_metrics(run, metrics)
     return metrics
+
+
+def write_metrics(run: Path, metrics: dict) -> None:
+    with files.atomic_path(run / "metrics.json") as tmp:
+        tmp.write_text(json.dumps(metrics, indent=2))
 
 
 REPORT_TURNTABLE_FRAMES = 24  # the report's turntable: at most this many frames (256 px, two fields)
@@ -543,10 +573,11 @@ def test_psnrs(render, views: Views, cfg: config.TrainConfig, run: Path = None) 
     return psnrs
 
 
-def evaluate(render, views: Views, run: Path, cfg: config.TrainConfig) -> dict:
-    """Render the test views; write them, side-by-side panels and a turntable; return PSNRs."""
+def evaluate(render, views: Views, run: Path, cfg: config.TrainConfig, turntable: bool = True) -> dict:
+    """Render the test views; write them, side-by-side panels and (``turntable``) a turntable;
+    return PSNRs."""
     psnrs = test_psnrs(render, views, cfg, run)
-    if cfg.turntable_frames:
+    if turntable and cfg.turntable_frames:
         device = views.c2w.device
         cams = cameras.orbit_cameras(views.c2w.cpu(), cfg.turntable_frames).to(device)
         frames = [render(views, 0, c2w=c).color.cpu().numpy()
