@@ -17,7 +17,7 @@ replayed as one launch:
 The graphs read the field's parameters in place, so optimizer steps are seen by every replay.
 Autocast must run with ``cache_enabled=False`` (``field.compute_precision`` does).
 
-``compile=True`` (the trainer's ``--compile``) captures the passes as ``torch.compile`` builds
+``compile=True`` (the ``compile`` setting of ``--config``) captures the passes as ``torch.compile`` builds
 them: Inductor fuses the encoding's and the layers' elementwise work (H100, 2^18 samples: a
 training pass of 3.4 ms against 4.4, a density pass of 1.5 x 2^18 in 1.2 ms against 1.7). They
 are compiled on first use, 8 s with Inductor's cache warm and 19 s cold; the density pass with

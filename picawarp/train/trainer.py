@@ -192,8 +192,8 @@ class Trainer:
         # what a training step evaluates: the field, or its passes replayed as CUDA graphs
         graphs = cfg.cuda_graphs and device.type == "cuda"
         if graphs and cfg.compile and not compile_available():
-            raise checks.UserError("--compile needs Triton (torch.compile's GPU code generator), "
-                                "which is not installed here")
+            raise checks.UserError("the compile setting (--config) needs Triton (torch.compile's GPU "
+                                "code generator), which is not installed here")
         self.training_field = GraphedField(self.field, compile=cfg.compile) if graphs else self.field
         # the samples: the occupancy grid's (None: stratified), the planner sizing its batches
         self.grid = make_grid(cfg, box, device) if cfg.sampler == "occupancy" else None
