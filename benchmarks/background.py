@@ -83,45 +83,55 @@ def variant_settings(name: str) -> tuple[dict, tuple | None]:
 
 def test_psnr(trainer, data: Path, object_box) -> tuple[list, float]:
     """(PSNR of each test view, PSNR over the test pixels whose rays meet ``object_box``), the
-    views rendered by the trainer's own renderer."""
-    test, _ = load_views(data, "test", trainer.cfg, CPU)
+    views rendered by the trainer's own renderer (on its device)."""
+    device = trainer.device
+    test, _ = load_views(data, "test", trainer.cfg, device)
     psnrs, errors = [], []
-    box = torch.tensor(object_box, dtype=torch.float32)
+    box = torch.tensor(object_box, dtype=torch.float32, device=device)
     for i in range(len(test)):
-        error = ((trainer.render(test, i).color - test.images[i]) ** 2).mean(-1)
+        with torch.no_grad():
+            error = ((trainer.render(test, i).color - test.images[i]) ** 2).mean(-1)
         psnrs.append(metrics.psnr_from_mse(float(error.mean())))
-        v, u = torch.meshgrid(torch.arange(test.height), torch.arange(test.width), indexing="ij")
+        v, u = torch.meshgrid(torch.arange(test.height, device=device),
+                              torch.arange(test.width, device=device), indexing="ij")
         pixels = torch.stack([u.flatten(), v.flatten()], -1).float() + 0.5
-        cam = torch.zeros(pixels.shape[0], dtype=torch.int32)
+        cam = torch.zeros(pixels.shape[0], dtype=torch.int32, device=device)
         hit = ops.camera_rays(test.c2w[i:i + 1], test.intrinsics[i:i + 1], cam, pixels, box).hit
         errors.append(error.reshape(-1)[hit])
     return psnrs, metrics.psnr_from_mse(float(torch.cat(errors).mean()))
 
 
-def train(name: str, data: Path, seconds: float, run_dir: Path, object_box):
-    """The trainer of variant ``name`` after ``seconds`` of process CPU time, and its record."""
-    settings, box = variant_settings(name)
-    cfg = TrainConfig(data=str(data), stage2="off", device="cpu", iters=UNCAPPED_ITERS,
+def train(name: str, data: Path, seconds: float, run_dir: Path, object_box, settings=None,
+          box=None, device=CPU, clock=time.process_time):
+    """The trainer of variant ``name`` (``settings`` and scene ``box``: the variant's, where not
+    given; None: the dataset's box) after ``seconds`` of ``clock`` (the process's CPU time; on
+    CUDA, time.perf_counter: wall time, the queue waited for every 25 steps), and its record."""
+    if settings is None:
+        settings, box = variant_settings(name)
+    cfg = TrainConfig(data=str(data), stage2="off", device=device.type, iters=UNCAPPED_ITERS,
                       max_seconds=seconds, val_every=0, turntable_frames=0, **settings)
-    views, split = load_views(data, "train", cfg, CPU)
+    views, split = load_views(data, "train", cfg, device)
     box = box or tuple(map(tuple, split.box.tolist()))
-    trainer = Trainer(cfg, views, box, CPU)
-    trainer.train_step()  # the warm-up: Warp's kernels compiled (a cold cache), not counted
-    cpu0, wall0 = time.process_time(), time.perf_counter()
+    trainer = Trainer(cfg, views, box, device)
+    trainer.train_step().item()  # the warm-up: Warp's kernels compiled (a cold cache), not counted
+    cpu0, wall0 = clock(), time.perf_counter()
     while not trainer.stage_done():
         loss = trainer.train_step()
-        trainer.train_seconds = time.process_time() - cpu0
         if trainer.step % 25 == 0:
-            if not torch.isfinite(loss):
+            if not torch.isfinite(loss):  # (waits for the step)
                 raise RuntimeError(f"{name}: the loss became non-finite by step {trainer.step}")
             trainer.check_not_empty()
+        trainer.train_seconds = clock() - cpu0
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
     wall = time.perf_counter() - wall0
     run_dir.mkdir(parents=True, exist_ok=True)
     trainer.save(run_dir / "checkpoint.pt")
     psnrs, object_psnr = test_psnr(trainer, data, object_box)
     record = {"test_psnr": float(np.mean(psnrs)), "test_psnr_per_view": psnrs,
               "object_rays_psnr": object_psnr,
-              "iterations": trainer.step, "cpu_seconds": trainer.train_seconds,
+              "iterations": trainer.step, "train_seconds": trainer.train_seconds,
+              "clock": "process CPU time" if clock is time.process_time else "wall time",
               "wall_seconds": wall, "scene_box": [list(box[0]), list(box[1])],
               "background_model": trainer.cfg.background_model,
               "background_kind": trainer.cfg.background_kind,
@@ -131,10 +141,10 @@ def train(name: str, data: Path, seconds: float, run_dir: Path, object_box):
     return trainer, record
 
 
-def floaters(sigma_fn, box, threshold: float, obj) -> float:
+def floaters(sigma_fn, box, threshold: float, obj, device=CPU) -> float:
     """The share of ``box``'s FLOATER_RES^3 lattice that is dense (sigma > threshold) and more
     than FLOATER_STEPS lattice steps outside the object ``obj``."""
-    lattice = extraction.density_lattice(sigma_fn, box, FLOATER_RES, device="cpu")
+    lattice = extraction.density_lattice(sigma_fn, box, FLOATER_RES, device=device).cpu()
     distance, _ = closest_point_lattices(obj.vertices, obj.faces, box, FLOATER_RES, winding=True,
                                          device="cpu")
     step = float(np.max(extraction.lattice_spacing(box, FLOATER_RES)))
@@ -148,9 +158,10 @@ def geometry(trainer, obj, box) -> dict:
     field = trainer.field.eval()
     out = {"threshold": threshold}
     with torch.no_grad():
-        out["floaters"] = floaters(field.sigma, box, threshold, obj)
+        out["floaters"] = floaters(field.sigma, box, threshold, obj, trainer.device)
         try:
-            ext = extraction.extract_mesh(field.sigma, box, threshold, EXTRACT_RES, device="cpu")
+            ext = extraction.extract_mesh(field.sigma, box, threshold, EXTRACT_RES,
+                                          device=trainer.device)
             out["chamfer"] = metrics.chamfer_distance(ext.mesh, obj)
             out["mesh_faces"] = int(len(ext.mesh.faces))
         except Exception as e:  # an empty level set
