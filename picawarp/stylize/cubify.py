@@ -43,6 +43,7 @@ the same place, wherever its first vertex is.
 
 from __future__ import annotations
 
+import inspect
 import math
 import time
 from dataclasses import dataclass, field
@@ -601,9 +602,13 @@ class CubicStylizer:
         self._iterations_run = 0
         self._capture = wp.get_device(d).is_cuda and wp.is_conditional_graph_supported()
         # on CUDA without conditional graph nodes the solver checks its residual on the host
+        # (Warp >= 1.20 asks whether the solver captures graphs of its own; 1.19 has no such
+        # option, and with check_every 0 its solver is capturable as it is)
+        graph_option = ({"use_graph": self._capture} if "use_graph" in
+                        inspect.signature(wp.optim.linear.CG.__init__).parameters else {})
         self._cg = wp.optim.linear.CG(step.operator, self.wp_residual, self.wp_correction, tol=CG_TOL, atol=0.0,
                                       M=step.preconditioner, check_every=0 if self._capture or
-                                      not wp.get_device(d).is_cuda else 10, use_graph=self._capture)
+                                      not wp.get_device(d).is_cuda else 10, **graph_option)
 
     def _launch_iteration(self):
         """Every launch of one iteration: local step, right-hand side b, its residual at the
