@@ -166,7 +166,8 @@ overload_floats(admm_rotations, lambda T: {
 # ---- the global step on a device: conjugate gradients on L_ff U_f = (K R)_f - L_fp V_p -------
 #
 # Rows r are the free vertices f_r. From the last positions U_f, the residual b - L_ff U_f is
-# solved for a correction (its tolerance relative to that residual: to the step), added to U_f. L_ff (CSR) and the right-hand side's coefficients c_ri
+# solved for a correction (its tolerance relative to that residual: to the step), added to U_f;
+# the products with L_ff and its preconditioner are ``kernels/sparse.py``'s. L_ff (CSR) and the right-hand side's coefficients c_ri
 # (CSR of vec3: (K R)_k = sum_i R_i c_ki, c_ki[a] = K[k, 3 i + a]) are float64, and so are
 # the positions (one vec3 per vertex: x, y and z solved together, L_ff (x) I_3).
 
@@ -185,43 +186,6 @@ def free_rotated_rhs(
     for p in range(offsets[r], offsets[r + 1]):
         s += rotations[vertices[p]] * coefficients[p]
     b[r] = s - pinned_rhs[r]
-
-
-@wp.kernel
-def csr_product(
-    offsets: wp.array(dtype=wp.int32),  # (n + 1,)
-    columns: wp.array(dtype=wp.int32),
-    values: wp.array(dtype=wp.float64),
-    x: wp.array(dtype=wp.vec3d),
-    y: wp.array(dtype=wp.vec3d),
-    alpha: wp.float64,
-    beta: wp.float64,
-    z: wp.array(dtype=wp.vec3d),  # out: z = alpha A x + beta y (z may be y)
-):
-    r = wp.tid()
-    s = wp.vec3d()
-    for p in range(offsets[r], offsets[r + 1]):
-        s += values[p] * x[columns[p]]
-    if beta == wp.float64(0.0):
-        z[r] = alpha * s
-    else:
-        z[r] = alpha * s + beta * y[r]
-
-
-@wp.kernel
-def jacobi_product(
-    inverse_diagonal: wp.array(dtype=wp.float64),  # 1 / L_rr
-    x: wp.array(dtype=wp.vec3d),
-    y: wp.array(dtype=wp.vec3d),
-    alpha: wp.float64,
-    beta: wp.float64,
-    z: wp.array(dtype=wp.vec3d),  # out: z = alpha D^-1 x + beta y (z may be y)
-):
-    r = wp.tid()
-    if beta == wp.float64(0.0):
-        z[r] = alpha * inverse_diagonal[r] * x[r]
-    else:
-        z[r] = alpha * inverse_diagonal[r] * x[r] + beta * y[r]
 
 
 @wp.func

@@ -26,9 +26,9 @@ Local-global iterations, alternately:
   edge incidence (+1 at the head, -1 at the tail of an edge). L restricted to the free vertices,
   L_ff, is factored once (SuperLU) and solved for x, y and z every iteration; or (on a GPU,
   ``global_solve="cg"``) the whole iteration stays on the device: from the last positions U_f,
-  Jacobi-preconditioned conjugate gradients solve L_ff dU = b - L_ff U_f until the residual is
-  CG_TOL of where it started (the solve's error a small part of the step), one CUDA graph an
-  iteration. Neither L, K nor the factor depend on lambda: a :class:`CubifySystem` made once
+  conjugate gradients preconditioned by a multigrid V-cycle (``stylize.multigrid``) solve
+  L_ff dU = b - L_ff U_f until the residual is CG_TOL of where it started (the solve's error a
+  small part of the step), one CUDA graph an iteration. Neither L, K nor the factor depend on lambda: a :class:`CubifySystem` made once
   serves stylizations at several lambdas.
 - stop when max |U - U_prev| < tol max |U - V| (relative displacement, tol 1e-3), at most 1000
   iterations.
@@ -58,6 +58,8 @@ import warp.optim.linear
 from picawarp.data.orientation import orient_faces
 from picawarp.geometry.extraction import vertex_normals
 from picawarp.kernels import cubify as kernels
+from picawarp.kernels import sparse as sparse_kernels
+from picawarp.stylize import multigrid
 from picawarp.warp_ops import bridge
 
 DEFAULT_LAMBDA = 0.2
@@ -66,6 +68,9 @@ DEFAULT_MAX_ITERS = 1000
 TINY_DISPLACEMENT = 1e-9  # floor of the displacement's denominator, in unit-box lengths
 CG_TOL = 1e-3  # the conjugate-gradient global step: |residual| reduced by this factor (from the last U)
 STATS_THREADS = 1024  # threads that place the solved vertices and sum an iteration's statistics
+# the conjugate gradients' preconditioner: "multigrid" (stylize.multigrid's V-cycle) or
+# "jacobi" (the diagonal; docs/stylization.md has both measured)
+PRECONDITIONER = "multigrid"
 
 
 @dataclass(frozen=True)
@@ -379,11 +384,11 @@ def default_global_solve(device, dtype="float64") -> str:
 
 class DeviceGlobalStep:
     """The global step's constant arrays on a Warp device, float64: L_ff (CSR) as a
-    ``warp.optim.linear.LinearOperator`` with its Jacobi preconditioner, the right-hand side's
-    coefficients (``kernels.free_rotated_rhs``), L_fp V_p, the free vertices and the rest
-    positions."""
+    ``warp.optim.linear.LinearOperator`` with its preconditioner (``PRECONDITIONER``), the
+    right-hand side's coefficients (``kernels.free_rotated_rhs``), L_fp V_p, the free vertices
+    and the rest positions."""
 
-    def __init__(self, system: CubifySystem, device):
+    def __init__(self, system: CubifySystem, device, preconditioner: str | None = None):
         d = self.device = wp.get_device(device)
         L = system.L_free.tocsr()
         L.sort_indices()
@@ -391,7 +396,6 @@ class DeviceGlobalStep:
         self.offsets = wp.array(L.indptr.astype(np.int32), dtype=wp.int32, device=d)
         self.columns = wp.array(L.indices.astype(np.int32), dtype=wp.int32, device=d)
         self.values = wp.array(L.data.astype(np.float64), dtype=wp.float64, device=d)
-        self.inverse_diagonal = wp.array(1.0 / L.diagonal(), dtype=wp.float64, device=d)
         # (K R)_r = sum_i R_i c_ri with c_ri[a] = K[f_r, 3 i + a]
         K = system.K[system.free].tocoo()
         V = len(system.rest)
@@ -406,17 +410,24 @@ class DeviceGlobalStep:
         self.free = wp.array(system.free.astype(np.int32), dtype=wp.int32, device=d)
         self.rest = wp.array(system.rest, dtype=wp.vec3d, device=d)
         self.operator = warp.optim.linear.LinearOperator((n, n), wp.float64, d, self.product)
-        self.preconditioner = warp.optim.linear.LinearOperator((n, n), wp.float64, d, self.jacobi)
+        kind = preconditioner or PRECONDITIONER
+        if kind == "multigrid":
+            self.preconditioner = multigrid.VCycle(L, d).operator
+        elif kind == "jacobi":
+            self.inverse_diagonal = wp.array(1.0 / L.diagonal(), dtype=wp.float64, device=d)
+            self.preconditioner = warp.optim.linear.LinearOperator((n, n), wp.float64, d, self.jacobi)
+        else:
+            raise ValueError(f"unknown preconditioner {kind!r}: multigrid or jacobi")
 
     def product(self, x, y, z, alpha, beta):
         """z = alpha L_ff x + beta y."""
-        wp.launch(kernels.csr_product, dim=x.shape[0], device=self.device,
+        wp.launch(sparse_kernels.csr_product, dim=x.shape[0], device=self.device,
                   inputs=[self.offsets, self.columns, self.values, x, y, wp.float64(alpha), wp.float64(beta)],
                   outputs=[z])
 
     def jacobi(self, x, y, z, alpha, beta):
         """z = alpha D^-1 x + beta y, D the diagonal of L_ff."""
-        wp.launch(kernels.jacobi_product, dim=x.shape[0], device=self.device,
+        wp.launch(sparse_kernels.jacobi_product, dim=x.shape[0], device=self.device,
                   inputs=[self.inverse_diagonal, x, y, wp.float64(alpha), wp.float64(beta)], outputs=[z])
 
 

@@ -306,6 +306,7 @@ def guided_stylization(base, box, threshold: float, cfg: GuidedConfig = GuidedCo
         "prepare_seconds": t_cubify - t0, "surface_seconds": prepared.seconds.get("surface", 0.0),
         "system_seconds": prepared.seconds.get("system", 0.0),
         "field_seconds": time.perf_counter() - t1, "cavity_nodes_filled": filled,
+        "mesh_vertices": int(len(denoised.vertices)),
         "profile_sigma_inside": profile.sigma_inside, "profile_width": profile.width,
         "cubeness_rest": metrics.mesh_cubeness(rest), "cubeness_denoised": metrics.mesh_cubeness(denoised),
         "cubeness_stylized_mesh": metrics.mesh_cubeness(stylized),
@@ -323,14 +324,22 @@ def run_guided_stage2(trained, cfg: GuidedConfig = GuidedConfig(), *, threshold:
     if threshold is None:
         threshold = cfg.threshold or extraction.default_threshold(trained.box, trained.config.samples)
     # the stage-1 lattice is evaluated once: for the mesh before, and for the method itself
+    t0 = time.perf_counter()
     lattice = extraction.density_lattice(trained.field.sigma, trained.box, cfg.res)
+    t1 = time.perf_counter()
     solid, _ = extraction.fill_cavities(lattice, threshold, viewpoints, trained.box)
     before = trimesh.Trimesh(*extraction.marching_cubes(solid, trained.box, threshold), process=False)
     del solid
+    t2 = time.perf_counter()
     result = guided_stylization(trained.field, trained.box, threshold, cfg, progress, lattice, viewpoints)
+    t3 = time.perf_counter()
     after = extraction.extract_mesh(result.field.sigma, trained.box, threshold, cfg.res,
                                     viewpoints=viewpoints)
+    t4 = time.perf_counter()
     summary = {**result.summary, "cubeness_before": metrics.mesh_cubeness(before),
                "cubeness_after": after.mesh_cubeness,
                **metrics.shape_report(after.scene_mesh, before)}
+    summary.update({"lattice_seconds": t1 - t0, "before_seconds": t2 - t1, "after_seconds": t4 - t3,
+                    "metrics_seconds": time.perf_counter() - t4,
+                    "stage2_seconds": time.perf_counter() - t0})
     return result.field, summary
