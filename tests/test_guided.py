@@ -119,6 +119,31 @@ def test_bilateral_normal_filter_keeps_a_noisy_cube_s_edges():
 
 # ---- the stylized field ---------------------------------------------------------------------------
 
+@pytest.mark.parametrize("device", ["cpu", pytest.param("cuda", marks=pytest.mark.cuda)])
+def test_the_torch_bilateral_filter_is_the_numpy_one(device):
+    """The filter in torch (what a GPU runs) gives the numpy filter's vertices, on an open,
+    noisy mesh with boundary faces."""
+    rng = np.random.default_rng()
+    m = noisy_sphere(rng, noise=0.02, subdivisions=3)
+    keep = m.vertices[m.faces].mean(axis=1)[:, 2] < 0.4
+    faces = m.faces[keep]
+    kw = dict(sigma_normal=float(rng.uniform(0.2, 0.6)), normal_iters=int(rng.integers(1, 12)),
+              vertex_iters=int(rng.integers(1, 12)))
+    expected = denoise.bilateral_normal_filter(m.vertices, faces, **kw)
+    got = denoise.torch_bilateral_normal_filter(m.vertices, faces, device=device, **kw)
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+
+
+def test_lattice_gradient_at_nodes_is_numpys_gradient():
+    rng = np.random.default_rng()
+    values = rng.normal(size=tuple(rng.integers(3, 20, 3)))
+    h = rng.uniform(0.01, 1.0, 3)
+    ijk = np.stack([rng.integers(0, n, 300) for n in values.shape], 1)
+    ijk[:20] = [[0 if rng.random() < 0.5 else n - 1 for n in values.shape] for _ in range(20)]
+    expected = np.stack(np.gradient(values, *h), -1)[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    np.testing.assert_allclose(guided.lattice_gradient_at(values, h, ijk), expected, rtol=1e-13, atol=1e-13)
+
+
 def test_surface_profile_is_the_threshold_on_the_surface():
     p = SurfaceProfile(sigma_inside=60.0, threshold=8.0, width=0.01)
     d = torch.tensor([-1.0, -0.05, 0.0, 0.05, 1.0], dtype=torch.float64)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import torch
 
 DEFAULT_SIGMA_NORMAL = 0.35  # Zheng et al.'s range for CAD-like and scanned shapes: 0.2-0.6
 DEFAULT_NORMAL_ITERS = 10
@@ -80,3 +81,65 @@ def bilateral_normal_filter(vertices, faces, *, sigma_normal: float = DEFAULT_SI
                 step[:, c] += np.bincount(v, weights=push[:, c], minlength=len(x))
         x += step / np.maximum(per_vertex, 1.0)[:, None]
     return x
+
+
+# ---- the same in torch, for a GPU ----------------------------------------------------------
+
+def _torch_face_normals_areas(vertices: torch.Tensor, faces: torch.Tensor):
+    """(unit normals (F, 3), areas (F,), centroids (F, 3)) of the faces."""
+    a, b, c = (vertices[faces[:, k]] for k in range(3))
+    cross = torch.linalg.cross(b - a, c - a)
+    twice_area = torch.linalg.norm(cross, dim=1)
+    return cross / twice_area.clamp(min=1e-300)[:, None], 0.5 * twice_area, (a + b + c) / 3.0
+
+
+def _torch_face_neighbours(faces: torch.Tensor, n_vertices: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """(i, j) index pairs of faces sharing at least one vertex, (i, i) included, each pair once
+    (sorted by i, then j)."""
+    F = len(faces)
+    corner_vertex = faces.reshape(-1)
+    order = torch.argsort(corner_vertex, stable=True)
+    face_of = order // 3  # the faces around each vertex, vertex by vertex
+    degree = torch.bincount(corner_vertex, minlength=n_vertices)
+    start = torch.cumsum(degree, 0) - degree
+    # every (face, face) pair around each vertex: corner c of vertex v meets the deg(v) corners of v
+    vertex_of = corner_vertex[order]
+    repeats = degree[vertex_of]
+    first = torch.repeat_interleave(torch.arange(len(order), device=faces.device), repeats)
+    offset = torch.arange(len(first), device=faces.device) - torch.repeat_interleave(
+        torch.cumsum(repeats, 0) - repeats, repeats)
+    second = start[vertex_of[first]] + offset
+    key = torch.unique(face_of[first] * F + face_of[second])
+    return key // F, key % F
+
+
+def torch_bilateral_normal_filter(vertices, faces, *, sigma_normal: float = DEFAULT_SIGMA_NORMAL,
+                                  normal_iters: int = DEFAULT_NORMAL_ITERS,
+                                  vertex_iters: int = DEFAULT_VERTEX_ITERS, device=None) -> np.ndarray:
+    """:func:`bilateral_normal_filter` in torch, float64, on ``device`` (a GPU's: there it takes
+    a fraction of the numpy version's time; on the CPU it is the slower)."""
+    x = torch.tensor(np.asarray(vertices, dtype=np.float64), device=device)
+    faces = torch.as_tensor(np.asarray(faces, dtype=np.int64), device=device)
+    if normal_iters <= 0 or len(faces) == 0:
+        return x.cpu().numpy()
+    i, j = _torch_face_neighbours(faces, len(x))
+    normals, areas, centroids = _torch_face_normals_areas(x, faces)
+    d2 = torch.sum((centroids[i] - centroids[j]) ** 2, dim=1)
+    off = i != j
+    sigma_s2 = float(torch.sqrt(d2[off]).mean()) ** 2 if bool(off.any()) else 1.0
+    spatial = areas[j] * torch.exp(-d2 / (2.0 * sigma_s2))
+    for _ in range(normal_iters):
+        r2 = torch.sum((normals[i] - normals[j]) ** 2, dim=1)
+        w = spatial * torch.exp(-r2 / (2.0 * sigma_normal ** 2))
+        filtered = torch.zeros_like(normals).index_add_(0, i, w[:, None] * normals[j])
+        normals = filtered / torch.linalg.norm(filtered, dim=1, keepdim=True).clamp(min=1e-300)
+    per_vertex = torch.bincount(faces.reshape(-1), minlength=len(x)).to(x.dtype).clamp(min=1.0)
+    for _ in range(vertex_iters):
+        centroids = x[faces].mean(dim=1)
+        step = torch.zeros_like(x)
+        for k in range(3):
+            v = faces[:, k]
+            push = normals * torch.sum(normals * (centroids - x[v]), dim=1, keepdim=True)
+            step.index_add_(0, v, push)
+        x += step / per_vertex[:, None]
+    return x.cpu().numpy()

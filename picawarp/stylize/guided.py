@@ -116,6 +116,20 @@ SHARPEST_WIDTH, SOFTEST_WIDTH = 0.25, 0.5  # the profile's width w, in lattice s
 OPAQUE_DEPTH = 4.0  # sigma_in w: optical depth per width inside the surface
 
 
+def lattice_gradient_at(values: np.ndarray, h: np.ndarray, ijk: np.ndarray) -> np.ndarray:
+    """(K, 3) np.gradient(values, *h) at the nodes ijk (K, 3), computed there alone: central
+    differences inside, one-sided ones on the lattice's faces."""
+    n = np.array(values.shape)
+    grads = np.empty((len(ijk), 3))
+    for axis in range(3):
+        up, down = ijk.copy(), ijk.copy()
+        up[:, axis] = np.minimum(ijk[:, axis] + 1, n[axis] - 1)
+        down[:, axis] = np.maximum(ijk[:, axis] - 1, 0)
+        span = (up[:, axis] - down[:, axis]) * h[axis]
+        grads[:, axis] = (values[tuple(up.T)] - values[tuple(down.T)]) / span
+    return grads
+
+
 def surface_profile(lattice: torch.Tensor, box, threshold: float, vertices: np.ndarray) -> SurfaceProfile:
     """The density across the stylized surface, as sharp as the lattice that holds d allows:
 
@@ -136,7 +150,7 @@ def surface_profile(lattice: torch.Tensor, box, threshold: float, vertices: np.n
     sigma_in = max(float(np.median(above)) if len(above) else 2.0 * threshold, 1.5 * threshold)
     ijk = extraction.nearest_node(torch.from_numpy(vertices), torch.from_numpy(lo), torch.from_numpy(hi),
                                   values.shape[0]).numpy()
-    grads = np.stack(np.gradient(values, *h), -1)[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    grads = lattice_gradient_at(values, h, ijk)
     slope = float(np.median(np.linalg.norm(grads, axis=1)))
     step = float(h.max())
     width = float(np.clip(threshold * (1.0 - threshold / sigma_in) / max(slope, 1e-12),
@@ -205,22 +219,25 @@ def _lambda_free(cfg: GuidedConfig) -> dict:
     return {k: v for k, v in cfg.to_dict().items() if k not in LAMBDA_SETTINGS}
 
 
-def denoised_surface(rest: trimesh.Trimesh, cfg: GuidedConfig) -> trimesh.Trimesh:
-    """Step 2: S denoised by bilateral normal filtering (S itself where cfg.denoise_iters is 0)."""
+def denoised_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, device="cpu") -> trimesh.Trimesh:
+    """Step 2: S denoised by bilateral normal filtering (S itself where cfg.denoise_iters is 0),
+    on a CUDA ``device`` in torch."""
     vertices, faces = np.asarray(rest.vertices, np.float64), np.asarray(rest.faces)
     if cfg.denoise_iters > 0:
-        vertices = denoise.bilateral_normal_filter(vertices, faces, sigma_normal=cfg.denoise_sigma,
-                                                   normal_iters=cfg.denoise_iters,
-                                                   vertex_iters=cfg.denoise_iters)
+        cuda = torch.device(device).type == "cuda"
+        run = denoise.torch_bilateral_normal_filter if cuda else denoise.bilateral_normal_filter
+        vertices = run(vertices, faces, sigma_normal=cfg.denoise_sigma, normal_iters=cfg.denoise_iters,
+                       vertex_iters=cfg.denoise_iters, **({"device": device} if cuda else {}))
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
 def prepared_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, threshold: float = 0.0, filled: int = 0,
-                     profile: SurfaceProfile | None = None, seconds=None) -> PreparedSurface:
-    """Step 2 and Liu & Jacobson's system on S (the rest of :func:`prepare_surface`)."""
+                     profile: SurfaceProfile | None = None, seconds=None, device="cpu") -> PreparedSurface:
+    """Step 2 (on the torch ``device``) and Liu & Jacobson's system on S (the rest of
+    :func:`prepare_surface`)."""
     seconds = dict(seconds or {})
     t0 = time.perf_counter()
-    denoised = denoised_surface(rest, cfg)
+    denoised = denoised_surface(rest, cfg, device)
     t1 = time.perf_counter()
     vertices, faces = np.asarray(denoised.vertices), np.asarray(denoised.faces)
     pinned = pinned_vertices(vertices, cfg)
@@ -240,7 +257,8 @@ def prepare_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedCon
     t1 = time.perf_counter()
     profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
     t2 = time.perf_counter()
-    return prepared_surface(rest, cfg, threshold, filled, profile, {"surface": t1 - t0, "profile": t2 - t1})
+    return prepared_surface(rest, cfg, threshold, filled, profile, {"surface": t1 - t0, "profile": t2 - t1},
+                            lattice.device)
 
 
 def cubify_prepared(prepared: PreparedSurface, cfg: GuidedConfig, progress=None,
