@@ -335,6 +335,32 @@ def test_grid_update_marks_exactly_the_dense_cells(rng):
     torch.testing.assert_close(grid.occupancy[dense], torch.full((int(dense.sum()),), 0.95 * 5.0))
 
 
+def test_a_cell_drawn_twice_keeps_the_larger_of_its_draws(rng):
+    """After the warm-up the cells updated repeat (a random quarter and a quarter of the
+    occupied ones): each keeps max(decay occ, sigma dt of every draw of it), whatever the
+    order the draws are written in (threads, devices)."""
+    grid = _grid(8)
+    grid.occupancy = torch.rand(grid.n_cells, generator=rng)
+    old = grid.occupancy.clone()
+    seen = []
+
+    def sigma_fn(x):
+        sigma = torch.rand(x.shape[0], generator=rng) * 30.0
+        seen.append((x.clone(), sigma))
+        return sigma
+
+    grid.update(sigma_fn, step=10_000, generator=rng)
+    x = torch.cat([p for p, _ in seen])
+    opacity = torch.cat([s for _, s in seen]) * grid.step_size
+    ijk = ((x + 1.0) / 2.0 * 8).floor().long()
+    cells = (ijk[:, 0] * 8 + ijk[:, 1]) * 8 + ijk[:, 2]
+    assert cells.unique().numel() < cells.numel()  # some cells were drawn more than once
+    expected = old.clone()
+    for c in cells.unique().tolist():
+        expected[c] = max(0.95 * float(old[c]), float(opacity[cells == c].max()))
+    torch.testing.assert_close(grid.occupancy, expected, rtol=1e-6, atol=0)
+
+
 def test_cell_points_lie_in_their_cells(rng):
     # 2^20 draws in a fine grid: float32 rounding put about 10 of them on the face of the
     # next cell before draws were kept off the faces

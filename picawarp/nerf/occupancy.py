@@ -93,8 +93,10 @@ class OccupancyGrid:
         for start in range(0, cells.shape[0], self.config.eval_chunk):
             part = cells[start:start + self.config.eval_chunk]
             opacity[start:start + part.shape[0]] = sigma_fn(self.cell_points(part, generator)) * self.step_size
-        old = self.occupancy[cells] * self.config.decay
-        self.occupancy[cells] = torch.maximum(old, opacity)  # duplicates: any of them wins
+        # a cell drawn more than once keeps the largest of its draws (instant-NGP's atomic
+        # max): assigning through repeated indices would let any of them win, by thread timing
+        self.occupancy[cells] = self.occupancy[cells] * self.config.decay  # repeats: one value
+        self.occupancy.scatter_reduce_(0, cells, opacity, reduce="amax")
         threshold = torch.clamp(self.occupancy.mean(), max=self.config.threshold)
         occupied = self.occupancy > threshold
         # never an empty grid: rays through it would get no samples and the field no gradient,
