@@ -69,9 +69,11 @@ def timed(fn, totals, key):
 def measure(name, vertices, faces, args) -> dict:
     """Precompute, then iterate to convergence, timing every part."""
     start = time.perf_counter()
-    solver = cubify.CubicStylizer(vertices, faces, args.lam, device=args.device, dtype=args.dtype)
+    solver = cubify.CubicStylizer(vertices, faces, args.lam, device=args.device, dtype=args.dtype,
+                                  global_solve=args.global_solve)
     precompute = time.perf_counter() - start
     totals = {"local": 0.0, "global": 0.0}
+    split = solver.global_solve == "factor"  # (conjugate gradients: one graph an iteration, not split)
     solver.local_step = timed(solver.local_step, totals, "local")
     solver.global_step = timed(solver.global_step, totals, "global")
     admm, iterations, converged = [], 0, False
@@ -89,8 +91,9 @@ def measure(name, vertices, faces, args) -> dict:
         "faces": int(len(faces)),
         "precompute_s": precompute,
         "per_iteration_s": loop / iterations,
-        "local_s": totals["local"] / iterations,
-        "global_s": totals["global"] / iterations,
+        "global_solve": solver.global_solve,
+        "local_s": totals["local"] / iterations if split else None,
+        "global_s": totals["global"] / iterations if split else None,
         "admm_iterations": float(np.mean(admm)),
         "iterations": iterations,
         "converged": converged,
@@ -101,6 +104,10 @@ def measure(name, vertices, faces, args) -> dict:
     }
 
 
+def _seconds(value) -> str:
+    return f"{'-':>7}" if value is None else f"{value:>7.4f}"
+
+
 def print_table(rows):
     head = (f"{'mesh':<18} {'verts':>7} {'pre s':>7} {'s/iter':>8} {'local':>7} {'global':>7} "
             f"{'admm':>5} {'iters':>5} {'total s':>8} {'cube':>11} {'vol':>5}")
@@ -108,7 +115,7 @@ def print_table(rows):
     print("-" * len(head))
     for r in rows:
         print(f"{r['mesh']:<18} {r['vertices']:>7} {r['precompute_s']:>7.2f} "
-              f"{r['per_iteration_s']:>8.4f} {r['local_s']:>7.4f} {r['global_s']:>7.4f} "
+              f"{r['per_iteration_s']:>8.4f} {_seconds(r['local_s'])} {_seconds(r['global_s'])} "
               f"{r['admm_iterations']:>5.1f} "
               f"{r['iterations']:>4}{'' if r['converged'] else '+'} {r['to_convergence_s']:>8.2f} "
               f"{r['cubeness_before']:.3f}>{r['cubeness_after']:.3f} {r['volume_ratio']:>5.2f}")
@@ -121,6 +128,9 @@ def main(argv=None):
     p.add_argument("--mesh", type=Path, nargs="*", default=[], help="more meshes to time")
     p.add_argument("--device", default="cpu", help="Warp device of the local step")
     p.add_argument("--dtype", choices=["float64", "float32"], default="float64")
+    p.add_argument("--global-solve", choices=cubify.GLOBAL_SOLVES, default="auto",
+                   help="Liu & Jacobson's global step: SuperLU's factor on the host, conjugate gradients on "
+                        "the device, or the device's default")
     p.add_argument("--lambda", dest="lam", type=checks.nonnegative_float, default=cubify.DEFAULT_LAMBDA)
     p.add_argument("--max-iters", type=checks.positive_int, default=cubify.DEFAULT_MAX_ITERS)
     p.add_argument("--out", type=Path, default=None, help="write the rows as JSON here")
