@@ -21,7 +21,8 @@ pytestmark = pytest.mark.slow  # trains fields or runs the commands
 TINY = ["--res", "16", "--field", "mlp", "--width", "32", "--depth", "4", "--lr", "1e-2", "--test-views", "2",
         "--turntable-frames", "0"]
 TINY_SETTINGS = {"field": "mlp", "pos_freqs": 6, "dir_freqs": 2, "rays": 256, "samples": 8, "warmup": 5,
-                 "stylize_res": 32, "val_every": 40, "val_views": 2}
+                 "stylize_res": 32, "val_every": 40, "val_views": 2,
+                 "occ_res": 16, "batch_samples": 4096}  # a grid and batches the 16-pixel views fill
 
 
 def run_module(module, *args):
