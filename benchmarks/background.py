@@ -152,8 +152,10 @@ def floaters(sigma_fn, box, threshold: float, obj, device=CPU) -> float:
     return float((dense & (distance > FLOATER_STEPS * step)).float().mean())
 
 
-def geometry(trainer, obj, box) -> dict:
-    """Floaters and Chamfer of the trained field in the object's ``box``."""
+def geometry(trainer, obj, box, crop=None) -> dict:
+    """Floaters and Chamfer of the trained field in the object's ``box``; with ``crop`` (a mesh
+    -> the part of it kept, or None where nothing is), also ``chamfer_cropped``: the Chamfer
+    distance of the two meshes' cropped parts."""
     threshold = extraction.default_threshold(box, trainer.cfg.samples)
     field = trainer.field.eval()
     out = {"threshold": threshold}
@@ -166,6 +168,11 @@ def geometry(trainer, obj, box) -> dict:
             out["mesh_faces"] = int(len(ext.mesh.faces))
         except Exception as e:  # an empty level set
             out["chamfer"], out["extract_error"] = None, f"{type(e).__name__}: {e}"
+            ext = None
+    if crop is not None:
+        parts = (crop(ext.mesh), crop(obj)) if ext is not None else (None, None)
+        out["chamfer_cropped"] = (metrics.chamfer_distance(*parts) if None not in parts
+                                  else None)
     return out
 
 

@@ -29,8 +29,11 @@ instant-NGP capture, and ``picawarp.data.room``'s scene for comparison.
    frame; ``room``: its test split), and over the test pixels whose rays meet the object's box;
    the seconds trained and steps; the occupied share of its occupancy grid (over its scene box);
    floaters and the Chamfer distance (over the object's bounding-box diagonal) of the surface
-   extracted in the object's box against the object's mesh (``background.geometry``). The
-   object's box of a run: the ``object`` bound's scene box, in that run's scene coordinates.
+   extracted in the object's box against the object's mesh (``background.geometry``), and of
+   the two surfaces' parts more than 0.02 of the object's half-size above the table top's plane
+   (the box is axis-aligned in the capture's frame: where that frame tilts the table, as
+   colmap2nerf's does by a few degrees, part of the table top is inside the box). The object's
+   box of a run: the ``object`` bound's scene box, in that run's scene coordinates.
 
 Writes OUT/captures.json (every run's record, appended to as runs finish), OUT/captures.csv, and
 prints the table (Markdown).
@@ -63,6 +66,7 @@ BLENDER_CAPTURES = ("nerfstudio", "colmap", "instant-ngp")
 CAPTURES = (*BLENDER_CAPTURES, "room")
 BOUNDS = ("object", "reader")
 BOX_GAP = 0.01  # the scene box's floor above the table top, in the object's half-sizes
+CROP_GAP = 0.02  # the Chamfer crop's plane above the table top, in the object's half-sizes
 WRITER = Path(__file__).resolve().parent / "blender" / "write_captures.py"
 
 
@@ -76,6 +80,28 @@ def object_scene_box(entry: dict, normalization: dict) -> tuple:
     lo[2] = entry["table_top"]["point"][2] + BOX_GAP * half
     s, offset = normalization["scale"], np.asarray(normalization["offset"])
     return tuple(map(tuple, np.stack([s * (lo - offset), s * (hi - offset)]).tolist()))
+
+
+def above_plane(point, up, gap: float):
+    """A crop (``background.geometry``): the faces of a mesh whose three vertices lie more than
+    ``gap`` above the plane through ``point`` with normal ``up``; None where none does."""
+    point, up = np.asarray(point, np.float64), np.asarray(up, np.float64)
+
+    def crop(mesh):
+        height = (np.asarray(mesh.vertices) - point) @ up
+        keep = np.nonzero((height[np.asarray(mesh.faces)] > gap).all(1))[0]
+        return mesh.submesh([keep], append=True) if len(keep) else None
+    return crop
+
+
+def above_table(entry: dict, normalization: dict):
+    """The crop above the table top plane (in scene coordinates) by CROP_GAP of the object's
+    half-size: what of the table is inside the object's box (all of the table top where the
+    capture's frame tilts it against the box) is left out."""
+    lo, hi = (np.asarray(c, np.float64) for c in entry["object_box"])
+    s, offset = normalization["scale"], np.asarray(normalization["offset"])
+    point = s * (np.asarray(entry["table_top"]["point"]) - offset)
+    return above_plane(point, entry["table_top"]["up"], CROP_GAP * s * 0.5 * float(np.max(hi - lo)))
 
 
 def scene_mesh(entry: dict, folder: Path, normalization: dict):
@@ -103,7 +129,8 @@ def blender_run(name: str, bound: str, folder: Path, entry: dict, args, device, 
                                        args.out / f"run_{name}_{bound}", object_box, settings, box,
                                        device, clock)
     obj = scene_mesh(entry, folder, split.normalization)
-    record.update(background.geometry(trainer, obj, object_box), capture=name, bound=bound,
+    crop = above_table(entry, split.normalization)
+    record.update(background.geometry(trainer, obj, object_box, crop), capture=name, bound=bound,
                   data=str(data), normalized_by=split.capture["normalized_by"],
                   normalization=split.normalization, object_scene_box=[list(c) for c in object_box],
                   object_scale_ratio=split.normalization["scale"] / object_norm["scale"],
@@ -121,7 +148,10 @@ def room_run(args, device, clock) -> dict:
     trainer, record = background.train("room", data, args.seconds, args.out / "run_room", box,
                                        settings, None, device, clock)
     obj = scenes.load_mesh(data / scenes.SCENE_MESH_FILE)
-    record.update(background.geometry(trainer, obj, box), capture="room", bound="object",
+    lo, hi = obj.bounds
+    table_top = (0.0, 0.0, float(lo[2]) - room.TABLE_GAP)
+    crop = above_plane(table_top, (0.0, 0.0, 1.0), CROP_GAP * 0.5 * float(np.max(hi - lo)))
+    record.update(background.geometry(trainer, obj, box, crop), capture="room", bound="object",
                   data=str(data), train_views=int(trainer.train.images.shape[0]),
                   width=args.room_res, height=args.room_res)
     return record
@@ -130,18 +160,20 @@ def room_run(args, device, clock) -> dict:
 def table(runs: list, seconds: float, clock_name: str) -> str:
     lines = [f"| capture | bound | steps in {seconds:g} s ({clock_name}) | test PSNR | test PSNR, "
              "rays meeting the object box | occupied (its grid) | floaters (object box) | "
-             "Chamfer / diagonal |", "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+             "Chamfer / diagonal | the same above the table |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    percent = lambda v: "n/a" if v is None else f"{100 * v:.2f}%"  # noqa: E731
     for r in runs:
-        chamfer = "n/a" if r.get("chamfer") is None else f"{100 * r['chamfer']:.2f}%"
         occupied = "n/a" if r["occupied"] is None else f"{100 * r['occupied']:.1f}%"
         lines.append(f"| {r['capture']} | {r['bound']} | {r['iterations']} | {r['test_psnr']:.2f} dB | "
                      f"{r['object_rays_psnr']:.2f} dB | {occupied} | {100 * r['floaters']:.2f}% | "
-                     f"{chamfer} |")
+                     f"{percent(r.get('chamfer'))} | {percent(r.get('chamfer_cropped'))} |")
     return "\n".join(lines)
 
 
 CSV_KEYS = ("capture", "bound", "iterations", "train_seconds", "wall_seconds", "test_psnr",
-            "object_rays_psnr", "occupied", "floaters", "chamfer", "normalized_by", "train_views",
+            "object_rays_psnr", "occupied", "floaters", "chamfer", "chamfer_cropped",
+            "normalized_by", "train_views",
             "width", "height")
 
 
