@@ -17,7 +17,9 @@ from picawarp.train import run
 pytestmark = pytest.mark.slow  # trains fields or runs the commands
 
 TINY = ["--field", "mlp", "--width", "64", "--turntable-frames", "2", "--lr", "3e-3"]
-TINY_SETTINGS = {"rays": 256, "samples": 24, "warmup": 20}
+DEFAULT_RUN_SETTINGS = {"rays": 256, "samples": 24, "warmup": 20}
+TINY_SETTINGS = {**DEFAULT_RUN_SETTINGS,
+                 "occ_res": 16, "batch_samples": 4096}  # a grid and batches the 24-pixel views fill
 
 
 @pytest.fixture
@@ -195,7 +197,7 @@ def test_the_default_run_stylizes_and_writes_the_report(tmp_path, settings):
     out = tmp_path / "run"
     train.main(["--out", str(out), "--res", "24", "--iters", "300", "--test-views", "2",
                 "--turntable-frames", "2", *TINY,
-                *settings(**TINY_SETTINGS, stylize_res=48)])
+                *settings(**DEFAULT_RUN_SETTINGS, stylize_res=48)])
     m = json.loads((out / "metrics.json").read_text())
     guided = m["stages"]["guided"]
     assert m["stages"]["stage2_method"] == "guided" and m["config"]["stage2"] == "guided"
