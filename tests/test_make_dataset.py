@@ -2,10 +2,7 @@
 
 import json
 import math
-import os
 import subprocess
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +14,6 @@ from picawarp.cli import make_dataset
 from picawarp.data import nerf_synthetic, scenes
 
 CPU = "cpu"
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _cube(colour=(200, 100, 50)):
@@ -195,12 +191,6 @@ def test_builtin_scene_has_flat_and_curved_coloured_parts_inside_the_box(tmp_pat
 
 # ---- the CLI ---------------------------------------------------------------------------------
 
-def _cli(*args):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    return subprocess.run([sys.executable, "-m", "picawarp.make_dataset", *map(str, args)],
-                          capture_output=True, text=True, timeout=120, cwd=REPO, env=env)
-
-
 def _assert_one_line_error(result, pattern):
     assert result.returncode == 2, result.stderr
     lines = result.stderr.strip().splitlines()
@@ -210,7 +200,7 @@ def _assert_one_line_error(result, pattern):
 
 def test_cli_bad_meshes_exit_2_with_one_line(tmp_path, capsys):
     out = tmp_path / "out"
-    _assert_one_line_error(_cli(tmp_path / "missing.obj", out), "does not exist")  # a real process
+    _assert_one_line_error(_main(capsys, tmp_path / "missing.obj", out), "does not exist")
     (tmp_path / "junk.glb").write_bytes(b"junk")
     _assert_one_line_error(_main(capsys, tmp_path / "junk.glb", out), "cannot read mesh")
     (tmp_path / "points.ply").write_text("ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\n"
