@@ -422,7 +422,7 @@ def test_bad_numbers_are_one_line_errors_before_any_work(case, tmp_path, capsys,
     err = capsys.readouterr().err
     assert e.value.code == 2 and "Traceback" not in err, err
     assert err.strip().splitlines()[-1].startswith("error:") and words in err, err
-    assert not (out / "checkpoint.pt").exists()
+    assert not (out / "checkpoint.pt").exists() and not (out / "dataset").exists()  # nor rendered
 
 
 # files a dataset names that lie outside its folder (through "..", an absolute name or a

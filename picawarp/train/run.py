@@ -117,6 +117,8 @@ def check_config(cfg: config.TrainConfig) -> None:
         raise checks.UserError(f"--lr-final {cfg.lr_final} is above --lr {cfg.lr}")
     if not cfg.adam_beta2 < 1:
         raise checks.UserError(f"adam_beta2 {cfg.adam_beta2}: must be below 1")
+    if cfg.box:
+        checks.check_box(cfg.box, "--box")  # before the dataset is read or rendered
     for region in cfg.lambda_regions:
         checks.check_region(region)
     for pin in cfg.pins:
