@@ -8,8 +8,10 @@ from picawarp.warp_ops import bridge
 
 bridge.init_warp()
 # One torch thread per test process: the suite runs as `pytest -n 2` on 2 cores, and two
-# processes of two spinning OpenMP threads each made small torch ops ~100x slower there.
+# processes of two spinning OpenMP threads each made small torch ops ~100x slower there. The
+# commands a test starts in a process of its own inherit it (OMP_NUM_THREADS).
 torch.set_num_threads(1)
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def pytest_collection_modifyitems(config, items):
