@@ -22,7 +22,7 @@ Writes RUN/report/ (or --out):
   cubeness loss and the field cubeness see (noisy on a vanilla NeRF);
   both shown as (n + 1) / 2 in world axes, faded to white by the opacity;
 * ``turntable.gif`` and ``turntable.mp4``: both radiance fields rendered side by side (before |
-  after, ``--render-size`` each), orbiting the scene about +Z at the test cameras' mean
+  after, ``--render-size`` each, at most 160 px), orbiting the scene about +Z at the test cameras' mean
   distance and elevation, clamped to 20-35 degrees above the horizon (the MP4 where
   imageio-ffmpeg is installed);
 * ``mesh_turntable.gif``: both meshes ray-cast (``scenes.MeshRenderer``, clay) side by side;
@@ -62,7 +62,9 @@ from picawarp.warp_ops import ops
 REPORT = "report"
 WHICH = ("before", "after")
 PICTURE_HEIGHT = 192  # normal maps are enlarged to at least this many rows
-RENDER_SIZE = 256  # pixels per side of the fields' renders in views_*.png and the turntable
+RENDER_SIZE = 256  # pixels per side of the fields' renders in views_*.png and the lambda strip
+FIELD_TURNTABLE_SIZE = 160  # at most this many pixels per side of each field in turntable.gif/.mp4
+#                             (24 frames of two fields: the report's costliest renders)
 TURNTABLE_WIDTH = 256  # pixels per mesh in a mesh turntable frame
 STRIP_LAMBDAS = (0.0, 0.2, 0.5, 1.0, 2.0)
 STRIP_RES = 96  # lattice of the strip's other stylizations (previews: Liu & Jacobson's time
@@ -417,7 +419,7 @@ def write_report(run, before=None, after=None, reference=None, *, res: int = 128
         written += write_pictures(out, trained, split, renders, device, render_size, shown)
         if turntable_frames:
             frames = field_turntable([trained[w] for w in WHICH], split, turntable_frames, device,
-                                     render_size, progress)
+                                     min(render_size, FIELD_TURNTABLE_SIZE), progress)
             written.append(out / "turntable.gif")
             images.write_gif(written[-1], frames)
             if images.write_mp4(out / "turntable.mp4", frames):
