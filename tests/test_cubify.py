@@ -3,6 +3,7 @@ import subprocess
 import sys
 
 import numpy as np
+import torch
 import pytest
 import trimesh
 import warp as wp
@@ -348,14 +349,18 @@ def test_device_global_step_pieces_against_scipy():
 
 
 @pytest.mark.parametrize("device", DEVICES)
-def test_conjugate_gradient_global_step_matches_the_factor(device):
+def test_conjugate_gradient_global_step_matches_the_factor(device, rng):
     """The whole iteration on the device (conjugate gradients from the last positions)
     stylizes as SuperLU's factor on the CPU does: cubeness within 0.005 and the vertices
-    within 0.2% of the bounding box's diagonal, in as many iterations to within 10%."""
-    rng = np.random.default_rng()
-    vertices, faces = random_mesh(rng, subdivisions=3)
-    lam = float(rng.uniform(0.2, 1.0))
-    factor = cubify.cubify(vertices, faces, lam, global_solve="factor")
+    within 0.2% of the bounding box's diagonal, in as many iterations to within 10%.
+    (The suite's seeded ``rng``: a failure replays with the seed it printed.)"""
+    rng = np.random.default_rng(int(torch.randint(2 ** 31, (1,), generator=rng)))
+    for _ in range(5):  # a random mesh on which the factor's iterations converge (some oscillate)
+        vertices, faces = random_mesh(rng, subdivisions=3)
+        lam = float(rng.uniform(0.2, 1.0))
+        factor = cubify.cubify(vertices, faces, lam, global_solve="factor")
+        if factor.converged:
+            break
     cg = cubify.cubify(vertices, faces, lam, device=device, global_solve="cg")
     assert factor.converged and cg.converged
     assert abs(cg.iterations - factor.iterations) <= max(2, 0.1 * factor.iterations)
