@@ -231,10 +231,10 @@ def denoised_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, device="cpu") -> 
     return trimesh.Trimesh(vertices, faces, process=False)
 
 
-def prepared_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, threshold: float = 0.0, filled: int = 0,
-                     profile: SurfaceProfile | None = None, seconds=None, device="cpu") -> PreparedSurface:
-    """Step 2 (on the torch ``device``) and Liu & Jacobson's system on S (the rest of
-    :func:`prepare_surface`)."""
+def prepare_mesh(rest: trimesh.Trimesh, cfg: GuidedConfig, threshold: float = 0.0, filled: int = 0,
+                 profile: SurfaceProfile | None = None, seconds=None, device="cpu") -> PreparedSurface:
+    """The PreparedSurface of a rest mesh S: step 2 (on the torch ``device``) and Liu &
+    Jacobson's system on it (:func:`prepare_surface` makes S from a lattice first)."""
     seconds = dict(seconds or {})
     t0 = time.perf_counter()
     denoised = denoised_surface(rest, cfg, device)
@@ -257,7 +257,7 @@ def prepare_surface(lattice: torch.Tensor, box, threshold: float, cfg: GuidedCon
     t1 = time.perf_counter()
     profile = surface_profile(lattice, box, threshold, np.asarray(rest.vertices))
     t2 = time.perf_counter()
-    return prepared_surface(rest, cfg, threshold, filled, profile, {"surface": t1 - t0, "profile": t2 - t1},
+    return prepare_mesh(rest, cfg, threshold, filled, profile, {"surface": t1 - t0, "profile": t2 - t1},
                             lattice.device)
 
 
@@ -284,7 +284,7 @@ def stylize_surface(rest: trimesh.Trimesh, cfg: GuidedConfig, progress=None,
                     device="cpu") -> tuple[trimesh.Trimesh, dict]:
     """Steps 2-3 on a mesh: (S denoised, S' = Liu & Jacobson's stylization of it) and a
     summary, on ``device`` (a Warp device name)."""
-    prepared = prepared_surface(rest, cfg)
+    prepared = prepare_mesh(rest, cfg)
     stylized, summary = cubify_prepared(prepared, cfg, progress, device)
     return prepared.denoised, stylized, summary
 
